@@ -1,0 +1,362 @@
+"""The insertion cell as a Gymnasium env (`hil/InsertionCell-v0`).
+
+Action: (4,) in [-1, 1], a 10 Hz end-effector delta (x, y, z, yaw) scaled by
+`ActionConfig` to metres and radians. It moves the impedance target, which is kept
+within `max_target_lag_m` of the TCP (anti-windup); roll and pitch stay square to
+the table. Physics: 2 ms steps, 50 per control step, run by MuJoCo in C.
+
+Observation: a dict with "state" (float32, layout `STATE_LAYOUT`) and one
+(H, W, 3) uint8 image per configured camera ("front", "wrist"). The fixture pose
+in the state is the calibrated estimate; the true pose stays in the simulator.
+
+`info` holds "is_success" (the evaluator's verdict) and "record", a frozen
+`CellStepInfo` with the reward terms, the verdict and the episode's parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from hil.cell.controller import CartesianImpedance, rotation_error
+from hil.cell.model import PANDA_Q_HOME, CellGeometry, build_mjcf, fixture_wall_layout
+from hil.cell.randomization import CellParams, load_manifest
+from hil.cell.reward_terms import RewardInput, RewardTerms, compute_reward_terms
+from hil.config import CellConfig
+from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
+
+__all__ = ["InsertionCellEnv", "CellStepInfo", "SafetyContext", "STATE_LAYOUT", "STATE_DIM", "state_slice", "R_DOWN"]
+
+STATE_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("tcp_pos", 3),  # m, world
+    ("tcp_rotvec", 3),  # rad, rotation from "peg straight down, yaw 0" (z ≈ yaw)
+    ("tcp_linvel", 3),  # m/s
+    ("tcp_angvel", 3),  # rad/s
+    ("wrench", 6),  # N, N·m in the tool frame, tared at reset
+    ("fixture_estimate", 3),  # x, y (m), yaw (rad): calibrated estimate, not truth
+    ("tcp_in_fixture", 4),  # dx, dy, dz (m) in the estimated fixture frame, dyaw (rad)
+)
+STATE_DIM = sum(n for _, n in STATE_LAYOUT)
+R_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def state_slice(name: str) -> slice:
+    """Index range of one named field of the state vector."""
+    start = 0
+    for field_name, n in STATE_LAYOUT:
+        if field_name == name:
+            return slice(start, start + n)
+        start += n
+    raise KeyError(name)
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class CellStepInfo:
+    """Typed per-step record of the cell (goes into MCAP later)."""
+
+    step: int
+    reward_terms: RewardTerms
+    verdict: Verdict
+    force_n: float  # |wrist force|, N
+    protective_stop: bool
+    stop_reason: str
+    params: CellParams
+
+
+@dataclass(frozen=True)
+class SafetyContext:
+    """What the projection Π_C needs to know about the arm right now."""
+
+    tcp_pos: np.ndarray  # (3,) m
+    q: np.ndarray  # (7,) rad
+    jacobian: np.ndarray  # (6, 7) TCP Jacobian at the last linearization
+    wrist_force_n: float
+    scale_pos_m: float
+    scale_yaw_rad: float
+
+
+class InsertionCellEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: CellConfig | None = None, render_mode: str | None = None, **overrides) -> None:
+        cfg = config or CellConfig()
+        if overrides:  # gym.make("hil/InsertionCell-v0", slice="tight-offset")
+            from dataclasses import replace
+
+            cfg = replace(cfg, **overrides)
+        self.cfg = cfg
+        self.render_mode = render_mode
+        self.geometry = CellGeometry()
+        self.manifest = load_manifest(cfg.manifest or None)
+        self.manifest.slice(cfg.slice)  # fail early on an unknown slice
+        if cfg.sampling not in ("nominal", "stress"):
+            raise ValueError(f"sampling must be 'nominal' or 'stress', got {cfg.sampling!r}")
+        n_sub = round(1.0 / cfg.control_hz / cfg.physics_dt)
+        if n_sub < 1:
+            raise ValueError("control period must be at least one physics step")
+        self.n_substeps = int(n_sub)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.geometry, timestep=cfg.physics_dt))
+        self.data = mujoco.MjData(self.model)
+        self.controller = CartesianImpedance(self.model)
+        self.controller.set_gains(cfg.controller, PANDA_Q_HOME)
+        m = self.model
+        self._tcp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+        self._peg_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "peg")
+        self._peg_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "peg")
+        self._fixture_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fixture")
+        self._walls = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+                       for n, *_ in fixture_wall_layout(self.geometry, 0.001)]
+        self._peg_mass_nominal = float(m.body_mass[self._peg_body])
+        self._peg_inertia_nominal = m.body_inertia[self._peg_body].copy()
+        self._peg_gravcomp_mass = self._peg_mass_nominal  # what the controller's model believes
+        self._renderer: mujoco.Renderer | None = None  # observation cameras
+        self._view_renderer: mujoco.Renderer | None = None  # render() for people
+        self._safety = cfg.safety
+
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        spaces = {"state": gym.spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32)}
+        for cam in cfg.cameras.names:
+            if cam not in ("front", "wrist"):
+                raise ValueError(f"unknown camera {cam!r}; the cell has 'front' and 'wrist'")
+            spaces[cam] = gym.spaces.Box(0, 255, shape=(cfg.cameras.height, cfg.cameras.width, 3), dtype=np.uint8)
+        self.observation_space = gym.spaces.Dict(spaces)
+
+        self._episode_index = 0
+        self._calibration_epoch = -1
+        self._calibration_error = (0.0, 0.0, 0.0)
+        self.params: CellParams | None = None
+        self._vel = np.zeros(6)
+        self._state = np.zeros(STATE_DIM, dtype=np.float64)
+
+    # -- reset ---------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:  # a seeded reset starts a fresh calibration history
+            self._episode_index = 0
+            self._calibration_epoch = -1
+        epoch = self._episode_index // max(1, self.cfg.calibration_epoch_episodes)
+        if epoch != self._calibration_epoch:
+            self._calibration_epoch = epoch
+            self._calibration_error = self.manifest.sample_calibration_error(self.cfg.slice, self.np_random)
+        self.params = self.manifest.sample(
+            self.np_random, self.cfg.slice, self.cfg.sampling, self.geometry.fixture_xy, self._calibration_error
+        )
+        self._episode_index += 1
+        self._apply_params(self.params)
+        self._place_arm()
+        self._steps = 0
+        self._pstop = False
+        self._stop_reason = ""
+        self._actions = (np.zeros(4), np.zeros(4), np.zeros(4))
+        self._frames: dict[str, np.ndarray] = {}
+        obs = self._observe(capture=True)
+        self._reward_in = self._reward_input()
+        verdict = self._judge()
+        return obs, {"is_success": verdict.success, "verdict": verdict, "params": self.params}
+
+    def _apply_params(self, p: CellParams) -> None:
+        m = self.model
+        layout = fixture_wall_layout(self.geometry, p.clearance)
+        for gid, (_, pos, size, _) in zip(self._walls, layout):
+            m.geom_pos[gid] = pos
+            m.geom_size[gid] = size
+            m.geom_rbound[gid] = float(np.linalg.norm(size))
+            m.geom_aabb[gid] = (0.0, 0.0, 0.0, *size)
+        m.body_pos[self._fixture_body] = (p.fixture_pose[0], p.fixture_pose[1], 0.0)
+        m.body_quat[self._fixture_body] = (math.cos(p.fixture_pose[2] / 2), 0.0, 0.0, math.sin(p.fixture_pose[2] / 2))
+        m.geom_friction[self._walls, 0] = p.friction
+        m.geom_friction[self._peg_geom, 0] = p.friction
+        m.geom_solref[self._walls, 0] = p.contact_stiffness
+        m.geom_solref[self._peg_geom, 0] = p.peg_compliance
+        ratio = p.mass / self._peg_mass_nominal
+        m.body_mass[self._peg_body] = p.mass
+        m.body_inertia[self._peg_body] = self._peg_inertia_nominal * ratio
+        # Gravity compensation knows only the nominal mass, as a real controller would.
+        m.body_gravcomp[self._peg_body] = self._peg_mass_nominal / p.mass
+        self._delay_sub = min(self.n_substeps, round(p.actuator_delay_ms / 1000.0 / self.cfg.physics_dt))
+        latency_sub = round(p.camera_latency_ms / 1000.0 / self.cfg.physics_dt)
+        self._capture_sub = max(0, self.n_substeps - latency_sub)
+
+    def _place_arm(self) -> None:
+        """Reset physics and put the TCP in the initial-state bin by damped least-squares IK."""
+        m, d, cfg = self.model, self.data, self.cfg
+        mujoco.mj_resetData(m, d)
+        hx, hy, _ = self.params.fixture_pose  # type: ignore[union-attr]
+        rng = self.np_random
+        start = np.array([
+            hx + rng.uniform(-cfg.start_offset_xy, cfg.start_offset_xy),
+            hy + rng.uniform(-cfg.start_offset_xy, cfg.start_offset_xy),
+            self.geometry.hole_depth + rng.uniform(*cfg.start_height),
+        ])
+        yaw = float(rng.uniform(-cfg.start_yaw, cfg.start_yaw))
+        rot = _rot_z(yaw) @ R_DOWN
+        d.qpos[:7] = PANDA_Q_HOME
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        for _ in range(60):
+            mujoco.mj_kinematics(m, d)
+            err = np.concatenate([start - d.site_xpos[self._tcp], rotation_error(rot, d.site_xmat[self._tcp].reshape(3, 3))])
+            if np.max(np.abs(err)) < 1e-7:
+                break
+            mujoco.mj_jacSite(m, d, jacp, jacr, self._tcp)
+            jac = np.vstack([jacp[:, :7], jacr[:, :7]])
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+            d.qpos[:7] = np.clip(d.qpos[:7] + dq, m.jnt_range[:7, 0], m.jnt_range[:7, 1])
+        mujoco.mj_forward(m, d)
+        self._target_pos = d.site_xpos[self._tcp].copy()
+        self._target_yaw = yaw
+        self.controller.command(d, self._target_pos, rot)
+        mujoco.mj_forward(m, d)
+        self._tare = d.sensordata[:6].copy()  # bias the F/T sensor in free space, as on a real cell
+
+    # -- step ----------------------------------------------------------------------------------
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (4,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 4 finite numbers, got {action!r} (Π_C should have rejected it)")
+        a = np.clip(a, -1.0, 1.0)
+        m, d, cfg = self.model, self.data, self.cfg
+        if self._pstop:
+            a = np.zeros(4)  # a latched protective stop holds the arm; the episode is over
+        tcp = d.site_xpos[self._tcp]
+        lag = cfg.controller.max_target_lag_m
+        self._target_pos = np.clip(self._target_pos + a[:3] * cfg.action.scale_pos_m, tcp - lag, tcp + lag)
+        tcp_yaw = self._yaw()
+        self._target_yaw = float(np.clip(self._target_yaw + a[3] * cfg.action.scale_yaw_rad, tcp_yaw - 0.2, tcp_yaw + 0.2))
+        self._run_physics(_rot_z(self._target_yaw) @ R_DOWN)
+        self._steps += 1
+        self._actions = (a, self._actions[0], self._actions[1])
+
+        obs = self._observe(capture=False)
+        force = float(np.linalg.norm(self._state[12:15]))
+        if force > cfg.hardware_force_limit_n and not self._pstop:
+            self.protective_stop(f"arm reflex: wrist force {force:.0f} N > {cfg.hardware_force_limit_n:.0f} N")
+        reward_in = self._reward_input(force)
+        terms = compute_reward_terms(self._reward_in, reward_in, cfg.reward)
+        self._reward_in = reward_in
+        verdict = self._judge()
+        terminated = verdict.success or self._pstop
+        truncated = not terminated and self._steps >= cfg.max_episode_steps
+        record = CellStepInfo(self._steps, terms, verdict, force, self._pstop, self._stop_reason, self.params)  # type: ignore[arg-type]
+        return obs, terms.total, terminated, truncated, {"is_success": verdict.success, "record": record}
+
+    def _run_physics(self, target_rot: np.ndarray) -> None:
+        """Advance one control period: old command until the actuator delay, then the new one.
+
+        With cameras on, frames are captured `camera_latency` before the period ends.
+        """
+        m, d = self.model, self.data
+        marks = sorted({self._delay_sub, self._capture_sub if self.cfg.cameras.names else 0, self.n_substeps})
+        done = 0
+        commanded = False
+        for mark in marks:
+            if mark > done:
+                mujoco.mj_step(m, d, nstep=mark - done)
+                done = mark
+            if not commanded and done >= self._delay_sub:
+                self.controller.command(d, self._target_pos, target_rot)
+                commanded = True
+            if self.cfg.cameras.names and done == self._capture_sub:
+                self._capture()
+
+    def protective_stop(self, reason: str) -> None:
+        """Latch a protective stop (called by Π_C or the arm reflex); ends the episode."""
+        if not self._pstop:
+            self._pstop = True
+            self._stop_reason = reason
+            self._target_pos = self.data.site_xpos[self._tcp].copy()
+
+    # -- observation, reward input, evaluator -----------------------------------------------------
+    def _yaw(self) -> float:
+        r = self.data.site_xmat[self._tcp]
+        return math.atan2(r[3], r[0])
+
+    def _observe(self, capture: bool) -> dict[str, np.ndarray]:
+        m, d, s = self.model, self.data, self._state
+        s[0:3] = d.site_xpos[self._tcp]
+        s[3:6] = rotation_error(d.site_xmat[self._tcp].reshape(3, 3), R_DOWN)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, self._vel, 0)
+        s[6:9] = self._vel[3:]
+        s[9:12] = self._vel[:3]
+        s[12:18] = d.sensordata[:6] - self._tare
+        ex, ey, eyaw = self.params.fixture_estimate  # type: ignore[union-attr]
+        s[18:21] = (ex, ey, eyaw)
+        c, sn = math.cos(eyaw), math.sin(eyaw)
+        dx, dy = s[0] - ex, s[1] - ey
+        s[21:25] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth, wrap_square_yaw(self._yaw() - eyaw))
+        obs = {"state": s.astype(np.float32)}
+        if self.cfg.cameras.names:
+            if capture:
+                self._capture()
+            obs.update(self._frames)
+        return obs
+
+    def _capture(self) -> None:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.cfg.cameras.height, self.cfg.cameras.width)
+        for cam in self.cfg.cameras.names:
+            self._renderer.update_scene(self.data, camera=cam)
+            self._frames[cam] = self._renderer.render().copy()
+
+    def _reward_input(self, force: float = 0.0) -> RewardInput:
+        p = self.params
+        tcp = self.data.site_xpos[self._tcp].copy()
+        lo, hi = self._safety.workspace_lo, self._safety.workspace_hi
+        outside = bool(np.any(tcp < lo) or np.any(tcp > hi))
+        return RewardInput(
+            tcp=tcp,
+            hole_mouth=np.array([p.fixture_pose[0], p.fixture_pose[1], self.geometry.hole_depth]),  # type: ignore[union-attr]
+            footprint_half=(self.geometry.peg_side + p.clearance) / 2 + self.geometry.chamfer,  # type: ignore[union-attr]
+            success_depth=self.cfg.evaluator.success_depth_m,
+            force_n=force,
+            force_free_n=self._safety.force_free_n,
+            actions=self._actions,
+            outside=outside,
+        )
+
+    def _judge(self) -> Verdict:
+        p = self.params
+        tip = self.data.site_xpos[self._tcp]
+        return judge(
+            EvaluatorInput(
+                peg_tip=(float(tip[0]), float(tip[1]), float(tip[2])),
+                peg_yaw=self._yaw(),
+                hole_xy=(p.fixture_pose[0], p.fixture_pose[1]),  # type: ignore[union-attr]
+                hole_top_z=self.geometry.hole_depth,
+                hole_yaw=p.fixture_pose[2],  # type: ignore[union-attr]
+                clearance=p.clearance,  # type: ignore[union-attr]
+                protective_stop=self._pstop,
+            ),
+            self.cfg.evaluator,
+        )
+
+    # -- for Π_C, rendering, cleanup ------------------------------------------------------------
+    def safety_context(self) -> SafetyContext:
+        return SafetyContext(
+            tcp_pos=self.data.site_xpos[self._tcp].copy(),
+            q=self.data.qpos[:7].copy(),
+            jacobian=self.controller.jacobian.copy(),
+            wrist_force_n=float(np.linalg.norm(self._state[12:15])),
+            scale_pos_m=self.cfg.action.scale_pos_m,
+            scale_yaw_rad=self.cfg.action.scale_yaw_rad,
+        )
+
+    def render(self):
+        if self._view_renderer is None:
+            self._view_renderer = mujoco.Renderer(self.model, 240, 320)
+        self._view_renderer.update_scene(self.data, camera="front")
+        return self._view_renderer.render().copy()
+
+    def close(self) -> None:
+        for r in (self._renderer, self._view_renderer):
+            if r is not None:
+                r.close()
+        self._renderer = self._view_renderer = None

@@ -1,0 +1,197 @@
+"""Randomization manifest (TOML) and the per-episode sampler of cell parameters.
+
+The manifest separates what was identified (nominal, measured uncertainty) from
+what we widen on purpose (synthetic extension) and from a held-out stress range.
+`Manifest.sample` turns an RNG, a slice name and a sampling mode into one frozen
+`CellParams`; the env applies it to the MuJoCo model at reset.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.config import DEFAULT_CONFIG_DIR, ConfigError
+
+__all__ = ["ParamSpec", "SliceSpec", "Manifest", "CellParams", "PHYSICAL_PARAMS", "load_manifest"]
+
+PHYSICAL_PARAMS = ("friction", "actuator_delay", "peg_compliance", "camera_latency", "mass", "contact_stiffness")
+_DISTRIBUTIONS = ("normal", "uniform", "lognormal")
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    nominal: float
+    uncertainty: float
+    extension: float
+    distribution: str
+    stress: tuple[float, float]
+    observability: str = ""
+
+    @property
+    def band(self) -> tuple[float, float]:
+        """Training band: nominal ± (uncertainty + extension), kept positive."""
+        half = self.uncertainty + self.extension
+        return max(self.nominal - half, 1e-9), self.nominal + half
+
+    def from_normal(self, z: float) -> float:
+        """Map a standard-normal draw onto this parameter's training distribution."""
+        lo, hi = self.band
+        if self.distribution == "uniform":
+            u = 0.5 * (1.0 + math.erf(z / math.sqrt(2.0)))
+            return lo + u * (hi - lo)
+        if self.distribution == "normal":
+            return float(np.clip(self.nominal + z * (hi - lo) / 4.0, lo, hi))
+        # lognormal: multiplicative spread so that ±2σ spans the band
+        sigma = math.log(hi / self.nominal) / 2.0
+        return float(np.clip(self.nominal * math.exp(sigma * z), lo, hi))
+
+
+@dataclass(frozen=True)
+class SliceSpec:
+    name: str
+    clearance_bin: str
+    calibration_level: str
+
+
+@dataclass(frozen=True)
+class CellParams:
+    """Everything random about one episode. Units: m, rad, kg, s, ms."""
+
+    slice: str
+    sampling: str
+    clearance: float
+    fixture_pose: tuple[float, float, float]  # true (x, y, yaw) in world
+    calibration_error: tuple[float, float, float]  # estimate minus truth
+    friction: float
+    actuator_delay_ms: float
+    peg_compliance: float
+    camera_latency_ms: float
+    mass: float
+    contact_stiffness: float
+
+    @property
+    def fixture_estimate(self) -> tuple[float, float, float]:
+        return tuple(p + e for p, e in zip(self.fixture_pose, self.calibration_error))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class Manifest:
+    params: dict[str, ParamSpec]
+    correlations: tuple[tuple[str, str, float], ...]
+    clearance_bins: dict[str, float]
+    fixture_ranges: dict[str, tuple[float, float, float]]
+    fixture_stress_scale: float
+    calibration_levels: dict[str, tuple[float, float, float]]
+    slices: dict[str, SliceSpec]
+    source: str
+
+    def slice(self, name: str) -> SliceSpec:
+        if name not in self.slices:
+            raise ConfigError(f"unknown slice {name!r}; the manifest {self.source} defines {sorted(self.slices)}")
+        return self.slices[name]
+
+    def _correlated_normals(self, rng: np.random.Generator) -> dict[str, float]:
+        names = list(PHYSICAL_PARAMS)
+        corr = np.eye(len(names))
+        for a, b, rho in self.correlations:
+            i, j = names.index(a), names.index(b)
+            corr[i, j] = corr[j, i] = rho
+        z = np.linalg.cholesky(corr) @ rng.standard_normal(len(names))
+        return dict(zip(names, z.tolist()))
+
+    def sample_calibration_error(self, slice_name: str, rng: np.random.Generator) -> tuple[float, float, float]:
+        sigma = np.asarray(self.calibration_levels[self.slice(slice_name).calibration_level])
+        return tuple((rng.standard_normal(3) * sigma).tolist())  # type: ignore[return-value]
+
+    def sample(
+        self,
+        rng: np.random.Generator,
+        slice_name: str,
+        sampling: str,
+        fixture_nominal: tuple[float, float],
+        calibration_error: tuple[float, float, float],
+    ) -> CellParams:
+        """Draw one episode's parameters. `sampling` is "nominal" (training band) or "stress"."""
+        spec = self.slice(slice_name)
+        if sampling == "nominal":
+            z = self._correlated_normals(rng)
+            values = {n: self.params[n].from_normal(z[n]) for n in PHYSICAL_PARAMS}
+            scale = 1.0
+        elif sampling == "stress":
+            values = {n: float(rng.uniform(*self.params[n].stress)) for n in PHYSICAL_PARAMS}
+            scale = self.fixture_stress_scale
+        else:
+            raise ConfigError(f"sampling must be 'nominal' or 'stress', got {sampling!r}")
+        rx, ry, ryaw = (scale * r for r in self.fixture_ranges[spec.clearance_bin])
+        pose = (
+            fixture_nominal[0] + float(rng.uniform(-rx, rx)),
+            fixture_nominal[1] + float(rng.uniform(-ry, ry)),
+            float(rng.uniform(-ryaw, ryaw)),
+        )
+        return CellParams(
+            slice=slice_name,
+            sampling=sampling,
+            clearance=self.clearance_bins[spec.clearance_bin],
+            fixture_pose=pose,
+            calibration_error=calibration_error,
+            friction=values["friction"],
+            actuator_delay_ms=values["actuator_delay"],
+            peg_compliance=values["peg_compliance"],
+            camera_latency_ms=values["camera_latency"],
+            mass=values["mass"],
+            contact_stiffness=values["contact_stiffness"],
+        )
+
+
+def _param(name: str, raw: dict) -> ParamSpec:
+    need = {"nominal", "uncertainty", "extension", "distribution", "stress"}
+    missing = need - set(raw)
+    if missing:
+        raise ConfigError(f"manifest param {name}: missing {sorted(missing)}")
+    spec = ParamSpec(
+        name=name,
+        nominal=float(raw["nominal"]),
+        uncertainty=float(raw["uncertainty"]),
+        extension=float(raw["extension"]),
+        distribution=str(raw["distribution"]),
+        stress=(float(raw["stress"][0]), float(raw["stress"][1])),
+        observability=str(raw.get("observability", "")),
+    )
+    if spec.distribution not in _DISTRIBUTIONS:
+        raise ConfigError(f"manifest param {name}: distribution must be one of {_DISTRIBUTIONS}")
+    lo, hi = spec.band
+    s_lo, s_hi = spec.stress
+    if not s_lo < s_hi or (lo <= s_lo and s_hi <= hi):
+        raise ConfigError(f"manifest param {name}: stress range {spec.stress} must reach outside the training band {spec.band}")
+    return spec
+
+
+def load_manifest(path: str | Path | None = None) -> Manifest:
+    """Load and validate a manifest; None or "" loads the packaged default."""
+    p = Path(path) if path else DEFAULT_CONFIG_DIR / "randomization.toml"
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"randomization manifest not found: {p}") from exc
+    params = {n: _param(n, raw.get("params", {}).get(n, {})) for n in PHYSICAL_PARAMS}
+    corr = tuple((str(a), str(b), float(r)) for a, b, r in raw.get("correlations", {}).get("pairs", []))
+    for a, b, r in corr:
+        if a not in params or b not in params or not -1 < r < 1:
+            raise ConfigError(f"manifest correlation {a}-{b} {r}: unknown parameter or |rho| >= 1")
+    bins = {k: float(v) for k, v in raw["clearance_bins"].items()}
+    fp = dict(raw["fixture_pose"])
+    stress_scale = float(fp.pop("stress_scale", 1.0))
+    ranges = {k: (float(v["x"]), float(v["y"]), float(v["yaw"])) for k, v in fp.items()}
+    levels = {k: tuple(float(x) for x in v) for k, v in raw["calibration"].items()}
+    slices = {}
+    for name, s in raw.get("slices", {}).items():
+        if s["clearance"] not in bins or s["calibration"] not in levels or s["clearance"] not in ranges:
+            raise ConfigError(f"manifest slice {name}: unknown clearance bin or calibration level")
+        slices[name] = SliceSpec(name, s["clearance"], s["calibration"])
+    return Manifest(params, corr, bins, ranges, stress_scale, levels, slices, str(p))  # type: ignore[arg-type]

@@ -1,0 +1,233 @@
+"""One config source: typed frozen dataclasses loaded from TOML, overridable, hashed.
+
+Every component takes its own section (a frozen dataclass). `load_config` reads a
+TOML file into the root `HilConfig`, applies `key.path=value` overrides from the
+CLI, validates every key and type (unknown keys are errors, not silently dropped),
+and `config_hash` gives a stable SHA-256 of the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+__all__ = [
+    "ConfigError",
+    "ControllerConfig",
+    "ActionConfig",
+    "CameraConfig",
+    "RewardWeights",
+    "SafetyConfig",
+    "EvaluatorConfig",
+    "CellConfig",
+    "HilConfig",
+    "from_dict",
+    "to_dict",
+    "load_config",
+    "apply_overrides",
+    "config_hash",
+    "DEFAULT_CONFIG_DIR",
+]
+
+DEFAULT_CONFIG_DIR = Path(__file__).parent / "configs"
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not match the typed schema."""
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Cartesian impedance gains (the seed's gain-adaptation parameters)."""
+
+    stiffness_pos: float = 3000.0  # N/m, per axis
+    damping_pos: float = 120.0  # N·s/m
+    stiffness_rot: float = 80.0  # N·m/rad
+    damping_rot: float = 4.0  # N·m·s/rad
+    nullspace_stiffness: float = 1.0  # N·m/rad towards the home posture
+    max_target_lag_m: float = 0.015  # anti-windup: target stays within this of the TCP
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+    """Scale of the normalized [-1, 1] action (x, y, z, yaw) per 10 Hz step."""
+
+    scale_pos_m: float = 0.01
+    scale_yaw_rad: float = 0.05
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    names: tuple[str, ...] = ()  # any of "front", "wrist"; empty = no images
+    width: int = 64
+    height: int = 64
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the separately logged reward terms (DESIGN §8)."""
+
+    pose_progress: float = 10.0  # per metre of approach to the hole mouth
+    depth_progress: float = 40.0  # per metre of insertion
+    success: float = 5.0
+    force: float = 0.1  # per unit of the force penalty
+    jerk: float = 0.05
+    outside: float = 1.0
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits of the projection Π_C, which lives outside every policy."""
+
+    workspace_lo: tuple[float, float, float] = (0.35, -0.2, 0.0)  # TCP box, m
+    workspace_hi: tuple[float, float, float] = (0.75, 0.2, 0.30)
+    max_rate: float = 0.6  # max |a_t - a_{t-1}| per component, normalized units
+    joint_margin_rad: float = 0.05
+    force_limit_n: float = 60.0  # wrist force that raises a protective stop
+    deadline_s: float = 0.05  # actions older than this are rejected
+    force_free_n: float = 5.0  # force below this carries no penalty
+
+
+@dataclass(frozen=True)
+class EvaluatorConfig:
+    """Physical success, judged from simulator state only."""
+
+    success_depth_m: float = 0.018  # peg tip this far below the fixture top
+    yaw_tolerance_rad: float = 0.05
+    lateral_slack_m: float = 0.0005  # beyond half the clearance
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    control_hz: float = 10.0
+    physics_dt: float = 0.002
+    max_episode_steps: int = 80
+    slice: str = "nominal"
+    sampling: str = "nominal"  # "nominal" or "stress" (held-out ranges)
+    manifest: str = ""  # path to a randomization manifest; "" = the packaged default
+    calibration_epoch_episodes: int = 10
+    hardware_force_limit_n: float = 150.0  # the arm's own reflex, beyond Π_C
+    # Initial-state bin: TCP start relative to the true hole mouth (m, rad).
+    start_offset_xy: float = 0.03  # uniform half-range in x and y
+    start_height: tuple[float, float] = (0.05, 0.08)  # above the fixture top
+    start_yaw: float = 0.15  # uniform half-range of TCP yaw
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
+
+
+@dataclass(frozen=True)
+class HilConfig:
+    """Root of every config file; later sections (learner, actors, ...) join here."""
+
+    cell: CellConfig = field(default_factory=CellConfig)
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        return from_dict(tp, value, where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
+        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            try:
+                return _coerce(arg, value, where)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{where}: {value!r} matches none of {tp}")
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp in (str, bool):
+        if not isinstance(value, tp):
+            raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
+        return value
+    if tp is type(None):
+        if value is not None:
+            raise ConfigError(f"{where}: expected nothing, got {value!r}")
+        return None
+    raise ConfigError(f"{where}: unsupported config type {tp}")
+
+
+def from_dict(cls: type[T], data: dict[str, Any], where: str = "") -> T:
+    """Build the dataclass `cls` from a nested dict, rejecting unknown keys and bad types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{where or cls.__name__}: unknown keys {sorted(unknown)}; known: {sorted(names)}")
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}".lstrip(".")) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict (tuples as lists), suitable for TOML/JSON."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply `a.b.c=value` strings; value is parsed as TOML (so 3, 0.5, "x", [1,2], true)."""
+    out = json.loads(json.dumps(data))
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected key.path=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw  # bare words are strings: cell.slice=tight
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r}: {p} is not a table")
+        node[parts[-1]] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> HilConfig:
+    """Read a TOML config (or the defaults when path is None) and apply overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    data = apply_overrides(data, overrides or [])
+    return from_dict(HilConfig, data)
+
+
+def config_hash(cfg: Any) -> str:
+    """SHA-256 of the canonical JSON form of a config dataclass."""
+    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()
