@@ -1,0 +1,15 @@
+"""hil: a human-in-the-loop online RL harness for a simulated robot insertion cell.
+
+Core vocabulary lives here (config, the cell, the safety projection, the
+evaluator); `hil.actors`, `hil.learner`, `hil.rewards`, `hil.resets`,
+`hil.operator` and `hil.budgets` build on it.
+"""
+
+import os
+
+# Offscreen rendering without a display: EGL (Mesa llvmpipe on CPU) unless the user chose.
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+__version__ = "0.1.0"
+__all__ = ["__version__"]

@@ -50,6 +50,7 @@ class CartesianImpedance:
         self._home = np.zeros(n_arm_joints)
         self._err = np.empty(6)
         self._quat = np.empty(4)
+        self._y = np.empty(6)
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
         self.jacobian = np.zeros((6, n_arm_joints))  # last linearization, for Π_C's joint margin
@@ -82,9 +83,10 @@ class CartesianImpedance:
         q = data.qpos[self._dofs]
         data.ctrl[self._acts] = jac @ q + err
         # Null-space posture spring: its rest point is the current q moved towards home
-        # only along the Jacobian's null direction n (J n = 0), so it pulls the elbow
-        # home without biasing the TCP.
-        null = np.empty(7)
-        null[6] = 1.0
-        null[:6] = -np.linalg.solve(jac[:, :6], jac[:, 6])
-        m.qpos_spring[self._dofs] = q + null * (null @ (self._home - q)) / (null @ null)
+        # only along the Jacobian's null space, Δ − Jᵀ(JJᵀ)⁻¹JΔ, so it pulls the elbow home
+        # without biasing the TCP. (MuJoCo's Cholesky: a numpy solve costs 5× more here.)
+        towards_home = self._home - q
+        jjt = jac @ jac.T
+        mujoco.mju_cholFactor(jjt, 1e-9)
+        mujoco.mju_cholSolve(self._y, jjt, jac @ towards_home)
+        m.qpos_spring[self._dofs] = q + towards_home - jac.T @ self._y

@@ -42,6 +42,7 @@ STATE_LAYOUT: tuple[tuple[str, int], ...] = (
 )
 STATE_DIM = sum(n for _, n in STATE_LAYOUT)
 R_DOWN = np.diag([1.0, -1.0, -1.0])
+_IK_DAMPING = 1e-6 * np.eye(6)
 
 
 def state_slice(name: str) -> slice:
@@ -57,6 +58,12 @@ def state_slice(name: str) -> slice:
 def _rot_z(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _peg_down(yaw: float) -> np.ndarray:
+    """Rz(yaw) @ R_DOWN, written out (this runs every control step)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
 @dataclass(frozen=True)
@@ -185,6 +192,14 @@ class InsertionCellEnv(gym.Env):
         self._delay_sub = min(self.n_substeps, round(p.actuator_delay_ms / 1000.0 / self.cfg.physics_dt))
         latency_sub = round(p.camera_latency_ms / 1000.0 / self.cfg.physics_dt)
         self._capture_sub = max(0, self.n_substeps - latency_sub)
+        cams = bool(self.cfg.cameras.names)
+        self._marks = sorted({self._delay_sub, self._capture_sub if cams else 0, self.n_substeps})
+        # Constant within an episode: what the state shows of the fixture, and where the hole is.
+        ex, ey, eyaw = p.fixture_estimate
+        self._state[18:21] = (ex, ey, eyaw)
+        self._estimate = (ex, ey, math.cos(eyaw), math.sin(eyaw), eyaw)
+        self._hole_mouth = (p.fixture_pose[0], p.fixture_pose[1], self.geometry.hole_depth)
+        self._footprint_half = (self.geometry.peg_side + p.clearance) / 2 + self.geometry.chamfer
 
     def _place_arm(self) -> None:
         """Reset physics and put the TCP in the initial-state bin by damped least-squares IK."""
@@ -203,12 +218,13 @@ class InsertionCellEnv(gym.Env):
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         for _ in range(60):
             mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)  # the Jacobian needs the com-based dof frames
             err = np.concatenate([start - d.site_xpos[self._tcp], rotation_error(rot, d.site_xmat[self._tcp].reshape(3, 3))])
             if np.max(np.abs(err)) < 1e-7:
                 break
             mujoco.mj_jacSite(m, d, jacp, jacr, self._tcp)
             jac = np.vstack([jacp[:, :7], jacr[:, :7]])
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING, err)
             d.qpos[:7] = np.clip(d.qpos[:7] + dq, m.jnt_range[:7, 0], m.jnt_range[:7, 1])
         mujoco.mj_forward(m, d)
         self._target_pos = d.site_xpos[self._tcp].copy()
@@ -220,23 +236,25 @@ class InsertionCellEnv(gym.Env):
     # -- step ----------------------------------------------------------------------------------
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (4,) or not np.all(np.isfinite(a)):
+        if a.shape != (4,) or not np.isfinite(a).all():
             raise ValueError(f"action must be 4 finite numbers, got {action!r} (Π_C should have rejected it)")
-        a = np.clip(a, -1.0, 1.0)
-        m, d, cfg = self.model, self.data, self.cfg
+        a = np.minimum(np.maximum(a, -1.0), 1.0)  # ufuncs: np.clip costs 3× more on (4,)
+        cfg = self.cfg
         if self._pstop:
             a = np.zeros(4)  # a latched protective stop holds the arm; the episode is over
-        tcp = d.site_xpos[self._tcp]
+        tcp = self.data.site_xpos[self._tcp]
         lag = cfg.controller.max_target_lag_m
-        self._target_pos = np.clip(self._target_pos + a[:3] * cfg.action.scale_pos_m, tcp - lag, tcp + lag)
+        self._target_pos = np.minimum(np.maximum(self._target_pos + a[:3] * cfg.action.scale_pos_m, tcp - lag), tcp + lag)
         tcp_yaw = self._yaw()
-        self._target_yaw = float(np.clip(self._target_yaw + a[3] * cfg.action.scale_yaw_rad, tcp_yaw - 0.2, tcp_yaw + 0.2))
-        self._run_physics(_rot_z(self._target_yaw) @ R_DOWN)
+        yaw = self._target_yaw + float(a[3]) * cfg.action.scale_yaw_rad
+        self._target_yaw = min(max(yaw, tcp_yaw - 0.2), tcp_yaw + 0.2)
+        self._run_physics(_peg_down(self._target_yaw))
         self._steps += 1
         self._actions = (a, self._actions[0], self._actions[1])
 
         obs = self._observe(capture=False)
-        force = float(np.linalg.norm(self._state[12:15]))
+        fx, fy, fz = self._state[12:15]
+        force = math.sqrt(fx * fx + fy * fy + fz * fz)
         if force > cfg.hardware_force_limit_n and not self._pstop:
             self.protective_stop(f"arm reflex: wrist force {force:.0f} N > {cfg.hardware_force_limit_n:.0f} N")
         reward_in = self._reward_input(force)
@@ -254,7 +272,7 @@ class InsertionCellEnv(gym.Env):
         With cameras on, frames are captured `camera_latency` before the period ends.
         """
         m, d = self.model, self.data
-        marks = sorted({self._delay_sub, self._capture_sub if self.cfg.cameras.names else 0, self.n_substeps})
+        marks = self._marks
         done = 0
         commanded = False
         for mark in marks:
@@ -282,14 +300,12 @@ class InsertionCellEnv(gym.Env):
     def _observe(self, capture: bool) -> dict[str, np.ndarray]:
         m, d, s = self.model, self.data, self._state
         s[0:3] = d.site_xpos[self._tcp]
-        s[3:6] = rotation_error(d.site_xmat[self._tcp].reshape(3, 3), R_DOWN)
+        rotation_error(d.site_xmat[self._tcp].reshape(3, 3), R_DOWN, out=s[3:6])
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, self._vel, 0)
         s[6:9] = self._vel[3:]
         s[9:12] = self._vel[:3]
-        s[12:18] = d.sensordata[:6] - self._tare
-        ex, ey, eyaw = self.params.fixture_estimate  # type: ignore[union-attr]
-        s[18:21] = (ex, ey, eyaw)
-        c, sn = math.cos(eyaw), math.sin(eyaw)
+        np.subtract(d.sensordata[:6], self._tare, out=s[12:18])
+        ex, ey, c, sn, eyaw = self._estimate
         dx, dy = s[0] - ex, s[1] - ey
         s[21:25] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth, wrap_square_yaw(self._yaw() - eyaw))
         obs = {"state": s.astype(np.float32)}
@@ -307,14 +323,13 @@ class InsertionCellEnv(gym.Env):
             self._frames[cam] = self._renderer.render().copy()
 
     def _reward_input(self, force: float = 0.0) -> RewardInput:
-        p = self.params
-        tcp = self.data.site_xpos[self._tcp].copy()
+        tcp = tuple(self.data.site_xpos[self._tcp].tolist())  # floats: cheaper than (3,) arrays here
         lo, hi = self._safety.workspace_lo, self._safety.workspace_hi
-        outside = bool(np.any(tcp < lo) or np.any(tcp > hi))
+        outside = not (lo[0] <= tcp[0] <= hi[0] and lo[1] <= tcp[1] <= hi[1] and lo[2] <= tcp[2] <= hi[2])
         return RewardInput(
             tcp=tcp,
-            hole_mouth=np.array([p.fixture_pose[0], p.fixture_pose[1], self.geometry.hole_depth]),  # type: ignore[union-attr]
-            footprint_half=(self.geometry.peg_side + p.clearance) / 2 + self.geometry.chamfer,  # type: ignore[union-attr]
+            hole_mouth=self._hole_mouth,
+            footprint_half=self._footprint_half,
             success_depth=self.cfg.evaluator.success_depth_m,
             force_n=force,
             force_free_n=self._safety.force_free_n,

@@ -9,6 +9,7 @@ module must not import), so that proxy and evaluator can disagree and be compare
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,8 +34,8 @@ class RewardTerms:
 class RewardInput:
     """What the reward may see at one step (true state; the classifier comes later)."""
 
-    tcp: np.ndarray  # (3,) m
-    hole_mouth: np.ndarray  # (3,) m, hole centre at the fixture top
+    tcp: tuple[float, float, float]  # m
+    hole_mouth: tuple[float, float, float]  # m, hole centre at the fixture top
     footprint_half: float  # m, half-width of hole plus chamfer
     success_depth: float  # m
     force_n: float
@@ -43,20 +44,21 @@ class RewardInput:
     outside: bool
 
 
-def _depth_in_footprint(tcp: np.ndarray, mouth: np.ndarray, half: float) -> float:
+def _depth_in_footprint(tcp: tuple[float, ...], mouth: tuple[float, ...], half: float) -> float:
     if abs(tcp[0] - mouth[0]) > half or abs(tcp[1] - mouth[1]) > half:
         return 0.0
-    return max(0.0, float(mouth[2] - tcp[2]))
+    return max(0.0, mouth[2] - tcp[2])
 
 
 def compute_reward_terms(prev: RewardInput, now: RewardInput, w: RewardWeights) -> RewardTerms:
     """Terms for the transition prev → now, and their weighted total."""
-    d_prev = float(np.linalg.norm(prev.tcp - prev.hole_mouth))
-    d_now = float(np.linalg.norm(now.tcp - now.hole_mouth))
+    d_prev = math.dist(prev.tcp, prev.hole_mouth)
+    d_now = math.dist(now.tcp, now.hole_mouth)
     depth_now = _depth_in_footprint(now.tcp, now.hole_mouth, now.footprint_half)
     depth_prev = _depth_in_footprint(prev.tcp, prev.hole_mouth, prev.footprint_half)
     a0, a1, a2 = now.actions
-    jerk = float(np.sum((a0 - 2 * a1 + a2) ** 2))
+    j = a0 - 2 * a1 + a2
+    jerk = float(j @ j)
     force = max(0.0, now.force_n - now.force_free_n) / now.force_free_n
     success = 1.0 if depth_now >= now.success_depth else 0.0
     outside = 1.0 if now.outside else 0.0

@@ -1,0 +1,160 @@
+"""The `hil` command. Each subcommand's --help says what it does and what it writes.
+
+Config: every subcommand takes `--config FILE.toml` (the typed `HilConfig`) and any
+number of `--set key.path=value` overrides, e.g. `--set cell.slice=tight-offset`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, help="TOML config file (default: built-in defaults)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config field, e.g. --set cell.max_episode_steps=120 (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hil",
+        description="Human-in-the-loop online RL harness for a simulated robot insertion cell.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Subcommands:\n"
+               "  cell check   validate the MuJoCo cell and report the nominal skill's success per slice\n"
+               "  cell slices  list the slices and parameters of the randomization manifest\n",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    cell = sub.add_parser("cell", help="the MuJoCo insertion cell (hil/InsertionCell-v0)",
+                          description="Inspect and validate the MuJoCo insertion cell.")
+    cell_sub = cell.add_subparsers(dest="cell_command", required=True, metavar="ACTION")
+
+    check = cell_sub.add_parser(
+        "check", help="env checker, determinism, tracking, and the nominal skill's success table",
+        description="Run gymnasium's env checker, the seeded-reset determinism check and the controller "
+                    "tracking check, then the nominal skill (through the safety projection) on each slice. "
+                    "Prints a success table with 95%% Wilson intervals. Exits 1 when a check fails: "
+                    "API, determinism, tracking, nominal-slice success below --min-nominal-success, or the "
+                    "failure slice not measurably below the nominal slice.")
+    _add_config_args(check)
+    check.add_argument("--episodes", type=int, default=50, help="episodes per slice (default 50)")
+    check.add_argument("--slices", default="nominal,tight,tight-offset",
+                       help="comma-separated slice names (default nominal,tight,tight-offset)")
+    check.add_argument("--failure-slice", default="tight-offset",
+                       help="slice where the skill must fail measurably more than on 'nominal'")
+    check.add_argument("--min-nominal-success", type=float, default=0.9,
+                       help="required success rate on the 'nominal' slice (default 0.9)")
+    check.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this path")
+
+    slices = cell_sub.add_parser("slices", help="list slices and manifest parameters",
+                                 description="Print the randomization manifest: parameters and named slices.")
+    _add_config_args(slices)
+    return parser
+
+
+def _progress(name: str, i: int, n: int, k: int) -> None:
+    """One updating line on a terminal; one line per finished slice otherwise (CI logs)."""
+    if sys.stderr.isatty():
+        end = "\n" if i == n else ""
+        print(f"\r  {name:<16} {i:>4}/{n} episodes, {k} successes", end=end, file=sys.stderr, flush=True)
+    elif i == n or i % 50 == 0:
+        print(f"  {name:<16} {i:>4}/{n} episodes, {k} successes", file=sys.stderr, flush=True)
+
+
+def _cell_check(args) -> int:
+    from hil.cell.check import binomial_gap_ok, check_api, check_determinism, check_tracking, success_table
+    from hil.config import load_config
+
+    cfg = load_config(args.config, args.overrides).cell
+    if args.episodes < 1:
+        print("hil cell check: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    slices = [s.strip() for s in args.slices.split(",") if s.strip()]
+    from hil.cell.randomization import load_manifest
+
+    manifest = load_manifest(cfg.manifest or None)
+    for s in slices + [args.failure_slice]:
+        manifest.slice(s)
+    t0 = time.perf_counter()
+    checks = []
+    for fn in (check_api, check_determinism, check_tracking):
+        result = fn(cfg)
+        checks.append(result)
+        print(f"[{'ok' if result.ok else 'FAIL'}] {result.name}: {result.detail}")
+    print(f"nominal skill, {args.episodes} episodes per slice, sampling={cfg.sampling}:", file=sys.stderr)
+    table = success_table(cfg, slices, args.episodes, progress=_progress)
+    print(f"{'slice':<16} {'success':>8} {'95% CI':>15} {'steps':>6}  outcomes")
+    for r in table:
+        outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
+        print(f"{r.slice:<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} {r.mean_steps:>6.1f}  {outcomes}")
+    by_name = {r.slice: r for r in table}
+    if "nominal" in by_name:
+        nominal = by_name["nominal"]
+        checks.append(_verdict("nominal_success", nominal.rate >= args.min_nominal_success,
+                               f"{nominal.rate:.3f} >= {args.min_nominal_success}"))
+        if args.failure_slice in by_name and args.failure_slice != "nominal":
+            fail = by_name[args.failure_slice]
+            checks.append(_verdict("failure_slice_gap", binomial_gap_ok(nominal, fail),
+                                   f"{args.failure_slice} {fail.rate:.3f} measurably below nominal {nominal.rate:.3f}"))
+    for c in checks[3:]:
+        print(f"[{'ok' if c.ok else 'FAIL'}] {c.name}: {c.detail}")
+    ok = all(c.ok for c in checks)
+    print(f"cell check {'passed' if ok else 'FAILED'} in {time.perf_counter() - t0:.1f} s")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"ok": ok, "checks": [asdict(c) for c in checks],
+                   "slices": [{**asdict(r), "rate": r.rate} for r in table], "config": asdict(cfg)}
+        args.json.write_text(json.dumps(payload, indent=2))
+        print(f"wrote {args.json}")
+    return 0 if ok else 1
+
+
+def _verdict(name: str, ok: bool, detail: str):
+    from hil.cell.check import CheckResult
+
+    return CheckResult(name, ok, detail)
+
+
+def _cell_slices(args) -> int:
+    from hil.cell.randomization import load_manifest
+    from hil.config import load_config
+
+    cfg = load_config(args.config, args.overrides).cell
+    m = load_manifest(cfg.manifest or None)
+    print(f"manifest: {m.source}")
+    print(f"{'parameter':<18} {'nominal':>9} {'σ meas.':>9} {'ext.':>9} {'dist.':>10}  {'train band':>22}  stress")
+    for p in m.params.values():
+        band = f"[{p.band[0]:.4g}, {p.band[1]:.4g}]"
+        print(f"{p.name:<18} {p.nominal:>9.4g} {p.uncertainty:>9.4g} {p.extension:>9.4g} {p.distribution:>10}  "
+              f"{band:>22}  [{p.stress[0]:.4g}, {p.stress[1]:.4g}]")
+    print("slices:")
+    for s in m.slices.values():
+        print(f"  {s.name:<16} clearance {s.clearance_bin} ({m.clearance_bins[s.clearance_bin] * 1000:.1f} mm), "
+              f"calibration error σ {s.calibration_level} {m.calibration_levels[s.calibration_level]}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hil.config import ConfigError
+
+    args = build_parser().parse_args(argv)
+    handlers = {("cell", "check"): _cell_check, ("cell", "slices"): _cell_slices}
+    try:
+        return handlers[(args.command, getattr(args, "cell_command", None))](args)
+    except ConfigError as exc:
+        print(f"hil: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
