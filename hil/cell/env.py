@@ -122,9 +122,10 @@ class InsertionCellEnv(gym.Env):
         self._fixture_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fixture")
         self._walls = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
                        for n, *_ in fixture_wall_layout(self.geometry, 0.001)]
-        self._peg_mass_nominal = float(m.body_mass[self._peg_body])
+        # The peg body carries the flange (fixed mass) and the peg (randomized mass).
+        self._peg_body_mass = float(m.body_mass[self._peg_body])
         self._peg_inertia_nominal = m.body_inertia[self._peg_body].copy()
-        self._peg_gravcomp_mass = self._peg_mass_nominal  # what the controller's model believes
+        self._flange_mass = self._peg_body_mass - self.manifest.params["mass"].nominal
         self._renderer: mujoco.Renderer | None = None  # observation cameras
         self._view_renderer: mujoco.Renderer | None = None  # render() for people
         self._safety = cfg.safety
@@ -184,11 +185,11 @@ class InsertionCellEnv(gym.Env):
         m.geom_friction[self._peg_geom, 0] = p.friction
         m.geom_solref[self._walls, 0] = p.contact_stiffness
         m.geom_solref[self._peg_geom, 0] = p.peg_compliance
-        ratio = p.mass / self._peg_mass_nominal
-        m.body_mass[self._peg_body] = p.mass
-        m.body_inertia[self._peg_body] = self._peg_inertia_nominal * ratio
+        total = self._flange_mass + p.mass
+        m.body_mass[self._peg_body] = total
+        m.body_inertia[self._peg_body] = self._peg_inertia_nominal * (total / self._peg_body_mass)
         # Gravity compensation knows only the nominal mass, as a real controller would.
-        m.body_gravcomp[self._peg_body] = self._peg_mass_nominal / p.mass
+        m.body_gravcomp[self._peg_body] = self._peg_body_mass / total
         self._delay_sub = min(self.n_substeps, round(p.actuator_delay_ms / 1000.0 / self.cfg.physics_dt))
         latency_sub = round(p.camera_latency_ms / 1000.0 / self.cfg.physics_dt)
         self._capture_sub = max(0, self.n_substeps - latency_sub)

@@ -1,0 +1,46 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def _hil(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_help_names_every_subcommand():
+    out = _hil("--help").stdout
+    assert "cell check" in out and "cell slices" in out
+    check_help = _hil("cell", "check", "--help").stdout
+    for flag in ("--episodes", "--json", "--slices", "--set"):
+        assert flag in check_help
+
+
+@pytest.mark.slow
+def test_cell_check_passes_and_writes_json(tmp_path):
+    path = tmp_path / "check.json"
+    r = _hil("cell", "check", "--episodes", "12", "--json", str(path))
+    assert r.returncode == 0, r.stdout + r.stderr
+    data = json.loads(path.read_text())
+    assert data["ok"] is True
+    names = {c["name"] for c in data["checks"]}
+    assert {"env_checker", "determinism", "tracking", "nominal_success", "failure_slice_gap"} <= names
+    rates = {s["slice"]: s["rate"] for s in data["slices"]}
+    assert rates["nominal"] > rates["tight-offset"]
+
+
+def test_cell_check_fails_when_a_check_fails(tmp_path):
+    r = _hil("cell", "check", "--episodes", "2", "--slices", "nominal", "--min-nominal-success", "1.01")
+    assert r.returncode == 1
+    assert "[FAIL] nominal_success" in r.stdout
+
+
+def test_bad_slice_is_a_clear_error():
+    r = _hil("cell", "check", "--slices", "nope")
+    assert r.returncode == 2 and "unknown slice 'nope'" in r.stderr
+
+
+def test_slices_lists_the_manifest():
+    r = _hil("cell", "slices")
+    assert r.returncode == 0 and "tight-offset" in r.stdout and "friction" in r.stdout
