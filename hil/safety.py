@@ -151,6 +151,8 @@ class SafetyLayer:
         q_next = arm.q + dq
         scale = 1.0
         for j in range(dq.size):
+            if abs(dq[j]) < 1e-12:  # no motion of this joint (and no overflow dividing by it)
+                continue
             if q_next[j] > self._q_hi[j] and dq[j] > 0:
                 scale = min(scale, max(0.0, (self._q_hi[j] - arm.q[j]) / dq[j]))
             elif q_next[j] < self._q_lo[j] and dq[j] < 0:

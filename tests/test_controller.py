@@ -49,3 +49,17 @@ def test_gravity_is_compensated_at_rest(make_env):
     drift = np.linalg.norm(obs["state"][state_slice("tcp_pos")] - start)
     assert drift < 5e-4
     assert mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_SENSOR, "wrist_force") >= 0
+
+
+def test_open_loop_deltas_reach_the_commanded_pose(make_env):
+    """Six 5 mm steps in x and 0.02 rad in yaw, then hold: the TCP settles on the sum (impedance steady state)."""
+    env = make_env()
+    obs, _ = env.reset(seed=11)
+    start = obs["state"][state_slice("tcp_pos")].astype(float)
+    yaw0 = float(obs["state"][state_slice("tcp_rotvec")][2])
+    for k in range(30):
+        a = np.array([0.5, 0.0, 0.0, 0.4], np.float32) if k < 6 else np.zeros(4, np.float32)
+        obs, *_ = env.step(a)
+    err = obs["state"][state_slice("tcp_pos")] - (start + np.array([0.03, 0.0, 0.0]))
+    assert np.linalg.norm(err) < 1e-3
+    assert abs(float(obs["state"][state_slice("tcp_rotvec")][2]) - (yaw0 + 0.12)) < 0.01

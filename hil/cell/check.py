@@ -94,7 +94,8 @@ def check_tracking(cfg: CellConfig, tolerance_m: float = 0.001, tolerance_rad: f
         s_pos, s_yaw = cfg.action.scale_pos_m, cfg.action.scale_yaw_rad
         for _ in range(40):
             s = obs["state"]
-            a = np.concatenate([(goal - s[pos]) / s_pos, [(yaw_goal - s[state_slice("tcp_rotvec")][2]) / s_yaw]])
+            # Half the remaining error per step: a gentle outer loop that also settles under stress delays.
+            a = 0.5 * np.concatenate([(goal - s[pos]) / s_pos, [(yaw_goal - s[state_slice("tcp_rotvec")][2]) / s_yaw]])
             obs, *_ = env.step(np.clip(a, -1, 1).astype(np.float32))
         s = obs["state"]
         err = float(np.linalg.norm(goal - s[pos]))

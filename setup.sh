@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Set up hil on a fresh machine: the system libraries offscreen rendering needs
+# (installed with apt-get when missing and running as root), a virtual environment
+# in .venv, and hil with its pinned dependencies (torch 2.13.0, the CPU build).
+#   ./setup.sh          install everything
+#   ./setup.sh --quiet  same, with less pip output
+set -euo pipefail
+cd "$(dirname "$0")"
+
+pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6)
+missing=()
+for p in "${pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "setup: installing ${missing[*]} (offscreen rendering)"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  else
+    echo "setup: warning: missing ${missing[*]}; camera rendering needs them (apt-get install as root)" >&2
+  fi
+fi
+
+PY=${PYTHON:-python3}
+if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+  echo "setup: Python 3.11 or newer is needed (set PYTHON=...)" >&2
+  exit 1
+fi
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+q=""; [ "${1:-}" = "--quiet" ] && q="-q"
+.venv/bin/python -m pip install $q --upgrade pip
+# torch is pinned to 2.13.0: on this project's machines that is the CPU build on local
+# disk; an unpinned torch would pull a multi-gigabyte CUDA build.
+.venv/bin/python -m pip install $q -e ".[test]"
+.venv/bin/python -c "import hil, torch, mujoco, zenoh, mcap, rerun, pygame, gymnasium; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
