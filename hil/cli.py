@@ -45,8 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "failure slice not measurably below the nominal slice.")
     _add_config_args(check)
     check.add_argument("--episodes", type=int, default=50, help="episodes per slice (default 50)")
-    check.add_argument("--slices", default="nominal,tight,tight-offset",
-                       help="comma-separated slice names (default nominal,tight,tight-offset)")
+    check.add_argument("--slices", default="loose,nominal,tight,tight-offset",
+                       help="comma-separated slice names (default: the three clearance bins and the failure "
+                            "slice, loose,nominal,tight,tight-offset)")
     check.add_argument("--failure-slice", default="tight-offset",
                        help="slice where the skill must fail measurably more than on 'nominal'")
     check.add_argument("--min-nominal-success", type=float, default=0.9,

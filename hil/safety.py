@@ -9,8 +9,9 @@ saturation flags, so every change is on the record. In order of authority:
 3. box [-1, 1] per component;
 4. per-step rate limit |a_t − a_{t−1}| ≤ max_rate;
 5. workspace box on the TCP position the action would command;
-6. joint-limit margin: the action is scaled towards zero so that the first-order
-   joint motion J⁺·Δx keeps every joint `joint_margin_rad` inside its limits.
+6. joint limits: the action is scaled towards zero so that the first-order joint
+   motion J⁺·Δx keeps every joint `joint_margin_rad` inside its position limits
+   and its mean speed over the control period under the Panda's velocity limits.
 Later steps outrank earlier ones: when a position limit (5, 6) undoes the rate
 limit, `rate_yielded` says so.
 
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.cell.model import PANDA_Q_MAX, PANDA_Q_MIN
+from hil.cell.model import PANDA_Q_MAX, PANDA_Q_MIN, PANDA_QD_MAX
 from hil.config import SafetyConfig
 
 __all__ = ["SaturationFlags", "Projection", "SafetyLayer", "ArmState"]
@@ -41,6 +42,7 @@ class SaturationFlags:
     protective_stop: bool = False
     box: bool = False
     joint_margin: bool = False
+    joint_speed: bool = False
     workspace: bool = False
     rate: bool = False
     rate_yielded: bool = False  # rate limit overridden by a position limit
@@ -75,6 +77,7 @@ class ArmState:
     wrist_force_n: float
     scale_pos_m: float
     scale_yaw_rad: float
+    period_s: float  # control period, s
 
 
 class SafetyLayer:
@@ -159,6 +162,12 @@ class SafetyLayer:
                 scale = min(scale, max(0.0, (self._q_lo[j] - arm.q[j]) / dq[j]))
         if scale < 1.0:
             flags["joint_margin"] = True
+        speed = np.abs(dq * scale) / arm.period_s
+        over = float(np.max(speed / PANDA_QD_MAX))
+        if over > 1.0:
+            flags["joint_speed"] = True
+            scale /= over
+        if scale < 1.0:
             out = out * scale
         if np.any(np.abs(out - self._prev) > self.cfg.max_rate + 1e-12):
             flags["rate_yielded"] = True  # a position limit outranked smoothness

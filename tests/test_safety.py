@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.cell.model import PANDA_Q_HOME, PANDA_Q_MAX, PANDA_Q_MIN
+from hil.cell.model import PANDA_Q_HOME, PANDA_Q_MAX, PANDA_Q_MIN, PANDA_QD_MAX
 from hil.config import SafetyConfig
 from hil.safety import SafetyLayer
 
@@ -23,6 +23,7 @@ class Arm:
     wrist_force_n: float = 0.0
     scale_pos_m: float = SCALE
     scale_yaw_rad: float = 0.05
+    period_s: float = 0.1
 
 
 def _jacobian(seed: int) -> np.ndarray:
@@ -58,6 +59,7 @@ def test_projection_respects_every_limit(seq, tcp, jseed, qfrac):
         lo, hi = PANDA_Q_MIN + CFG.joint_margin_rad, PANDA_Q_MAX - CFG.joint_margin_rad
         assert np.all((q + dq <= hi + 1e-9) | (dq <= 1e-12))
         assert np.all((q + dq >= lo - 1e-9) | (dq >= -1e-12))
+        assert np.all(np.abs(dq) / arm.period_s <= PANDA_QD_MAX + 1e-9)
         # Every change is on the record.
         proposal = np.array(raw, dtype=float)
         if np.all(np.isfinite(proposal)):
@@ -134,3 +136,15 @@ def test_joint_margin_scales_motion_towards_a_limit():
     arm = Arm(np.array([0.5, 0.0, 0.1]), q, jac)
     p = layer.project([0.5, 0.0, 0.0, 0.0], arm)
     assert p.flags.joint_margin and 0 <= p.sent[0] < 0.5
+
+
+def test_joint_speed_limit_scales_fast_motion():
+    layer = SafetyLayer(CFG)
+    jac = np.zeros((6, 7))
+    jac[0, 0] = 0.001  # near-singular: 1 cm of x needs 10 rad of joint 1
+    jac[1:, 1:] = np.eye(5, 6)
+    arm = Arm(np.array([0.5, 0.0, 0.1]), PANDA_Q_HOME.copy(), jac)
+    p = layer.project([0.3, 0.0, 0.0, 0.0], arm)
+    assert p.flags.joint_speed
+    joint1_speed = p.sent[0] * SCALE / jac[0, 0] / arm.period_s  # rad/s
+    assert 0 < joint1_speed <= PANDA_QD_MAX[0] + 1e-9

@@ -89,6 +89,7 @@ class SafetyContext:
     wrist_force_n: float
     scale_pos_m: float
     scale_yaw_rad: float
+    period_s: float  # control period, s
 
 
 class InsertionCellEnv(gym.Env):
@@ -363,6 +364,7 @@ class InsertionCellEnv(gym.Env):
             wrist_force_n=float(np.linalg.norm(self._state[12:15])),
             scale_pos_m=self.cfg.action.scale_pos_m,
             scale_yaw_rad=self.cfg.action.scale_yaw_rad,
+            period_s=1.0 / self.cfg.control_hz,
         )
 
     def render(self):

@@ -1,1 +1,0 @@
-"""hil.operator — see DESIGN.md §2; filled in by the issue that builds it."""
