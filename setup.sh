@@ -6,6 +6,9 @@
 #   ./setup.sh --quiet  same, with less pip output
 set -euo pipefail
 cd "$(dirname "$0")"
+# The repo root holds operator/ (hil.operator): keep the current directory off
+# sys.path so it can never shadow the standard library's operator module.
+export PYTHONSAFEPATH=1
 
 pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6)
 missing=()

@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -6,7 +7,9 @@ import pytest
 
 
 def _hil(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout)
+    env = {**os.environ, "PYTHONSAFEPATH": "1"}  # the repo root's operator/ must not shadow the stdlib
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          env=env)
 
 
 def test_help_names_every_subcommand():
@@ -44,3 +47,15 @@ def test_bad_slice_is_a_clear_error():
 def test_slices_lists_the_manifest():
     r = _hil("cell", "slices")
     assert r.returncode == 0 and "tight-offset" in r.stdout and "friction" in r.stdout
+
+
+def test_subpackages_import_and_stdlib_operator_is_not_shadowed():
+    from pathlib import Path
+
+    import hil
+
+    root = Path(hil.__file__).resolve().parent.parent
+    code = "import hil.operator, hil.actors, hil.budgets, operator; assert operator.eq(1, 1); print(hil.operator.__name__)"
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONSAFEPATH": "1"})
+    assert r.returncode == 0 and "hil.operator" in r.stdout, r.stderr
