@@ -28,10 +28,19 @@ def build_parser() -> argparse.ArgumentParser:
         description="Human-in-the-loop online RL harness for a simulated robot insertion cell.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Subcommands:\n"
-               "  cell check   validate the MuJoCo cell and report the nominal skill's success per slice\n"
-               "  cell slices  list the slices and parameters of the randomization manifest\n",
+               "  block run     run a training block: learner + N actors over zenoh, then summary.json\n"
+               "  cell check    validate the MuJoCo cell and report the nominal skill's success per slice\n"
+               "  cell slices   list the slices and parameters of the randomization manifest\n"
+               "  demos record  record nominal-skill demos to MCAP, one file per episode\n"
+               "  bc train      train the behaviour-cloning baseline from demos\n"
+               "  eval          evaluator success of a policy file (or the skill) per slice, with 95% CIs\n"
+               "  actor         one actor process (the launcher starts these)\n"
+               "  learner       the learner process (the launcher starts it)\n",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from hil.commands import add_commands
+
+    add_commands(sub, _add_config_args)
     cell = sub.add_parser("cell", help="the MuJoCo insertion cell (hil/InsertionCell-v0)",
                           description="Inspect and validate the MuJoCo insertion cell.")
     cell_sub = cell.add_subparsers(dest="cell_command", required=True, metavar="ACTION")
@@ -148,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {("cell", "check"): _cell_check, ("cell", "slices"): _cell_slices}
     try:
+        if hasattr(args, "handler"):
+            return args.handler(args)
         return handlers[(args.command, getattr(args, "cell_command", None))](args)
     except ConfigError as exc:
         print(f"hil: config error: {exc}", file=sys.stderr)

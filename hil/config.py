@@ -27,12 +27,17 @@ __all__ = [
     "SafetyConfig",
     "EvaluatorConfig",
     "CellConfig",
+    "TransportConfig",
+    "ActorConfig",
+    "LearnerConfig",
+    "BlockConfig",
     "HilConfig",
     "from_dict",
     "to_dict",
     "load_config",
     "apply_overrides",
     "config_hash",
+    "to_toml",
     "DEFAULT_CONFIG_DIR",
 ]
 
@@ -128,10 +133,78 @@ class CellConfig:
 
 
 @dataclass(frozen=True)
+class TransportConfig:
+    """zenoh session. Peer mode on loopback with explicit endpoints needs nothing else
+    running; client mode against a zenoh router (`zenohd`) scales out by config alone."""
+
+    mode: str = "peer"  # "peer" or "client"
+    listen: tuple[str, ...] = ()  # e.g. ["tcp/127.0.0.1:7447"]; the launcher fills these per process
+    connect: tuple[str, ...] = ()  # peers or the router to connect to
+    multicast_scouting: bool = False
+    shared_memory: bool = True
+    block: str = "block"  # key prefix: hil/<block>/...
+    max_message_bytes: int = 64 * 1024 * 1024  # decoders reject anything larger
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    env_id: str = "hil/InsertionCell-v0"
+    mode: str = "policy"  # "policy" | "residual" | "nominal" (no learning: the skill alone)
+    residual_base: str = "nominal"  # residual on "nominal" (the skill) or "bc" (base_checkpoint)
+    base_checkpoint: str = ""  # BC checkpoint file for residual_base = "bc"
+    # α(phase) bounds the residual per nominal-skill phase: approach, align, descend, insert.
+    residual_alpha: tuple[float, float, float, float] = (0.2, 0.5, 0.5, 0.5)
+    batch_transitions: int = 25  # transitions per message
+    random_steps: int = 0  # uniform-random proposals before the first checkpoint (policy mode)
+    resend_after_s: float = 3.0  # re-send unacknowledged batches this long after sending
+    torch_threads: int = 1
+    max_lead_steps: int = 400  # flow control: steps an actor may run ahead of the learner's UTD
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """RLPD (SAC + critic ensemble with LayerNorm + symmetric demo/online sampling)."""
+
+    batch_size: int = 128
+    utd: int = 2  # critic updates per env transition received
+    demo_ratio: float = 0.5  # fraction of each batch drawn from the demo buffer
+    gamma: float = 0.95
+    lr: float = 3e-4
+    tau: float = 0.005
+    ensemble: int = 4
+    subset: int = 2  # random-subset minimum over this many target critics
+    hidden: tuple[int, ...] = (128, 128)
+    layer_norm: bool = True
+    init_temperature: float = 0.1
+    warmup_transitions: int = 200  # online transitions before updates start
+    checkpoint_every_updates: int = 250
+    checkpoint_every_s: float = 10.0
+    torch_threads: int = 1
+    replay_capacity: int = 200_000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class BlockConfig:
+    actors: int = 2
+    total_env_steps: int = 3000  # the block ends when the actors have sent this many transitions
+    demos: str = ""  # directory of demo MCAP files for the demo buffer ("" = none)
+    demo_episodes: int = 0  # when > 0 and demos == "": record this many successful skill demos first
+    baseline: str = ""  # approved baseline policy file (BC); "" = the nominal skill
+    seed: int = 0
+    eval_episodes: int = 20  # evaluator success of the final checkpoint, per actor slice
+    startup_timeout_s: float = 60.0
+
+
+@dataclass(frozen=True)
 class HilConfig:
-    """Root of every config file; later sections (learner, actors, ...) join here."""
+    """Root of every config file."""
 
     cell: CellConfig = field(default_factory=CellConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    block: BlockConfig = field(default_factory=BlockConfig)
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:
@@ -231,3 +304,33 @@ def config_hash(cfg: Any) -> str:
     """SHA-256 of the canonical JSON form of a config dataclass."""
     blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ConfigError(f"cannot write {type(v).__name__} to TOML")
+
+
+def to_toml(cfg: Any) -> str:
+    """TOML text of a config dataclass; `load_config` reads it back to an equal config."""
+    lines: list[str] = []
+
+    def table(prefix: str, data: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
+        if prefix:
+            lines.append(f"[{prefix}]")
+        lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+        lines.append("")
+        for k, v in data.items():
+            if isinstance(v, dict):
+                table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", to_dict(cfg))
+    return "\n".join(lines)

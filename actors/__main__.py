@@ -1,0 +1,5 @@
+import sys
+
+from hil.actors.process import main
+
+sys.exit(main())

@@ -1,0 +1,50 @@
+"""Build an actor's components from config: env, Π_C, base source, policy slot."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gymnasium as gym
+
+import hil.cell  # noqa: F401  (registers hil/InsertionCell-v0)
+from hil.actors.compose import BaseSource
+from hil.actors.slot import PolicySlot
+from hil.cell import NominalSkill
+from hil.config import HilConfig
+from hil.policy import load_policy, policy_dims
+from hil.safety import SafetyLayer
+
+__all__ = ["make_env", "make_components", "dims"]
+
+CELL_ID = "hil/InsertionCell-v0"
+
+
+def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
+    if cfg.actor.env_id == CELL_ID:
+        cell = cfg.cell if slice_name is None else replace(cfg.cell, slice=slice_name)
+        return gym.make(CELL_ID, config=cell, disable_env_checker=True)
+    raise ValueError(f"env {cfg.actor.env_id!r}: only {CELL_ID} is wired into the actor so far")
+
+
+def dims(cfg: HilConfig) -> tuple[int, int]:
+    """(policy observation size, action size) for this config."""
+    return policy_dims(cfg.actor.mode)
+
+
+def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: str = ""):
+    env = make_env(cfg, slice_name)
+    safety = SafetyLayer(cfg.cell.safety)
+    ac = cfg.actor
+    bc = load_policy(ac.base_checkpoint)[0] if ac.mode == "residual" and ac.residual_base == "bc" else None
+    base_kind = ac.residual_base if ac.mode == "residual" else ("nominal" if ac.mode == "nominal" else "none")
+    base = BaseSource(base_kind, NominalSkill(cfg.cell.action), bc)
+    obs_dim, act_dim = dims(cfg)
+    policy, version = None, 0
+    if policy_file:
+        policy, version, _ = load_policy(policy_file)
+        if (policy.obs_dim, policy.act_dim) != (obs_dim, act_dim):
+            raise ValueError(f"{policy_file}: policy is {policy.obs_dim}→{policy.act_dim}, "
+                             f"mode {ac.mode!r} needs {obs_dim}→{act_dim}")
+    slot = PolicySlot(obs_dim, act_dim, cfg.transport.max_message_bytes, policy, version)
+    return env, safety, base, slot
+

@@ -1,0 +1,90 @@
+"""Evaluation and demo recording on the actor's own loop (no transport, no learning).
+
+`evaluate` runs a policy file (or the baseline skill) deterministically through Π_C
+and returns the evaluator's success with a 95 % Wilson interval.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from hil.actors.build import make_components
+from hil.actors.loop import ActorLoop
+from hil.config import HilConfig
+from hil.policy import load_policy
+from hil.stats import wilson_interval
+
+__all__ = ["EvalResult", "evaluate", "config_for_policy", "record_demos"]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    slice: str
+    policy: str
+    episodes: int
+    successes: int
+    ci95: tuple[float, float]
+    mean_steps: float
+    reasons: dict[str, int]
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.episodes if self.episodes else 0.0
+
+
+def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
+    """The actor mode a policy file was trained for, from its manifest ("" → the nominal skill)."""
+    if not policy_file:
+        return replace(cfg, actor=replace(cfg.actor, mode="nominal"))
+    _, _, manifest = load_policy(Path(policy_file))
+    actor = manifest.get("actor", {"mode": manifest.get("mode", "policy")})
+    fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in actor.items() if hasattr(cfg.actor, k)}
+    return replace(cfg, actor=replace(cfg.actor, **fields))
+
+
+def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = 50_000,
+             out_dir: Path | None = None, progress=None) -> EvalResult:
+    run_cfg = config_for_policy(cfg, policy_file)
+    env, safety, base, slot = make_components(run_cfg, slice_name, policy_file)
+    loop = ActorLoop("eval", env, run_cfg.actor, safety, base, slot, out_dir, deterministic=True, seed=seed0)
+    reasons: dict[str, int] = {}
+    steps = 0
+    try:
+        for i in range(episodes):
+            ep = loop.run_episode(i + 1, seed0 + i)
+            reasons[ep.verdict_reason] = reasons.get(ep.verdict_reason, 0) + 1
+            steps += ep.steps
+            if progress:
+                progress(i + 1, episodes, loop.stats.successes)
+    finally:
+        env.close()
+    k = loop.stats.successes
+    return EvalResult(slice_name, policy_file or "nominal skill", episodes, k, wilson_interval(k, episodes),
+                      steps / max(1, episodes), reasons)
+
+
+def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = True, seed: int = 0,
+                 max_attempts: int | None = None, progress=None) -> int:
+    """Record nominal-skill episodes to out/ep-*.mcap; keeps only successes when asked. Returns kept."""
+    run_cfg = replace(cfg, actor=replace(cfg.actor, mode="nominal"))
+    env, safety, base, slot = make_components(run_cfg)
+    loop = ActorLoop("demo", env, run_cfg.actor, safety, base, slot, Path(out), deterministic=True, seed=seed)
+    kept, attempt = 0, 0
+    limit = max_attempts or episodes * 50
+    try:
+        while kept < episodes and attempt < limit:
+            attempt += 1
+            ep = loop.run_episode(attempt, seed + attempt)
+            path = Path(out) / f"ep-{attempt:06d}.mcap"
+            if only_success and not ep.success:
+                path.unlink(missing_ok=True)
+                continue
+            kept += 1
+            if progress:
+                progress(kept, episodes, attempt)
+    finally:
+        env.close()
+    if kept < episodes:
+        raise RuntimeError(f"only {kept} successful demos in {attempt} attempts on slice {cfg.cell.slice}")
+    return kept

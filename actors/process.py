@@ -1,0 +1,82 @@
+"""`hil actor`: one actor process of a block, talking to the learner over zenoh only."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+import torch
+
+from hil.actors.build import make_components
+from hil.actors.loop import ActorLoop
+from hil.config import ConfigError, HilConfig, load_config
+from hil.keys import Keys
+from hil.transport import Bus, Transport, open_transport
+
+__all__ = ["run_actor", "main", "add_arguments"]
+
+
+def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, bus: Bus | None = None,
+              transport: Transport | None = None, drain_timeout_s: float = 60.0) -> dict:
+    """Run episodes until `steps` transitions were sent (or a halt), drain, write status.json."""
+    torch.set_num_threads(cfg.actor.torch_threads)
+    env, safety, base, slot = make_components(cfg)
+    transport = transport or open_transport(cfg.transport, bus)
+    loop = ActorLoop(actor_id, env, cfg.actor, safety, base, slot, out / "episodes", transport,
+                     Keys(cfg.transport.block), cfg.learner, deterministic=False, seed=seed)
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):  # finish the current step, close the record, then leave
+        loop.halted = True
+        stop["flag"] = True
+
+    if bus is None:
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+    try:
+        episode = 0
+        while loop.stats.steps < steps and not loop.halted:
+            episode += 1
+            loop.run_episode(episode, seed if episode == 1 else None, max_steps=steps)
+        drained = loop.drain(drain_timeout_s)
+        status = {**loop.counters(), "drained": drained, "halted": loop.halted,
+                  "episode_success": loop.stats.episode_success,
+                  "swaps": [{"version": v, "latency_s": lat} for v, lat in slot.swaps]}
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "status.json").write_text(json.dumps(status, indent=2))
+        loop._service()  # one last heartbeat with the final counters
+        return status
+    finally:
+        env.close()
+        transport.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, help="TOML config (the block's frozen config)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--id", required=True, help="actor id, e.g. a0 (used in keys and file names)")
+    p.add_argument("--out", type=Path, required=True, help="folder for episodes/*.mcap and status.json")
+    p.add_argument("--steps", type=int, required=True, help="transitions to send before stopping")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hil actor", description="Run one actor of a block (episodes → MCAP + zenoh).")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format=f"[actor {args.id}] %(message)s")
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"hil actor: {exc}", file=sys.stderr)
+        return 2
+    status = run_actor(cfg, args.id, args.out, args.steps, args.seed)
+    return 0 if status["drained"] else 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

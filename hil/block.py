@@ -1,0 +1,201 @@
+"""`hil block run CONFIG --out DIR`: start a learner and N actors as processes on one
+zenoh session config, watch them, stop them cleanly, and write the block's summary.
+
+Output: DIR/config.toml (frozen) and config.sha256, DIR/demos/ (when the block
+records its own), DIR/actors/<id>/episodes/*.mcap + status.json,
+DIR/learner/checkpoints/, DIR/learner/replay/, DIR/summary.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from hil.codec import CodecError
+from hil.config import HilConfig, config_hash, load_config, to_toml
+from hil.keys import Keys
+from hil.messages import Heartbeat
+from hil.transport import ZenohTransport
+
+__all__ = ["BlockError", "run_block", "free_ports"]
+
+
+class BlockError(RuntimeError):
+    """A block that could not complete: a process died, timed out, or was interrupted."""
+
+
+def free_ports(n: int) -> list[int]:
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+@dataclass
+class _Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+
+
+def _endpoints(ports: list[int]) -> list[str]:
+    return [f"tcp/127.0.0.1:{p}" for p in ports]
+
+
+def _spawn(name: str, args: list[str], log: Path) -> _Proc:
+    env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1"}
+    log.parent.mkdir(parents=True, exist_ok=True)
+    f = open(log, "w")
+    popen = subprocess.Popen([sys.executable, "-m", *args], stdout=f, stderr=subprocess.STDOUT, env=env,
+                             start_new_session=True)
+    return _Proc(name, popen, log)
+
+
+def _tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text().splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print) -> dict:
+    cfg = load_config(config, overrides or [])
+    out = Path(out)
+    if (out / "summary.json").exists():
+        raise BlockError(f"{out} already holds a finished block; choose another --out (runs are never overwritten)")
+    out.mkdir(parents=True, exist_ok=True)
+    n = cfg.block.actors
+    if n < 1:
+        raise BlockError("block.actors must be at least 1")
+    block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
+    if cfg.block.demo_episodes > 0 and not cfg.block.demos:
+        from hil.actors.evaluate import record_demos
+
+        echo(f"recording {cfg.block.demo_episodes} successful nominal-skill demos on {cfg.cell.slice} ...")
+        record_demos(cfg, out / "demos", cfg.block.demo_episodes, only_success=True, seed=cfg.block.seed + 777)
+        cfg = replace(cfg, block=replace(cfg.block, demos=str(out / "demos")))
+    cfg = replace(cfg, transport=replace(cfg.transport, block=block_id))
+    frozen = out / "config.toml"
+    frozen.write_text(to_toml(cfg))
+    (out / "config.sha256").write_text(config_hash(cfg) + "\n")
+
+    ports = free_ports(n + 2)  # learner, launcher, actors
+    names = ["learner", "launcher", *[f"a{i}" for i in range(n)]]
+    ep = dict(zip(names, _endpoints(ports)))
+
+    def transport_args(name: str) -> list[str]:
+        others = [v for k, v in ep.items() if k != name]
+        return ["--set", f"transport.listen={json.dumps([ep[name]])}", "--set", f"transport.connect={json.dumps(others)}"]
+
+    me = ZenohTransport(replace(cfg.transport, listen=(ep["launcher"],),
+                                connect=tuple(v for k, v in ep.items() if k != "launcher")))
+    keys = Keys(block_id)
+    health: queue.Queue = queue.Queue()
+    me.subscribe(keys.all_health, health)
+    procs: dict[str, _Proc] = {}
+    beats: dict[str, dict] = {}
+    t0 = time.monotonic()
+    interrupted = {"flag": False}
+    old_handler = signal.signal(signal.SIGINT, lambda s, f: interrupted.__setitem__("flag", True))
+
+    def read_health() -> None:
+        while True:
+            try:
+                _, payload = health.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                hb = Heartbeat.from_bytes(payload)
+                beats[hb.proc] = hb.counters
+            except CodecError:
+                pass
+
+    def stop_all(sig=signal.SIGTERM, grace_s: float = 20.0) -> None:
+        for p in procs.values():
+            if p.popen.poll() is None:
+                p.popen.send_signal(sig)
+        deadline = time.monotonic() + grace_s
+        for p in procs.values():
+            try:
+                p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.popen.kill()
+
+    try:
+        procs["learner"] = _spawn("learner", ["hil.learner", "--config", str(frozen), "--out", str(out / "learner"),
+                                              *transport_args("learner")], out / "logs" / "learner.log")
+        while "learner" not in beats:
+            read_health()
+            if procs["learner"].popen.poll() is not None:
+                raise BlockError(f"learner exited with code {procs['learner'].popen.returncode} during start-up:\n"
+                                 f"{_tail(procs['learner'].log)}")
+            if time.monotonic() - t0 > cfg.block.startup_timeout_s:
+                raise BlockError(f"learner sent no heartbeat within {cfg.block.startup_timeout_s:.0f} s")
+            if interrupted["flag"]:
+                raise BlockError("interrupted")
+            time.sleep(0.05)
+        quota = -(-cfg.block.total_env_steps // n)
+        for i in range(n):
+            aid = f"a{i}"
+            procs[aid] = _spawn(aid, ["hil.actors", "--config", str(frozen), "--id", aid, "--out",
+                                      str(out / "actors" / aid), "--steps", str(quota),
+                                      "--seed", str(cfg.block.seed * 1000 + i), *transport_args(aid)],
+                                out / "logs" / f"{aid}.log")
+        echo(f"block {block_id}: learner + {n} actors, {cfg.block.total_env_steps} env steps on "
+             f"{cfg.cell.slice} ({cfg.actor.mode} mode), output in {out}")
+        last_print = 0.0
+        while True:
+            read_health()
+            if interrupted["flag"]:
+                raise BlockError("interrupted (Ctrl-C): processes stopped, records closed")
+            done = [a for a in procs if a != "learner" and procs[a].popen.poll() is not None]
+            for a in done:
+                if procs[a].popen.returncode != 0:
+                    raise BlockError(f"actor {a} exited with code {procs[a].popen.returncode}:\n{_tail(procs[a].log)}")
+            if procs["learner"].popen.poll() is not None:
+                raise BlockError(f"learner exited with code {procs['learner'].popen.returncode} mid-block:\n"
+                                 f"{_tail(procs['learner'].log)}")
+            if len(done) == n:
+                break
+            now = time.monotonic()
+            if now - last_print > 2.0:
+                last_print = now
+                sent = sum(beats.get(f"a{i}", {}).get("sent_transitions", 0) for i in range(n))
+                eps = sum(beats.get(f"a{i}", {}).get("episodes", 0) for i in range(n))
+                succ = sum(beats.get(f"a{i}", {}).get("successes", 0) for i in range(n))
+                lb = beats.get("learner", {})
+                echo(f"  {now - t0:6.1f} s  steps {sent:>6}/{cfg.block.total_env_steps}  episodes {eps:>4} "
+                     f"(success {succ}/{eps})  learner: received {lb.get('received', 0)} updates "
+                     f"{lb.get('updates', 0)} v{lb.get('version', 0)}")
+            time.sleep(0.1)
+        me.publish(keys.halt, b"complete")
+        try:
+            procs["learner"].popen.wait(timeout=120)
+        except subprocess.TimeoutExpired as exc:
+            raise BlockError("learner did not finish its final checkpoint within 120 s") from exc
+        if procs["learner"].popen.returncode != 0:
+            raise BlockError(f"learner exited with code {procs['learner'].popen.returncode}:\n"
+                             f"{_tail(procs['learner'].log)}")
+    except BlockError:
+        stop_all()
+        raise
+    finally:
+        signal.signal(signal.SIGINT, old_handler)
+        me.close()
+    wall = time.monotonic() - t0
+    from hil.block_summary import write_summary
+
+    return write_summary(cfg, out, wall, echo)

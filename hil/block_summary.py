@@ -1,0 +1,79 @@
+"""The block's summary.json: transition counts sent / received / de-duplicated against
+the MCAP files, checkpoint versions, learner throughput, and evaluator success of the
+final checkpoint beside the baseline on the block's slice."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from hil.config import HilConfig
+from hil.records import read_episode
+
+__all__ = ["write_summary", "count_mcap_steps"]
+
+
+def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
+    """(steps, episodes, closed episodes) over every MCAP file below folder."""
+    steps = episodes = closed = 0
+    for f in sorted(Path(folder).rglob("*.mcap")):
+        s, summary = read_episode(f)
+        steps += len(s)
+        episodes += 1
+        closed += summary is not None
+    return steps, episodes, closed
+
+
+def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
+    from hil.actors.evaluate import evaluate
+
+    actors = {}
+    for status_file in sorted((out / "actors").glob("*/status.json")):
+        st = json.loads(status_file.read_text())
+        steps, eps, closed = count_mcap_steps(status_file.parent / "episodes")
+        actors[status_file.parent.name] = {
+            "sent_transitions": st["sent_transitions"], "sent_batches": st["sent_batches"],
+            "resent_batches": st["resent_batches"], "mcap_steps": steps, "mcap_episodes": eps,
+            "mcap_closed": closed, "episodes": st["episodes"], "successes": st["successes"],
+            "swapped_versions": st["swapped_versions"], "stale_checkpoints": st["stale_checkpoints"],
+            "rejected": st["rejected"], "drained": st["drained"], "projection_counts": st["projection_counts"],
+        }
+    learner = json.loads((out / "learner" / "status.json").read_text())
+    policies = sorted((out / "learner" / "checkpoints").glob("policy-*.safetensors"))
+    final = str(policies[-1]) if policies else ""
+    mcap_total = sum(a["mcap_steps"] for a in actors.values())
+    received = learner["received"]
+    online = received  # every accepted online transition, after de-duplication
+    echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
+         f"({cfg.block.eval_episodes} episodes each) ...")
+    candidate = evaluate(cfg, final, cfg.cell.slice, cfg.block.eval_episodes) if final else None
+    baseline = evaluate(cfg, cfg.block.baseline, cfg.cell.slice, cfg.block.eval_episodes)
+    summary = {
+        "block": cfg.transport.block,
+        "wall_clock_s": wall_s,
+        "cell_time_s": mcap_total / cfg.cell.control_hz,
+        "transitions": {
+            "sent": sum(a["sent_transitions"] for a in actors.values()),
+            "received_deduplicated": online,
+            "duplicates_dropped": learner["duplicates"],
+            "mcap_steps": mcap_total,
+            "match": online == mcap_total,
+        },
+        "learner": {"updates": learner["updates"], "final_version": learner["version"],
+                    "utd_achieved": learner["updates"] / max(1, received - cfg.learner.warmup_transitions),
+                    "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from")},
+        "checkpoints": {"final": final, "versions": [int(p.stem.split("-")[1]) for p in policies]},
+        "actors": actors,
+        "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
+                       "baseline": asdict(baseline) | {"rate": baseline.rate}},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    c = summary["evaluation"]["candidate"]
+    echo(f"transitions: sent {summary['transitions']['sent']}, received {online} after de-duplication, "
+         f"MCAP steps {mcap_total} ({'match' if online == mcap_total else 'MISMATCH'})")
+    if c:
+        echo(f"final checkpoint v{learner['version']}: success {c['rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
+             f"; baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}]")
+    echo(f"summary: {out / 'summary.json'}")
+    return summary

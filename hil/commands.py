@@ -1,0 +1,128 @@
+"""Handlers of the block, demo, BC, eval and process subcommands of `hil` (see hil/cli.py)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["add_commands"]
+
+
+def _progress(label: str):
+    def show(i: int, n: int, *extra) -> None:
+        if sys.stderr.isatty():
+            print(f"\r  {label} {i}/{n} {extra if extra else ''}", end="\n" if i == n else "", file=sys.stderr,
+                  flush=True)
+        elif i == n or i % 10 == 0:
+            print(f"  {label} {i}/{n}", file=sys.stderr, flush=True)
+    return show
+
+
+def _block_run(args) -> int:
+    from hil.block import BlockError, run_block
+
+    try:
+        summary = run_block(args.config_file, args.out, args.overrides)
+    except BlockError as exc:
+        print(f"hil block run: {exc}", file=sys.stderr)
+        return 130 if "interrupted" in str(exc) else 1
+    return 0 if summary["transitions"]["match"] else 1
+
+
+def _demos_record(args) -> int:
+    from hil.actors.evaluate import record_demos
+    from hil.config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    kept = record_demos(cfg, args.out, args.episodes, only_success=not args.keep_failures, seed=args.seed,
+                        progress=_progress("demos"))
+    print(f"recorded {kept} demo episodes on slice {cfg.cell.slice} to {args.out}")
+    return 0
+
+
+def _bc_train(args) -> int:
+    from hil.learner.bc import BCConfig, train_bc
+
+    manifest = train_bc(args.demos, args.out, BCConfig(epochs=args.epochs, seed=args.seed),
+                        progress=_progress("epoch"))
+    m = manifest["metrics"]
+    print(f"BC policy {args.out}: {m['transitions']} transitions from {m['episodes']} episodes, "
+          f"val MSE {m['val_mse']:.4f}, data {manifest['data_hash'][:12]}")
+    return 0
+
+
+def _eval(args) -> int:
+    from hil.actors.evaluate import evaluate
+    from hil.config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    rows = []
+    for name in [s.strip() for s in args.slices.split(",") if s.strip()]:
+        r = evaluate(cfg, args.checkpoint, name, args.episodes, progress=_progress(name))
+        rows.append(r)
+    print(f"{'slice':<16} {'success':>8} {'95% CI':>15} {'steps':>6}  policy: {args.checkpoint or 'nominal skill'}")
+    for r in rows:
+        print(f"{r.slice:<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} {r.mean_steps:>6.1f}  "
+              + ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items())))
+    if args.json:
+        args.json.write_text(json.dumps([{**r.__dict__, "rate": r.rate} for r in rows], indent=2))
+    return 0
+
+
+def add_commands(sub, add_config_args) -> None:
+    block = sub.add_parser("block", help="training blocks", description="Run a supervised training block.")
+    bsub = block.add_subparsers(dest="block_command", required=True, metavar="ACTION")
+    run = bsub.add_parser("run", help="learner + N actors over zenoh; summary.json at the end",
+                          description="Start the learner and N actors as separate processes on one zenoh "
+                                      "session config (peer mode, loopback), show progress, stop cleanly on "
+                                      "completion, Ctrl-C or a dead process, and write DIR/summary.json.")
+    run.add_argument("config_file", type=Path, nargs="?", default=None, metavar="CONFIG",
+                     help="block config TOML (default: built-in defaults)")
+    run.add_argument("--out", type=Path, required=True, help="output folder (must not hold a finished block)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config field, e.g. --set block.total_env_steps=2000")
+    run.set_defaults(handler=_block_run)
+
+    demos = sub.add_parser("demos", help="demonstrations", description="Record demonstrations.")
+    dsub = demos.add_subparsers(dest="demos_command", required=True, metavar="ACTION")
+    rec = dsub.add_parser("record", help="record nominal-skill episodes to MCAP (one file per episode)",
+                          description="Run the nominal skill through the safety projection and write each "
+                                      "episode to OUT/ep-*.mcap. Keeps successful episodes only, unless "
+                                      "--keep-failures. The slice comes from the config (--set cell.slice=...).")
+    add_config_args(rec)
+    rec.add_argument("--episodes", type=int, default=20)
+    rec.add_argument("--out", type=Path, required=True)
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--keep-failures", action="store_true")
+    rec.set_defaults(handler=_demos_record)
+
+    bc = sub.add_parser("bc", help="behaviour cloning", description="The approved imitation baseline.")
+    bcsub = bc.add_subparsers(dest="bc_command", required=True, metavar="ACTION")
+    train = bcsub.add_parser("train", help="train BC from demo MCAP files",
+                             description="Fit a policy to demo actions; save weights as safetensors with a "
+                                         "manifest (data hash, config, metrics).")
+    train.add_argument("--demos", type=Path, required=True)
+    train.add_argument("--out", type=Path, required=True, help="policy file to write (.safetensors)")
+    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--seed", type=int, default=0)
+    train.set_defaults(handler=_bc_train)
+
+    ev = sub.add_parser("eval", help="evaluate a checkpoint on named slices",
+                        description="Run a policy file deterministically through Π_C on each slice and print "
+                                    "the evaluator's success table with 95%% Wilson intervals. Without a "
+                                    "checkpoint, evaluates the nominal skill.")
+    add_config_args(ev)
+    ev.add_argument("checkpoint", nargs="?", default="", help="policy .safetensors (BC or RLPD)")
+    ev.add_argument("--slices", default="tight-offset")
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--json", type=Path, default=None)
+    ev.set_defaults(handler=_eval)
+
+    actor = sub.add_parser("actor", help="one actor process (started by `hil block run`)", add_help=False)
+    actor.set_defaults(handler=lambda a: __import__("hil.actors.process", fromlist=["main"]).main(a.rest))
+    actor.add_argument("rest", nargs=argparse.REMAINDER)
+    learner = sub.add_parser("learner", help="the learner process (started by `hil block run`)", add_help=False)
+    learner.set_defaults(handler=lambda a: __import__("hil.learner.process", fromlist=["main"]).main(a.rest))
+    learner.add_argument("rest", nargs=argparse.REMAINDER)

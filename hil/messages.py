@@ -1,0 +1,127 @@
+"""Typed messages of a block and their wire specs (one record = one zenoh payload).
+
+Shapes: n transitions per batch, D = observation size, A = action size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hil.codec import MessageSpec, TensorSpec, decode, encode
+
+__all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "transition_spec", "MAX_BATCH"]
+
+MAX_BATCH = 4096
+_FLAGS = ("terminated", "truncated", "intervened", "success")
+
+
+def transition_spec(obs_dim: int, act_dim: int) -> MessageSpec:
+    f32, u8, i64 = "float32", "uint8", "int64"
+    tensors = {
+        "obs": TensorSpec(f32, ("n", obs_dim)),
+        "next_obs": TensorSpec(f32, ("n", obs_dim)),
+        "action": TensorSpec(f32, ("n", act_dim)),
+        "reward": TensorSpec(f32, ("n",)),
+        "episode": TensorSpec(i64, ("n",)),
+        "step": TensorSpec(i64, ("n",)),
+        **{k: TensorSpec(u8, ("n",)) for k in _FLAGS},
+    }
+    return MessageSpec("transitions", tensors, ("actor", "seq", "checkpoint_version"), {"n": MAX_BATCH})
+
+
+@dataclass(frozen=True)
+class TransitionBatch:
+    """n transitions of one actor. `action` is in the learner's action space (δa in residual
+    mode); (actor, episode, step) identifies a transition for de-duplication."""
+
+    actor: str
+    seq: int
+    checkpoint_version: int
+    obs: np.ndarray  # (n, D) float32
+    next_obs: np.ndarray  # (n, D) float32
+    action: np.ndarray  # (n, A) float32
+    reward: np.ndarray  # (n,) float32
+    terminated: np.ndarray  # (n,) uint8
+    truncated: np.ndarray  # (n,) uint8
+    intervened: np.ndarray  # (n,) uint8
+    success: np.ndarray  # (n,) uint8, the evaluator's verdict after the step
+    episode: np.ndarray  # (n,) int64
+    step: np.ndarray  # (n,) int64
+
+    def __len__(self) -> int:
+        return int(self.reward.shape[0])
+
+    def to_bytes(self) -> bytes:
+        tensors = {k: getattr(self, k) for k in ("obs", "next_obs", "action", "reward", "episode", "step", *_FLAGS)}
+        return encode("transitions", {"actor": self.actor, "seq": self.seq,
+                                      "checkpoint_version": self.checkpoint_version}, tensors)
+
+    @classmethod
+    def from_bytes(cls, payload: bytes, obs_dim: int, act_dim: int, max_bytes: int = 64 << 20) -> "TransitionBatch":
+        msg = decode(payload, transition_spec(obs_dim, act_dim), max_bytes)
+        m, t = msg.meta, msg.tensors
+        return cls(str(m["actor"]), int(m["seq"]), int(m["checkpoint_version"]), **t)
+
+
+_ACK = MessageSpec("ack", {}, ("learner", "persisted", "arrived", "updates", "received"))
+_HEARTBEAT = MessageSpec("heartbeat", {}, ("proc", "role", "counters"))
+_CHECKPOINT = MessageSpec("checkpoint", None, ("version", "architecture"))
+
+
+@dataclass(frozen=True)
+class Ack:
+    """The learner's word: what it has persisted (safe to forget) and how far it is."""
+
+    learner: str  # incarnation id: changes when the learner restarts
+    persisted: dict[str, int]  # actor → highest seq s with 1..s all on disk (safe to forget)
+    arrived: dict[str, int]  # actor → highest seq s with 1..s all in memory (no need to re-send)
+    received: int  # transitions accepted (after de-duplication)
+    updates: int  # critic updates done
+
+    def to_bytes(self) -> bytes:
+        return encode("ack", {"learner": self.learner, "persisted": self.persisted, "arrived": self.arrived,
+                              "received": self.received, "updates": self.updates})
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> "Ack":
+        m = decode(payload, _ACK).meta
+        return cls(str(m["learner"]), {str(k): int(v) for k, v in dict(m["persisted"]).items()},
+                   {str(k): int(v) for k, v in dict(m["arrived"]).items()}, int(m["received"]), int(m["updates"]))
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    proc: str
+    role: str
+    counters: dict[str, Any]
+
+    def to_bytes(self) -> bytes:
+        return encode("heartbeat", {"proc": self.proc, "role": self.role, "counters": self.counters})
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> "Heartbeat":
+        m = decode(payload, _HEARTBEAT).meta
+        return cls(str(m["proc"]), str(m["role"]), dict(m["counters"]))
+
+
+@dataclass(frozen=True)
+class CheckpointMessage:
+    """Policy weights (float32 tensors) + a monotonically increasing version."""
+
+    version: int
+    architecture: dict[str, Any]
+    weights: dict[str, np.ndarray]
+    published_at: float = 0.0  # sender's clock, for swap-latency measurement
+
+    def to_bytes(self) -> bytes:
+        return encode("checkpoint", {"version": self.version, "architecture": self.architecture,
+                                     "published_at": self.published_at}, self.weights)
+
+    @classmethod
+    def from_bytes(cls, payload: bytes, max_bytes: int = 64 << 20) -> "CheckpointMessage":
+        msg = decode(payload, _CHECKPOINT, max_bytes)
+        m = msg.meta
+        return cls(int(m["version"]), dict(m["architecture"]), msg.tensors, float(m.get("published_at", 0.0)))

@@ -1,0 +1,164 @@
+"""The policy network shared by actors (inference), the learner (SAC actor) and BC.
+
+A tanh-squashed Gaussian MLP: normalized observation (B, D) → action (B, A) in
+[-1, 1]. BC trains its mean; SAC samples it. Weights travel as float32 safetensors
+with the architecture in JSON (`CheckpointMessage`), and live on disk as
+`.safetensors` files written atomically (write, fsync, rename).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import safetensors.numpy as stnp
+import torch
+from torch import nn
+
+from hil.codec import CodecError
+from hil.messages import CheckpointMessage
+
+__all__ = ["PolicyNet", "policy_from_message", "save_policy", "load_policy", "atomic_write_bytes",
+           "policy_obs_dim", "policy_dims", "LOG_STD_MIN", "LOG_STD_MAX"]
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+RESIDUAL_EXTRA = 8  # residual policies also see the base action (4) and the skill phase (one-hot 4)
+
+
+def policy_obs_dim(state_dim: int, mode: str) -> int:
+    """Size of what the policy sees: the env state, plus base action and phase in residual mode."""
+    return state_dim + (RESIDUAL_EXTRA if mode == "residual" else 0)
+
+
+def policy_dims(mode: str) -> tuple[int, int]:
+    """(policy observation size, action size) of the insertion cell in an actor mode."""
+    from hil.cell.env import STATE_DIM
+
+    return policy_obs_dim(STATE_DIM, mode), 4
+
+
+class PolicyNet(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (128, 128)) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        last = obs_dim
+        for h in hidden:
+            layers += [nn.Linear(last, h), nn.ReLU()]
+            last = h
+        self.trunk = nn.Sequential(*layers)
+        self.mean = nn.Linear(last, act_dim)
+        self.log_std = nn.Linear(last, act_dim)
+        with torch.no_grad():  # start near a zero action: a fresh residual policy is residual-zero
+            self.mean.weight.mul_(0.01)
+            self.mean.bias.zero_()
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
+
+    def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.obs_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.obs_std.copy_(torch.as_tensor(np.maximum(std, 1e-6), dtype=torch.float32))
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        return ((obs - self.obs_mean) / self.obs_std).clamp(-10.0, 10.0)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, D) raw observations → pre-tanh mean and log-std, each (B, A)."""
+        z = self.trunk(self.normalize(obs))
+        return self.mean(z), self.log_std(z).clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterized tanh-Gaussian sample (B, A) and its log-probability (B,)."""
+        mu, log_std = self(obs)
+        std = log_std.exp()
+        u = mu + std * torch.randn_like(mu)
+        a = torch.tanh(u)
+        logp = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - u - nn.functional.softplus(-2 * u))).sum(-1)
+        return a, logp
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = True, generator: torch.Generator | None = None) -> np.ndarray:
+        """One observation (D,) → action (A,) float32 in [-1, 1]."""
+        mu, log_std = self(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))
+        if deterministic:
+            return torch.tanh(mu)[0].numpy().astype(np.float32)
+        noise = torch.randn(mu.shape, generator=generator)
+        return torch.tanh(mu + log_std.exp() * noise)[0].numpy().astype(np.float32)
+
+    def architecture(self) -> dict[str, Any]:
+        return {"kind": "tanh_gaussian_mlp", "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "hidden": list(self.hidden)}
+
+    def weights(self) -> dict[str, np.ndarray]:
+        return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.state_dict().items()}
+
+
+def _build(architecture: dict[str, Any], weights: dict[str, np.ndarray]) -> PolicyNet:
+    try:
+        if architecture.get("kind") != "tanh_gaussian_mlp":
+            raise ValueError(f"unknown policy kind {architecture.get('kind')!r}")
+        hidden = tuple(int(h) for h in architecture["hidden"])
+        if not hidden or any(h <= 0 or h > 4096 for h in hidden) or len(hidden) > 8:
+            raise ValueError(f"implausible hidden sizes {hidden}")
+        net = PolicyNet(int(architecture["obs_dim"]), int(architecture["act_dim"]), hidden)
+        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.items()}, strict=True)
+    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        raise CodecError("architecture", str(exc)) from None
+    net.eval()
+    return net
+
+
+def policy_from_message(msg: CheckpointMessage, obs_dim: int, act_dim: int) -> PolicyNet:
+    """Build a policy from a checkpoint message; shapes must match what this actor feeds it."""
+    net = _build(msg.architecture, msg.weights)
+    if (net.obs_dim, net.act_dim) != (obs_dim, act_dim):
+        raise CodecError("architecture", f"policy is {net.obs_dim}→{net.act_dim}, actor needs {obs_dim}→{act_dim}")
+    return net
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write, fsync, rename, fsync the folder: a reader sees the old file or the whole new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def save_policy(path: Path, net: PolicyNet, version: int, manifest: dict[str, Any]) -> None:
+    """A policy file: weights + {"version", "architecture", "manifest"} as safetensors metadata."""
+    meta = {"version": str(version), "architecture": json.dumps(net.architecture()), "manifest": json.dumps(manifest)}
+    atomic_write_bytes(Path(path), stnp.save(net.weights(), metadata=meta))
+
+
+def load_policy(path: Path) -> tuple[PolicyNet, int, dict[str, Any]]:
+    """Load a policy file written by `save_policy` → (net, version, manifest)."""
+    data = Path(path).read_bytes()
+    try:
+        weights = stnp.load(data)
+        header_len = int.from_bytes(data[:8], "little")
+        meta = json.loads(data[8 : 8 + header_len]).get("__metadata__", {})
+        arch = json.loads(meta["architecture"])
+        version = int(meta["version"])
+        manifest = json.loads(meta.get("manifest", "{}"))
+    except Exception as exc:
+        raise CodecError("malformed", f"{path}: not a hil policy file ({exc})") from None
+    return _build(arch, weights), version, manifest

@@ -1,0 +1,125 @@
+"""Raw trial records: one MCAP file per episode, JSON messages with JSON schemas.
+
+Topics: `/hil/step` (a `StepRecord` per control step) and `/hil/episode` (an
+`EpisodeRecord` when the episode closes). Third-party readers (Foxglove,
+`rerun mcap`) open them. Chunks are small, so a killed writer loses at most the
+last moments; `read_episode` recovers every complete message of a truncated file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
+__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "STEP_TOPIC", "EPISODE_TOPIC"]
+
+STEP_TOPIC = "/hil/step"
+EPISODE_TOPIC = "/hil/episode"
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One control step as the actor lived it. Actions are normalized (4,) lists."""
+
+    actor: str
+    episode: int
+    step: int
+    cell_time_s: float  # step × control period: what a real cell would have spent
+    obs: list[float]  # the env state before the step
+    next_obs: list[float]  # the env state after it
+    policy_action: list[float]  # what the policy output (δa in residual mode)
+    base_action: list[float]  # nominal/BC action under the residual (zeros otherwise)
+    proposal: list[float]  # composed proposal given to Π_C
+    projected: list[float]  # Π_C output
+    sent: list[float]  # what the controller received
+    projection_delta: list[float]
+    projection_flags: list[str]
+    phase: str
+    intervened: bool
+    reward: float
+    reward_terms: dict[str, float]
+    success: bool  # the evaluator's verdict after the step
+    terminated: bool
+    truncated: bool
+    verdict_reason: str
+    force_n: float
+    checkpoint_version: int
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    actor: str
+    episode: int
+    seed: int | None
+    slice: str
+    steps: int
+    success: bool
+    verdict_reason: str
+    return_: float
+    checkpoint_versions: list[int]
+    params: dict[str, Any]
+
+
+def _schema(cls: type) -> bytes:
+    props = {f.name: {} for f in dataclasses.fields(cls)}
+    return json.dumps({"title": f"hil.{cls.__name__}", "type": "object", "properties": props}).encode()
+
+
+class EpisodeWriter:
+    """Writes one episode's MCAP file; `close` appends the episode record and the index."""
+
+    def __init__(self, path: Path, chunk_size: int = 32 * 1024) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="hil")
+        step_schema = self._w.register_schema("hil.StepRecord", "jsonschema", _schema(StepRecord))
+        ep_schema = self._w.register_schema("hil.EpisodeRecord", "jsonschema", _schema(EpisodeRecord))
+        self._step_ch = self._w.register_channel(STEP_TOPIC, "json", step_schema)
+        self._ep_ch = self._w.register_channel(EPISODE_TOPIC, "json", ep_schema)
+        self._seq = 0
+        self.closed = False
+
+    def _add(self, channel: int, record: Any, t_ns: int) -> None:
+        self._seq += 1
+        data = json.dumps(dataclasses.asdict(record)).encode()
+        self._w.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq)
+
+    def write_step(self, record: StepRecord) -> None:
+        self._add(self._step_ch, record, int(record.cell_time_s * 1e9))
+
+    def close(self, summary: EpisodeRecord | None = None, t_ns: int = 0) -> None:
+        if self.closed:
+            return
+        if summary is not None:
+            self._add(self._ep_ch, summary, t_ns)
+        self._w.finish()
+        self._f.flush()
+        self._f.close()
+        self.closed = True
+
+
+def read_episode(path: Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+    """All step messages (in file order) and the episode record (None if the file was cut short)."""
+    steps: list[dict[str, Any]] = []
+    summary = None
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f, validate_crcs=True)
+        try:
+            for _, channel, message in reader.iter_messages(log_time_order=False):
+                payload = json.loads(message.data)
+                if channel.topic == STEP_TOPIC:
+                    steps.append(payload)
+                elif channel.topic == EPISODE_TOPIC:
+                    summary = payload
+        except (McapError, EOFError, ValueError):
+            pass  # truncated: keep every complete message before the cut
+    return steps, summary

@@ -1,0 +1,5 @@
+import sys
+
+from hil.learner.process import main
+
+sys.exit(main())

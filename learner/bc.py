@@ -1,0 +1,73 @@
+"""Behaviour cloning: the approved baseline that RL must beat.
+
+Fits the policy's mean (through tanh) to demo actions with MSE on a held-out split;
+saves a policy file with a manifest: data hash, config and metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hil.policy import PolicyNet, save_policy
+from hil.learner.demos import data_hash, demo_files, load_demo_transitions
+
+__all__ = ["BCConfig", "train_bc"]
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    hidden: tuple[int, ...] = (128, 128)
+    epochs: int = 60
+    batch_size: int = 256
+    lr: float = 1e-3
+    val_fraction: float = 0.1
+    seed: int = 0
+
+
+def train_bc(demos: str | Path, out: str | Path, cfg: BCConfig = BCConfig(), progress=None) -> dict:
+    files = demo_files(demos)
+    data = load_demo_transitions(files, mode="policy")
+    obs, act = data["obs"], np.clip(data["action"], -0.999, 0.999)
+    n = len(obs)
+    if n < 10:
+        raise ValueError(f"only {n} demo transitions in {demos}: record more demos")
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    idx = rng.permutation(n)
+    n_val = max(1, int(n * cfg.val_fraction))
+    val, train = idx[:n_val], idx[n_val:]
+    net = PolicyNet(obs.shape[1], act.shape[1], cfg.hidden)
+    net.set_normalization(obs[train].mean(0), obs[train].std(0) + 1e-3)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    o, a = torch.from_numpy(obs), torch.from_numpy(act)
+    t0 = time.perf_counter()
+
+    def loss_on(rows: np.ndarray) -> torch.Tensor:
+        mu, _ = net(o[rows])
+        return ((torch.tanh(mu) - a[rows]) ** 2).mean()
+
+    for epoch in range(cfg.epochs):
+        net.train()
+        order = rng.permutation(train)
+        for start in range(0, len(order), cfg.batch_size):
+            loss = loss_on(order[start : start + cfg.batch_size])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if progress:
+            with torch.no_grad():
+                progress(epoch + 1, cfg.epochs, float(loss_on(val)))
+    net.eval()
+    with torch.no_grad():
+        metrics = {"train_mse": float(loss_on(train)), "val_mse": float(loss_on(val)), "transitions": n,
+                   "episodes": len(files), "train_seconds": time.perf_counter() - t0}
+    manifest = {"kind": "bc", "mode": "policy", "data_hash": data_hash(files), "demos": str(demos),
+                "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+                "metrics": metrics}
+    save_policy(Path(out), net, 0, manifest)
+    return manifest

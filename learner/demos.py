@@ -1,0 +1,68 @@
+"""Demo episodes (MCAP) → transition arrays in the learner's action space.
+
+Policy mode: obs = state, action = the sent action. Residual mode: obs = state ⊕
+base action ⊕ phase one-hot and action = δa = (sent − base) / α(phase), clipped, so
+demos of the nominal skill teach the residual to stay near zero where the skill is right.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from hil.records import read_episode
+
+__all__ = ["demo_files", "load_demo_transitions", "data_hash"]
+
+_PHASE = {"approach": 0, "align": 1, "descend": 2, "insert": 3}
+
+
+def demo_files(folder: str | Path) -> list[Path]:
+    files = sorted(Path(folder).rglob("*.mcap"))
+    if not files:
+        raise FileNotFoundError(f"no demo .mcap files under {folder}")
+    return files
+
+
+def data_hash(files: list[Path]) -> str:
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.ndarray:
+    one_hot = np.zeros(4, np.float32)
+    if phase in _PHASE:
+        one_hot[_PHASE[phase]] = 1.0
+    return np.concatenate([np.asarray(step[obs_key], np.float32), np.asarray(base, np.float32), one_hot])
+
+
+def load_demo_transitions(files: list[Path], mode: str = "policy",
+                          alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)) -> dict[str, np.ndarray]:
+    rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated")}
+    for f in files:
+        steps, _ = read_episode(f)
+        for i, s in enumerate(steps):
+            if mode == "residual":
+                nxt = steps[i + 1] if i + 1 < len(steps) else s
+                obs = _features(s, "obs", s["base_action"], s["phase"])
+                next_obs = _features(s, "next_obs", nxt["base_action"], nxt["phase"])
+                a = alpha[_PHASE.get(s["phase"], len(alpha) - 1)]
+                action = np.clip((np.asarray(s["sent"]) - np.asarray(s["base_action"])) / a, -1, 1)
+            else:
+                obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)
+                action = np.asarray(s["sent"], np.float32)
+            rows["obs"].append(obs)
+            rows["next_obs"].append(next_obs)
+            rows["action"].append(np.asarray(action, np.float32))
+            rows["reward"].append(s["reward"])
+            rows["terminated"].append(float(s["terminated"]))
+    return {
+        "obs": np.asarray(rows["obs"], np.float32), "action": np.asarray(rows["action"], np.float32),
+        "reward": np.asarray(rows["reward"], np.float32), "next_obs": np.asarray(rows["next_obs"], np.float32),
+        "terminated": np.asarray(rows["terminated"], np.float32),
+    }

@@ -1,0 +1,65 @@
+"""`hil learner`: the learner process of a block."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+from pathlib import Path
+
+from hil.config import ConfigError, HilConfig, load_config
+from hil.policy import policy_dims
+from hil.keys import Keys
+from hil.learner.demos import demo_files, load_demo_transitions
+from hil.learner.service import LearnerService
+from hil.transport import Bus, Transport, open_transport
+
+__all__ = ["run_learner", "main"]
+
+
+def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Transport | None = None,
+                stop=None) -> dict:
+    """Serve until a halt message (or SIGTERM/SIGINT, or `stop()`); returns final counters."""
+    obs_dim, act_dim = policy_dims(cfg.actor.mode)
+    demos = None
+    if cfg.block.demos:
+        demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha)
+    transport = transport or open_transport(cfg.transport, bus)
+    try:
+        service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos)
+        halt: queue.Queue = queue.Queue()
+        transport.subscribe(Keys(cfg.transport.block).halt, halt)
+        flag = {"stop": False}
+        if bus is None:
+            def on_signal(signum, frame):
+                flag["stop"] = True
+            signal.signal(signal.SIGTERM, on_signal)
+            signal.signal(signal.SIGINT, on_signal)
+        counters = service.run(lambda: flag["stop"] or not halt.empty() or (stop is not None and stop()))
+        (Path(out) / "status.json").write_text(json.dumps(counters, indent=2))
+        return counters
+    finally:
+        transport.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hil learner", description="Run the learner of a block (RLPD over zenoh).")
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", type=Path, required=True, help="folder for checkpoints/, replay/ and status.json")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[learner] %(message)s")
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"hil learner: {exc}", file=sys.stderr)
+        return 2
+    run_learner(cfg, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

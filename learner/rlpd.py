@@ -1,0 +1,158 @@
+"""RLPD: SAC with a LayerNorm critic ensemble, random-subset target minimum, high UTD.
+
+Shapes: B = batch, D = obs size, A = action size, E = ensemble size.
+One `update` call = `utd` critic updates (each on a fresh batch) then one actor and
+temperature update, as in RLPD. Target entropy −|A|/2.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from hil.config import LearnerConfig
+from hil.policy import PolicyNet
+
+__all__ = ["EnsembleCritic", "RLPDAgent", "Batch"]
+
+Batch = dict[str, torch.Tensor]  # obs (B,D), action (B,A), reward (B,), next_obs (B,D), terminated (B,)
+
+
+class EnsembleCritic(nn.Module):
+    """E independent Q(s, a) MLPs evaluated as one batched matmul chain: → (E, B)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], ensemble: int, layer_norm: bool) -> None:
+        super().__init__()
+        sizes = [obs_dim + act_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        self.ln_scale = nn.ParameterList()
+        self.ln_shift = nn.ParameterList()
+        for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            w = torch.empty(ensemble, fan_in, fan_out)
+            for e in range(ensemble):
+                nn.init.kaiming_uniform_(w[e].T, a=5 ** 0.5)  # nn.Linear's default init, per member
+            bound = 1 / fan_in ** 0.5
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.empty(ensemble, 1, fan_out).uniform_(-bound, bound)))
+            if i < len(hidden):
+                self.ln_scale.append(nn.Parameter(torch.ones(ensemble, 1, fan_out)))
+                self.ln_shift.append(nn.Parameter(torch.zeros(ensemble, 1, fan_out)))
+        self.layer_norm = layer_norm
+        self.ensemble = ensemble
+
+    def forward(self, obs_n: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs_n, action], -1).unsqueeze(0).expand(self.ensemble, -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                if self.layer_norm:
+                    x = nn.functional.layer_norm(x, x.shape[-1:]) * self.ln_scale[i] + self.ln_shift[i]
+                x = torch.relu(x)
+        return x.squeeze(-1)
+
+
+class RLPDAgent:
+    def __init__(self, obs_dim: int, act_dim: int, cfg: LearnerConfig, seed: int = 0) -> None:
+        torch.manual_seed(seed)
+        self.cfg = cfg
+        self.actor = PolicyNet(obs_dim, act_dim, cfg.hidden)
+        self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
+        self.target = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
+        self.target.load_state_dict(self.critic.state_dict())
+        self.log_alpha = nn.Parameter(torch.tensor(float(np.log(cfg.init_temperature))))
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        self.target_entropy = -act_dim / 2.0
+        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.critic_updates = 0
+
+    def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.actor.set_normalization(mean, std)
+
+    def _q(self, net: EnsembleCritic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return net(self.actor.normalize(obs), action)
+
+    def critic_step(self, b: Batch) -> float:
+        cfg = self.cfg
+        with torch.no_grad():
+            next_a, next_logp = self.actor.sample(b["next_obs"])
+            q_next = self._q(self.target, b["next_obs"], next_a)  # (E, B)
+            subset = torch.randperm(cfg.ensemble, generator=self.generator)[: cfg.subset]
+            q_min = q_next[subset].min(0).values
+            alpha = self.log_alpha.exp()
+            y = b["reward"] + cfg.gamma * (1.0 - b["terminated"]) * (q_min - alpha * next_logp)
+        q = self._q(self.critic, b["obs"], b["action"])
+        loss = ((q - y.unsqueeze(0)) ** 2).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        with torch.no_grad():
+            for p, tp in zip(self.critic.parameters(), self.target.parameters()):
+                tp.lerp_(p, cfg.tau)
+        self.critic_updates += 1
+        return loss.item()
+
+    def actor_step(self, b: Batch) -> dict[str, float]:
+        a, logp = self.actor.sample(b["obs"])
+        q = self._q(self.critic, b["obs"], a).mean(0)
+        alpha = self.log_alpha.exp().detach()
+        actor_loss = (alpha * logp - q).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        return {"actor_loss": actor_loss.item(), "alpha": alpha.item(), "entropy": -logp.mean().item()}
+
+    def update(self, sample: Callable[[], Batch]) -> dict[str, float]:
+        """`utd` critic updates, then one actor/temperature update; each on a fresh batch."""
+        losses = [self.critic_step(sample()) for _ in range(self.cfg.utd)]
+        out = self.actor_step(sample())
+        out["critic_loss"] = float(np.mean(losses))
+        return out
+
+    # -- persistence: every tensor to safetensors, every scalar to JSON -------------------------
+    def state_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        tensors: dict[str, np.ndarray] = {}
+        meta: dict[str, Any] = {"critic_updates": self.critic_updates, "generator": self.generator.get_state().tolist()}
+        for name, mod in (("actor", self.actor), ("critic", self.critic), ("target", self.target)):
+            for k, v in mod.state_dict().items():
+                tensors[f"{name}.{k}"] = v.detach().cpu().numpy().copy()
+        tensors["log_alpha"] = self.log_alpha.detach().numpy().reshape(1).copy()
+        for name, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt), ("alpha_opt", self.alpha_opt)):
+            sd = opt.state_dict()
+            meta[name] = json.dumps(sd["param_groups"])
+            for idx, st in sd["state"].items():
+                for k, v in st.items():
+                    tensors[f"{name}.{idx}.{k}"] = v.detach().cpu().numpy().reshape(-1).copy() if k == "step" \
+                        else v.detach().cpu().numpy().copy()
+        return tensors, meta
+
+    def load_state_tensors(self, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+        for name, mod in (("actor", self.actor), ("critic", self.critic), ("target", self.target)):
+            prefix = f"{name}."
+            mod.load_state_dict({k[len(prefix):]: torch.from_numpy(v.copy()) for k, v in tensors.items()
+                                 if k.startswith(prefix)}, strict=True)
+        with torch.no_grad():
+            self.log_alpha.copy_(torch.from_numpy(tensors["log_alpha"].copy())[0])
+        for name, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt), ("alpha_opt", self.alpha_opt)):
+            state: dict[int, dict[str, torch.Tensor]] = {}
+            prefix = f"{name}."
+            for k, v in tensors.items():
+                if k.startswith(prefix) and k.count(".") == 2:
+                    _, idx, key = k.split(".")
+                    t = torch.from_numpy(v.copy())
+                    state.setdefault(int(idx), {})[key] = t.reshape(()) if key == "step" else t
+            opt.load_state_dict({"state": state, "param_groups": json.loads(meta[name])})
+        self.critic_updates = int(meta["critic_updates"])
+        self.generator.set_state(torch.tensor(meta["generator"], dtype=torch.uint8))

@@ -1,0 +1,191 @@
+"""The learner process: ingest transitions, update RLPD, stream and persist checkpoints.
+
+Loop (one pass per iteration, top to bottom):
+  drain inbox → validate, de-duplicate, add to replay
+  update      → RLPD updates owed by the update-to-data ratio
+  checkpoint  → every K updates or T seconds: publish weights, persist replay + state, ack
+  heartbeat   → counters for the launcher; ack → what is persisted, for the actors
+On restart it resumes from the newest state file and its replay segments; actors
+re-send whatever was not yet persisted, and de-duplication drops what was.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import safetensors.numpy as stnp
+import torch
+
+from hil.codec import CodecError, Rejections
+from hil.config import HilConfig, config_hash, to_dict
+from hil.keys import Keys
+from hil.messages import Ack, CheckpointMessage, Heartbeat, TransitionBatch
+from hil.policy import atomic_write_bytes, save_policy
+from hil.transport import Transport
+from hil.learner.replay import ReplayStore
+from hil.learner.rlpd import RLPDAgent
+
+__all__ = ["LearnerService"]
+log = logging.getLogger("hil.learner")
+
+
+class LearnerService:
+    def __init__(self, cfg: HilConfig, out: Path, transport: Transport, obs_dim: int, act_dim: int,
+                 demos: dict[str, np.ndarray] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg, self.lc = cfg, cfg.learner
+        self.out = Path(out)
+        self.ckpt_dir = self.out / "checkpoints"
+        self.replay_dir = self.out / "replay"
+        self.transport, self.clock = transport, clock
+        self.keys = Keys(cfg.transport.block)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        torch.set_num_threads(self.lc.torch_threads)
+        self.agent = RLPDAgent(obs_dim, act_dim, self.lc, seed=self.lc.seed)
+        self.replay = ReplayStore(obs_dim, act_dim, self.lc.replay_capacity)
+        self.rng = np.random.default_rng(self.lc.seed)
+        self.rejections = Rejections("learner")
+        self.incarnation = uuid.uuid4().hex[:8]
+        self.version = 0
+        self.segments = 0
+        self.persisted: dict[str, int] = {}
+        self.normalized = False
+        self.resumed_from: int | None = None
+        if demos is not None:
+            self.replay.add_demos(demos)
+        self._resume()
+        self.inbox: queue.Queue = queue.Queue()
+        transport.subscribe(self.keys.all_transitions, self.inbox)
+        self._last_ckpt_t = clock()
+        self._last_ckpt_updates = self.agent.critic_updates
+        self._last_beat = 0.0
+        self.stopping = False
+
+    # -- resume ------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        states = sorted(self.ckpt_dir.glob("state-*.safetensors"))
+        if not states:
+            return
+        data = states[-1].read_bytes()
+        tensors = stnp.load(data)
+        meta = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+        info = json.loads(meta["learner"])
+        self.agent.load_state_tensors(tensors, json.loads(meta["agent"]))
+        self.version = int(info["version"])
+        self.segments = int(info["segments"])
+        self.persisted = {k: int(v) for k, v in info["persisted"].items()}
+        self.normalized = bool(info["normalized"])
+        for i in range(1, self.segments + 1):
+            self.replay.load_segment(self.replay_dir / f"seg-{i:06d}.safetensors")
+        self.resumed_from = self.version
+        log.info("learner resumed from version %d with %d transitions", self.version, self.replay.received)
+
+    # -- one iteration -----------------------------------------------------------------------
+    def drain(self, max_items: int = 200) -> int:
+        got = 0
+        for _ in range(max_items):
+            try:
+                key, payload = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                batch = TransitionBatch.from_bytes(payload, self.obs_dim, self.act_dim,
+                                                   self.cfg.transport.max_message_bytes)
+            except CodecError as exc:
+                self.rejections.add(key, exc)
+                continue
+            got += self.replay.ingest(batch)
+        return got
+
+    def updates_owed(self) -> int:
+        online = self.replay.received - self.lc.warmup_transitions
+        if online <= 0:
+            return 0
+        return online * self.lc.utd - self.agent.critic_updates
+
+    def _normalize_once(self) -> None:
+        """Fix the observation normalization from the data at hand when updates begin."""
+        src = self.replay.demo if len(self.replay.demo) else self.replay.online
+        obs = src.data["obs"][: len(src)]
+        self.agent.set_normalization(obs.mean(0), obs.std(0) + 1e-3)
+        self.normalized = True
+
+    def step(self, max_updates: int = 8) -> dict:
+        self.drain()
+        metrics: dict = {}
+        owed = self.updates_owed()
+        if owed > 0 and not self.normalized:
+            self._normalize_once()
+        for _ in range(min(max_updates, max(0, owed) // self.lc.utd)):
+            metrics = self.agent.update(lambda: self.replay.sample(self.lc.batch_size, self.lc.demo_ratio, self.rng))
+        now = self.clock()
+        due_updates = self.agent.critic_updates - self._last_ckpt_updates >= self.lc.checkpoint_every_updates
+        due_time = now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.agent.critic_updates > self._last_ckpt_updates
+        if due_updates or due_time:
+            self.checkpoint()
+        if now - self._last_beat >= 0.25:
+            self.beat()
+        return metrics
+
+    # -- checkpoints, persistence, acks -------------------------------------------------------
+    def checkpoint(self) -> None:
+        """Publish the policy, then persist replay and full state atomically, then ack."""
+        self.version += 1
+        policy = self.agent.actor
+        msg = CheckpointMessage(self.version, policy.architecture(), policy.weights(), published_at=time.time())
+        self.transport.publish(self.keys.checkpoints, msg.to_bytes())
+        save_policy(self.ckpt_dir / f"policy-{self.version:06d}.safetensors", policy, self.version,
+                    {"kind": "rlpd", "updates": self.agent.critic_updates, "transitions": self.replay.received,
+                     "actor": to_dict(self.cfg.actor), "config_hash": config_hash(self.cfg)})
+        self.persist()
+        self._last_ckpt_t = self.clock()
+        self._last_ckpt_updates = self.agent.critic_updates
+
+    def persist(self) -> None:
+        persisted = {a: self.replay.contiguous_seq(a) for a in self.replay.seqs}
+        if self.replay.persist(self.replay_dir, self.segments + 1, persisted) is not None:
+            self.segments += 1
+        tensors, agent_meta = self.agent.state_tensors()
+        info = {"version": self.version, "segments": self.segments, "persisted": persisted,
+                "normalized": self.normalized, "received": self.replay.received}
+        data = stnp.save(tensors, metadata={"agent": json.dumps(agent_meta), "learner": json.dumps(info)})
+        atomic_write_bytes(self.ckpt_dir / f"state-{self.version:06d}.safetensors", data)
+        for old in sorted(self.ckpt_dir.glob("state-*.safetensors"))[:-2]:
+            old.unlink()
+        self.persisted = persisted
+        self.ack()
+
+    def ack(self) -> None:
+        arrived = {a: self.replay.contiguous_seq(a) for a in self.replay.seqs}
+        msg = Ack(self.incarnation, self.persisted, arrived, self.replay.received, self.agent.critic_updates)
+        self.transport.publish(self.keys.acks, msg.to_bytes())
+
+    def counters(self) -> dict:
+        return {
+            "received": self.replay.received, "duplicates": self.replay.duplicates,
+            "intervened": self.replay.intervened, "demo_size": len(self.replay.demo),
+            "updates": self.agent.critic_updates, "version": self.version,
+            "rejected": dict(self.rejections.counts), "resumed_from": self.resumed_from,
+            "incarnation": self.incarnation,
+        }
+
+    def beat(self) -> None:
+        self._last_beat = self.clock()
+        self.ack()
+        self.transport.publish(self.keys.health("learner"), Heartbeat("learner", "learner", self.counters()).to_bytes())
+
+    def run(self, should_stop: Callable[[], bool]) -> dict:
+        """Loop until `should_stop()`; then drain, write the final checkpoint and return counters."""
+        while not should_stop():
+            if not self.step():
+                time.sleep(0.002)  # nothing to do: don't spin a core the actors need
+        self.drain(max_items=1_000_000)
+        self.checkpoint()
+        self.beat()
+        return self.counters()

@@ -1,0 +1,75 @@
+"""Actor and learner in one process over the in-process bus: the same components as a block."""
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.actors.process import run_actor
+from hil.block_summary import count_mcap_steps
+from hil.config import load_config
+from hil.learner.process import run_learner
+from hil.records import read_episode
+from hil.transport import Bus
+
+
+def _small_cfg(*extra):
+    return load_config(overrides=[
+        "cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
+        "learner.checkpoint_every_updates=60", "learner.utd=1", "learner.batch_size=32",
+        "learner.hidden=[32, 32]", "actor.max_lead_steps=100", *extra])
+
+
+def test_in_process_block_counts_match_mcap_and_checkpoints_swap(tmp_path: Path):
+    bus = Bus()
+    cfg = _small_cfg()
+    done = {"stop": False}
+    result = {}
+    learner = threading.Thread(target=lambda: result.setdefault(
+        "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: done["stop"])))
+    learner.start()
+    time.sleep(0.3)
+    try:
+        statuses = [run_actor(cfg, f"a{i}", tmp_path / "actors" / f"a{i}", 400, seed=i, bus=bus, drain_timeout_s=30)
+                    for i in range(2)]
+    finally:
+        done["stop"] = True
+        learner.join(timeout=60)
+    counters = result["learner"]
+    steps, episodes, closed = count_mcap_steps(tmp_path / "actors")
+    assert steps == 800 and closed == episodes  # every episode record is closed
+    assert counters["received"] == steps  # de-duplicated learner count equals the MCAP step count
+    assert all(s["drained"] for s in statuses)
+    assert statuses[1]["swapped_versions"], "the second actor ran after checkpoints were streamed"
+    # the versions an actor swapped to are on its records
+    versions = set()
+    for f in (tmp_path / "actors" / "a1" / "episodes").glob("*.mcap"):
+        versions.update(s["checkpoint_version"] for s in read_episode(f)[0])
+    assert set(statuses[1]["swapped_versions"]) <= versions | {0}
+    assert (tmp_path / "learner" / "checkpoints").glob("policy-*.safetensors")
+
+
+def test_residual_zero_reproduces_the_nominal_skill_exactly(tmp_path: Path):
+    from hil.actors.evaluate import evaluate
+
+    cfg = _small_cfg("cell.slice=tight-offset")
+    nominal = evaluate(cfg, "", "tight-offset", 3, seed0=123, out_dir=tmp_path / "nominal")
+    # A residual-mode actor with no checkpoint sends δa = 0 on top of the same skill.
+    from dataclasses import replace
+
+    from hil.actors.build import make_components
+    from hil.actors.loop import ActorLoop
+
+    env, safety, base, slot = make_components(cfg)
+    loop = ActorLoop("r", env, cfg.actor, safety, base, slot, tmp_path / "residual", deterministic=True, seed=123)
+    for i in range(3):
+        loop.run_episode(i + 1, 123 + i)
+    env.close()
+    for i in range(3):
+        a, _ = read_episode(tmp_path / "nominal" / f"ep-{i + 1:06d}.mcap")
+        b, _ = read_episode(tmp_path / "residual" / f"ep-{i + 1:06d}.mcap")
+        assert [s["sent"] for s in a] == [s["sent"] for s in b]
+        assert [s["obs"] for s in a] == [s["obs"] for s in b]
+        assert all(np.allclose(s["policy_action"], 0) for s in b)
+    assert nominal.episodes == 3

@@ -1,0 +1,102 @@
+"""End-to-end over real zenoh processes: `hil block run`, and killing the learner mid-block."""
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.block import free_ports
+from hil.block_summary import count_mcap_steps
+from hil.config import TransportConfig, load_config, to_toml
+from hil.keys import Keys
+from hil.transport import ZenohTransport
+
+SMALL = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
+         "learner.checkpoint_every_updates=80", "learner.utd=1", "learner.batch_size=64",
+         "learner.hidden=[64, 64]", "block.eval_episodes=3", "block.actors=2"]
+ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
+
+
+def _hil(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=ENV)
+
+
+@pytest.mark.slow
+def test_block_run_two_actors_and_learner(tmp_path):
+    out = tmp_path / "block"
+    sets = [x for s in SMALL + ["block.total_env_steps=1200"] for x in ("--set", s)]
+    r = _hil("block", "run", "--out", str(out), *sets)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    t = summary["transitions"]
+    assert t["received_deduplicated"] == t["mcap_steps"] == 1200 and t["match"]
+    assert (out / "config.toml").exists() and (out / "config.sha256").exists()
+    for aid, a in summary["actors"].items():
+        assert a["mcap_steps"] == a["sent_transitions"] == 600, aid
+        assert a["mcap_closed"] == a["mcap_episodes"]
+        assert a["swapped_versions"] == sorted(a["swapped_versions"])  # only ever newer versions
+    assert any(a["swapped_versions"] for a in summary["actors"].values())
+    assert summary["checkpoints"]["versions"] and summary["evaluation"]["baseline"]["episodes"] == 3
+    assert "summary:" in r.stdout
+    again = _hil("block", "run", "--out", str(out), *sets)  # never overwrites a finished run
+    assert again.returncode == 1 and "already holds" in again.stderr
+
+
+def _spawn(args, log):
+    return subprocess.Popen([sys.executable, "-m", *args], stdout=open(log, "w"), stderr=subprocess.STDOUT, env=ENV)
+
+
+@pytest.mark.slow
+def test_killing_the_learner_mid_block_loses_nothing(tmp_path):
+    cfg = load_config(overrides=SMALL + ["transport.block=killtest", "learner.checkpoint_every_s=1.0"])
+    frozen = tmp_path / "config.toml"
+    frozen.write_text(to_toml(cfg))
+    ports = dict(zip(["learner", "a0", "a1", "me"], free_ports(4)))
+    ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
+
+    def tr(name):
+        others = [v for k, v in ep.items() if k != name]
+        return ["--set", f"transport.listen={json.dumps([ep[name]])}", "--set", f"transport.connect={json.dumps(others)}"]
+
+    learner_args = ["hil.learner", "--config", str(frozen), "--out", str(tmp_path / "learner"), *tr("learner")]
+    learner = _spawn(learner_args, tmp_path / "learner1.log")
+    me = ZenohTransport(TransportConfig(listen=(ep["me"],), connect=tuple(v for k, v in ep.items() if k != "me")))
+    health: queue.Queue = queue.Queue()
+    me.subscribe(Keys("killtest").health("learner"), health)
+    actors = []
+    try:
+        health.get(timeout=60)
+        actors = [_spawn(["hil.actors", "--config", str(frozen), "--id", a, "--out", str(tmp_path / a),
+                          "--steps", "700", "--seed", str(i), *tr(a)], tmp_path / f"{a}.log")
+                  for i, a in enumerate(["a0", "a1"])]
+        # Let the learner persist some, then kill it without warning.
+        deadline = time.time() + 120
+        while not list((tmp_path / "learner" / "replay").glob("seg-*.safetensors")) and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
+        learner.send_signal(signal.SIGKILL)
+        learner.wait()
+        time.sleep(1.0)
+        learner = _spawn(learner_args, tmp_path / "learner2.log")
+        for a in actors:
+            assert a.wait(timeout=300) == 0, (tmp_path / "a0.log").read_text()[-2000:]
+        me.publish(Keys("killtest").halt, b"complete")
+        assert learner.wait(timeout=120) == 0
+    finally:
+        for p in [learner, *actors]:
+            if p.poll() is None:
+                p.kill()
+        me.close()
+    status = json.loads((tmp_path / "learner" / "status.json").read_text())
+    steps, _, _ = count_mcap_steps(tmp_path)
+    assert steps == 1400
+    assert status["received"] == steps  # nothing lost, nothing counted twice
+    assert status["resumed_from"] is not None and status["resumed_from"] >= 1
+    assert status["version"] > status["resumed_from"]  # training went on after the restart
