@@ -156,7 +156,7 @@ class ActorLoop:
                 reward=np.array(cols[2], np.float32), next_obs=np.stack(cols[3]).astype(np.float32),
                 terminated=np.array(cols[4], np.uint8), truncated=np.array(cols[5], np.uint8),
                 intervened=np.array(cols[6], np.uint8), success=np.array(cols[7], np.uint8),
-                episode=np.array(cols[8], np.int64), step=np.array(cols[9], np.int64)).to_bytes()
+                episode=np.array(cols[8], np.int64), step=np.array(cols[9], np.int64), sent_at=time.time()).to_bytes()
 
         self.outbox.send(payload, len(rows))
 

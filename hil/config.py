@@ -153,7 +153,9 @@ class ActorConfig:
     residual_base: str = "nominal"  # residual on "nominal" (the skill) or "bc" (base_checkpoint)
     base_checkpoint: str = ""  # BC checkpoint file for residual_base = "bc"
     # α(phase) bounds the residual per nominal-skill phase: approach, align, descend, insert.
-    residual_alpha: tuple[float, float, float, float] = (0.2, 0.5, 0.5, 0.5)
+    # Zero in approach/align: exploration there only spoils the skill's settling; the value
+    # is in contact (descend/insert), where the wrench says where the hole is.
+    residual_alpha: tuple[float, float, float, float] = (0.0, 0.0, 0.3, 0.5)
     batch_transitions: int = 25  # transitions per message
     random_steps: int = 0  # uniform-random proposals before the first checkpoint (policy mode)
     resend_after_s: float = 3.0  # re-send unacknowledged batches this long after sending
@@ -176,6 +178,7 @@ class LearnerConfig:
     hidden: tuple[int, ...] = (128, 128)
     layer_norm: bool = True
     init_temperature: float = 0.1
+    init_log_std: float = -1.5  # initial exploration noise of the policy (std ≈ 0.22 before tanh)
     warmup_transitions: int = 200  # online transitions before updates start
     checkpoint_every_updates: int = 250
     checkpoint_every_s: float = 10.0

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.codec import MessageSpec, TensorSpec, decode, encode
+from hil.codec import CodecError, MessageSpec, TensorSpec, decode, encode
 
 __all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "transition_spec", "MAX_BATCH"]
 
@@ -50,20 +50,25 @@ class TransitionBatch:
     success: np.ndarray  # (n,) uint8, the evaluator's verdict after the step
     episode: np.ndarray  # (n,) int64
     step: np.ndarray  # (n,) int64
+    sent_at: float = 0.0  # sender's wall clock (s) at publish: transport latency and data age
 
     def __len__(self) -> int:
         return int(self.reward.shape[0])
 
     def to_bytes(self) -> bytes:
         tensors = {k: getattr(self, k) for k in ("obs", "next_obs", "action", "reward", "episode", "step", *_FLAGS)}
-        return encode("transitions", {"actor": self.actor, "seq": self.seq,
+        return encode("transitions", {"actor": self.actor, "seq": self.seq, "sent_at": self.sent_at,
                                       "checkpoint_version": self.checkpoint_version}, tensors)
 
     @classmethod
     def from_bytes(cls, payload: bytes, obs_dim: int, act_dim: int, max_bytes: int = 64 << 20) -> "TransitionBatch":
         msg = decode(payload, transition_spec(obs_dim, act_dim), max_bytes)
         m, t = msg.meta, msg.tensors
-        return cls(str(m["actor"]), int(m["seq"]), int(m["checkpoint_version"]), **t)
+        for k in ("obs", "next_obs", "action", "reward"):
+            if not np.all(np.isfinite(t[k])):
+                raise CodecError("nonfinite", f"{k} holds NaN/inf")
+        return cls(str(m["actor"]), int(m["seq"]), int(m["checkpoint_version"]), **t,
+                   sent_at=float(m.get("sent_at", 0.0)))
 
 
 _ACK = MessageSpec("ack", {}, ("learner", "persisted", "arrived", "updates", "received"))

@@ -43,7 +43,8 @@ def policy_dims(mode: str) -> tuple[int, int]:
 
 
 class PolicyNet(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (128, 128)) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (128, 128),
+                 init_log_std: float = 0.0) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         last = obs_dim
@@ -56,6 +57,8 @@ class PolicyNet(nn.Module):
         with torch.no_grad():  # start near a zero action: a fresh residual policy is residual-zero
             self.mean.weight.mul_(0.01)
             self.mean.bias.zero_()
+            self.log_std.weight.mul_(0.01)
+            self.log_std.bias.fill_(init_log_std)  # exploration noise starts at this scale
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)

@@ -52,7 +52,9 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
                 obs = _features(s, "obs", s["base_action"], s["phase"])
                 next_obs = _features(s, "next_obs", nxt["base_action"], nxt["phase"])
                 a = alpha[_PHASE.get(s["phase"], len(alpha) - 1)]
-                action = np.clip((np.asarray(s["sent"]) - np.asarray(s["base_action"])) / a, -1, 1)
+                diff = np.asarray(s["sent"]) - np.asarray(s["base_action"])
+                # Where α = 0 the residual has no effect: its demo label is zero, not diff / 0.
+                action = np.clip(diff / a, -1, 1) if a > 0 else np.zeros_like(diff)
             else:
                 obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)
                 action = np.asarray(s["sent"], np.float32)
@@ -61,8 +63,12 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
             rows["action"].append(np.asarray(action, np.float32))
             rows["reward"].append(s["reward"])
             rows["terminated"].append(float(s["terminated"]))
-    return {
+    out = {
         "obs": np.asarray(rows["obs"], np.float32), "action": np.asarray(rows["action"], np.float32),
         "reward": np.asarray(rows["reward"], np.float32), "next_obs": np.asarray(rows["next_obs"], np.float32),
         "terminated": np.asarray(rows["terminated"], np.float32),
     }
+    for k, v in out.items():
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"demo {k} holds NaN/inf values")
+    return out

@@ -62,7 +62,7 @@ class RLPDAgent:
     def __init__(self, obs_dim: int, act_dim: int, cfg: LearnerConfig, seed: int = 0) -> None:
         torch.manual_seed(seed)
         self.cfg = cfg
-        self.actor = PolicyNet(obs_dim, act_dim, cfg.hidden)
+        self.actor = PolicyNet(obs_dim, act_dim, cfg.hidden, cfg.init_log_std)
         self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
         self.target = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
         self.target.load_state_dict(self.critic.state_dict())

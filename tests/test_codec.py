@@ -103,3 +103,10 @@ def test_rejections_are_counted():
         except CodecError as exc:
             r.add("k", exc)
     assert r.total == 3 and r.counts["truncated"] == 3
+
+
+def test_nonfinite_transitions_are_rejected():
+    b = _batch()
+    b.reward[0] = np.nan
+    with pytest.raises(CodecError, match="nonfinite"):
+        TransitionBatch.from_bytes(b.to_bytes(), 25, 4)

@@ -1,0 +1,194 @@
+"""Transport figures over real zenoh processes on loopback (peer mode, explicit endpoints).
+
+1. latency: 4 actor processes publish 25-transition batches at 40 Hz each; the learner side
+   (this process: decode + de-duplicate + replay insert) records sent→ingested latency
+   p50/p99. Each actor also writes its transitions to an MCAP file; received counts are
+   checked against those files (loss must be zero).
+2. ingest: the same 4 processes flood 100-transition batches; transitions/s ingested.
+3. checkpoint swap: this process publishes policies of ~0.3 MB and ~3 MB; an actor-side
+   process polls its PolicySlot (as at every step boundary) and reports publish→swap latency.
+
+    python bench/transport.py [--seconds 5] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import hil  # noqa: F401
+import numpy as np
+
+from hil.block import free_ports
+from hil.config import TransportConfig
+from hil.keys import Keys
+from hil.messages import CheckpointMessage, TransitionBatch
+from hil.records import EpisodeWriter, StepRecord, read_episode
+from hil.transport import ZenohTransport
+
+BLOCK = "bench"
+D, A = 25, 4
+
+
+def _transport(me: str, endpoints: dict[str, str]) -> ZenohTransport:
+    return ZenohTransport(TransportConfig(listen=(endpoints[me],), connect=tuple(v for k, v in endpoints.items() if k != me)))
+
+
+def _batch(actor: str, seq: int, n: int, episode: int, first_step: int) -> TransitionBatch:
+    rng = np.random.default_rng(seq)
+    z = np.zeros(n, np.uint8)
+    return TransitionBatch(actor, seq, 0, rng.normal(size=(n, D)).astype(np.float32),
+                           rng.normal(size=(n, D)).astype(np.float32), rng.uniform(-1, 1, (n, A)).astype(np.float32),
+                           rng.normal(size=n).astype(np.float32), z, z, z, z, np.full(n, episode, np.int64),
+                           np.arange(first_step, first_step + n, dtype=np.int64), sent_at=time.time())
+
+
+def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float, out: Path) -> None:
+    tr = _transport(name, endpoints)
+    keys = Keys(BLOCK)
+    time.sleep(1.5)  # let the mesh connect
+    seq = 0
+    try:
+        if phase == "latency":
+            writer = EpisodeWriter(out / f"{name}.mcap")
+            step = 0
+            t_end = time.monotonic() + seconds
+            next_t = time.monotonic()
+            while time.monotonic() < t_end:
+                seq += 1
+                b = _batch(name, seq, 25, 1, step)
+                for i in range(25):
+                    writer.write_step(StepRecord(name, 1, step + i, (step + i) * 0.1, [], [], [], [], [], [], [], [],
+                                                 [], "", False, 0.0, {}, False, False, False, "", 0.0, 0))
+                step += 25
+                tr.publish(keys.transitions(name), b.to_bytes())
+                next_t += 1 / 40
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            writer.close()
+        elif phase == "ingest":
+            payloads = [_batch(name, s + 1, 100, 2, s * 100).to_bytes() for s in range(int(seconds * 100))]
+            for p in payloads:
+                tr.publish(keys.transitions(name), p)
+        elif phase == "swap":
+            from hil.actors.slot import PolicySlot
+
+            arch = json.loads(sys.argv[-1])
+            slot = PolicySlot(arch["obs_dim"], arch["act_dim"], 64 << 20)
+            tr.subscribe(keys.checkpoints, slot.inbox)
+            t_end = time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                slot.swap_if_newer()
+                time.sleep(0.001)  # a control-step boundary every millisecond in sim
+            print(json.dumps([lat for _, lat in slot.swaps]))
+        time.sleep(1.0)
+    finally:
+        tr.close()
+
+
+def _spawn(name, endpoints, phase, seconds, out, extra=()):
+    return subprocess.Popen([sys.executable, __file__, "--role", name, "--phase", phase, "--seconds", str(seconds),
+                             "--endpoints", json.dumps(endpoints), "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, text=True)
+
+
+def learner_side(phase: str, seconds: float, out: Path) -> dict:
+    from hil.learner.replay import ReplayStore
+
+    names = ["learner", *[f"a{i}" for i in range(4)]]
+    endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
+    tr = _transport("learner", endpoints)
+    inbox: queue.Queue = queue.Queue()
+    tr.subscribe(Keys(BLOCK).all_transitions, inbox)
+    store = ReplayStore(D, A, 2_000_000)
+    procs = [_spawn(n, endpoints, phase, seconds, out) for n in names[1:]]
+    latencies, first, last, sent_expected = [], None, None, 0
+    deadline = time.monotonic() + seconds + 30
+    try:
+        while time.monotonic() < deadline:
+            try:
+                _, payload = inbox.get(timeout=0.5)
+            except queue.Empty:
+                if all(p.poll() is not None for p in procs):
+                    break
+                continue
+            b = TransitionBatch.from_bytes(payload, D, A)
+            store.ingest(b)
+            now = time.time()
+            latencies.append(now - b.sent_at)
+            first = first or now
+            last = now
+    finally:
+        for p in procs:
+            p.wait(timeout=60)
+        tr.close()
+    lat = np.array(latencies) * 1e3
+    result = {"phase": phase, "received": store.received, "duplicates": store.duplicates}
+    if phase == "latency":
+        mcap_steps = sum(len(read_episode(f)[0]) for f in out.glob("a*.mcap"))
+        result |= {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+                   "max_ms": float(lat.max()), "mcap_steps": mcap_steps, "lost": mcap_steps - store.received}
+    else:
+        sent_expected = 4 * int(seconds * 100) * 100
+        result |= {"transitions_per_s": store.received / max(1e-9, last - first), "expected": sent_expected,
+                   "lost": sent_expected - store.received}
+    return result
+
+
+def swap_side(hidden: list[int], seconds: float, out: Path) -> dict:
+    from hil.policy import PolicyNet
+
+    net = PolicyNet(D, A, tuple(hidden))
+    size = sum(v.nbytes for v in net.weights().values())
+    endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(["learner", "a0"], free_ports(2))}
+    tr = _transport("learner", endpoints)
+    proc = _spawn("a0", endpoints, "swap", seconds + 3, out, extra=[json.dumps(net.architecture())])
+    time.sleep(2.5)
+    n = 0
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        n += 1
+        tr.publish(Keys(BLOCK).checkpoints, CheckpointMessage(n, net.architecture(), net.weights(),
+                                                              published_at=time.time()).to_bytes())
+        time.sleep(0.1)
+    stdout, _ = proc.communicate(timeout=60)
+    tr.close()
+    lat = np.array(json.loads(stdout.strip().splitlines()[-1])) * 1e3
+    return {"megabytes": size / 1e6, "published": n, "swapped": int(lat.size),
+            "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--role", default="main")
+    ap.add_argument("--phase", default="")
+    ap.add_argument("--endpoints", default="{}")
+    ap.add_argument("--out", default="")
+    args, _ = ap.parse_known_args()
+    if args.role != "main":
+        actor_main(args.role, json.loads(args.endpoints), args.phase, args.seconds, Path(args.out))
+        return
+    out = Path(tempfile.mkdtemp(prefix="hil-bench-"))
+    lat = learner_side("latency", args.seconds, out)
+    print(f"latency (4 actors x 40 batches/s x 25 transitions): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
+          f"max {lat['max_ms']:.1f} ms; received {lat['received']} vs MCAP steps {lat['mcap_steps']} (lost {lat['lost']})")
+    ing = learner_side("ingest", 2.0, out)
+    print(f"ingest (4 actors flooding 100-transition batches): {ing['transitions_per_s']:.0f} transitions/s decoded, "
+          f"de-duplicated and stored; received {ing['received']}/{ing['expected']} (lost {ing['lost']})")
+    swaps = [swap_side(h, args.seconds, out) for h in ([256, 256], [896, 896])]
+    for s in swaps:
+        print(f"checkpoint {s['megabytes']:.2f} MB: publish→swap p50 {s['p50_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms "
+              f"({s['swapped']}/{s['published']} swapped)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"latency": lat, "ingest": ing, "swap": swaps}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
