@@ -8,6 +8,7 @@ import gymnasium as gym
 
 import hil.cell  # noqa: F401  (registers hil/InsertionCell-v0)
 from hil.actors.compose import BaseSource
+from hil.actors.generic import GenericEnvAdapter
 from hil.actors.slot import PolicySlot
 from hil.cell import NominalSkill
 from hil.config import HilConfig
@@ -23,22 +24,24 @@ def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
     if cfg.actor.env_id == CELL_ID:
         cell = cfg.cell if slice_name is None else replace(cfg.cell, slice=slice_name)
         return gym.make(CELL_ID, config=cell, disable_env_checker=True)
-    raise ValueError(f"env {cfg.actor.env_id!r}: only {CELL_ID} is wired into the actor so far")
+    if cfg.actor.mode != "policy":
+        raise ValueError(f"env {cfg.actor.env_id!r}: residual and nominal modes need the insertion cell's skill")
+    return GenericEnvAdapter(gym.make(cfg.actor.env_id))
 
 
 def dims(cfg: HilConfig) -> tuple[int, int]:
     """(policy observation size, action size) for this config."""
-    return policy_dims(cfg.actor.mode)
+    return policy_dims(cfg.actor.mode, cfg.actor.env_id)
 
 
 def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: str = ""):
     env = make_env(cfg, slice_name)
-    safety = SafetyLayer(cfg.cell.safety)
+    obs_dim, act_dim = dims(cfg)
+    safety = SafetyLayer(cfg.cell.safety, act_dim=act_dim)
     ac = cfg.actor
     bc = load_policy(ac.base_checkpoint)[0] if ac.mode == "residual" and ac.residual_base == "bc" else None
     base_kind = ac.residual_base if ac.mode == "residual" else ("nominal" if ac.mode == "nominal" else "none")
-    base = BaseSource(base_kind, NominalSkill(cfg.cell.action), bc)
-    obs_dim, act_dim = dims(cfg)
+    base = BaseSource(base_kind, NominalSkill(cfg.cell.action), bc, act_dim)
     policy, version = None, 0
     if policy_file:
         policy, version, _ = load_policy(policy_file)

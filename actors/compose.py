@@ -37,12 +37,13 @@ def phase_one_hot(index: int) -> np.ndarray:
 class BaseSource:
     """The action under a residual: the nominal skill (with its phase) or a frozen BC policy."""
 
-    def __init__(self, kind: str, skill: NominalSkill | None = None, bc: PolicyNet | None = None) -> None:
+    def __init__(self, kind: str, skill: NominalSkill | None = None, bc: PolicyNet | None = None,
+                 act_dim: int = 4) -> None:
         if kind not in ("nominal", "bc", "none"):
             raise ValueError(f"residual base must be 'nominal' or 'bc', got {kind!r}")
         if kind == "bc" and bc is None:
             raise ValueError("a BC base needs actor.base_checkpoint")
-        self.kind, self.skill, self.bc = kind, skill or NominalSkill(), bc
+        self.kind, self.skill, self.bc, self.act_dim = kind, skill or NominalSkill(), bc, act_dim
 
     def reset(self) -> None:
         self.skill.reset()
@@ -50,7 +51,7 @@ class BaseSource:
     def __call__(self, state: np.ndarray) -> BaseAction:
         """One call per state: the skill's phase machine advances here."""
         if self.kind == "none":
-            return BaseAction(np.zeros(4, np.float32), "none", -1)
+            return BaseAction(np.zeros(self.act_dim, np.float32), "none", -1)
         skill_action = self.skill.act(state)  # the phase is tracked even under a BC base
         action = self.bc.act(state, deterministic=True) if self.kind == "bc" else skill_action
         return BaseAction(np.asarray(action, np.float32), self.skill.phase.name.lower(), int(self.skill.phase))

@@ -48,7 +48,8 @@ class ActorLoop:
                  learner_cfg: LearnerConfig | None = None, deterministic: bool = False, seed: int = 0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.id, self.env, self.cfg, self.safety, self.base, self.slot = actor_id, env, cfg, safety, base, slot
-        self.cell = env.unwrapped
+        # The cell (or a generic env's adapter) answers safety_context() and protective_stop().
+        self.cell = env if hasattr(env, "safety_context") else env.unwrapped
         self.out_dir = Path(out_dir) if out_dir else None
         self.transport, self.keys, self.lc = transport, keys, learner_cfg
         self.deterministic, self.clock = deterministic, clock
@@ -73,12 +74,13 @@ class ActorLoop:
 
     # -- the step -----------------------------------------------------------------------------
     def _policy_action(self, pobs: np.ndarray) -> np.ndarray:
+        n = self.safety.act_dim
         if self.cfg.mode == "nominal":
-            return np.zeros(4, np.float32)
+            return np.zeros(n, np.float32)
         if self.slot.policy is None:
             if self.cfg.mode == "policy" and self.stats.steps < self.cfg.random_steps:
-                return self.rng.uniform(-1, 1, 4).astype(np.float32)
-            return np.zeros(4, np.float32)  # residual zero: the base acts alone until a checkpoint
+                return self.rng.uniform(-1, 1, n).astype(np.float32)
+            return np.zeros(n, np.float32)  # residual zero: the base acts alone until a checkpoint
         return self.slot.policy.act(pobs, deterministic=self.deterministic, generator=self.torch_gen)
 
     def run_episode(self, episode: int, seed: int | None, max_steps: int | None = None) -> EpisodeRecord:

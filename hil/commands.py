@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 __all__ = ["add_commands"]
@@ -23,8 +24,9 @@ def _progress(label: str):
 def _block_run(args) -> int:
     from hil.block import BlockError, run_block
 
+    out = args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
     try:
-        summary = run_block(args.config_file, args.out, args.overrides)
+        summary = run_block(args.config_file, out, args.overrides)
     except BlockError as exc:
         print(f"hil block run: {exc}", file=sys.stderr)
         return 130 if "interrupted" in str(exc) else 1
@@ -80,7 +82,8 @@ def add_commands(sub, add_config_args) -> None:
                                       "completion, Ctrl-C or a dead process, and write DIR/summary.json.")
     run.add_argument("config_file", type=Path, nargs="?", default=None, metavar="CONFIG",
                      help="block config TOML (default: built-in defaults)")
-    run.add_argument("--out", type=Path, required=True, help="output folder (must not hold a finished block)")
+    run.add_argument("--out", type=Path, default=None,
+                     help="output folder, never overwritten (default: runs/block-<date>-<time>)")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. --set block.total_env_steps=2000")
     run.set_defaults(handler=_block_run)

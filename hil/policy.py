@@ -35,8 +35,16 @@ def policy_obs_dim(state_dim: int, mode: str) -> int:
     return state_dim + (RESIDUAL_EXTRA if mode == "residual" else 0)
 
 
-def policy_dims(mode: str) -> tuple[int, int]:
-    """(policy observation size, action size) of the insertion cell in an actor mode."""
+def policy_dims(mode: str, env_id: str = "hil/InsertionCell-v0") -> tuple[int, int]:
+    """(policy observation size, action size) for an actor mode on an env."""
+    if env_id != "hil/InsertionCell-v0":
+        import gymnasium as gym
+
+        env = gym.make(env_id)
+        try:
+            return int(gym.spaces.flatdim(env.observation_space)), int(np.prod(env.action_space.shape))
+        finally:
+            env.close()
     from hil.cell.env import STATE_DIM
 
     return policy_obs_dim(STATE_DIM, mode), 4

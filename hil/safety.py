@@ -81,8 +81,12 @@ class ArmState:
 
 
 class SafetyLayer:
-    def __init__(self, cfg: SafetyConfig, clock: Callable[[], float] = time.monotonic) -> None:
+    """Π_C for an action of `act_dim` components. Without an arm model (`arm=None`, e.g. a
+    plain Gymnasium env) only rejection, the box and the rate limit apply."""
+
+    def __init__(self, cfg: SafetyConfig, clock: Callable[[], float] = time.monotonic, act_dim: int = 4) -> None:
         self.cfg = cfg
+        self.act_dim = act_dim
         self._clock = clock
         self._lo = np.asarray(cfg.workspace_lo, dtype=float)
         self._hi = np.asarray(cfg.workspace_hi, dtype=float)
@@ -91,37 +95,37 @@ class SafetyLayer:
         self.counts: Counter[str] = Counter()  # flag name → how often it fired
         self.stopped = False
         self.stop_reason = ""
-        self._prev = np.zeros(4)
+        self._prev = np.zeros(act_dim)
 
     def reset(self) -> None:
         """New episode: the rate limit restarts from rest. A latched stop stays latched."""
-        self._prev = np.zeros(4)
+        self._prev = np.zeros(self.act_dim)
 
     def clear_stop(self) -> None:
         """The documented protective-stop recovery (reset owner) clears the latch."""
         self.stopped = False
         self.stop_reason = ""
 
-    def project(self, action, arm: ArmState, stamp: float | None = None) -> Projection:
+    def project(self, action, arm: ArmState | None, stamp: float | None = None) -> Projection:
         flags: dict[str, bool] = {}
         age = 0.0 if stamp is None else self._clock() - stamp
         raw = np.asarray(action, dtype=np.float64) if _is_numeric(action) else np.zeros(0)
-        if raw.size != 4:
+        if raw.size != self.act_dim:
             flags["rejected_shape"] = True
-            proposal = np.zeros(4)
+            proposal = np.zeros(self.act_dim)
         else:
-            proposal = raw.reshape(4).copy()
+            proposal = raw.reshape(self.act_dim).copy()
             if not np.all(np.isfinite(proposal)):
                 flags["rejected_nonfinite"] = True
             elif stamp is not None and age > self.cfg.deadline_s:
                 flags["rejected_stale"] = True
-        if arm.wrist_force_n > self.cfg.force_limit_n and not self.stopped:
+        if arm is not None and arm.wrist_force_n > self.cfg.force_limit_n and not self.stopped:
             self.stopped = True
             self.stop_reason = f"Π_C: wrist force {arm.wrist_force_n:.0f} N > {self.cfg.force_limit_n:.0f} N"
         if self.stopped:
             flags["protective_stop"] = True
         if flags:
-            sent = np.zeros(4)  # hold: the impedance target stays where it is
+            sent = np.zeros(self.act_dim)  # hold: the impedance target stays where it is
         else:
             sent = self._limit(proposal, arm, flags)
         self._prev = sent
@@ -139,6 +143,8 @@ class SafetyLayer:
         if np.any(rated != out):
             flags["rate"] = True
         out = rated
+        if arm is None:
+            return out
         # Workspace: the commanded TCP position stays inside the box (or moves towards it).
         ws_lo = np.clip((self._lo - arm.tcp_pos) / arm.scale_pos_m, -1.0, 1.0)
         ws_hi = np.maximum(np.clip((self._hi - arm.tcp_pos) / arm.scale_pos_m, -1.0, 1.0), ws_lo)

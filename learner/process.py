@@ -23,7 +23,7 @@ __all__ = ["run_learner", "main"]
 def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Transport | None = None,
                 stop=None) -> dict:
     """Serve until a halt message (or SIGTERM/SIGINT, or `stop()`); returns final counters."""
-    obs_dim, act_dim = policy_dims(cfg.actor.mode)
+    obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id)
     demos = None
     if cfg.block.demos:
         demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha)

@@ -1,0 +1,60 @@
+"""An actor on a Gymnasium env other than the cell: env reward, info["is_success"], the same learner."""
+
+import threading
+import time
+
+import gymnasium as gym
+import numpy as np
+
+from hil.actors.process import run_actor
+from hil.block_summary import count_mcap_steps
+from hil.config import load_config
+from hil.learner.process import run_learner
+from hil.records import read_episode
+from hil.transport import Bus
+
+
+class ReachEnv(gym.Env):
+    """1-D reach: success when |x| < 0.05; reward −|x|."""
+
+    observation_space = gym.spaces.Box(-2.0, 2.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-0.5, 0.5, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.t = float(self.np_random.uniform(-1, 1)), 0
+        return np.array([self.x, 0.0], np.float32), {}
+
+    def step(self, action):
+        self.x = float(np.clip(self.x + float(action[0]), -2, 2))
+        self.t += 1
+        success = abs(self.x) < 0.05
+        return (np.array([self.x, self.t / 20], np.float32), -abs(self.x), success, self.t >= 20,
+                {"is_success": success})
+
+
+gym.register("hiltest/Reach-v0", entry_point=ReachEnv)
+
+
+def test_generic_env_reward_and_success_reach_the_records(tmp_path):
+    bus = Bus()
+    cfg = load_config(overrides=["actor.env_id=hiltest/Reach-v0", "actor.mode=policy", "actor.random_steps=200",
+                                 "learner.warmup_transitions=50", "learner.checkpoint_every_updates=50",
+                                 "learner.hidden=[16, 16]", "learner.batch_size=32", "learner.utd=1"])
+    stop = {"v": False}
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("l", run_learner(cfg, tmp_path / "learner", bus=bus,
+                                                                         stop=lambda: stop["v"])))
+    t.start()
+    time.sleep(0.3)
+    try:
+        status = run_actor(cfg, "g0", tmp_path / "g0", 300, seed=0, bus=bus, drain_timeout_s=30)
+    finally:
+        stop["v"] = True
+        t.join(timeout=60)
+    steps, episodes, _ = count_mcap_steps(tmp_path / "g0")
+    assert steps == 300 == out["l"]["received"]
+    records = [s for f in sorted((tmp_path / "g0").rglob("*.mcap")) for s in read_episode(f)[0]]
+    assert all(r["reward"] == r["reward_terms"]["env"] for r in records)
+    assert any(r["success"] for r in records) and any(not r["success"] for r in records)
+    assert status["episodes"] == episodes
