@@ -54,13 +54,13 @@ def run_nominal(cfg, seeds: int, episodes: int) -> list[dict]:
             for s in range(seeds)]
 
 
-def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out: Path, seeds: int, steps: int,
+def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out: Path, seeds: range, steps: int,
                       episodes: int) -> list[dict]:
     from hil.block import run_block
 
     mode = ["actor.mode=policy"] if variant == "rlpd" else ["actor.mode=residual", "actor.residual_base=nominal"]
     rows = []
-    for s in range(seeds):
+    for s in seeds:
         run_dir = out / f"{variant}-{s}"
         t0 = time.time()
         run_block(None, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
@@ -166,6 +166,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--variants", default="nominal,bc,residual,rlpd,sb3")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--sb3-steps", type=int, default=60_000)
     ap.add_argument("--eval-episodes", type=int, default=50)
@@ -187,7 +188,8 @@ def main() -> None:
         elif v == "nominal":
             rows += run_nominal(cfg, args.seeds, args.eval_episodes)
         elif v in ("rlpd", "residual"):
-            rows += run_block_variant(v, base, demos, args.out, args.seeds, args.steps, args.eval_episodes)
+            seeds = range(args.first_seed, args.first_seed + args.seeds)
+            rows += run_block_variant(v, base, demos, args.out, seeds, args.steps, args.eval_episodes)
         elif v == "sb3":
             rows += run_sb3(replace(cfg), args.seeds, args.sb3_steps, args.eval_episodes)
         (args.out / "rows.json").write_text(json.dumps(rows, indent=2))

@@ -58,3 +58,34 @@ def test_generic_env_reward_and_success_reach_the_records(tmp_path):
     assert all(r["reward"] == r["reward_terms"]["env"] for r in records)
     assert any(r["success"] for r in records) and any(not r["success"] for r in records)
     assert status["episodes"] == episodes
+
+
+def test_learnability_success_rises_above_the_starting_policy(tmp_path):
+    """A small config the learner must solve: RLPD on the 1-D reach task, in-process block."""
+    from hil.actors.evaluate import evaluate
+
+    bus = Bus()
+    cfg = load_config(overrides=["actor.env_id=hiltest/Reach-v0", "actor.mode=policy", "actor.random_steps=300",
+                                 "learner.warmup_transitions=200", "learner.checkpoint_every_updates=200",
+                                 "learner.hidden=[32, 32]", "learner.batch_size=64", "learner.utd=2",
+                                 "learner.gamma=0.9", "actor.max_lead_steps=200"])
+    stop = {"v": False}
+    t = threading.Thread(target=lambda: run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: stop["v"]))
+    t.start()
+    time.sleep(0.3)
+    try:
+        run_actor(cfg, "g0", tmp_path / "g0", 2500, seed=1, bus=bus, drain_timeout_s=30)
+    finally:
+        stop["v"] = True
+        t.join(timeout=120)
+    from dataclasses import asdict
+
+    from hil.learner.rlpd import RLPDAgent
+    from hil.policy import save_policy
+
+    initial = RLPDAgent(2, 1, cfg.learner, seed=cfg.learner.seed).actor  # the policy before any update
+    save_policy(tmp_path / "initial.safetensors", initial, 0, {"actor": asdict(cfg.actor)})
+    policies = sorted((tmp_path / "learner" / "checkpoints").glob("policy-*.safetensors"))
+    start = evaluate(cfg, str(tmp_path / "initial.safetensors"), "", 40, seed0=7000)
+    final = evaluate(cfg, str(policies[-1]), "", 40, seed0=7000)
+    assert final.rate > start.rate + 0.3, (start.rate, final.rate)
