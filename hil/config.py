@@ -177,8 +177,8 @@ class LearnerConfig:
     subset: int = 2  # random-subset minimum over this many target critics
     hidden: tuple[int, ...] = (128, 128)
     layer_norm: bool = True
-    init_temperature: float = 0.1
-    init_log_std: float = -1.5  # initial exploration noise of the policy (std ≈ 0.22 before tanh)
+    init_temperature: float = 0.01  # small: entropy must not outweigh the shaped per-step reward
+    init_log_std: float = -2.5  # initial exploration noise (std ≈ 0.08 before tanh: 0.4 mm at α = 0.5)
     warmup_transitions: int = 200  # online transitions before updates start
     checkpoint_every_updates: int = 250
     checkpoint_every_s: float = 10.0
