@@ -75,8 +75,8 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
             candidates = [x for x in info if x[1] >= m] or info[-1:]
             path, at, wall = candidates[0]
             r = evaluate(cfg, str(path), SLICE, episodes, seed0=900_000 + 1000 * s)
-            rows.append({"variant": variant, "seed": s, "env_steps": at, "wall_s": wall, "success": r.rate,
-                         "ci95": r.ci95})
+            rows.append({"variant": variant, "seed": s, "milestone": m, "env_steps": at, "wall_s": wall,
+                         "success": r.rate, "ci95": r.ci95})
             print(f"  {variant} seed {s}: {at} steps, {wall:.0f} s → success {r.rate:.2f}", flush=True)
     return rows
 
@@ -144,7 +144,8 @@ def run_sb3(cfg, seeds: int, steps: int, episodes: int) -> list[dict]:
             done = m
             wall = time.time() - t0
             rate, ci = _eval_sb3(model, cfg, episodes, 900_000 + 1000 * s)
-            rows.append({"variant": "sb3", "seed": s, "env_steps": m, "wall_s": wall, "success": rate, "ci95": ci})
+            rows.append({"variant": "sb3", "seed": s, "milestone": m, "env_steps": m, "wall_s": wall, "success": rate,
+                         "ci95": ci})
             print(f"  sb3 seed {s}: {m} steps, {wall:.0f} s → success {rate:.2f}", flush=True)
         env.close()
     return rows
@@ -153,8 +154,8 @@ def run_sb3(cfg, seeds: int, steps: int, episodes: int) -> list[dict]:
 def summarize(rows: list[dict]) -> list[dict]:
     table = []
     for v in dict.fromkeys(r["variant"] for r in rows):
-        for step in sorted({r["env_steps"] for r in rows if r["variant"] == v}):
-            group = [r for r in rows if r["variant"] == v and r["env_steps"] == step]
+        for step in sorted({r.get("milestone", r["env_steps"]) for r in rows if r["variant"] == v}):
+            group = [r for r in rows if r["variant"] == v and r.get("milestone", r["env_steps"]) == step]
             table.append({"variant": v, "env_steps": step, "seeds": len(group),
                           "success_mean": float(np.mean([g["success"] for g in group])),
                           "success_min": float(np.min([g["success"] for g in group])),

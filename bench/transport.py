@@ -8,13 +8,14 @@
 3. checkpoint swap: this process publishes policies of ~0.3 MB and ~3 MB; an actor-side
    process polls its PolicySlot (as at every step boundary) and reports publish→swap latency.
 
-    python bench/transport.py [--seconds 5] [--json out.json]
+    python bench/transport.py [--seconds 5] [--json out.json]     (HIL_BENCH_SHM=0: TCP only, no shared memory)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import subprocess
 import sys
@@ -36,8 +37,12 @@ BLOCK = "bench"
 D, A = 25, 4
 
 
+SHM = os.environ.get("HIL_BENCH_SHM", "1") == "1"
+
+
 def _transport(me: str, endpoints: dict[str, str]) -> ZenohTransport:
-    return ZenohTransport(TransportConfig(listen=(endpoints[me],), connect=tuple(v for k, v in endpoints.items() if k != me)))
+    return ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM,
+                                          connect=tuple(v for k, v in endpoints.items() if k != me)))
 
 
 def _batch(actor: str, seq: int, n: int, episode: int, first_step: int) -> TransitionBatch:
@@ -62,12 +67,11 @@ def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float,
             next_t = time.monotonic()
             while time.monotonic() < t_end:
                 seq += 1
-                b = _batch(name, seq, 25, 1, step)
-                for i in range(25):
+                for i in range(25):  # record first, as the actor does, then stamp and publish
                     writer.write_step(StepRecord(name, 1, step + i, (step + i) * 0.1, [], [], [], [], [], [], [], [],
                                                  [], "", False, 0.0, {}, False, False, False, "", 0.0, 0))
+                tr.publish(keys.transitions(name), _batch(name, seq, 25, 1, step).to_bytes())
                 step += 25
-                tr.publish(keys.transitions(name), b.to_bytes())
                 next_t += 1 / 40
                 time.sleep(max(0.0, next_t - time.monotonic()))
             writer.close()
@@ -131,6 +135,9 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
     result = {"phase": phase, "received": store.received, "duplicates": store.duplicates}
     if phase == "latency":
         mcap_steps = sum(len(read_episode(f)[0]) for f in out.glob("a*.mcap"))
+        steady = lat[len(lat) // 10:]  # after the first 10 %: links and routes are up
+        result |= {"steady_p50_ms": float(np.percentile(steady, 50)), "steady_p99_ms": float(np.percentile(steady, 99)),
+                   "first_ms": [float(x) for x in lat[:5]]}
         result |= {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
                    "max_ms": float(lat.max()), "mcap_steps": mcap_steps, "lost": mcap_steps - store.received}
     else:
@@ -178,7 +185,8 @@ def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="hil-bench-"))
     lat = learner_side("latency", args.seconds, out)
     print(f"latency (4 actors x 40 batches/s x 25 transitions): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
-          f"max {lat['max_ms']:.1f} ms; received {lat['received']} vs MCAP steps {lat['mcap_steps']} (lost {lat['lost']})")
+          f"max {lat['max_ms']:.1f} ms (after the first 10 %: p50 {lat['steady_p50_ms']:.2f}, p99 {lat['steady_p99_ms']:.2f} ms; "
+          f"first five {[round(x) for x in lat['first_ms']]} ms); received {lat['received']} vs MCAP steps {lat['mcap_steps']} (lost {lat['lost']})")
     ing = learner_side("ingest", 2.0, out)
     print(f"ingest (4 actors flooding 100-transition batches): {ing['transitions_per_s']:.0f} transitions/s decoded, "
           f"de-duplicated and stored; received {ing['received']}/{ing['expected']} (lost {ing['lost']})")
