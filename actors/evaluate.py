@@ -6,31 +6,16 @@ and returns the evaluator's success with a 95 % Wilson interval.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 from hil.actors.build import make_components
 from hil.actors.loop import ActorLoop
 from hil.config import HilConfig
 from hil.policy import load_policy
-from hil.stats import wilson_interval
+from hil.stats import SuccessRow, wilson_interval
 
-__all__ = ["EvalResult", "evaluate", "config_for_policy", "record_demos"]
-
-
-@dataclass(frozen=True)
-class EvalResult:
-    slice: str
-    policy: str
-    episodes: int
-    successes: int
-    ci95: tuple[float, float]
-    mean_steps: float
-    reasons: dict[str, int]
-
-    @property
-    def rate(self) -> float:
-        return self.successes / self.episodes if self.episodes else 0.0
+__all__ = ["evaluate", "config_for_policy", "record_demos"]
 
 
 def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
@@ -44,7 +29,7 @@ def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
 
 
 def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = 50_000,
-             out_dir: Path | None = None, progress=None) -> EvalResult:
+             out_dir: Path | None = None, progress=None) -> SuccessRow:
     run_cfg = config_for_policy(cfg, policy_file)
     env, safety, base, slot = make_components(run_cfg, slice_name, policy_file)
     loop = ActorLoop("eval", env, run_cfg.actor, safety, base, slot, out_dir, deterministic=True, seed=seed0)
@@ -60,7 +45,7 @@ def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, s
     finally:
         env.close()
     k = loop.stats.successes
-    return EvalResult(slice_name, policy_file or "nominal skill", episodes, k, wilson_interval(k, episodes),
+    return SuccessRow(slice_name, policy_file or "nominal skill", episodes, k, wilson_interval(k, episodes),
                       steps / max(1, episodes), reasons)
 
 

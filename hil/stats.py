@@ -3,8 +3,26 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
-__all__ = ["wilson_interval"]
+__all__ = ["wilson_interval", "SuccessRow"]
+
+
+@dataclass(frozen=True)
+class SuccessRow:
+    """The evaluator's verdicts over seeded episodes of one policy on one slice."""
+
+    slice: str
+    policy: str  # what acted: "nominal skill (nominal sampling)", a policy file, ...
+    episodes: int
+    successes: int
+    ci95: tuple[float, float]  # Wilson 95 % interval of the success rate
+    mean_steps: float
+    reasons: dict[str, int]  # verdict reason → episodes
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.episodes if self.episodes else 0.0
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

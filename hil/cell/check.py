@@ -16,10 +16,11 @@ from gymnasium.utils.env_checker import check_env
 
 from hil.cell import ENV_ID
 from hil.cell.env import InsertionCellEnv, state_slice
-from hil.cell.rollout import SliceResult, run_slice
+from hil.cell.rollout import run_slice
 from hil.cell.skill import NominalSkill
 from hil.config import CameraConfig, CellConfig
 from hil.safety import SafetyLayer
+from hil.stats import SuccessRow
 
 __all__ = ["CheckResult", "check_api", "check_determinism", "check_tracking", "success_table", "snapshot"]
 
@@ -108,7 +109,7 @@ def check_tracking(cfg: CellConfig, tolerance_m: float = 0.001, tolerance_rad: f
 
 
 def success_table(cfg: CellConfig, slices: list[str], episodes: int, seed0: int = 10_000,
-                  progress=None) -> list[SliceResult]:
+                  progress=None) -> list[SuccessRow]:
     """The nominal skill (through Π_C) on each slice, over `episodes` seeded episodes."""
     results = []
     for name in slices:
@@ -123,6 +124,6 @@ def success_table(cfg: CellConfig, slices: list[str], episodes: int, seed0: int 
     return results
 
 
-def binomial_gap_ok(a: SliceResult, b: SliceResult) -> bool:
+def binomial_gap_ok(a: SuccessRow, b: SuccessRow) -> bool:
     """True when slice a's success is above slice b's with non-overlapping 95 % intervals."""
     return a.ci95[0] > b.ci95[1] and not math.isnan(a.rate)

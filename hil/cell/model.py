@@ -137,7 +137,7 @@ def _arm_xml() -> str:
 
 
 def build_mjcf(geom: CellGeometry, *, clearance: float = 0.001, timestep: float = 0.002, n_tasks: int = 6) -> str:
-    """The cell's MJCF. Controller tendons/actuators are placeholders the controller rewrites."""
+    """The cell's MJCF. The controller rewrites the tendons' coefficients and the actuators' gains."""
     peg_half = geom.peg_side / 2
     arm = _arm_xml().format(h=peg_half, hl=geom.peg_length / 2, zc=0.016 + geom.peg_length / 2,
                             zt=0.016 + geom.peg_length)

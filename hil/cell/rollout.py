@@ -13,9 +13,9 @@ import numpy as np
 
 from hil.cell.skill import NominalSkill
 from hil.safety import SafetyLayer
-from hil.stats import wilson_interval
+from hil.stats import SuccessRow, wilson_interval
 
-__all__ = ["EpisodeSummary", "SliceResult", "run_skill_episode", "run_slice"]
+__all__ = ["EpisodeSummary", "run_skill_episode", "run_slice"]
 
 
 @dataclass(frozen=True)
@@ -27,21 +27,6 @@ class EpisodeSummary:
     max_force_n: float
     protective_stop: bool
     projections_changed: int  # steps where Π_C changed the proposal
-
-
-@dataclass(frozen=True)
-class SliceResult:
-    slice: str
-    sampling: str
-    episodes: int
-    successes: int
-    ci95: tuple[float, float]
-    reasons: dict[str, int]
-    mean_steps: float
-
-    @property
-    def rate(self) -> float:
-        return self.successes / self.episodes if self.episodes else 0.0
 
 
 def run_skill_episode(env: gym.Env, skill: NominalSkill, safety: SafetyLayer, seed: int) -> EpisodeSummary:
@@ -67,7 +52,7 @@ def run_skill_episode(env: gym.Env, skill: NominalSkill, safety: SafetyLayer, se
     return EpisodeSummary(seed, v.success, v.reason, steps, max_force, record.protective_stop, changed)
 
 
-def run_slice(env: gym.Env, skill: NominalSkill, safety: SafetyLayer, seeds: range, progress=None) -> SliceResult:
+def run_slice(env: gym.Env, skill: NominalSkill, safety: SafetyLayer, seeds: range, progress=None) -> SuccessRow:
     """Run the skill on every seed and tabulate the evaluator's verdicts."""
     reasons: dict[str, int] = {}
     successes, steps = 0, 0
@@ -79,5 +64,5 @@ def run_slice(env: gym.Env, skill: NominalSkill, safety: SafetyLayer, seeds: ran
         if progress is not None:
             progress(i + 1, len(seeds), successes)
     cfg = env.unwrapped.cfg
-    return SliceResult(cfg.slice, cfg.sampling, len(seeds), successes, wilson_interval(successes, len(seeds)),
-                       reasons, steps / max(1, len(seeds)))
+    return SuccessRow(cfg.slice, f"nominal skill ({cfg.sampling} sampling)", len(seeds), successes,
+                      wilson_interval(successes, len(seeds)), steps / max(1, len(seeds)), reasons)
