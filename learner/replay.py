@@ -116,6 +116,10 @@ class ReplayStore:
         return {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in _FIELDS}
 
     # -- persistence -------------------------------------------------------------------------
+    @property
+    def has_pending(self) -> bool:
+        return bool(self._pending)
+
     def persist(self, folder: Path, index: int, persisted_seqs: dict[str, int]) -> Path | None:
         """Write the transitions added since the last call as segment `index`."""
         if not self._pending:

@@ -129,21 +129,27 @@ class LearnerService:
         due_time = now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.agent.critic_updates > self._last_ckpt_updates
         if due_updates or due_time:
             self.checkpoint()
+        elif now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.replay.has_pending:
+            self.persist()  # no new policy, but what arrived is made durable (and acked) anyway
+            self._last_ckpt_t = now
         if now - self._last_beat >= 0.25:
             self.beat()
         return metrics
 
     # -- checkpoints, persistence, acks -------------------------------------------------------
     def checkpoint(self) -> None:
-        """Publish the policy, then persist replay and full state atomically, then ack."""
+        """Persist policy, replay and full state atomically, then publish the policy and ack.
+
+        Durable before visible: a crash between the two can never leave actors holding a
+        version the restarted learner does not have."""
         self.version += 1
         policy = self.agent.actor
-        msg = CheckpointMessage(self.version, policy.architecture(), policy.weights(), published_at=time.time())
-        self.transport.publish(self.keys.checkpoints, msg.to_bytes())
         save_policy(self.ckpt_dir / f"policy-{self.version:06d}.safetensors", policy, self.version,
                     {"kind": "rlpd", "updates": self.agent.critic_updates, "transitions": self.replay.received,
                      "actor": to_dict(self.cfg.actor), "config_hash": config_hash(self.cfg)})
         self.persist()
+        msg = CheckpointMessage(self.version, policy.architecture(), policy.weights(), published_at=time.time())
+        self.transport.publish(self.keys.checkpoints, msg.to_bytes())
         self._last_ckpt_t = self.clock()
         self._last_ckpt_updates = self.agent.critic_updates
 

@@ -73,3 +73,22 @@ def test_residual_zero_reproduces_the_nominal_skill_exactly(tmp_path: Path):
         assert [s["obs"] for s in a] == [s["obs"] for s in b]
         assert all(np.allclose(s["policy_action"], 0) for s in b)
     assert nominal.episodes == 3
+
+
+def test_a_block_shorter_than_the_warmup_still_drains(tmp_path: Path):
+    """No update ever runs, yet every transition is persisted and acknowledged."""
+    bus = Bus()
+    cfg = _small_cfg("learner.warmup_transitions=10000", "learner.checkpoint_every_s=0.5")
+    done = {"stop": False}
+    result = {}
+    learner = threading.Thread(target=lambda: result.setdefault(
+        "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: done["stop"])))
+    learner.start()
+    time.sleep(0.3)
+    try:
+        status = run_actor(cfg, "a0", tmp_path / "a0", 120, seed=0, bus=bus, drain_timeout_s=20)
+    finally:
+        done["stop"] = True
+        learner.join(timeout=60)
+    assert status["drained"] and status["unacked_transitions"] == 0
+    assert result["learner"]["received"] == 120 and result["learner"]["updates"] == 0
