@@ -56,7 +56,8 @@ class LearnerService:
         self.segments = 0
         self.persisted: dict[str, int] = {}
         self.normalized = False
-        self.resumed_from: int | None = None
+        self.resumed_from: int | None = None  # policy version of the state resumed from
+        self.resumed_transitions = 0
         if demos is not None:
             self.replay.add_demos(demos)
         self._resume()
@@ -84,6 +85,7 @@ class LearnerService:
         for i in range(1, self.segments + 1):
             self.replay.load_segment(self.replay_dir / f"seg-{i:06d}.safetensors")
         self.resumed_from = self.version
+        self.resumed_transitions = self.replay.received
         log.info("learner resumed from version %d with %d transitions", self.version, self.replay.received)
 
     # -- one iteration -----------------------------------------------------------------------
@@ -178,6 +180,7 @@ class LearnerService:
             "intervened": self.replay.intervened, "demo_size": len(self.replay.demo),
             "updates": self.agent.critic_updates, "version": self.version,
             "rejected": dict(self.rejections.counts), "resumed_from": self.resumed_from,
+            "resumed_transitions": self.resumed_transitions,
             "incarnation": self.incarnation,
         }
 

@@ -98,5 +98,6 @@ def test_killing_the_learner_mid_block_loses_nothing(tmp_path):
     steps, _, _ = count_mcap_steps(tmp_path)
     assert steps == 1400
     assert status["received"] == steps  # nothing lost, nothing counted twice
-    assert status["resumed_from"] is not None and status["resumed_from"] >= 1
+    assert status["resumed_from"] is not None  # the restarted learner loaded its persisted state ...
+    assert 0 < status["resumed_transitions"] < steps  # ... and replay, and the actors re-sent the rest
     assert status["version"] > status["resumed_from"]  # training went on after the restart
