@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import replace
 
 import hil  # noqa: F401  (first: it picks the offscreen GL backend before mujoco loads)
 import gymnasium as gym

@@ -131,7 +131,6 @@ def _eval_sb3(model, cfg, episodes: int, seed0: int) -> tuple[float, tuple[float
 def run_sb3(cfg, seeds: int, steps: int, episodes: int) -> list[dict]:
     import torch
     from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
 
     torch.set_num_threads(1)
     rows = []

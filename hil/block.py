@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hil.codec import CodecError
-from hil.config import HilConfig, config_hash, load_config, to_toml
+from hil.config import config_hash, load_config, to_toml
 from hil.keys import Keys
 from hil.messages import Heartbeat
 from hil.transport import ZenohTransport

@@ -56,7 +56,6 @@ def test_residual_zero_reproduces_the_nominal_skill_exactly(tmp_path: Path):
     cfg = _small_cfg("cell.slice=tight-offset")
     nominal = evaluate(cfg, "", "tight-offset", 3, seed0=123, out_dir=tmp_path / "nominal")
     # A residual-mode actor with no checkpoint sends δa = 0 on top of the same skill.
-    from dataclasses import replace
 
     from hil.actors.build import make_components
     from hil.actors.loop import ActorLoop

@@ -4,7 +4,6 @@ import ast
 import math
 from pathlib import Path
 
-import numpy as np
 
 import hil
 from hil.cell import NominalSkill
