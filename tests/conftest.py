@@ -19,3 +19,4 @@ def make_env():
     yield _make
     for env in made:
         env.close()
+

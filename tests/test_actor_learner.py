@@ -1,17 +1,13 @@
 """Actor and learner in one process over the in-process bus: the same components as a block."""
 
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
-from hil.actors.process import run_actor
 from hil.block_summary import count_mcap_steps
 from hil.config import load_config
-from hil.learner.process import run_learner
 from hil.records import read_episode
-from hil.transport import Bus
+from inproc import run_in_process_block
 
 
 def _small_cfg(*extra):
@@ -22,21 +18,9 @@ def _small_cfg(*extra):
 
 
 def test_in_process_block_counts_match_mcap_and_checkpoints_swap(tmp_path: Path):
-    bus = Bus()
     cfg = _small_cfg()
-    done = {"stop": False}
-    result = {}
-    learner = threading.Thread(target=lambda: result.setdefault(
-        "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: done["stop"])))
-    learner.start()
-    time.sleep(0.3)
-    try:
-        statuses = [run_actor(cfg, f"a{i}", tmp_path / "actors" / f"a{i}", 400, seed=i, bus=bus, drain_timeout_s=30)
-                    for i in range(2)]
-    finally:
-        done["stop"] = True
-        learner.join(timeout=60)
-    counters = result["learner"]
+    counters, statuses = run_in_process_block(
+        cfg, tmp_path, [(f"a{i}", tmp_path / "actors" / f"a{i}", 400, i) for i in range(2)])
     steps, episodes, closed = count_mcap_steps(tmp_path / "actors")
     assert steps == 800 and closed == episodes  # every episode record is closed
     assert counters["received"] == steps  # de-duplicated learner count equals the MCAP step count
@@ -76,18 +60,7 @@ def test_residual_zero_reproduces_the_nominal_skill_exactly(tmp_path: Path):
 
 def test_a_block_shorter_than_the_warmup_still_drains(tmp_path: Path):
     """No update ever runs, yet every transition is persisted and acknowledged."""
-    bus = Bus()
     cfg = _small_cfg("learner.warmup_transitions=10000", "learner.checkpoint_every_s=0.5")
-    done = {"stop": False}
-    result = {}
-    learner = threading.Thread(target=lambda: result.setdefault(
-        "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: done["stop"])))
-    learner.start()
-    time.sleep(0.3)
-    try:
-        status = run_actor(cfg, "a0", tmp_path / "a0", 120, seed=0, bus=bus, drain_timeout_s=20)
-    finally:
-        done["stop"] = True
-        learner.join(timeout=60)
+    counters, (status,) = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 120, 0)], drain_timeout_s=20)
     assert status["drained"] and status["unacked_transitions"] == 0
-    assert result["learner"]["received"] == 120 and result["learner"]["updates"] == 0
+    assert counters["received"] == 120 and counters["updates"] == 0

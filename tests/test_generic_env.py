@@ -1,17 +1,13 @@
 """An actor on a Gymnasium env other than the cell: env reward, info["is_success"], the same learner."""
 
-import threading
-import time
 
 import gymnasium as gym
 import numpy as np
 
-from hil.actors.process import run_actor
 from hil.block_summary import count_mcap_steps
 from hil.config import load_config
-from hil.learner.process import run_learner
 from hil.records import read_episode
-from hil.transport import Bus
+from inproc import run_in_process_block
 
 
 class ReachEnv(gym.Env):
@@ -37,23 +33,12 @@ gym.register("hiltest/Reach-v0", entry_point=ReachEnv)
 
 
 def test_generic_env_reward_and_success_reach_the_records(tmp_path):
-    bus = Bus()
     cfg = load_config(overrides=["actor.env_id=hiltest/Reach-v0", "actor.mode=policy", "actor.random_steps=200",
                                  "learner.warmup_transitions=50", "learner.checkpoint_every_updates=50",
                                  "learner.hidden=[16, 16]", "learner.batch_size=32", "learner.utd=1"])
-    stop = {"v": False}
-    out = {}
-    t = threading.Thread(target=lambda: out.setdefault("l", run_learner(cfg, tmp_path / "learner", bus=bus,
-                                                                         stop=lambda: stop["v"])))
-    t.start()
-    time.sleep(0.3)
-    try:
-        status = run_actor(cfg, "g0", tmp_path / "g0", 300, seed=0, bus=bus, drain_timeout_s=30)
-    finally:
-        stop["v"] = True
-        t.join(timeout=60)
+    counters, (status,) = run_in_process_block(cfg, tmp_path, [("g0", tmp_path / "g0", 300, 0)])
     steps, episodes, _ = count_mcap_steps(tmp_path / "g0")
-    assert steps == 300 == out["l"]["received"]
+    assert steps == 300 == counters["received"]
     records = [s for f in sorted((tmp_path / "g0").rglob("*.mcap")) for s in read_episode(f)[0]]
     assert all(r["reward"] == r["reward_terms"]["env"] for r in records)
     assert any(r["success"] for r in records) and any(not r["success"] for r in records)
@@ -64,20 +49,11 @@ def test_learnability_success_rises_above_the_starting_policy(tmp_path):
     """A small config the learner must solve: RLPD on the 1-D reach task, in-process block."""
     from hil.actors.evaluate import evaluate
 
-    bus = Bus()
     cfg = load_config(overrides=["actor.env_id=hiltest/Reach-v0", "actor.mode=policy", "actor.random_steps=300",
                                  "learner.warmup_transitions=200", "learner.checkpoint_every_updates=200",
                                  "learner.hidden=[32, 32]", "learner.batch_size=64", "learner.utd=2",
                                  "learner.gamma=0.9", "actor.max_lead_steps=200"])
-    stop = {"v": False}
-    t = threading.Thread(target=lambda: run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: stop["v"]))
-    t.start()
-    time.sleep(0.3)
-    try:
-        run_actor(cfg, "g0", tmp_path / "g0", 2500, seed=1, bus=bus, drain_timeout_s=30)
-    finally:
-        stop["v"] = True
-        t.join(timeout=120)
+    run_in_process_block(cfg, tmp_path, [("g0", tmp_path / "g0", 2500, 1)])
     from dataclasses import asdict
 
     from hil.learner.rlpd import RLPDAgent

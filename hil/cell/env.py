@@ -55,11 +55,6 @@ def state_slice(name: str) -> slice:
     raise KeyError(name)
 
 
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _peg_down(yaw: float) -> np.ndarray:
     """Rz(yaw) @ R_DOWN, written out (this runs every control step)."""
     c, s = math.cos(yaw), math.sin(yaw)
@@ -215,7 +210,7 @@ class InsertionCellEnv(gym.Env):
             self.geometry.hole_depth + rng.uniform(*cfg.start_height),
         ])
         yaw = float(rng.uniform(-cfg.start_yaw, cfg.start_yaw))
-        rot = _rot_z(yaw) @ R_DOWN
+        rot = _peg_down(yaw)
         d.qpos[:7] = PANDA_Q_HOME
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         for _ in range(60):
