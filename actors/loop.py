@@ -18,18 +18,21 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from hil.actors.authority import AuthorityGate, residual_equivalent
 from hil.actors.compose import BaseSource, compose, policy_obs
 from hil.actors.outbox import Outbox
 from hil.actors.slot import PolicySlot
 from hil.codec import CodecError
-from hil.config import ActorConfig, LearnerConfig
+from hil.config import ActorConfig, LearnerConfig, OperatorConfig
+from hil.events import encode_event
 from hil.keys import Keys
 from hil.messages import Ack, Heartbeat, TransitionBatch
+from hil.operator.protocol import ActorState
 from hil.records import EpisodeRecord, EpisodeWriter, StepRecord
 from hil.safety import SafetyLayer
 from hil.transport import Transport
 
-__all__ = ["ActorLoop", "ActorStats"]
+__all__ = ["ActorLoop", "ActorStats", "EpisodeCounts"]
 log = logging.getLogger("hil.actor")
 
 
@@ -39,14 +42,34 @@ class ActorStats:
     episodes: int = 0
     successes: int = 0
     mcap_steps: int = 0
+    estop_steps: int = 0
     episode_success: list[tuple[int, bool]] = field(default_factory=list)  # (steps so far, success)
+    # (steps so far, takeovers, intervention steps, episode length) per episode
+    interventions: list[tuple[int, int, int, int]] = field(default_factory=list)
+
+
+@dataclass
+class EpisodeCounts:
+    takeovers: int = 0
+    operator_steps: int = 0
+    estop_steps: int = 0
+    _last: str = "policy"
+
+    def count(self, authority: str) -> None:
+        if authority == "operator":
+            self.operator_steps += 1
+            self.takeovers += self._last != "operator"
+        elif authority == "estop":
+            self.estop_steps += 1
+        self._last = authority
 
 
 class ActorLoop:
     def __init__(self, actor_id: str, env: gym.Env, cfg: ActorConfig, safety: SafetyLayer, base: BaseSource,
                  slot: PolicySlot, out_dir: Path | None, transport: Transport | None = None, keys: Keys | None = None,
                  learner_cfg: LearnerConfig | None = None, deterministic: bool = False, seed: int = 0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, gate: AuthorityGate | None = None,
+                 operator_cfg: OperatorConfig | None = None) -> None:
         self.id, self.env, self.cfg, self.safety, self.base, self.slot = actor_id, env, cfg, safety, base, slot
         # The cell (or a generic env's adapter) answers safety_context() and protective_stop().
         self.cell = env if hasattr(env, "safety_context") else env.unwrapped
@@ -62,7 +85,13 @@ class ActorLoop:
         self.acks: queue.Queue = queue.Queue()
         self.halt_inbox: queue.Queue = queue.Queue()
         self.outbox: Outbox | None = None
+        self.gate, self.op_cfg = gate, operator_cfg or OperatorConfig()
+        self.authority_log: list = []  # every AuthorityEvent / HumanCharge of this actor
+        self.first_operator_send_at: float | None = None
+        if gate is not None and (transport is None or keys is None):
+            raise ValueError("an operator gate needs a transport (the operator talks over it)")
         self._buffer: list[tuple] = []
+        self._frames: dict[str, np.ndarray] = {}
         self._last_beat = 0.0
         self._control_period = 1.0 / getattr(getattr(self.cell, "cfg", None), "control_hz", 10.0)
         if transport is not None and keys is not None:
@@ -71,6 +100,8 @@ class ActorLoop:
             transport.subscribe(keys.acks, self.acks)
             transport.subscribe(keys.checkpoints, slot.inbox)
             transport.subscribe(keys.halt, self.halt_inbox)
+            if gate is not None:
+                transport.subscribe(keys.operator(actor_id), gate.inbox)
 
     # -- the step -----------------------------------------------------------------------------
     def _policy_action(self, pobs: np.ndarray) -> np.ndarray:
@@ -84,29 +115,48 @@ class ActorLoop:
         return self.slot.policy.act(pobs, deterministic=self.deterministic, generator=self.torch_gen)
 
     def run_episode(self, episode: int, seed: int | None, max_steps: int | None = None) -> EpisodeRecord:
+        if self.gate is not None and self.gate.estop and not self._wait_estop_clear(episode):
+            self.halted = True
         obs, info = self.env.reset(seed=seed)
         self.base.reset()
         self.safety.reset()
         self.safety.clear_stop()  # a new episode starts after the (modelled) reset procedure
         writer = EpisodeWriter(self.out_dir / f"ep-{episode:06d}.mcap") if self.out_dir else None
         state = obs["state"]
+        self._frames = {k: v for k, v in obs.items() if k != "state"}
         base = self.base(state)
         pobs = policy_obs(state, base, self.residual)
         versions, ret, t, record = {self.slot.version}, 0.0, 0, None
-        while True:
+        ep = EpisodeCounts()
+        next_tick = self.clock()
+        while not self.halted:
             if self.slot.swap_if_newer():  # step boundary: the only place a policy changes
                 versions.add(self.slot.version)
             self._service()
-            policy_action = self._policy_action(pobs)
-            proposal = compose(self.cfg.mode, base, policy_action, self.cfg.residual_alpha)
+            authority, operator_action = self._listen(episode, t, state, base, next_tick, writer)
+            next_tick = max(self.clock(), next_tick + self._control_period)
+            if authority == "estop":
+                self.cell.protective_stop("E-stop (operator)")
+                policy_action = np.zeros(self.safety.act_dim, np.float32)
+                proposal = np.zeros(4, np.float32)
+            elif authority == "operator":
+                proposal = operator_action
+                policy_action = (residual_equivalent(operator_action, base.action, self._alpha(base))
+                                 if self.residual else operator_action.copy())
+            else:
+                policy_action = self._policy_action(pobs)
+                proposal = compose(self.cfg.mode, base, policy_action, self.cfg.residual_alpha)
             stamp = self.clock()
             projection = self.safety.project(proposal, self.cell.safety_context(), stamp=stamp)
             if projection.flags.protective_stop:
                 self.cell.protective_stop(self.safety.stop_reason)
             obs2, reward, terminated, truncated, info = self.env.step(projection.sent.astype(np.float32))
             t += 1
+            intervened = authority == "operator"
+            ep.count(authority)
             record = info["record"]
             state2 = obs2["state"]
+            self._frames = {k: v for k, v in obs2.items() if k != "state"}
             base2 = self.base(state2)
             pobs2 = policy_obs(state2, base2, self.residual)
             quota_hit = max_steps is not None and self.stats.steps + 1 >= max_steps
@@ -116,14 +166,17 @@ class ActorLoop:
                     obs=state.tolist(), next_obs=state2.tolist(), policy_action=policy_action.tolist(), base_action=base.action.tolist(),
                     proposal=proposal.tolist(), projected=projection.sent.tolist(), sent=projection.sent.tolist(),
                     projection_delta=projection.delta.tolist(), projection_flags=list(projection.flags.names()),
-                    phase=base.phase, intervened=False, reward=float(reward),
+                    phase=base.phase, intervened=intervened, authority=authority, reward=float(reward),
                     reward_terms=asdict(record.reward_terms), success=bool(info["is_success"]),
                     terminated=bool(terminated), truncated=bool(truncated or quota_hit), verdict_reason=record.verdict.reason, force_n=record.force_n,
                     checkpoint_version=self.slot.version))
                 self.stats.mcap_steps += 1
-            self._buffer.append((pobs, policy_action, reward, pobs2, terminated, truncated or quota_hit,
-                                 False, bool(info["is_success"]), episode, t))
-            self.stats.steps += 1
+            if authority != "estop":  # E-stop steps are nobody's action: kept out of replay
+                self._buffer.append((pobs, policy_action, reward, pobs2, terminated, truncated or quota_hit,
+                                     intervened, bool(info["is_success"]), episode, t))
+                self.stats.steps += 1
+            else:
+                self.stats.estop_steps += 1
             ret += float(reward)
             if len(self._buffer) >= self.cfg.batch_transitions or terminated or truncated or quota_hit:
                 self._flush()
@@ -132,15 +185,81 @@ class ActorLoop:
             if terminated or truncated or quota_hit or self._halt_requested():
                 break
         self._flush()
+        if self.gate is not None:
+            self.gate.at(episode, t, t * self._control_period)
+            self.gate.end_episode()
+            self._record_authority(writer)
         params = asdict(self.cell.params) if getattr(self.cell, "params", None) is not None else {}
-        summary = EpisodeRecord(self.id, episode, seed, params.get("slice", ""), t, bool(info["is_success"]),
-                                record.verdict.reason if record else "", ret, sorted(versions), params)
+        success = bool(info["is_success"])
+        summary = EpisodeRecord(self.id, episode, seed, params.get("slice", ""), t, success,
+                                record.verdict.reason if record else "", ret, sorted(versions), params,
+                                ep.takeovers, ep.operator_steps, ep.estop_steps)
         if writer:
             writer.close(summary, t_ns=int(t * self._control_period * 1e9))
         self.stats.episodes += 1
         self.stats.successes += int(summary.success)
         self.stats.episode_success.append((self.stats.steps, summary.success))
+        self.stats.interventions.append((self.stats.steps, ep.takeovers, ep.operator_steps, t))
         return summary
+
+    # -- operator side ---------------------------------------------------------------------------
+    def _alpha(self, base) -> float:
+        alpha = self.cfg.residual_alpha
+        return float(alpha[base.phase_index] if 0 <= base.phase_index < len(alpha) else alpha[-1])
+
+    def _listen(self, episode: int, t: int, state: np.ndarray, base, next_tick: float, writer) -> tuple[str, np.ndarray | None]:
+        """Show the operator this state, take its messages at the step boundary, say who acts."""
+        gate = self.gate
+        if gate is None:
+            return "policy", None
+        gate.at(episode, t, t * self._control_period)
+        self._publish_state(episode, t, state, base.phase)
+        if self.op_cfg.lockstep:
+            gate.wait_reply(t, self.op_cfg.reply_timeout_s, lambda: self._publish_state(episode, t, state, base.phase))
+        else:
+            # Realtime: wait for the tick, but a takeover or E-stop preempts the wait, so the
+            # operator's first command goes out without waiting out the policy's period.
+            while self.clock() < next_tick:
+                if gate.poll(block_s=max(0.0, min(0.01, next_tick - self.clock()))):
+                    if gate.holder == "operator":
+                        gate.poll(block_s=0.01)  # the operator's first command follows its takeover
+                    break
+        gate.poll()
+        authority, action = gate.command()
+        if authority == "operator" and self.first_operator_send_at is None:
+            self.first_operator_send_at = self.clock()
+        self._record_authority(writer)
+        return authority, action
+
+    def _publish_state(self, episode: int, t: int, state: np.ndarray, phase: str) -> None:
+        gate = self.gate
+        true_state = self.cell.true_state() if hasattr(self.cell, "true_state") else state
+        authority = "estop" if gate.estop else gate.holder
+        force = float(np.linalg.norm(state[12:15])) if state.shape[0] >= 15 else 0.0
+        msg = ActorState(self.id, episode, t, phase, authority, gate.estop, force, time.time(), state, true_state,
+                         self._frames if t >= 0 else {})
+        self.transport.publish(self.keys.state(self.id), msg.to_bytes())
+
+    def _record_authority(self, writer) -> None:
+        for rec in self.gate.drain_records():
+            self.authority_log.append(rec)
+            if writer:
+                writer.write_event(rec, int(rec.cell_time_s * 1e9))
+            if self.transport is not None:
+                self.transport.publish(self.keys.events(self.id), encode_event(rec))
+
+    def _wait_estop_clear(self, episode: int) -> bool:
+        """Between episodes under a latched E-stop: keep showing the state until the safety
+        operator clears it (True) or the wait runs out (False: the actor halts)."""
+        deadline = self.clock() + self.op_cfg.estop_wait_s
+        state = np.zeros(25, np.float32)  # no episode running: nothing to show but the E-stop
+        while self.gate.estop and self.clock() < deadline and not self._halt_requested():
+            self.gate.at(episode, 0, 0.0)
+            self._publish_state(episode, -1, state, "estop")
+            self.gate.poll(block_s=0.05)
+            self._service()
+        self._record_authority(None)
+        return not self.gate.estop
 
     # -- transport side --------------------------------------------------------------------------
     def _flush(self) -> None:
@@ -190,7 +309,9 @@ class ActorLoop:
             "rejected": dict(self.slot.rejections.counts),
             "sent_transitions": ob.sent_transitions if ob else 0, "sent_batches": ob.seq if ob else 0,
             "resent_batches": ob.resent_batches if ob else 0, "unacked_transitions": ob.unacked if ob else 0,
-            "projection_counts": dict(self.safety.counts),
+            "projection_counts": dict(self.safety.counts), "estop_steps": self.stats.estop_steps,
+            "operator": dict(self.gate.counts) if self.gate else {},
+            "operator_rejected": dict(self.gate.rejections.counts) if self.gate else {},
         }
 
     def _halt_requested(self) -> bool:

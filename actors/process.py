@@ -11,7 +11,8 @@ from pathlib import Path
 
 import torch
 
-from hil.actors.build import make_components
+from hil.actors.authority import AuthorityGate
+from hil.actors.build import CELL_ID, make_components
 from hil.actors.loop import ActorLoop
 from hil.config import ConfigError, HilConfig, load_config
 from hil.keys import Keys
@@ -26,8 +27,14 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     torch.set_num_threads(cfg.actor.torch_threads)
     env, safety, base, slot = make_components(cfg)
     transport = transport or open_transport(cfg.transport, bus)
+    gate = None
+    if cfg.operator.mode != "none":
+        if cfg.actor.env_id != CELL_ID:
+            raise ValueError("operators supervise the insertion cell only (operator.mode must be 'none')")
+        gate = AuthorityGate(actor_id, cfg.operator)
     loop = ActorLoop(actor_id, env, cfg.actor, safety, base, slot, out / "episodes", transport,
-                     Keys(cfg.transport.block), cfg.learner, deterministic=False, seed=seed)
+                     Keys(cfg.transport.block), cfg.learner, deterministic=False, seed=seed, gate=gate,
+                     operator_cfg=cfg.operator)
     stop = {"flag": False}
 
     def on_signal(signum, frame):  # finish the current step, close the record, then leave
@@ -44,7 +51,8 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
             loop.run_episode(episode, seed if episode == 1 else None, max_steps=steps)
         drained = loop.drain(drain_timeout_s)
         status = {**loop.counters(), "drained": drained, "halted": loop.halted,
-                  "episode_success": loop.stats.episode_success,
+                  "episode_success": loop.stats.episode_success, "interventions": loop.stats.interventions,
+                  "human_charges": _charges_by_role(loop.authority_log),
                   "swaps": [{"version": v, "latency_s": lat} for v, lat in slot.swaps]}
         out.mkdir(parents=True, exist_ok=True)
         (out / "status.json").write_text(json.dumps(status, indent=2))
@@ -53,6 +61,16 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     finally:
         env.close()
         transport.close()
+
+
+def _charges_by_role(log_records: list) -> dict[str, float]:
+    from hil.events import HumanCharge
+
+    out: dict[str, float] = {}
+    for rec in log_records:
+        if isinstance(rec, HumanCharge):
+            out[rec.role] = out.get(rec.role, 0.0) + rec.seconds
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

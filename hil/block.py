@@ -92,8 +92,9 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     frozen.write_text(to_toml(cfg))
     (out / "config.sha256").write_text(config_hash(cfg) + "\n")
 
-    ports = free_ports(n + 2)  # learner, launcher, actors
-    names = ["learner", "launcher", *[f"a{i}" for i in range(n)]]
+    operators = [] if cfg.operator.mode == "none" else [f"op-a{i}" for i in range(n)]
+    ports = free_ports(n + 2 + len(operators))  # learner, launcher, actors, operators
+    names = ["learner", "launcher", *[f"a{i}" for i in range(n)], *operators]
     ep = dict(zip(names, _endpoints(ports)))
 
     def transport_args(name: str) -> list[str]:
@@ -147,6 +148,19 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
             if interrupted["flag"]:
                 raise BlockError("interrupted")
             time.sleep(0.05)
+        for op in operators:  # before the actors, so that no state goes unanswered
+            procs[op] = _spawn(op, ["hil.operator.process", "--mode", cfg.operator.mode, "--actor", op[3:],
+                                    "--config", str(frozen), "--out", str(out / "operators" / op[3:]),
+                                    *transport_args(op)], out / "logs" / f"{op}.log")
+        while operators and not all(op in beats for op in operators):
+            read_health()
+            for op in operators:
+                if procs[op].popen.poll() is not None:
+                    raise BlockError(f"operator {op} exited with code {procs[op].popen.returncode} during start-up:\n"
+                                     f"{_tail(procs[op].log)}")
+            if time.monotonic() - t0 > cfg.block.startup_timeout_s:
+                raise BlockError(f"operators sent no heartbeat within {cfg.block.startup_timeout_s:.0f} s")
+            time.sleep(0.05)
         quota = -(-cfg.block.total_env_steps // n)
         for i in range(n):
             aid = f"a{i}"
@@ -154,14 +168,19 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
                                       str(out / "actors" / aid), "--steps", str(quota),
                                       "--seed", str(cfg.block.seed * 1000 + i), *transport_args(aid)],
                                 out / "logs" / f"{aid}.log")
-        echo(f"block {block_id}: learner + {n} actors, {cfg.block.total_env_steps} env steps on "
-             f"{cfg.cell.slice} ({cfg.actor.mode} mode), output in {out}")
+        echo(f"block {block_id}: learner + {n} actors"
+             + (f" + {cfg.operator.mode} operator per actor" if operators else "")
+             + f", {cfg.block.total_env_steps} env steps on {cfg.cell.slice} ({cfg.actor.mode} mode), output in {out}")
         last_print = 0.0
         while True:
             read_health()
             if interrupted["flag"]:
                 raise BlockError("interrupted (Ctrl-C): processes stopped, records closed")
-            done = [a for a in procs if a != "learner" and procs[a].popen.poll() is not None]
+            for op in operators:
+                if procs[op].popen.poll() is not None and procs[op].popen.returncode != 0:
+                    raise BlockError(f"operator {op} exited with code {procs[op].popen.returncode}:\n"
+                                     f"{_tail(procs[op].log)}")
+            done = [a for a in procs if a not in operators and a != "learner" and procs[a].popen.poll() is not None]
             for a in done:
                 if procs[a].popen.returncode != 0:
                     raise BlockError(f"actor {a} exited with code {procs[a].popen.returncode}:\n{_tail(procs[a].log)}")
@@ -189,6 +208,11 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         if procs["learner"].popen.returncode != 0:
             raise BlockError(f"learner exited with code {procs['learner'].popen.returncode}:\n"
                              f"{_tail(procs['learner'].log)}")
+        for op in operators:
+            try:
+                procs[op].popen.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                procs[op].popen.terminate()
     except BlockError:
         stop_all()
         raise

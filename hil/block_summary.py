@@ -11,7 +11,28 @@ from pathlib import Path
 from hil.config import HilConfig
 from hil.records import read_episode
 
-__all__ = ["write_summary", "count_mcap_steps"]
+__all__ = ["write_summary", "count_mcap_steps", "intervention_table"]
+
+
+def intervention_table(episodes: list[tuple[int, int, int, int, bool]], bins: int = 5) -> dict:
+    """Intervention rate (operator steps / steps) and success against block progress.
+
+    episodes: (actor steps so far, takeovers, operator steps, episode steps, success)."""
+    total_steps = sum(e[3] for e in episodes)
+    op_steps = sum(e[2] for e in episodes)
+    rows = []
+    if episodes:
+        ordered = sorted(episodes)
+        size = max(1, -(-len(ordered) // bins))
+        for i in range(0, len(ordered), size):
+            chunk = ordered[i:i + size]
+            steps = sum(e[3] for e in chunk)
+            rows.append({"steps_upto": chunk[-1][0], "episodes": len(chunk),
+                         "takeovers_per_episode": sum(e[1] for e in chunk) / len(chunk),
+                         "rate": sum(e[2] for e in chunk) / max(1, steps),
+                         "success": sum(e[4] for e in chunk) / len(chunk)})
+    return {"takeovers": sum(e[1] for e in episodes), "intervention_steps": op_steps,
+            "rate": op_steps / max(1, total_steps), "by_steps": rows}
 
 
 def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
@@ -29,6 +50,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
     from hil.actors.evaluate import evaluate
 
     actors = {}
+    episodes_table: list[tuple[int, int, int, int, bool]] = []
     for status_file in sorted((out / "actors").glob("*/status.json")):
         st = json.loads(status_file.read_text())
         steps, eps, closed = count_mcap_steps(status_file.parent / "episodes")
@@ -38,11 +60,17 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
             "mcap_closed": closed, "episodes": st["episodes"], "successes": st["successes"],
             "swapped_versions": st["swapped_versions"], "stale_checkpoints": st["stale_checkpoints"],
             "rejected": st["rejected"], "drained": st["drained"], "projection_counts": st["projection_counts"],
+            "estop_steps": st.get("estop_steps", 0), "operator": st.get("operator", {}),
+            "operator_rejected": st.get("operator_rejected", {}), "human_charges_s": st.get("human_charges", {}),
         }
+        for (steps_so_far, takeovers, op_steps, length), (_, success) in zip(st.get("interventions", []),
+                                                                               st["episode_success"]):
+            episodes_table.append((steps_so_far, takeovers, op_steps, length, success))
     learner = json.loads((out / "learner" / "status.json").read_text())
     policies = sorted((out / "learner" / "checkpoints").glob("policy-*.safetensors"))
     final = str(policies[-1]) if policies else ""
     mcap_total = sum(a["mcap_steps"] for a in actors.values())
+    estop_total = sum(a["estop_steps"] for a in actors.values())  # E-stop steps never go to replay
     received = learner["received"]
     online = received  # every accepted online transition, after de-duplication
     echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
@@ -58,8 +86,12 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
             "received_deduplicated": online,
             "duplicates_dropped": learner["duplicates"],
             "mcap_steps": mcap_total,
-            "match": online == mcap_total,
+            "estop_steps": estop_total,
+            "match": online == mcap_total - estop_total,
         },
+        "interventions": intervention_table(episodes_table),
+        "human_time_s": {role: sum(a["human_charges_s"].get(role, 0.0) for a in actors.values())
+                         for role in sorted({r for a in actors.values() for r in a["human_charges_s"]})},
         "learner": {"updates": learner["updates"], "final_version": learner["version"],
                     "utd_achieved": learner["updates"] / max(1, received - cfg.learner.warmup_transitions),
                     "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from")},
@@ -71,7 +103,14 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     c = summary["evaluation"]["candidate"]
     echo(f"transitions: sent {summary['transitions']['sent']}, received {online} after de-duplication, "
-         f"MCAP steps {mcap_total} ({'match' if online == mcap_total else 'MISMATCH'})")
+         f"MCAP steps {mcap_total} ({'match' if summary['transitions']['match'] else 'MISMATCH'})")
+    iv = summary["interventions"]
+    if iv["takeovers"]:
+        echo(f"interventions: {iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps "
+             f"(rate {iv['rate']:.3f}); by block progress:")
+        for row in iv["by_steps"]:
+            echo(f"  steps ≤ {row['steps_upto']:>6}: episodes {row['episodes']:>4}  takeovers/episode "
+                 f"{row['takeovers_per_episode']:.2f}  intervention rate {row['rate']:.3f}  success {row['success']:.2f}")
     if c:
         echo(f"final checkpoint v{learner['version']}: success {c['rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
              f"; baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}]")

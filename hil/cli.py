@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  bc train      train the behaviour-cloning baseline from demos\n"
                "  eval          evaluator success of a policy file (or the skill) per slice, with 95% CIs\n"
                "  actor         one actor process (the launcher starts these)\n"
-               "  learner       the learner process (the launcher starts it)\n",
+               "  learner       the learner process (the launcher starts it)\n"
+               "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from hil.commands import add_commands

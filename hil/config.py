@@ -31,6 +31,8 @@ __all__ = [
     "ActorConfig",
     "LearnerConfig",
     "BlockConfig",
+    "SupervisorConfig",
+    "OperatorConfig",
     "HilConfig",
     "from_dict",
     "to_dict",
@@ -200,6 +202,41 @@ class BlockConfig:
 
 
 @dataclass(frozen=True)
+class SupervisorConfig:
+    """Thresholds of the scripted supervisor, which watches what a person at the cell sees
+    (the true fixture frame) and corrects with the nominal skill driven from it."""
+
+    near_contact_m: float = 0.004  # peg tip this close above the fixture top counts as "near contact"
+    misalign_m: float = 0.003  # gross lateral error (true frame) near contact: beyond the chamfer
+    force_spike_n: float = 35.0  # wrist force that triggers a takeover
+    stall_steps: int = 10  # no depth progress for this many steps near contact is a stall
+    stall_progress_m: float = 0.0005
+    handback_depth_m: float = 0.004  # hand back once the peg is this deep in the hole
+    max_takeover_steps: int = 35  # hand back anyway after this long
+    max_takeovers_per_episode: int = 1
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """Who may take over an actor, and how the actor listens (DESIGN §6)."""
+
+    mode: str = "none"  # "none" | "scripted" | "teleop" | "stub" (teleop driven by `script`)
+    script: str = ""  # JSON-lines event script for mode "stub"
+    # lockstep: the actor waits for the operator's reply to each state (simulation speed);
+    # otherwise the actor steps at the control rate on the wall clock (a person at a cell).
+    lockstep: bool = True
+    reply_timeout_s: float = 2.0  # lockstep: give up waiting for a reply after this long
+    deadline_s: float = 0.25  # operator messages older than this (wall clock) are stale
+    teleop_speed: float = 0.5  # normalized action per held key
+    window: bool = True  # teleop: show the pygame window (SDL's dummy driver when headless)
+    takeover_overhead_s: float = 3.0  # human cell time per takeover beyond its duration
+    label_s: float = 2.0  # human cell time per success/failure label
+    estop_clear_s: float = 30.0  # human cell time to inspect and clear an E-stop
+    estop_wait_s: float = 60.0  # an actor waits this long (wall) for an E-stop clear, then halts
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+
+@dataclass(frozen=True)
 class HilConfig:
     """Root of every config file."""
 
@@ -208,6 +245,7 @@ class HilConfig:
     actor: ActorConfig = field(default_factory=ActorConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     block: BlockConfig = field(default_factory=BlockConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:

@@ -18,10 +18,15 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "STEP_TOPIC", "EPISODE_TOPIC"]
+from hil.events import AuthorityEvent, HumanCharge
+
+__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "STEP_TOPIC",
+           "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC"]
 
 STEP_TOPIC = "/hil/step"
 EPISODE_TOPIC = "/hil/episode"
+AUTHORITY_TOPIC = "/hil/authority"  # hil.events.AuthorityEvent
+CHARGE_TOPIC = "/hil/charge"  # hil.events.HumanCharge
 
 
 @dataclass(frozen=True)
@@ -42,7 +47,8 @@ class StepRecord:
     projection_delta: list[float]
     projection_flags: list[str]
     phase: str
-    intervened: bool
+    intervened: bool  # the operator's action was sent this step
+    authority: str  # "policy" | "operator" | "estop": who commanded this step
     reward: float
     reward_terms: dict[str, float]
     success: bool  # the evaluator's verdict after the step
@@ -65,6 +71,9 @@ class EpisodeRecord:
     return_: float
     checkpoint_versions: list[int]
     params: dict[str, Any]
+    takeovers: int = 0
+    intervention_steps: int = 0
+    estop_steps: int = 0
 
 
 def _schema(cls: type) -> bytes:
@@ -85,6 +94,11 @@ class EpisodeWriter:
         ep_schema = self._w.register_schema("hil.EpisodeRecord", "jsonschema", _schema(EpisodeRecord))
         self._step_ch = self._w.register_channel(STEP_TOPIC, "json", step_schema)
         self._ep_ch = self._w.register_channel(EPISODE_TOPIC, "json", ep_schema)
+        self._event_ch = {
+            cls: self._w.register_channel(topic, "json", self._w.register_schema(f"hil.{cls.__name__}", "jsonschema",
+                                                                                  _schema(cls)))
+            for cls, topic in ((AuthorityEvent, AUTHORITY_TOPIC), (HumanCharge, CHARGE_TOPIC))
+        }
         self._seq = 0
         self.closed = False
 
@@ -95,6 +109,10 @@ class EpisodeWriter:
 
     def write_step(self, record: StepRecord) -> None:
         self._add(self._step_ch, record, int(record.cell_time_s * 1e9))
+
+    def write_event(self, record: Any, t_ns: int) -> None:
+        """An AuthorityEvent or HumanCharge, at cell time t_ns."""
+        self._add(self._event_ch[type(record)], record, t_ns)
 
     def close(self, summary: EpisodeRecord | None = None, t_ns: int = 0) -> None:
         if self.closed:
@@ -107,19 +125,21 @@ class EpisodeWriter:
         self.closed = True
 
 
-def read_episode(path: Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
-    """All step messages (in file order) and the episode record (None if the file was cut short)."""
-    steps: list[dict[str, Any]] = []
-    summary = None
+def read_topics(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """topic → messages in file order; a truncated file yields every complete message before the cut."""
+    out: dict[str, list[dict[str, Any]]] = {}
     with open(path, "rb") as f:
         reader = NonSeekingReader(f, validate_crcs=True)
         try:
             for _, channel, message in reader.iter_messages(log_time_order=False):
-                payload = json.loads(message.data)
-                if channel.topic == STEP_TOPIC:
-                    steps.append(payload)
-                elif channel.topic == EPISODE_TOPIC:
-                    summary = payload
+                out.setdefault(channel.topic, []).append(json.loads(message.data))
         except (McapError, EOFError, ValueError):
             pass  # truncated: keep every complete message before the cut
-    return steps, summary
+    return out
+
+
+def read_episode(path: Path) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+    """All step messages (in file order) and the episode record (None if the file was cut short)."""
+    topics = read_topics(path)
+    episodes = topics.get(EPISODE_TOPIC, [])
+    return topics.get(STEP_TOPIC, []), (episodes[-1] if episodes else None)

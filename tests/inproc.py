@@ -3,12 +3,15 @@
 
 def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0):
     """A block in one process over the in-process bus: the learner in a thread, then each
-    actor (id, out folder, steps, seed) in turn. Returns (learner counters, actor statuses)."""
+    actor (id, out folder, steps, seed) in turn, with its operator in a thread when
+    cfg.operator.mode names one. Returns (learner counters, actor statuses); operator
+    statuses are in `run_in_process_block.operators` (one per actor)."""
     import threading
     import time
 
     from hil.actors.process import run_actor
     from hil.learner.process import run_learner
+    from hil.operator.process import run_operator
     from hil.transport import Bus
 
     bus = Bus()
@@ -18,9 +21,23 @@ def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0):
         "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: stop["v"])))
     learner.start()
     time.sleep(0.3)
+    run_in_process_block.operators = []
     try:
-        statuses = [run_actor(cfg, aid, out, steps, seed=seed, bus=bus, drain_timeout_s=drain_timeout_s)
-                    for aid, out, steps, seed in actors]
+        statuses = []
+        for aid, out, steps, seed in actors:
+            op_thread, op_stop, op_result = None, {"v": False}, {}
+            if cfg.operator.mode != "none":
+                op_thread = threading.Thread(target=lambda a=aid: op_result.setdefault("s", run_operator(
+                    cfg, a, cfg.operator.mode, tmp_path / "operators" / a, bus=bus, stop=lambda: op_stop["v"])))
+                op_thread.start()
+                time.sleep(0.2)
+            try:
+                statuses.append(run_actor(cfg, aid, out, steps, seed=seed, bus=bus, drain_timeout_s=drain_timeout_s))
+            finally:
+                op_stop["v"] = True
+                if op_thread is not None:
+                    op_thread.join(timeout=30)
+                    run_in_process_block.operators.append(op_result.get("s"))
     finally:
         stop["v"] = True
         learner.join(timeout=120)

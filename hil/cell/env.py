@@ -350,6 +350,18 @@ class InsertionCellEnv(gym.Env):
             self.cfg.evaluator,
         )
 
+    def true_state(self) -> np.ndarray:
+        """The state vector (25,) with the fixture at its true pose: what a person at the cell
+        sees. For supervisors only; policies and rewards never get it."""
+        s = self._state.astype(np.float32)
+        hx, hy, hyaw = self.params.fixture_pose  # type: ignore[union-attr]
+        c, sn = math.cos(hyaw), math.sin(hyaw)
+        dx, dy = float(s[0]) - hx, float(s[1]) - hy
+        s[18:21] = (hx, hy, hyaw)
+        s[21:25] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth,
+                    wrap_square_yaw(self._yaw() - hyaw))
+        return s
+
     # -- for Π_C, rendering, cleanup ------------------------------------------------------------
     def safety_context(self) -> SafetyContext:
         return SafetyContext(

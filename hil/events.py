@@ -1,0 +1,70 @@
+"""Typed events of a block: authority transitions and human-time charges.
+
+The same record is an MCAP message (topic `/hil/authority`, `/hil/charge`), a zenoh
+payload on `events/<proc>` and, later, a budget meter's input. Times: `cell_time_s`
+is the episode's cell clock (step × control period), `wall_time` the sender's
+`time.time()`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from hil.codec import MessageSpec, decode, encode
+
+__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "encode_event", "decode_event"]
+
+# One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
+# and rejected operator messages, which belong on the same audited timeline.
+AUTHORITY_EVENTS = (
+    "intervention_request", "controller_acceptance", "policy_queue_purge", "human_recovery",
+    "handback_request", "handback_approval", "estop", "estop_clear", "label", "rejected", "reply_timeout",
+)
+
+
+@dataclass(frozen=True)
+class AuthorityEvent:
+    actor: str
+    episode: int
+    step: int  # the control step at whose boundary the event took effect
+    kind: str  # one of AUTHORITY_EVENTS
+    role: str  # role of the person (or "actor" for the actor's own acceptance/approval)
+    sender: str
+    seq: int  # the operator message's sequence number (-1 for actor-side events)
+    stamp: float  # the operator message's wall stamp (s), or the actor's clock
+    wall_time: float  # when the actor processed it (s)
+    cell_time_s: float
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class HumanCharge:
+    """Human time spent by role, in cell time (what a real cell would cost)."""
+
+    actor: str
+    episode: int
+    role: str
+    seconds: float
+    reason: str  # "takeover" | "label" | "estop_clear" | ...
+    cell_time_s: float
+
+
+_EVENT = MessageSpec("event", {}, ("type", "record"))
+_TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge}
+
+
+def encode_event(record: AuthorityEvent | HumanCharge) -> bytes:
+    return encode("event", {"type": type(record).__name__, "record": asdict(record)})
+
+
+def decode_event(payload: bytes) -> AuthorityEvent | HumanCharge:
+    from hil.codec import CodecError
+
+    m = decode(payload, _EVENT, max_bytes=64 * 1024).meta
+    cls = _TYPES.get(str(m["type"]))
+    if cls is None or not isinstance(m["record"], dict):
+        raise CodecError("bad_event", f"unknown event type {m['type']!r}")
+    try:
+        return cls(**m["record"])
+    except TypeError as exc:
+        raise CodecError("bad_event", str(exc)) from exc

@@ -1,0 +1,190 @@
+"""Teleop with pygame (keyboard, and a joystick/gamepad when one is connected), and the
+headless stub: the same code path driven by a JSON-lines script of timed events posted
+as real pygame events (under SDL's dummy video driver when there is no display).
+
+Keys (one person may hold every role; each message carries the role it is sent in):
+
+    T  takeover (intervention actor)        H  handback (intervention actor)
+    arrows  move x / y    PgUp / PgDn  move z    Q / E  yaw     (while holding authority)
+    Y  label success (reward labeler)       N  label failure (reward labeler)
+    SPACE  E-stop (safety operator)         C  clear E-stop (safety operator)
+    ESC / window close: quit
+
+Joystick (when connected): left stick x / y, right stick vertical z, buttons
+0 takeover, 1 handback, 2 E-stop, 3 clear E-stop.
+
+Stub script lines (JSON): {"step": 12, "key": "t"} fires when the actor's state reaches
+step 12 (of "episode", default 1); {"t": 1.5, "key": "t"} fires 1.5 s after start.
+"action": "press" (default) | "down" | "up". Tampering, for tests of the actor's checks:
+"stamp_shift_s": -1.0 stamps the message it produces 1 s older; "seq_shift": -2 gives
+it a sequence number 2 below the last one (out of order).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from hil.config import OperatorConfig
+from hil.operator.protocol import ActorState, OperatorMessage
+
+__all__ = ["KEY_HELP", "StubScript", "StubEvent", "TeleopCore", "load_stub_script"]
+
+KEY_HELP = __doc__.split("Keys", 1)[1].split("Stub script", 1)[0]
+
+_COMMANDS = {"t": ("takeover", "intervention_actor"), "h": ("handback", "intervention_actor"),
+             "y": ("label", "reward_labeler"), "n": ("label", "reward_labeler"),
+             "space": ("estop", "safety_operator"), "c": ("estop_clear", "safety_operator")}
+_MOVES = {"right": (0, 1.0), "left": (0, -1.0), "up": (1, 1.0), "down": (1, -1.0),
+          "page up": (2, 1.0), "page down": (2, -1.0), "q": (3, 1.0), "e": (3, -1.0)}
+_BUTTONS = {0: "t", 1: "h", 2: "space", 3: "c"}
+
+
+@dataclass(frozen=True)
+class StubEvent:
+    key: str
+    action: str = "press"  # "press" | "down" | "up"
+    step: int | None = None
+    episode: int = 1
+    t: float | None = None
+    stamp_shift_s: float = 0.0
+    seq_shift: int = 0
+
+
+def load_stub_script(path: str | Path) -> list[StubEvent]:
+    events = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        try:
+            raw = json.loads(line)
+            ev = StubEvent(**raw)
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise ValueError(f"{path}:{n}: not a stub event ({exc}): {line}") from exc
+        if (ev.step is None) == (ev.t is None):
+            raise ValueError(f"{path}:{n}: give exactly one of 'step' or 't'")
+        if ev.action not in ("press", "down", "up"):
+            raise ValueError(f"{path}:{n}: action must be press, down or up")
+        events.append(ev)
+    return events
+
+
+class StubScript:
+    """Posts the script's events as real pygame KEYDOWN/KEYUP events when they are due."""
+
+    def __init__(self, events: list[StubEvent], start: float) -> None:
+        self.pending = list(events)
+        self.start = start
+        self._release: list = []
+
+    def post_due(self, state: ActorState | None, now: float) -> None:
+        import pygame
+
+        for code in self._release:  # a "press" releases on the next tick
+            pygame.event.post(pygame.event.Event(pygame.KEYUP, key=code, mod=0))
+        self._release = []
+        keep = []
+        for ev in self.pending:
+            due = (ev.t is not None and now - self.start >= ev.t) or (
+                ev.step is not None and state is not None and
+                (state.episode, state.step) >= (ev.episode, ev.step))
+            if not due:
+                keep.append(ev)
+                continue
+            code = pygame.key.key_code(ev.key)
+            extra = {"hil_stamp_shift": ev.stamp_shift_s, "hil_seq_shift": ev.seq_shift}
+            if ev.action in ("press", "down"):
+                pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=code, mod=0, **extra))
+            if ev.action == "up":
+                pygame.event.post(pygame.event.Event(pygame.KEYUP, key=code, mod=0))
+            if ev.action == "press":
+                self._release.append(code)
+        self.pending = keep
+
+
+class TeleopCore:
+    """pygame events → operator messages for one actor. `tick(state)` once per control tick."""
+
+    def __init__(self, sender: str, cfg: OperatorConfig, clock: Callable[[], float] = time.time) -> None:
+        import pygame
+
+        self.pg, self.sender, self.cfg, self.clock = pygame, sender, cfg, clock
+        os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+        pygame.display.init()
+        pygame.joystick.init()
+        self.joystick = pygame.joystick.Joystick(0) if pygame.joystick.get_count() else None
+        self.joystick_note = (f"joystick: {self.joystick.get_name()}" if self.joystick else
+                              "no joystick connected: keyboard only")
+        self.seq = 0
+        self.held: set[str] = set()
+        self.holding = False
+        self.quit = False
+        self.sent: list[OperatorMessage] = []
+        self.key_events: list[tuple[float, str]] = []  # (wall time of the pygame event, key) for latency
+
+    def _msg(self, kind: str, role: str, reply_to: int, action=None, label: str = "",
+             stamp_shift: float = 0.0, seq_shift: int = 0) -> OperatorMessage:
+        self.seq += 1
+        msg = OperatorMessage(self.sender, self.seq + seq_shift, self.clock() + stamp_shift, role, kind, reply_to,
+                              action, label)
+        self.sent.append(msg)
+        return msg
+
+    def tick(self, state: ActorState | None) -> list[OperatorMessage]:
+        """Read this tick's pygame events; the messages to publish (lockstep: always ≥ 1)."""
+        pg = self.pg
+        reply_to = state.step if state is not None else -1
+        if state is not None and state.authority != "operator" and self.holding and state.step > 0:
+            self.holding = False  # the actor ended the takeover (E-stop, episode end)
+        out: list[OperatorMessage] = []
+        for ev in pg.event.get():
+            if ev.type == pg.QUIT:
+                self.quit = True
+            elif ev.type in (pg.KEYDOWN, pg.KEYUP):
+                name = pg.key.name(ev.key)
+                if ev.type == pg.KEYUP:
+                    self.held.discard(name)
+                    continue
+                if name == "escape":
+                    self.quit = True
+                    continue
+                self.key_events.append((self.clock(), name))
+                self.held.add(name)
+                out.extend(self._command(name, reply_to, getattr(ev, "hil_stamp_shift", 0.0),
+                                         getattr(ev, "hil_seq_shift", 0)))
+            elif ev.type == pg.JOYBUTTONDOWN and ev.button in _BUTTONS:
+                self.key_events.append((self.clock(), _BUTTONS[ev.button]))
+                out.extend(self._command(_BUTTONS[ev.button], reply_to))
+        if self.holding and not any(m.kind == "handback" for m in out):
+            out.append(self._msg("action", "intervention_actor", reply_to, self._action()))
+        if not out and state is not None:  # lockstep: every state gets a reply
+            out.append(self._msg("watch", "supervisor", reply_to))
+        return out
+
+    def _command(self, name: str, reply_to: int, stamp_shift: float = 0.0, seq_shift: int = 0) -> list[OperatorMessage]:
+        if name not in _COMMANDS:
+            return []
+        kind, role = _COMMANDS[name]
+        if kind == "takeover":
+            self.holding = True
+        elif kind == "handback":
+            self.holding = False
+        label = {"y": "success", "n": "failure"}.get(name, "")
+        return [self._msg(kind, role, reply_to, label=label, stamp_shift=stamp_shift, seq_shift=seq_shift)]
+
+    def _action(self) -> tuple[float, float, float, float]:
+        a = [0.0, 0.0, 0.0, 0.0]
+        for name in self.held:
+            if name in _MOVES:
+                i, sign = _MOVES[name]
+                a[i] += sign * self.cfg.teleop_speed
+        if self.joystick is not None:  # left stick x / y, right stick vertical z; screen y points down
+            for axis, i, sign in ((0, 0, 1.0), (1, 1, -1.0), (3, 2, -1.0)):
+                v = self.joystick.get_axis(axis) if axis < self.joystick.get_numaxes() else 0.0
+                a[i] += sign * self.cfg.teleop_speed * v if abs(v) > 0.1 else 0.0
+        return tuple(max(-1.0, min(1.0, v)) for v in a)  # type: ignore[return-value]
