@@ -155,6 +155,12 @@ def _cell_slices(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     from hil.config import ConfigError
 
+    argv = sys.argv[1:] if argv is None else argv
+    passthrough = {"actor": "hil.actors.process", "learner": "hil.learner.process", "operator": "hil.operator.process"}
+    if argv and argv[0] in passthrough:  # process commands own their arguments (and --help)
+        import importlib
+
+        return importlib.import_module(passthrough[argv[0]]).main(argv[1:])
     args = build_parser().parse_args(argv)
     handlers = {("cell", "check"): _cell_check, ("cell", "slices"): _cell_slices}
     try:

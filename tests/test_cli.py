@@ -59,3 +59,16 @@ def test_subpackages_import_and_stdlib_operator_is_not_shadowed():
     r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
                        env={**os.environ, "PYTHONSAFEPATH": "1"})
     assert r.returncode == 0 and "hil.operator" in r.stdout, r.stderr
+
+
+def test_operator_help_lists_the_teleop_keys(capsys):
+    import pytest
+
+    from hil.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["operator", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for key in ("takeover", "handback", "E-stop", "clear E-stop", "scripted", "stub"):
+        assert key in out
