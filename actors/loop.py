@@ -69,7 +69,8 @@ class ActorLoop:
                  slot: PolicySlot, out_dir: Path | None, transport: Transport | None = None, keys: Keys | None = None,
                  learner_cfg: LearnerConfig | None = None, deterministic: bool = False, seed: int = 0,
                  clock: Callable[[], float] = time.monotonic, gate: AuthorityGate | None = None,
-                 operator_cfg: OperatorConfig | None = None) -> None:
+                 operator_cfg: OperatorConfig | None = None, reward_model=None, reward_version: str = "",
+                 success_weight: float = 0.0) -> None:
         self.id, self.env, self.cfg, self.safety, self.base, self.slot = actor_id, env, cfg, safety, base, slot
         # The cell (or a generic env's adapter) answers safety_context() and protective_stop().
         self.cell = env if hasattr(env, "safety_context") else env.unwrapped
@@ -86,7 +87,9 @@ class ActorLoop:
         self.halt_inbox: queue.Queue = queue.Queue()
         self.outbox: Outbox | None = None
         self.gate, self.op_cfg = gate, operator_cfg or OperatorConfig()
-        self.authority_log: list = []  # every AuthorityEvent / HumanCharge of this actor
+        self.authority_log: list = []  # every AuthorityEvent / HumanCharge / RewardEvent of this actor
+        # The classifier (hil.rewards.runtime.ClassifierReward) supplies the success part of the reward.
+        self.reward_model, self.reward_version, self.success_weight = reward_model, reward_version, success_weight
         self.first_operator_send_at: float | None = None
         if gate is not None and (transport is None or keys is None):
             raise ValueError("an operator gate needs a transport (the operator talks over it)")
@@ -155,6 +158,11 @@ class ActorLoop:
             intervened = authority == "operator"
             ep.count(authority)
             record = info["record"]
+            prob = -1.0
+            if self.reward_model is not None:
+                prob = self.reward_model.probability({k: v for k, v in obs2.items() if k != "state"})
+                decided = self.reward_model.observe(episode, t, prob, bool(info["is_success"]), t * self._control_period)
+                reward = float(reward) + self.success_weight * (float(decided) - record.reward_terms.success)
             state2 = obs2["state"]
             self._frames = {k: v for k, v in obs2.items() if k != "state"}
             base2 = self.base(state2)
@@ -169,7 +177,7 @@ class ActorLoop:
                     phase=base.phase, intervened=intervened, authority=authority, reward=float(reward),
                     reward_terms=asdict(record.reward_terms), success=bool(info["is_success"]),
                     terminated=bool(terminated), truncated=bool(truncated or quota_hit), verdict_reason=record.verdict.reason, force_n=record.force_n,
-                    checkpoint_version=self.slot.version))
+                    checkpoint_version=self.slot.version, classifier_prob=prob, reward_version=self.reward_version))
                 self.stats.mcap_steps += 1
             if authority != "estop":  # E-stop steps are nobody's action: kept out of replay
                 self._buffer.append((pobs, policy_action, reward, pobs2, terminated, truncated or quota_hit,
@@ -185,15 +193,17 @@ class ActorLoop:
             if terminated or truncated or quota_hit or self._halt_requested():
                 break
         self._flush()
+        if self.reward_model is not None and record is not None:
+            self.reward_model.end_episode(episode, t, prob, bool(info["is_success"]), t * self._control_period)
         if self.gate is not None:
             self.gate.at(episode, t, t * self._control_period)
             self.gate.end_episode()
-            self._record_authority(writer)
+        self._record_authority(writer)
         params = asdict(self.cell.params) if getattr(self.cell, "params", None) is not None else {}
         success = bool(info["is_success"])
         summary = EpisodeRecord(self.id, episode, seed, params.get("slice", ""), t, success,
                                 record.verdict.reason if record else "", ret, sorted(versions), params,
-                                ep.takeovers, ep.operator_steps, ep.estop_steps)
+                                ep.takeovers, ep.operator_steps, ep.estop_steps, self.reward_version)
         if writer:
             writer.close(summary, t_ns=int(t * self._control_period * 1e9))
         self.stats.episodes += 1
@@ -241,7 +251,11 @@ class ActorLoop:
         self.transport.publish(self.keys.state(self.id), msg.to_bytes())
 
     def _record_authority(self, writer) -> None:
-        for rec in self.gate.drain_records():
+        """Authority events, human charges and reward events to MCAP and `events/<actor>`."""
+        records = self.gate.drain_records() if self.gate is not None else []
+        if self.reward_model is not None:
+            records += self.reward_model.drain_events()
+        for rec in records:
             self.authority_log.append(rec)
             if writer:
                 writer.write_event(rec, int(rec.cell_time_s * 1e9))
@@ -277,7 +291,8 @@ class ActorLoop:
                 reward=np.array(cols[2], np.float32), next_obs=np.stack(cols[3]).astype(np.float32),
                 terminated=np.array(cols[4], np.uint8), truncated=np.array(cols[5], np.uint8),
                 intervened=np.array(cols[6], np.uint8), success=np.array(cols[7], np.uint8),
-                episode=np.array(cols[8], np.int64), step=np.array(cols[9], np.int64), sent_at=time.time()).to_bytes()
+                episode=np.array(cols[8], np.int64), step=np.array(cols[9], np.int64), sent_at=time.time(),
+                reward_version=self.reward_version).to_bytes()
 
         self.outbox.send(payload, len(rows))
 
@@ -312,7 +327,18 @@ class ActorLoop:
             "projection_counts": dict(self.safety.counts), "estop_steps": self.stats.estop_steps,
             "operator": dict(self.gate.counts) if self.gate else {},
             "operator_rejected": dict(self.gate.rejections.counts) if self.gate else {},
+            "reward_version": self.reward_version,
+            "reward_events": self._reward_event_counts(),
+            "classifier_disagreement": self.reward_model.monitor.disagreements if self.reward_model else 0,
+            "classifier_steps": self.reward_model.monitor.total if self.reward_model else 0,
         }
+
+    def _reward_event_counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for rec in self.authority_log:
+            if type(rec).__name__ == "RewardEvent":
+                out[rec.kind] = out.get(rec.kind, 0) + 1
+        return out
 
     def _halt_requested(self) -> bool:
         if not self.halt_inbox.empty():

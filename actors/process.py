@@ -13,6 +13,8 @@ import torch
 
 from hil.actors.authority import AuthorityGate
 from hil.actors.build import CELL_ID, make_components
+from hil.rewards.frames import CAMERAS
+from hil.rewards.runtime import ClassifierReward, reward_version
 from hil.actors.loop import ActorLoop
 from hil.config import ConfigError, HilConfig, load_config
 from hil.keys import Keys
@@ -32,9 +34,15 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
         if cfg.actor.env_id != CELL_ID:
             raise ValueError("operators supervise the insertion cell only (operator.mode must be 'none')")
         gate = AuthorityGate(actor_id, cfg.operator)
+    reward_model = None
+    if cfg.reward.classifier:
+        if set(CAMERAS) - set(cfg.cell.cameras.names):
+            raise ValueError("reward.classifier needs cell.cameras.names = [\"front\", \"wrist\"]")
+        reward_model = ClassifierReward(cfg.reward.classifier, cfg.reward, actor_id)
     loop = ActorLoop(actor_id, env, cfg.actor, safety, base, slot, out / "episodes", transport,
                      Keys(cfg.transport.block), cfg.learner, deterministic=False, seed=seed, gate=gate,
-                     operator_cfg=cfg.operator)
+                     operator_cfg=cfg.operator, reward_model=reward_model, reward_version=reward_version(cfg),
+                     success_weight=cfg.cell.reward.success)
     stop = {"flag": False}
 
     def on_signal(signum, frame):  # finish the current step, close the record, then leave

@@ -80,6 +80,16 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     n = cfg.block.actors
     if n < 1:
         raise BlockError("block.actors must be at least 1")
+    if cfg.reward.classifier:  # refuse a classifier the challenge set did not admit, before anything runs
+        from hil.rewards.challenge import AdmissionError, admission
+        from hil.rewards.frames import CAMERAS
+
+        try:
+            admission(Path(cfg.reward.classifier))
+        except AdmissionError as exc:
+            raise BlockError(f"reward classifier refused: {exc}") from exc
+        cameras = tuple(dict.fromkeys((*cfg.cell.cameras.names, *CAMERAS)))
+        cfg = replace(cfg, cell=replace(cfg.cell, cameras=replace(cfg.cell.cameras, names=cameras)))
     block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
     if cfg.block.demo_episodes > 0 and not cfg.block.demos:
         from hil.actors.evaluate import record_demos

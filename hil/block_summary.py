@@ -62,6 +62,9 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
             "rejected": st["rejected"], "drained": st["drained"], "projection_counts": st["projection_counts"],
             "estop_steps": st.get("estop_steps", 0), "operator": st.get("operator", {}),
             "operator_rejected": st.get("operator_rejected", {}), "human_charges_s": st.get("human_charges", {}),
+            "reward_version": st.get("reward_version", ""), "reward_events": st.get("reward_events", {}),
+            "classifier_steps": st.get("classifier_steps", 0),
+            "classifier_disagreement": st.get("classifier_disagreement", 0),
         }
         for (steps_so_far, takeovers, op_steps, length), (_, success) in zip(st.get("interventions", []),
                                                                                st["episode_success"]):
@@ -90,6 +93,16 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
             "match": online == mcap_total - estop_total,
         },
         "interventions": intervention_table(episodes_table),
+        "reward": {
+            "version": learner.get("reward_version", ""),
+            "classifier": cfg.reward.classifier,
+            "actor_versions": sorted({a["reward_version"] for a in actors.values()}),
+            "classifier_disagreement_rate": (sum(a["classifier_disagreement"] for a in actors.values())
+                                             / max(1, sum(a["classifier_steps"] for a in actors.values()))),
+            "events": {k: sum(a["reward_events"].get(k, 0) for a in actors.values())
+                       for k in ("ambiguity_band", "episode_conflict")},
+            "refused_batches": learner["rejected"].get("reward_version", 0),
+        },
         "human_time_s": {role: sum(a["human_charges_s"].get(role, 0.0) for a in actors.values())
                          for role in sorted({r for a in actors.values() for r in a["human_charges_s"]})},
         "learner": {"updates": learner["updates"], "final_version": learner["version"],
@@ -104,6 +117,10 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
     c = summary["evaluation"]["candidate"]
     echo(f"transitions: sent {summary['transitions']['sent']}, received {online} after de-duplication, "
          f"MCAP steps {mcap_total} ({'match' if summary['transitions']['match'] else 'MISMATCH'})")
+    rw = summary["reward"]
+    echo(f"reward version {rw['version']} ({'classifier ' + rw['classifier'] if rw['classifier'] else 'terms'})"
+         + (f": classifier/evaluator disagreement {rw['classifier_disagreement_rate']:.3f}, "
+            f"ambiguity events {rw['events']}" if rw["classifier"] else ""))
     iv = summary["interventions"]
     if iv["takeovers"]:
         echo(f"interventions: {iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps "

@@ -129,6 +129,9 @@ def add_commands(sub, add_config_args) -> None:
     learner = sub.add_parser("learner", help="the learner process (started by `hil block run`)", add_help=False)
     learner.set_defaults(handler=lambda a: __import__("hil.learner.process", fromlist=["main"]).main(a.rest))
     learner.add_argument("rest", nargs=argparse.REMAINDER)
+    from hil.rewards.commands import add_reward_commands
+
+    add_reward_commands(sub, add_config_args)
     op = sub.add_parser("operator", help="attach a supervisor (scripted, teleop, stub) to an actor", add_help=False)
     op.set_defaults(handler=lambda a: __import__("hil.operator.process", fromlist=["main"]).main(a.rest))
     op.add_argument("rest", nargs=argparse.REMAINDER)

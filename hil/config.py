@@ -33,6 +33,8 @@ __all__ = [
     "BlockConfig",
     "SupervisorConfig",
     "OperatorConfig",
+    "ChallengeLimits",
+    "RewardConfig",
     "HilConfig",
     "from_dict",
     "to_dict",
@@ -237,6 +239,32 @@ class OperatorConfig:
 
 
 @dataclass(frozen=True)
+class ChallengeLimits:
+    """Largest false-positive rate allowed per challenge category, and the held-out TPR floor."""
+
+    held_out: float = 0.02
+    partial: float = 0.05
+    near_miss: float = 0.05
+    reset: float = 0.01
+    camera_shift: float = 0.05
+    lighting: float = 0.05
+    occlusion: float = 0.05
+    min_tpr: float = 0.6
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Where reward comes from (DESIGN §8). With a classifier, its thresholded success
+    replaces the success term of the shaped reward; the evaluator still judges success."""
+
+    classifier: str = ""  # an admitted classifier file; "" = reward from the terms alone
+    target_fpr: float = 0.01  # threshold choice on held-out negatives (hil reward train)
+    ambiguity_band: tuple[float, float] = (0.3, 0.7)  # a probability inside raises a reward-ambiguity event
+    disagreement_window: int = 200  # steps in the rolling classifier/evaluator disagreement rate
+    limits: ChallengeLimits = field(default_factory=ChallengeLimits)
+
+
+@dataclass(frozen=True)
 class HilConfig:
     """Root of every config file."""
 
@@ -246,6 +274,7 @@ class HilConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     block: BlockConfig = field(default_factory=BlockConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 from hil.codec import MessageSpec, decode, encode
 
-__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "encode_event", "decode_event"]
+__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "encode_event", "decode_event"]
 
 # One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
 # and rejected operator messages, which belong on the same audited timeline.
@@ -49,15 +49,30 @@ class HumanCharge:
     cell_time_s: float
 
 
+@dataclass(frozen=True)
+class RewardEvent:
+    """A reward-ambiguity event: a classifier probability inside the ambiguity band, or a
+    classifier/evaluator conflict at episode end."""
+
+    actor: str
+    episode: int
+    step: int
+    kind: str  # "ambiguity_band" | "episode_conflict"
+    probability: float
+    evaluator_success: bool
+    disagreement_rate: float  # rolling, over RewardConfig.disagreement_window steps
+    cell_time_s: float
+
+
 _EVENT = MessageSpec("event", {}, ("type", "record"))
-_TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge}
+_TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge, "RewardEvent": RewardEvent}
 
 
-def encode_event(record: AuthorityEvent | HumanCharge) -> bytes:
+def encode_event(record: AuthorityEvent | HumanCharge | RewardEvent) -> bytes:
     return encode("event", {"type": type(record).__name__, "record": asdict(record)})
 
 
-def decode_event(payload: bytes) -> AuthorityEvent | HumanCharge:
+def decode_event(payload: bytes) -> AuthorityEvent | HumanCharge | RewardEvent:
     from hil.codec import CodecError
 
     m = decode(payload, _EVENT, max_bytes=64 * 1024).meta

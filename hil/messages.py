@@ -51,6 +51,7 @@ class TransitionBatch:
     episode: np.ndarray  # (n,) int64
     step: np.ndarray  # (n,) int64
     sent_at: float = 0.0  # sender's wall clock (s) at publish: transport latency and data age
+    reward_version: str = ""  # hash of the reward spec the rewards were computed under
 
     def __len__(self) -> int:
         return int(self.reward.shape[0])
@@ -58,7 +59,8 @@ class TransitionBatch:
     def to_bytes(self) -> bytes:
         tensors = {k: getattr(self, k) for k in ("obs", "next_obs", "action", "reward", "episode", "step", *_FLAGS)}
         return encode("transitions", {"actor": self.actor, "seq": self.seq, "sent_at": self.sent_at,
-                                      "checkpoint_version": self.checkpoint_version}, tensors)
+                                      "checkpoint_version": self.checkpoint_version,
+                                      "reward_version": self.reward_version}, tensors)
 
     @classmethod
     def from_bytes(cls, payload: bytes, obs_dim: int, act_dim: int, max_bytes: int = 64 << 20) -> "TransitionBatch":
@@ -68,7 +70,7 @@ class TransitionBatch:
             if not np.all(np.isfinite(t[k])):
                 raise CodecError("nonfinite", f"{k} holds NaN/inf")
         return cls(str(m["actor"]), int(m["seq"]), int(m["checkpoint_version"]), **t,
-                   sent_at=float(m.get("sent_at", 0.0)))
+                   sent_at=float(m.get("sent_at", 0.0)), reward_version=str(m.get("reward_version", "")))
 
 
 _ACK = MessageSpec("ack", {}, ("learner", "persisted", "arrived", "updates", "received"))

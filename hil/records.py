@@ -18,15 +18,16 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from hil.events import AuthorityEvent, HumanCharge
+from hil.events import AuthorityEvent, HumanCharge, RewardEvent
 
 __all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "STEP_TOPIC",
-           "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC"]
+           "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC"]
 
 STEP_TOPIC = "/hil/step"
 EPISODE_TOPIC = "/hil/episode"
 AUTHORITY_TOPIC = "/hil/authority"  # hil.events.AuthorityEvent
 CHARGE_TOPIC = "/hil/charge"  # hil.events.HumanCharge
+REWARD_EVENT_TOPIC = "/hil/reward_event"  # hil.events.RewardEvent
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,8 @@ class StepRecord:
     verdict_reason: str
     force_n: float
     checkpoint_version: int
+    classifier_prob: float = -1.0  # the success classifier's probability (-1: no classifier)
+    reward_version: str = ""
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,7 @@ class EpisodeRecord:
     takeovers: int = 0
     intervention_steps: int = 0
     estop_steps: int = 0
+    reward_version: str = ""
 
 
 def _schema(cls: type) -> bytes:
@@ -97,7 +101,8 @@ class EpisodeWriter:
         self._event_ch = {
             cls: self._w.register_channel(topic, "json", self._w.register_schema(f"hil.{cls.__name__}", "jsonschema",
                                                                                   _schema(cls)))
-            for cls, topic in ((AuthorityEvent, AUTHORITY_TOPIC), (HumanCharge, CHARGE_TOPIC))
+            for cls, topic in ((AuthorityEvent, AUTHORITY_TOPIC), (HumanCharge, CHARGE_TOPIC),
+                               (RewardEvent, REWARD_EVENT_TOPIC))
         }
         self._seq = 0
         self.closed = False

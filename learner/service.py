@@ -58,6 +58,9 @@ class LearnerService:
         self.normalized = False
         self.resumed_from: int | None = None  # policy version of the state resumed from
         self.resumed_transitions = 0
+        from hil.rewards.runtime import reward_version
+
+        self.reward_version = reward_version(cfg)
         if demos is not None:
             self.replay.add_demos(demos)
         self._resume()
@@ -101,6 +104,10 @@ class LearnerService:
                                                    self.cfg.transport.max_message_bytes)
             except CodecError as exc:
                 self.rejections.add(key, exc)
+                continue
+            if batch.reward_version != self.reward_version:  # a block never mixes reward versions
+                self.rejections.add(key, CodecError("reward_version", f"batch from {batch.actor} has reward "
+                                                    f"{batch.reward_version!r}, this block {self.reward_version!r}"))
                 continue
             got += self.replay.ingest(batch)
         return got
@@ -180,6 +187,7 @@ class LearnerService:
             "intervened": self.replay.intervened, "demo_size": len(self.replay.demo),
             "updates": self.agent.critic_updates, "version": self.version,
             "rejected": dict(self.rejections.counts), "resumed_from": self.resumed_from,
+            "reward_version": self.reward_version,
             "resumed_transitions": self.resumed_transitions,
             "incarnation": self.incarnation,
         }

@@ -1,0 +1,154 @@
+"""The success classifier: a small CNN over the front and wrist cameras (`hil reward train`).
+
+Input: (B, 2, 64, 64, 3) uint8 frames → (B, 6, 64, 64) float in [0, 1]. Three strided
+convolutions and a global average pool keep inference well under a millisecond per
+step on one core. The decision threshold is chosen on a held-out split (by episode)
+for a target false-positive rate. Saved as safetensors with a model card (JSON).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import safetensors.torch as sttorch
+import torch
+from torch import nn
+
+from hil.policy import atomic_write_bytes
+from hil.rewards.frames import CATEGORIES, FrameSet
+
+__all__ = ["RewardCNN", "TrainConfig", "ModelCard", "train_classifier", "save_classifier", "load_classifier",
+           "choose_threshold", "file_sha256"]
+
+
+class RewardCNN(nn.Module):
+    def __init__(self, width: int = 16) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(6, width, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(2 * width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
+            nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(2 * width, 1))
+        self.width = width
+
+    @staticmethod
+    def prepare(images: np.ndarray) -> torch.Tensor:
+        """(B, 2, H, W, 3) uint8 → (B, 6, H, W) float32."""
+        x = torch.from_numpy(np.ascontiguousarray(images))
+        b, c, h, w, _ = x.shape
+        return x.permute(0, 1, 4, 2, 3).reshape(b, c * 3, h, w).float().div_(255.0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).squeeze(-1)
+
+    @torch.no_grad()
+    def probability(self, images: np.ndarray) -> np.ndarray:
+        return torch.sigmoid(self(self.prepare(images))).numpy()
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 8
+    batch_size: int = 64
+    lr: float = 1e-3
+    held_out_fraction: float = 0.25  # of episodes
+    target_fpr: float = 0.01  # on held-out negatives
+    exclude_categories: tuple[str, ...] = ()  # e.g. ("near_miss", "partial") for a deliberately weak model
+    seed: int = 0
+    width: int = 16
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    data_hash: str
+    label_policy: str
+    threshold: float
+    target_fpr: float
+    held_out: dict  # fpr, tpr, negatives, positives
+    train: dict  # TrainConfig as a dict, samples per category
+    width: int
+
+
+def choose_threshold(neg_scores: np.ndarray, target_fpr: float) -> float:
+    """The lowest threshold whose false-positive rate on these negatives is ≤ target."""
+    if len(neg_scores) == 0:
+        return 0.5
+    s = np.sort(neg_scores)[::-1]
+    allowed = int(np.floor(target_fpr * len(s)))  # negatives that may score at or above it
+    return float(min(1.0, np.nextafter(s[allowed], 1.0))) if allowed < len(s) else 0.0
+
+
+def _rates(p: np.ndarray, y: np.ndarray, thr: float) -> dict:
+    pos, neg = y == 1, y == 0
+    return {"fpr": float((p[neg] >= thr).mean()) if neg.any() else 0.0,
+            "tpr": float((p[pos] >= thr).mean()) if pos.any() else float("nan"),
+            "negatives": int(neg.sum()), "positives": int(pos.sum())}
+
+
+def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[RewardCNN, ModelCard]:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    episodes = np.unique(data.episode)
+    held = rng.choice(episodes, max(1, int(round(cfg.held_out_fraction * len(episodes)))), replace=False)
+    held_mask = np.isin(data.episode, held)
+    train_mask = ~held_mask
+    for name in cfg.exclude_categories:  # left out entirely: the model and its threshold never see them
+        train_mask &= data.category != CATEGORIES.index(name)
+        held_mask &= data.category != CATEGORIES.index(name)
+    train, val = data.subset(train_mask), data.subset(held_mask)
+    model = RewardCNN(cfg.width)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    y = torch.from_numpy(train.label.astype(np.float32))
+    pos_weight = torch.tensor(max(1.0, float((y == 0).sum()) / max(1.0, float(y.sum()))))
+    loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
+    n = len(train)
+    for epoch in range(cfg.epochs):
+        order = rng.permutation(n)
+        total = 0.0
+        for i in range(0, n, cfg.batch_size):
+            idx = order[i:i + cfg.batch_size]
+            x = RewardCNN.prepare(train.images[idx])
+            if rng.random() < 0.5:  # brightness jitter: the lighting category is not in training
+                x = (x * float(rng.uniform(0.7, 1.3))).clamp_(0, 1)
+            loss = loss_fn(model(x), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        if progress:
+            progress(epoch + 1, cfg.epochs, total / max(1, n))
+    model.eval()
+    p = np.concatenate([model.probability(val.images[i:i + 256]) for i in range(0, len(val), 256)])
+    thr = choose_threshold(p[val.label == 0], cfg.target_fpr)
+    counts = {c: int((train.category == i).sum()) for i, c in enumerate(CATEGORIES)}
+    card = ModelCard(data.data_hash(), data.label_policy, thr, cfg.target_fpr, _rates(p, val.label, thr),
+                     {**asdict(cfg), "samples": counts}, cfg.width)
+    return model, card
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def save_classifier(model: RewardCNN, card: ModelCard, path: Path) -> Path:
+    """Weights to `path` (safetensors, card in its metadata) and the card beside it (.card.json)."""
+    path = Path(path)
+    blob = sttorch.save({k: v.contiguous() for k, v in model.state_dict().items()},
+                        metadata={"card": json.dumps(asdict(card))})
+    atomic_write_bytes(path, blob)
+    atomic_write_bytes(path.with_suffix(".card.json"), json.dumps(asdict(card), indent=2).encode())
+    return path
+
+
+def load_classifier(path: Path) -> tuple[RewardCNN, ModelCard]:
+    data = Path(path).read_bytes()
+    meta = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+    card = ModelCard(**json.loads(meta["card"]))
+    model = RewardCNN(card.width)
+    model.load_state_dict(sttorch.load(data))
+    model.eval()
+    return model, card

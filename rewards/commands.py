@@ -1,0 +1,105 @@
+"""`hil reward collect | train | challenge`: data, classifier and its admission verdict."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["add_reward_commands"]
+
+
+def _progress(label: str):
+    def show(i: int, n: int, *extra) -> None:
+        tail = f"  loss {extra[0]:.4f}" if extra else ""
+        print(f"\r  {label} {i}/{n}{tail}", end="\n" if i == n else "", file=sys.stderr, flush=True)
+    return show
+
+
+def _collect(args) -> int:
+    from hil.config import load_config
+    from hil.rewards.frames import CATEGORIES, collect_frames
+
+    cfg = load_config(args.config, args.overrides)
+    slices = tuple(s for s in args.slices.split(",") if s)
+    data = collect_frames(cfg, slices, args.episodes, seed=args.seed, progress=_progress("episodes"))
+    data.save(args.out)
+    counts = {c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)}
+    print(f"{len(data)} labeled frames ({int(data.label.sum())} success) → {args.out}\n  by category: {counts}\n"
+          f"  label policy: {data.label_policy}")
+    return 0
+
+
+def _train(args) -> int:
+    from hil.config import load_config
+    from hil.rewards.classifier import TrainConfig, save_classifier, train_classifier
+    from hil.rewards.frames import FrameSet
+
+    cfg = load_config(args.config, args.overrides)
+    data = FrameSet.load(args.data)
+    tc = TrainConfig(epochs=args.epochs, target_fpr=cfg.reward.target_fpr, seed=args.seed,
+                     exclude_categories=tuple(c for c in args.exclude.split(",") if c))
+    model, card = train_classifier(data, tc, progress=_progress("epoch"))
+    save_classifier(model, card, args.out)
+    h = card.held_out
+    print(f"threshold {card.threshold:.4f} for target FPR {card.target_fpr:.3f}: held-out FPR {h['fpr']:.4f} "
+          f"({h['negatives']} negatives), TPR {h['tpr']:.3f} ({h['positives']} positives)\n"
+          f"classifier → {args.out} (model card {Path(args.out).with_suffix('.card.json')})")
+    return 0
+
+
+def _challenge(args) -> int:
+    from hil.config import load_config
+    from hil.rewards.challenge import CHALLENGE_CATEGORIES, build_challenge_set, run_challenge, write_verdict
+    from hil.rewards.classifier import load_classifier
+    from hil.rewards.frames import FrameSet
+
+    cfg = load_config(args.config, args.overrides)
+    model, card = load_classifier(args.classifier)
+    if args.set_file and Path(args.set_file).is_file():
+        data = FrameSet.load(args.set_file)
+    else:
+        data = build_challenge_set(cfg, args.episodes, progress=_progress("challenge episodes"))
+        if args.set_file:
+            data.save(args.set_file)
+    result = run_challenge(model, card.threshold, data, cfg.reward.limits)
+    verdict = write_verdict(args.classifier, result)
+    print(f"{'category':<14}{'neg':>6}{'FPR':>8}{'limit':>8}{'pos':>6}{'TPR':>8}  pass")
+    for name in CHALLENGE_CATEGORIES:
+        r = result["categories"][name]
+        tpr = f"{r['tpr']:.3f}" if r["tpr"] is not None else "—"
+        print(f"{name:<14}{r['negatives']:>6}{r['fpr']:>8.3f}{r['fpr_limit']:>8.3f}{r['positives']:>6}{tpr:>8}  "
+              f"{'yes' if r['pass'] else 'NO'}")
+    print(f"{'ADMITTED' if result['admitted'] else 'NOT ADMITTED'} for training blocks → {verdict}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if result["admitted"] else 1
+
+
+def add_reward_commands(sub, add_config_args) -> None:
+    reward = sub.add_parser("reward", help="the learned success classifier: collect, train, challenge",
+                            description="Labeled frames, the success classifier and its false-positive challenge.")
+    rsub = reward.add_subparsers(dest="reward_command", required=True, metavar="STEP")
+    c = rsub.add_parser("collect", help="labeled front/wrist frames from nominal-skill rollouts (evaluator labels)")
+    add_config_args(c)
+    c.add_argument("--out", type=Path, required=True, help="frames file (.safetensors)")
+    c.add_argument("--episodes", type=int, default=40, help="episodes per slice (default 40)")
+    c.add_argument("--slices", default="nominal,tight,tight-offset")
+    c.add_argument("--seed", type=int, default=0)
+    c.set_defaults(handler=_collect)
+    t = rsub.add_parser("train", help="train the CNN; threshold for reward.target_fpr on a held-out split")
+    add_config_args(t)
+    t.add_argument("--data", type=Path, required=True, help="frames from `hil reward collect`")
+    t.add_argument("--out", type=Path, required=True, help="classifier file (.safetensors) + .card.json")
+    t.add_argument("--epochs", type=int, default=8)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--exclude", default="", help="categories left out of training and threshold choice, e.g. near_miss,partial,almost "
+                                                 "(to build a deliberately weak classifier)")
+    t.set_defaults(handler=_train)
+    ch = rsub.add_parser("challenge", help="the false-positive challenge table; admits or refuses the classifier")
+    add_config_args(ch)
+    ch.add_argument("classifier", type=Path)
+    ch.add_argument("--episodes", type=int, default=10, help="rollouts per challenge slice (default 10)")
+    ch.add_argument("--set-file", default="", help="reuse (or save) the generated challenge frames here")
+    ch.add_argument("--json", default="", help="also write the table here")
+    ch.set_defaults(handler=_challenge)

@@ -1,0 +1,158 @@
+"""Labeled camera frames for the success classifier (`hil reward collect`).
+
+A `FrameSet` holds N samples of the two 64×64 cameras (front, wrist) with the label
+source's verdict and the category each frame falls in, judged from the simulator's
+true state (never seen by the classifier):
+
+    success    the evaluator says inserted (label 1)
+    reset      the first frame of an episode
+    partial    the peg in the hole but 3 mm or more short of the success depth
+    almost     in the hole, less than 3 mm short (looks like success; kept out of the challenge)
+    near_miss  the peg at the fixture-top height, beside the hole
+    free       anything else (moving, hovering, aligning)
+
+The label policy (who labels, by what rule) is saved with the data.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import safetensors.numpy as stnp
+
+import hil.cell  # noqa: F401  (registers the env)
+from hil.cell import NominalSkill
+from hil.config import HilConfig
+from hil.policy import atomic_write_bytes
+
+__all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "LABEL_POLICY", "CAMERAS"]
+
+CATEGORIES = ("success", "reset", "partial", "near_miss", "free", "almost")
+CAMERAS = ("front", "wrist")
+LABEL_POLICY = ("labeler: hil.evaluator (independent of reward and policy), every control step; rule: success "
+                "= peg tip ≥ evaluator.success_depth_m below the fixture top, inside the hole, yaw within "
+                "tolerance; 2 held steps recorded after each success")
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    images: np.ndarray  # (N, 2, H, W, 3) uint8: front, wrist
+    label: np.ndarray  # (N,) uint8, 1 = success
+    category: np.ndarray  # (N,) uint8, index into CATEGORIES (or a challenge category list)
+    episode: np.ndarray  # (N,) int64
+    step: np.ndarray  # (N,) int64
+    depth_m: np.ndarray  # (N,) float32, true tip height above the fixture top (negative = in the hole)
+    label_policy: str = LABEL_POLICY
+    categories: tuple[str, ...] = CATEGORIES
+
+    def __len__(self) -> int:
+        return int(self.label.shape[0])
+
+    def subset(self, mask: np.ndarray) -> "FrameSet":
+        return replace(self, images=self.images[mask], label=self.label[mask], category=self.category[mask],
+                       episode=self.episode[mask], step=self.step[mask], depth_m=self.depth_m[mask])
+
+    def data_hash(self) -> str:
+        h = hashlib.sha256()
+        for a in (self.images, self.label, self.category):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    def save(self, path: Path) -> None:
+        tensors = {k: np.ascontiguousarray(getattr(self, k)) for k in ("images", "label", "category", "episode",
+                                                                       "step", "depth_m")}
+        meta = {"label_policy": self.label_policy, "categories": json.dumps(list(self.categories)),
+                "data_hash": self.data_hash()}
+        atomic_write_bytes(Path(path), stnp.save(tensors, metadata=meta))
+
+    @classmethod
+    def load(cls, path: Path) -> "FrameSet":
+        data = Path(path).read_bytes()
+        t = stnp.load(data)
+        meta = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+        return cls(t["images"], t["label"], t["category"], t["episode"], t["step"], t["depth_m"],
+                   meta["label_policy"], tuple(json.loads(meta["categories"])))
+
+    @staticmethod
+    def concat(sets: list["FrameSet"]) -> "FrameSet":
+        first = sets[0]
+        return replace(first, **{k: np.concatenate([getattr(s, k) for s in sets])
+                                 for k in ("images", "label", "category", "episode", "step", "depth_m")})
+
+
+def frame_category(step: int, success: bool, true_state: np.ndarray, clearance: float, chamfer: float,
+                   success_depth: float = 0.018) -> str:
+    dx, dy, dz = (float(v) for v in true_state[21:24])
+    if success:
+        return "success"
+    if step == 0:
+        return "reset"
+    lateral = math.hypot(dx, dy)
+    if dz < -0.002 and lateral < clearance / 2 + 0.001:
+        return "almost" if dz < -(success_depth - 0.003) else "partial"
+    if abs(dz) < 0.003 and lateral > clearance / 2 + chamfer / 2:
+        return "near_miss"
+    return "free"
+
+
+def _camera_cfg(cfg: HilConfig, slice_name: str):
+    return replace(cfg.cell, slice=slice_name, cameras=replace(cfg.cell.cameras, names=CAMERAS))
+
+
+def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: int, seed: int = 0,
+                   noise: float = 0.05, every: int = 1, variant=None, progress=None) -> FrameSet:
+    """Roll out the nominal skill (plus Gaussian action noise, std drawn per episode from
+    [0, noise], so that it also fails) on each slice with both cameras; keep every `every`-th frame, all success frames
+    and the first. `variant(env)`, when given, is applied after each reset (challenge sets)."""
+    rows: dict[str, list] = {k: [] for k in ("images", "label", "category", "episode", "step", "depth_m")}
+    rng = np.random.default_rng(seed)
+    ep_id = 0
+    for s_i, name in enumerate(slices):
+        env = gym.make("hil/InsertionCell-v0", config=_camera_cfg(cfg, name), disable_env_checker=True)
+        cell = env.unwrapped
+        skill = NominalSkill(cfg.cell.action)
+        for e in range(episodes_per_slice):
+            ep_id += 1
+            obs, info = env.reset(seed=seed * 100_000 + s_i * 10_000 + e)
+            if variant is not None:
+                obs = variant(env, rng, obs)
+            skill.reset()
+            std = noise * float(rng.uniform())
+            clearance, chamfer = cell.params.clearance, cell.geometry.chamfer
+            hold, t, success = 0, 0, False
+            while True:
+                keep = t == 0 or success or t % every == 0
+                if keep:
+                    true = cell.true_state()
+                    rows["images"].append(np.stack([obs["front"], obs["wrist"]]))
+                    rows["label"].append(int(success))
+                    rows["category"].append(CATEGORIES.index(frame_category(t, success, true, clearance, chamfer,
+                                                                             cfg.cell.evaluator.success_depth_m)))
+                    rows["episode"].append(ep_id)
+                    rows["step"].append(t)
+                    rows["depth_m"].append(float(true[23]))
+                if success:
+                    hold += 1
+                    if hold > 2:
+                        break
+                    action = np.zeros(4, np.float32)
+                else:
+                    action = np.clip(skill.act(obs["state"]) + rng.normal(0, std, 4), -1, 1).astype(np.float32)
+                obs, _, terminated, truncated, info = env.step(action)
+                obs = variant(env, rng, obs, step=True) if variant is not None else obs
+                t += 1
+                success = bool(info["is_success"])
+                if (terminated and not success) or truncated:
+                    break
+            if progress:
+                progress(ep_id, len(slices) * episodes_per_slice)
+        env.close()
+    return FrameSet(np.stack(rows["images"]), np.array(rows["label"], np.uint8), np.array(rows["category"], np.uint8),
+                    np.array(rows["episode"], np.int64), np.array(rows["step"], np.int64),
+                    np.array(rows["depth_m"], np.float32))

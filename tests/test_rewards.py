@@ -1,0 +1,140 @@
+"""Reward classifier: labeled frames from the real cell, threshold choice, the false-positive
+challenge set (admits a good classifier, rejects a weak one), admission in a block,
+reward versions and the ambiguity events."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.config import load_config
+from hil.rewards.challenge import AdmissionError, admission, build_challenge_set, run_challenge, write_verdict
+from hil.rewards.classifier import TrainConfig, choose_threshold, save_classifier, train_classifier
+from hil.rewards.frames import CATEGORIES, collect_frames
+
+
+def test_choose_threshold_meets_the_target_false_positive_rate():
+    rng = np.random.default_rng(0)
+    for target in (0.0, 0.01, 0.05, 0.2):
+        neg = rng.uniform(size=1000)
+        thr = choose_threshold(neg, target)
+        assert (neg >= thr).mean() <= target
+        assert (neg >= thr - 1e-3).mean() > target - 0.01  # and not needlessly high
+
+
+@pytest.fixture(scope="module")
+def classifiers(tmp_path_factory):
+    """A good and a weak classifier trained on real cell frames, and their challenge verdicts."""
+    tmp = tmp_path_factory.mktemp("rewards")
+    cfg = load_config()
+    data = collect_frames(cfg, ("nominal", "tight", "tight-offset"), 30, seed=0)
+    good, good_card = train_classifier(data, TrainConfig(epochs=8, target_fpr=0.01))
+    weak, weak_card = train_classifier(data, TrainConfig(epochs=8, target_fpr=0.01,
+                                                         exclude_categories=("near_miss", "partial", "almost")))
+    paths = {"good": save_classifier(good, good_card, tmp / "good.safetensors"),
+             "weak": save_classifier(weak, weak_card, tmp / "weak.safetensors")}
+    challenge = build_challenge_set(cfg, episodes=8)
+    results = {"good": run_challenge(good, good_card.threshold, challenge, cfg.reward.limits),
+               "weak": run_challenge(weak, weak_card.threshold, challenge, cfg.reward.limits)}
+    for k in paths:
+        write_verdict(paths[k], results[k])
+    return {"data": data, "cards": {"good": good_card, "weak": weak_card}, "paths": paths, "results": results,
+            "tmp": tmp}
+
+
+@pytest.mark.slow
+def test_collected_frames_carry_labels_categories_and_the_label_policy(classifiers, tmp_path):
+    data = classifiers["data"]
+    assert data.images.shape[1:] == (2, 64, 64, 3) and data.images.dtype == np.uint8
+    counts = {c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)}
+    assert all(counts[c] > 0 for c in ("success", "reset", "partial", "near_miss", "free"))
+    assert np.all(data.label[data.category == CATEGORIES.index("success")] == 1)
+    assert data.label.sum() == counts["success"]
+    data.save(tmp_path / "f.safetensors")
+    back = type(data).load(tmp_path / "f.safetensors")
+    assert back.data_hash() == data.data_hash() and "evaluator" in back.label_policy
+
+
+@pytest.mark.slow
+def test_threshold_meets_the_target_fpr_on_held_out_data(classifiers):
+    card = classifiers["cards"]["good"]
+    assert card.held_out["fpr"] <= card.target_fpr and card.held_out["negatives"] > 500
+    assert card.held_out["tpr"] > 0.6
+
+
+@pytest.mark.slow
+def test_the_challenge_set_admits_the_good_classifier_and_rejects_the_weak_one(classifiers):
+    good, weak = classifiers["results"]["good"], classifiers["results"]["weak"]
+    assert good["admitted"], good["categories"]
+    assert not weak["admitted"]
+    assert not weak["categories"]["partial"]["pass"]  # it never saw partial insertions as negatives
+    assert admission(classifiers["paths"]["good"])["admitted"]
+    with pytest.raises(AdmissionError, match="not admitted"):
+        admission(classifiers["paths"]["weak"])
+
+
+@pytest.mark.slow
+def test_a_block_refuses_an_unadmitted_or_changed_classifier(classifiers, tmp_path):
+    from hil.block import BlockError, run_block
+
+    with pytest.raises(BlockError, match="refused.*not admitted"):
+        run_block(None, tmp_path / "b1", [f"reward.classifier={classifiers['paths']['weak']}"])
+    changed = tmp_path / "changed.safetensors"
+    changed.write_bytes(classifiers["paths"]["good"].read_bytes() + b" ")
+    (tmp_path / "changed.challenge.json").write_text(
+        classifiers["paths"]["good"].with_suffix(".challenge.json").read_text())
+    with pytest.raises(BlockError, match="changed after its challenge"):
+        run_block(None, tmp_path / "b2", [f"reward.classifier={changed}"])
+    assert not (tmp_path / "b1" / "learner").exists()  # nothing started
+
+
+@pytest.mark.slow
+def test_the_ambiguity_event_fires_on_a_constructed_conflict(classifiers):
+    from hil.rewards.runtime import ClassifierReward
+
+    rt = ClassifierReward(classifiers["paths"]["good"], load_config().reward, "a0")
+    thr = rt.threshold
+    assert rt.observe(1, 1, 0.05, False, 0.1) is False and not rt.events
+    rt.observe(1, 2, 0.5, False, 0.2)  # inside the (0.3, 0.7) band
+    rt.observe(1, 3, 0.55, False, 0.3)  # still inside: one event per entry
+    rt.end_episode(1, 3, min(1.0, thr + 0.01), False, 0.3)  # classifier says success, evaluator no
+    kinds = [e.kind for e in rt.drain_events()]
+    assert kinds == ["ambiguity_band", "episode_conflict"]
+
+
+@pytest.mark.slow
+def test_actor_logs_classifier_and_the_learner_refuses_other_reward_versions(classifiers, tmp_path):
+    from hil.block_summary import count_mcap_steps
+    from hil.messages import TransitionBatch
+    from hil.records import read_episode
+    from hil.rewards.runtime import reward_version
+    from inproc import run_in_process_block
+
+    cfg = load_config(overrides=[
+        "cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50", "learner.utd=1",
+        "learner.batch_size=32", "learner.hidden=[32, 32]", f"reward.classifier={classifiers['paths']['good']}",
+        'cell.cameras.names=["front", "wrist"]'])
+    version = reward_version(cfg)
+    assert version != reward_version(replace(cfg, reward=replace(cfg.reward, classifier="")))
+    counters, statuses = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 60, 0)])
+    assert counters["reward_version"] == statuses[0]["reward_version"] == version
+    assert counters["received"] == count_mcap_steps(tmp_path / "a0")[0]
+    steps = [s for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap")) for s in read_episode(f)[0]]
+    assert all(0.0 <= s["classifier_prob"] <= 1.0 and s["reward_version"] == version for s in steps)
+    assert statuses[0]["classifier_steps"] == len(steps)
+
+    # a batch under another reward version is refused by the learner and never reaches replay
+    from hil.learner.service import LearnerService
+    from hil.transport import Bus
+
+    bus = Bus()
+    service = LearnerService(cfg, tmp_path / "l2", bus.transport(), 25 + 4 + 4, 4)
+    n = 3
+    z = np.zeros((n, 33), np.float32)
+    batch = TransitionBatch("a9", 1, 0, z, z, np.zeros((n, 4), np.float32), np.zeros(n, np.float32),
+                            *[np.zeros(n, np.uint8)] * 4, np.ones(n, np.int64), np.arange(n, dtype=np.int64),
+                            reward_version="r-other")
+    bus.transport().publish(service.keys.transitions("a9"), batch.to_bytes())
+    assert service.drain() == 0 and service.rejections.counts["reward_version"] == 1
+    assert service.replay.received == 0
