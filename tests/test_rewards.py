@@ -3,7 +3,6 @@ challenge set (admits a good classifier, rejects a weak one), admission in a blo
 reward versions and the ambiguity events."""
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
