@@ -90,7 +90,6 @@ class ActorLoop:
         self.authority_log: list = []  # every AuthorityEvent / HumanCharge / RewardEvent of this actor
         # The classifier (hil.rewards.runtime.ClassifierReward) supplies the success part of the reward.
         self.reward_model, self.reward_version, self.success_weight = reward_model, reward_version, success_weight
-        self.first_operator_send_at: float | None = None
         if gate is not None and (transport is None or keys is None):
             raise ValueError("an operator gate needs a transport (the operator talks over it)")
         self._buffer: list[tuple] = []
@@ -158,13 +157,13 @@ class ActorLoop:
             intervened = authority == "operator"
             ep.count(authority)
             record = info["record"]
+            self._frames = {k: v for k, v in obs2.items() if k != "state"}
             prob = -1.0
             if self.reward_model is not None:
-                prob = self.reward_model.probability({k: v for k, v in obs2.items() if k != "state"})
+                prob = self.reward_model.probability(self._frames)
                 decided = self.reward_model.observe(episode, t, prob, bool(info["is_success"]), t * self._control_period)
                 reward = float(reward) + self.success_weight * (float(decided) - record.reward_terms.success)
             state2 = obs2["state"]
-            self._frames = {k: v for k, v in obs2.items() if k != "state"}
             base2 = self.base(state2)
             pobs2 = policy_obs(state2, base2, self.residual)
             quota_hit = max_steps is not None and self.stats.steps + 1 >= max_steps
@@ -236,8 +235,6 @@ class ActorLoop:
                     break
         gate.poll()
         authority, action = gate.command()
-        if authority == "operator" and self.first_operator_send_at is None:
-            self.first_operator_send_at = self.clock()
         self._record_authority(writer)
         return authority, action
 

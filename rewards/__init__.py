@@ -1,1 +1,2 @@
-"""hil.rewards — see DESIGN.md §2; filled in by the issue that builds it."""
+"""hil.rewards — the learned success classifier: frames (collect), classifier (train),
+challenge (admission), runtime (the actor's classifier reward and ambiguity events)."""
