@@ -43,6 +43,7 @@ class ActorStats:
     successes: int = 0
     mcap_steps: int = 0
     estop_steps: int = 0
+    quarantined_steps: int = 0
     episode_success: list[tuple[int, bool]] = field(default_factory=list)  # (steps so far, success)
     # (steps so far, takeovers, intervention steps, episode length) per episode
     interventions: list[tuple[int, int, int, int]] = field(default_factory=list)
@@ -70,7 +71,7 @@ class ActorLoop:
                  learner_cfg: LearnerConfig | None = None, deterministic: bool = False, seed: int = 0,
                  clock: Callable[[], float] = time.monotonic, gate: AuthorityGate | None = None,
                  operator_cfg: OperatorConfig | None = None, reward_model=None, reward_version: str = "",
-                 success_weight: float = 0.0) -> None:
+                 success_weight: float = 0.0, resets=None) -> None:
         self.id, self.env, self.cfg, self.safety, self.base, self.slot = actor_id, env, cfg, safety, base, slot
         # The cell (or a generic env's adapter) answers safety_context() and protective_stop().
         self.cell = env if hasattr(env, "safety_context") else env.unwrapped
@@ -94,6 +95,7 @@ class ActorLoop:
             raise ValueError("an operator gate needs a transport (the operator talks over it)")
         self._buffer: list[tuple] = []
         self._frames: dict[str, np.ndarray] = {}
+        self.resets = resets  # hil.actors.reset_side.ResetSide: the reset-owner FSM and fault injection
         self._last_beat = 0.0
         self._control_period = 1.0 / getattr(getattr(self.cell, "cfg", None), "control_hz", 10.0)
         if transport is not None and keys is not None:
@@ -119,7 +121,13 @@ class ActorLoop:
     def run_episode(self, episode: int, seed: int | None, max_steps: int | None = None) -> EpisodeRecord:
         if self.gate is not None and self.gate.estop and not self._wait_estop_clear(episode):
             self.halted = True
-        obs, info = self.env.reset(seed=seed)
+        if self.resets is not None and self.resets.next_obs is not None:
+            obs, info = self.resets.next_obs, {}  # the reset procedure already reset the cell
+            self.resets.next_obs = None
+        else:
+            obs, info = self.env.reset(seed=seed)
+        if self.resets is not None:
+            self.resets.begin(episode)
         self.base.reset()
         self.safety.reset()
         self.safety.clear_stop()  # a new episode starts after the (modelled) reset procedure
@@ -148,12 +156,20 @@ class ActorLoop:
             else:
                 policy_action = self._policy_action(pobs)
                 proposal = compose(self.cfg.mode, base, policy_action, self.cfg.residual_alpha)
+            if self.resets is not None:  # the reset FSM enforces who may command the cell
+                self.resets.authorize(authority, authority == "operator", authority == "estop",
+                                      t * self._control_period)
+                self.resets.before_step(t)
             stamp = self.clock()
             projection = self.safety.project(proposal, self.cell.safety_context(), stamp=stamp)
             if projection.flags.protective_stop:
                 self.cell.protective_stop(self.safety.stop_reason)
             obs2, reward, terminated, truncated, info = self.env.step(projection.sent.astype(np.float32))
             t += 1
+            fault = False
+            if self.resets is not None:
+                obs2, fault = self.resets.after_step(t, obs2)
+                truncated = truncated or (fault and not terminated)
             intervened = authority == "operator"
             ep.count(authority)
             record = info["record"]
@@ -185,24 +201,37 @@ class ActorLoop:
             else:
                 self.stats.estop_steps += 1
             ret += float(reward)
-            if len(self._buffer) >= self.cfg.batch_transitions or terminated or truncated or quota_hit:
-                self._flush()
+            if self.resets is None and (len(self._buffer) >= self.cfg.batch_transitions or terminated or truncated
+                                        or quota_hit):
+                self._flush()  # with resets, an episode's transitions wait for its reset verdict
             self._wait_for_learner()
             state, base, pobs = state2, base2, pobs2
             if terminated or truncated or quota_hit or self._halt_requested():
                 break
-        self._flush()
+        reward_events = []
         if self.reward_model is not None and record is not None:
             self.reward_model.end_episode(episode, t, prob, bool(info["is_success"]), t * self._control_period)
+            reward_events = list(self.reward_model.events)
         if self.gate is not None:
             self.gate.at(episode, t, t * self._control_period)
             self.gate.end_episode()
         self._record_authority(writer)
+        quarantined, reset_state = False, ""
+        if self.resets is not None and record is not None:
+            if self.gate is not None and self.gate.estop and not self._wait_estop_clear(episode + 1):
+                self.halted = True
+            quarantined = self.resets.end_episode(episode, t, reward_events, writer)
+            reset_state = self.resets.records[-1].state
+            if quarantined:  # kept out of replay: never sent to the learner
+                self.stats.quarantined_steps += len(self._buffer)
+                self._buffer.clear()
+        self._flush()
         params = asdict(self.cell.params) if getattr(self.cell, "params", None) is not None else {}
         success = bool(info["is_success"])
         summary = EpisodeRecord(self.id, episode, seed, params.get("slice", ""), t, success,
                                 record.verdict.reason if record else "", ret, sorted(versions), params,
-                                ep.takeovers, ep.operator_steps, ep.estop_steps, self.reward_version)
+                                ep.takeovers, ep.operator_steps, ep.estop_steps, self.reward_version,
+                                reset_state, quarantined)
         if writer:
             writer.close(summary, t_ns=int(t * self._control_period * 1e9))
         self.stats.episodes += 1
@@ -322,6 +351,7 @@ class ActorLoop:
             "sent_transitions": ob.sent_transitions if ob else 0, "sent_batches": ob.seq if ob else 0,
             "resent_batches": ob.resent_batches if ob else 0, "unacked_transitions": ob.unacked if ob else 0,
             "projection_counts": dict(self.safety.counts), "estop_steps": self.stats.estop_steps,
+            "quarantined_steps": self.stats.quarantined_steps,
             "operator": dict(self.gate.counts) if self.gate else {},
             "operator_rejected": dict(self.gate.rejections.counts) if self.gate else {},
             "reward_version": self.reward_version,

@@ -13,6 +13,7 @@ import torch
 
 from hil.actors.authority import AuthorityGate
 from hil.actors.build import CELL_ID, make_components
+from hil.actors.reset_side import ResetSide
 from hil.rewards.frames import CAMERAS
 from hil.rewards.runtime import ClassifierReward, reward_version
 from hil.actors.loop import ActorLoop
@@ -39,10 +40,13 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
         if set(CAMERAS) - set(cfg.cell.cameras.names):
             raise ValueError("reward.classifier needs cell.cameras.names = [\"front\", \"wrist\"]")
         reward_model = ClassifierReward(cfg.reward.classifier, cfg.reward, actor_id)
+    keys = Keys(cfg.transport.block)
+    cell = env.unwrapped
+    resets = ResetSide(actor_id, cfg, env, cell, transport, keys, seed) if hasattr(cell, "true_state") else None
     loop = ActorLoop(actor_id, env, cfg.actor, safety, base, slot, out / "episodes", transport,
-                     Keys(cfg.transport.block), cfg.learner, deterministic=False, seed=seed, gate=gate,
+                     keys, cfg.learner, deterministic=False, seed=seed, gate=gate,
                      operator_cfg=cfg.operator, reward_model=reward_model, reward_version=reward_version(cfg),
-                     success_weight=cfg.cell.reward.success)
+                     success_weight=cfg.cell.reward.success, resets=resets)
     stop = {"flag": False}
 
     def on_signal(signum, frame):  # finish the current step, close the record, then leave
@@ -60,7 +64,8 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
         drained = loop.drain(drain_timeout_s)
         status = {**loop.counters(), "drained": drained, "halted": loop.halted,
                   "episode_success": loop.stats.episode_success, "interventions": loop.stats.interventions,
-                  "human_charges": _charges_by_role(loop.authority_log),
+                  "human_charges": _charges_by_role(loop.authority_log + (resets.charges if resets else [])),
+                  **(resets.status() if resets else {}),
                   "swaps": [{"version": v, "latency_s": lat} for v, lat in slot.swaps]}
         out.mkdir(parents=True, exist_ok=True)
         (out / "status.json").write_text(json.dumps(status, indent=2))

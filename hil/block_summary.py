@@ -10,6 +10,7 @@ from pathlib import Path
 
 from hil.config import HilConfig
 from hil.records import read_episode
+from hil.resets.ledger import reset_ledger
 
 __all__ = ["write_summary", "count_mcap_steps", "intervention_table"]
 
@@ -51,6 +52,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
 
     actors = {}
     episodes_table: list[tuple[int, int, int, int, bool]] = []
+    reset_rows: list[dict] = []
     for status_file in sorted((out / "actors").glob("*/status.json")):
         st = json.loads(status_file.read_text())
         steps, eps, closed = count_mcap_steps(status_file.parent / "episodes")
@@ -63,9 +65,11 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
             "estop_steps": st.get("estop_steps", 0), "operator": st.get("operator", {}),
             "operator_rejected": st.get("operator_rejected", {}), "human_charges_s": st.get("human_charges", {}),
             "reward_version": st.get("reward_version", ""), "reward_events": st.get("reward_events", {}),
-            "classifier_steps": st.get("classifier_steps", 0),
+            "classifier_steps": st.get("classifier_steps", 0), "quarantined_steps": st.get("quarantined_steps", 0),
+            "faults_injected": st.get("faults_injected", {}), "reset_violations": st.get("reset_violations", 0),
             "classifier_disagreement": st.get("classifier_disagreement", 0),
         }
+        reset_rows.extend(st.get("resets", []))
         for (steps_so_far, takeovers, op_steps, length), (_, success) in zip(st.get("interventions", []),
                                                                                st["episode_success"]):
             episodes_table.append((steps_so_far, takeovers, op_steps, length, success))
@@ -74,6 +78,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
     final = str(policies[-1]) if policies else ""
     mcap_total = sum(a["mcap_steps"] for a in actors.values())
     estop_total = sum(a["estop_steps"] for a in actors.values())  # E-stop steps never go to replay
+    quarantined_total = sum(a["quarantined_steps"] for a in actors.values())  # nor do quarantined episodes
     received = learner["received"]
     online = received  # every accepted online transition, after de-duplication
     echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
@@ -90,9 +95,12 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
             "duplicates_dropped": learner["duplicates"],
             "mcap_steps": mcap_total,
             "estop_steps": estop_total,
-            "match": online == mcap_total - estop_total,
+            "quarantined_steps": quarantined_total,
+            "match": online == mcap_total - estop_total - quarantined_total,
         },
         "interventions": intervention_table(episodes_table),
+        "reset_ledger": reset_ledger(reset_rows, sum(a["episodes"] for a in actors.values())),
+        "training_freezes": {"count": learner.get("freezes", 0), "frozen_s": learner.get("frozen_s", 0.0)},
         "reward": {
             "version": learner.get("reward_version", ""),
             "classifier": cfg.reward.classifier,
@@ -117,6 +125,10 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
     c = summary["evaluation"]["candidate"]
     echo(f"transitions: sent {summary['transitions']['sent']}, received {online} after de-duplication, "
          f"MCAP steps {mcap_total} ({'match' if summary['transitions']['match'] else 'MISMATCH'})")
+    led = summary["reset_ledger"]
+    echo(f"resets: {led['resets']} ({led['reset_minutes']:.1f} cell-minutes, {led['manual_contacts']} manual, "
+         f"{led['replaced_parts']} parts replaced, {led['quarantined_episodes']} episodes quarantined): "
+         + ", ".join(f"{k} {v['count']}" for k, v in led["by_state"].items() if v["count"]))
     rw = summary["reward"]
     echo(f"reward version {rw['version']} ({'classifier ' + rw['classifier'] if rw['classifier'] else 'terms'})"
          + (f": classifier/evaluator disagreement {rw['classifier_disagreement_rate']:.3f}, "

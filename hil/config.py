@@ -35,6 +35,8 @@ __all__ = [
     "OperatorConfig",
     "ChallengeLimits",
     "RewardConfig",
+    "FaultRates",
+    "ResetConfig",
     "HilConfig",
     "from_dict",
     "to_dict",
@@ -265,6 +267,40 @@ class RewardConfig:
 
 
 @dataclass(frozen=True)
+class FaultRates:
+    """Per-episode probability of each injected fault."""
+
+    jam: float = 0.0  # the peg wedges 3 mm into the hole (the hole closes on it)
+    force_spike: float = 0.0  # a 250 N push on the peg for one step → Π_C protective stop
+    camera_freeze: float = 0.0  # frames go black (or freeze when no cameras: the state freezes)
+    calibration_drift: float = 0.0  # the fixture estimate shifts 3 mm mid-episode
+    reward_ambiguity: float = 0.0  # an ambiguous reward label for the episode
+
+
+@dataclass(frozen=True)
+class ResetConfig:
+    """The reset procedures in simulation: modeled durations (cell time, s) and people."""
+
+    faults: FaultRates = field(default_factory=FaultRates)
+    schedule: tuple[str, ...] = ()  # "episode:fault" entries that always happen, e.g. ["3:jam"]
+    auto_reset_s: float = 8.0  # an automatic task reset (retract, replace part)
+    manual_reset_prob: float = 0.05  # a person has to replace / realign the part
+    manual_reset_s: tuple[float, float] = (30.0, 90.0)  # uniform range
+    initial_shift_prob: float = 0.2  # a manual reset moves the fixture (logged as an initial-state shift)
+    jam_inspect_s: tuple[float, float] = (60.0, 180.0)
+    jam_replace_prob: float = 0.3  # a jam damages the part: replaced
+    pstop_recovery_s: tuple[float, float] = (45.0, 120.0)
+    probe_s: float = 20.0  # a bounded calibration probe
+    probe_fail_prob: float = 0.0  # the re-probe fails too: quarantine and hold
+    adjudication_s: tuple[float, float] = (20.0, 60.0)  # the evaluator owner adjudicates an ambiguity
+    adjudication_wall_s: float = 0.3  # wall time an actor holds for the adjudication (the learner is frozen)
+    review_s: float = 120.0  # manual review after a failed completion check
+    jam_force_n: float = 10.0  # jam detector: force above this ...
+    jam_steps: int = 6  # ... with < 0.2 mm depth progress for this many steps, inside the hole
+    probe_tolerance_m: float = 0.0015  # calibration probe: |estimate − true| beyond this fails
+
+
+@dataclass(frozen=True)
 class HilConfig:
     """Root of every config file."""
 
@@ -275,6 +311,7 @@ class HilConfig:
     block: BlockConfig = field(default_factory=BlockConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    resets: ResetConfig = field(default_factory=ResetConfig)
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:

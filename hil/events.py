@@ -12,7 +12,8 @@ from dataclasses import asdict, dataclass
 
 from hil.codec import MessageSpec, decode, encode
 
-__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "encode_event", "decode_event"]
+__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "Event",
+           "encode_event", "decode_event"]
 
 # One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
 # and rejected operator messages, which belong on the same audited timeline.
@@ -64,15 +65,47 @@ class RewardEvent:
     cell_time_s: float
 
 
+@dataclass(frozen=True)
+class ResetEvent:
+    actor: str
+    episode: int
+    src: str
+    dst: str
+    owner: str  # owner of the robot in `dst`
+    reason: str
+    cell_time_s: float
+
+
+@dataclass(frozen=True)
+class ResetRecord:
+    """One reset, as the ledger counts it (durations in cell time, s)."""
+
+    actor: str
+    episode: int  # the episode that ended in this reset
+    state: str
+    owner: str
+    reason: str
+    duration_s: float
+    outcome: str  # "completed" or the failure action taken
+    success: bool  # completion evidence passed
+    manual_contact: bool
+    replaced_parts: int
+    quarantined: bool  # the episode's transitions were kept out of replay
+    initial_state_shift: bool  # a manual adjustment moved the next initial-state distribution
+    human_s: float  # person time spent on it (reset role)
+
+
 _EVENT = MessageSpec("event", {}, ("type", "record"))
-_TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge, "RewardEvent": RewardEvent}
+_TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge, "RewardEvent": RewardEvent,
+          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord}
+Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord
 
 
-def encode_event(record: AuthorityEvent | HumanCharge | RewardEvent) -> bytes:
+def encode_event(record: "Event") -> bytes:
     return encode("event", {"type": type(record).__name__, "record": asdict(record)})
 
 
-def decode_event(payload: bytes) -> AuthorityEvent | HumanCharge | RewardEvent:
+def decode_event(payload: bytes) -> "Event":
     from hil.codec import CodecError
 
     m = decode(payload, _EVENT, max_bytes=64 * 1024).meta

@@ -6,6 +6,7 @@
     hil/<block>/operator/<actor>      operator → actor    takeover, action, handback, label, E-stop
     hil/<block>/state/<actor>         actor → operator    what a supervisor sees
     hil/<block>/events/<proc>         all → keeper        authority, reset, safety, budget charges
+    hil/<block>/freeze                actors → learner    training freeze / release (reward ambiguity)
     hil/<block>/halt                  keeper → all        halt with reason
     hil/<block>/health/<proc>         all → launcher      heartbeat with progress counters
 """
@@ -50,6 +51,10 @@ class Keys:
 
     def events(self, proc: str) -> str:
         return self._k("events", proc)
+
+    @property
+    def freeze(self) -> str:
+        return self._k("freeze")
 
     @property
     def halt(self) -> str:

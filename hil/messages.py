@@ -12,7 +12,8 @@ import numpy as np
 
 from hil.codec import CodecError, MessageSpec, TensorSpec, decode, encode
 
-__all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "transition_spec", "MAX_BATCH"]
+__all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "transition_spec",
+           "MAX_BATCH"]
 
 MAX_BATCH = 4096
 _FLAGS = ("terminated", "truncated", "intervened", "success")
@@ -132,3 +133,25 @@ class CheckpointMessage:
         msg = decode(payload, _CHECKPOINT, max_bytes)
         m = msg.meta
         return cls(int(m["version"]), dict(m["architecture"]), msg.tensors, float(m.get("published_at", 0.0)))
+
+
+_FREEZE = MessageSpec("freeze", {}, ("actor", "seq", "frozen", "reason"))
+
+
+@dataclass(frozen=True)
+class TrainingFreeze:
+    """An actor's reward-ambiguity hold on policy updates (frozen) or its release after
+    adjudication; the learner updates only while no actor holds one."""
+
+    actor: str
+    seq: int
+    frozen: bool
+    reason: str
+
+    def to_bytes(self) -> bytes:
+        return encode("freeze", {"actor": self.actor, "seq": self.seq, "frozen": self.frozen, "reason": self.reason})
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> "TrainingFreeze":
+        m = decode(payload, _FREEZE, max_bytes=64 * 1024).meta
+        return cls(str(m["actor"]), int(m["seq"]), bool(m["frozen"]), str(m["reason"]))

@@ -18,16 +18,19 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from hil.events import AuthorityEvent, HumanCharge, RewardEvent
+from hil.events import AuthorityEvent, HumanCharge, ResetEvent, ResetRecord, RewardEvent
 
 __all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "STEP_TOPIC",
-           "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC"]
+           "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC",
+           "RESET_EVENT_TOPIC", "RESET_TOPIC"]
 
 STEP_TOPIC = "/hil/step"
 EPISODE_TOPIC = "/hil/episode"
 AUTHORITY_TOPIC = "/hil/authority"  # hil.events.AuthorityEvent
 CHARGE_TOPIC = "/hil/charge"  # hil.events.HumanCharge
 REWARD_EVENT_TOPIC = "/hil/reward_event"  # hil.events.RewardEvent
+RESET_EVENT_TOPIC = "/hil/reset_event"  # hil.events.ResetEvent: every transition of the reset FSM
+RESET_TOPIC = "/hil/reset"  # hil.events.ResetRecord: one per reset (the ledger's rows)
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,8 @@ class EpisodeRecord:
     intervention_steps: int = 0
     estop_steps: int = 0
     reward_version: str = ""
+    reset_state: str = ""  # the reset the episode ended in
+    quarantined: bool = False  # its transitions were kept out of replay
 
 
 def _schema(cls: type) -> bytes:
@@ -102,7 +107,8 @@ class EpisodeWriter:
             cls: self._w.register_channel(topic, "json", self._w.register_schema(f"hil.{cls.__name__}", "jsonschema",
                                                                                   _schema(cls)))
             for cls, topic in ((AuthorityEvent, AUTHORITY_TOPIC), (HumanCharge, CHARGE_TOPIC),
-                               (RewardEvent, REWARD_EVENT_TOPIC))
+                               (RewardEvent, REWARD_EVENT_TOPIC), (ResetEvent, RESET_EVENT_TOPIC),
+                               (ResetRecord, RESET_TOPIC))
         }
         self._seq = 0
         self.closed = False

@@ -26,7 +26,7 @@ import torch
 from hil.codec import CodecError, Rejections
 from hil.config import HilConfig, config_hash, to_dict
 from hil.keys import Keys
-from hil.messages import Ack, CheckpointMessage, Heartbeat, TransitionBatch
+from hil.messages import Ack, CheckpointMessage, Heartbeat, TrainingFreeze, TransitionBatch
 from hil.policy import atomic_write_bytes, save_policy
 from hil.transport import Transport
 from hil.learner.replay import ReplayStore
@@ -61,6 +61,10 @@ class LearnerService:
         from hil.rewards.runtime import reward_version
 
         self.reward_version = reward_version(cfg)
+        self.freeze_inbox: queue.Queue = queue.Queue()
+        transport.subscribe(self.keys.freeze, self.freeze_inbox)
+        self.frozen_by: set[str] = set()
+        self.freezes, self.frozen_steps, self.frozen_s, self._frozen_since = 0, 0, 0.0, 0.0
         if demos is not None:
             self.replay.add_demos(demos)
         self._resume()
@@ -125,9 +129,44 @@ class LearnerService:
         self.agent.set_normalization(obs.mean(0), obs.std(0) + 1e-3)
         self.normalized = True
 
+    def _read_freezes(self) -> None:
+        while True:
+            try:
+                key, payload = self.freeze_inbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                msg = TrainingFreeze.from_bytes(payload)
+            except CodecError as exc:
+                self.rejections.add(key, exc)
+                continue
+            was = bool(self.frozen_by)
+            if msg.frozen:
+                self.frozen_by.add(msg.actor)
+                self.freezes += 1
+            else:
+                self.frozen_by.discard(msg.actor)
+            if was != bool(self.frozen_by):
+                now = self.clock()
+                if was:
+                    self.frozen_s += now - self._frozen_since
+                self._frozen_since = now
+                log.info("training %s (%s: %s)", "frozen" if self.frozen_by else "resumed", msg.actor, msg.reason)
+
+    @property
+    def frozen(self) -> bool:
+        return bool(self.frozen_by)
+
     def step(self, max_updates: int = 8) -> dict:
         self.drain()
+        self._read_freezes()
         metrics: dict = {}
+        if self.frozen_by:  # reward ambiguity: no policy update until adjudicated
+            self.frozen_steps += 1
+            now = self.clock()
+            if now - self._last_beat >= 0.25:
+                self.beat()
+            return metrics
         owed = self.updates_owed()
         if owed > 0 and not self.normalized:
             self._normalize_once()
@@ -188,6 +227,7 @@ class LearnerService:
             "updates": self.agent.critic_updates, "version": self.version,
             "rejected": dict(self.rejections.counts), "resumed_from": self.resumed_from,
             "reward_version": self.reward_version,
+            "freezes": self.freezes, "frozen_s": self.frozen_s, "frozen_now": sorted(self.frozen_by),
             "resumed_transitions": self.resumed_transitions,
             "incarnation": self.incarnation,
         }

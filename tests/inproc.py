@@ -14,13 +14,17 @@ def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0):
     from hil.operator.process import run_operator
     from hil.transport import Bus
 
+    import queue
+
     bus = Bus()
     stop = {"v": False}
     result = {}
+    beats: queue.Queue = queue.Queue()
+    bus.transport().subscribe("hil/block/health/learner", beats)
     learner = threading.Thread(target=lambda: result.setdefault(
         "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: stop["v"])))
     learner.start()
-    time.sleep(0.3)
+    beats.get(timeout=60)  # the learner is subscribed (as the launcher waits for its heartbeat)
     run_in_process_block.operators = []
     try:
         statuses = []

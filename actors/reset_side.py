@@ -1,0 +1,132 @@
+"""The actor's side of resets: the reset-owner FSM, fault injection and the reset procedure
+between episodes, with the learner's training freeze for reward ambiguity.
+
+The loop calls `begin` after the first env.reset, `before_step`/`after_step` around each
+env.step (a detected fault ends the episode), `authorize` before sending a command, and
+`end_episode` after the last step: it runs the reset of the state the episode ended in
+(which performs the next env.reset and checks its evidence) and says whether the
+episode's transitions are quarantined.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+
+import numpy as np
+
+from hil.config import HilConfig
+from hil.events import encode_event
+from hil.messages import TrainingFreeze
+from hil.resets.faults import FaultInjector
+from hil.resets.fsm import ResetFSM
+from hil.resets.procedure import initial_state_in_bin, run_reset
+from hil.events import ResetRecord
+
+__all__ = ["ResetSide"]
+
+
+class ResetSide:
+    def __init__(self, actor_id: str, cfg: HilConfig, env, cell, transport=None, keys=None, seed: int = 0) -> None:
+        self.id, self.cfg, self.env, self.cell = actor_id, cfg, env, cell
+        self.transport, self.keys = transport, keys
+        self.rng = np.random.default_rng(seed + 4242)
+        self.fsm = ResetFSM(actor_id)
+        self.faults = FaultInjector(cfg.resets, self.rng)
+        self.records: list[ResetRecord] = []
+        self.charges: list = []
+        self.next_obs: dict | None = None
+        self.freeze_seq = 0
+
+    # -- in the episode --------------------------------------------------------------------------
+    def begin(self, episode: int) -> None:
+        self.fsm.start_episode(episode)
+        self.faults.begin(episode, self.cell)
+        self._publish(self.fsm.drain_events())
+
+    def authorize(self, authority: str, operator_holds: bool, estop: bool, cell_time_s: float) -> None:
+        """Enforce who may command this step (raises ResetViolation otherwise)."""
+        self.fsm.cell_time_s = cell_time_s
+        self.fsm.set_estop(estop)
+        if not estop:
+            self.fsm.set_operator(operator_holds)
+            self.fsm.check(authority)
+
+    def before_step(self, t: int) -> None:
+        self.faults.before_step(t, self.cell)
+
+    def after_step(self, t: int, obs: dict) -> tuple[dict, bool]:
+        """(observation as the actor sees it, fault detected: end the episode now)."""
+        obs = self.faults.after_step(t, self.cell, obs)
+        return obs, self.faults.detected is not None
+
+    # -- between episodes ------------------------------------------------------------------------
+    def end_episode(self, episode: int, t: int, reward_events: list, writer) -> bool:
+        """Run the reset; returns True when the episode is quarantined (kept out of replay)."""
+        self.fsm.cell_time_s = t / self.cfg.cell.control_hz
+        self.fsm.set_estop(False)
+        self.faults.episode_end(self.cell)
+        state = self.faults.detected
+        reason = self.faults.reason
+        if state is None and any(e.kind == "episode_conflict" for e in reward_events):
+            state, reason = "reward_ambiguity", "classifier and evaluator disagree at episode end"
+        if state is None:
+            self.fsm.end_episode("episode end")
+            reason = "episode end"
+        else:
+            self.fsm.fault(state, reason)
+        if self.fsm.state == "reward_ambiguity":
+            self._freeze(True, reason)
+        record, charges = run_reset(self.fsm, self.cfg.resets, self.cfg.cell, self.rng, reason, self._evidence)
+        if record.state == "reward_ambiguity" and record.success:
+            self._freeze(False, "adjudication recorded")
+        self.records.append(record)
+        self.charges.extend(charges)
+        events = self.fsm.drain_events()
+        self._publish(events + charges)
+        if writer:
+            t_ns = int(self.fsm.cell_time_s * 1e9)
+            for ev in events:
+                writer.write_event(ev, t_ns)
+            writer.write_event(record, t_ns)
+            for ch in charges:
+                writer.write_event(ch, t_ns)
+        return record.quarantined
+
+    def _evidence(self) -> tuple[bool, str]:
+        state = self.fsm.state
+        obs, _ = self.env.reset()
+        self.next_obs = obs
+        if state == "reward_ambiguity":
+            time.sleep(self.cfg.resets.adjudication_wall_s)  # the learner stays frozen meanwhile
+            return True, "adjudicated by the evaluator owner (evaluator verdict kept)"
+        if state == "camera_fault":
+            ok = self.faults.probe(self.cell) and self.rng.random() >= self.cfg.resets.probe_fail_prob
+            return ok, "probe and calibration epoch " + ("pass" if ok else "fail")
+        if state == "protective_stop":
+            ok = not getattr(self.cell, "_pstop", False)
+            return ok, "controller and safety status ok" if ok else "protective stop still latched"
+        if state == "jam":
+            force = float(np.linalg.norm(obs["state"][12:15]))
+            ok = force < self.cfg.cell.safety.force_free_n
+            return ok, f"wrist force {force:.1f} N after the retreat"
+        ok = initial_state_in_bin(self.cell, self.cfg.cell)
+        return ok, "initial state in the card's bin" if ok else "initial state outside the card's bin"
+
+    def _freeze(self, frozen: bool, reason: str) -> None:
+        if self.transport is None:
+            return
+        self.freeze_seq += 1
+        msg = TrainingFreeze(self.id, self.freeze_seq, frozen, reason)
+        self.transport.publish(self.keys.freeze, msg.to_bytes())
+
+    def _publish(self, records: list) -> None:
+        if self.transport is None:
+            return
+        for rec in records:
+            self.transport.publish(self.keys.events(self.id), encode_event(rec))
+
+    def status(self) -> dict:
+        return {"resets": [asdict(r) for r in self.records], "faults_injected": dict(self.faults.injected),
+                "reset_violations": self.fsm.violations}
+
