@@ -71,12 +71,47 @@ def _tail(path: Path, n: int = 15) -> str:
         return ""
 
 
-def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print) -> dict:
+def _card_file_hash(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print,
+              card_path: Path | None = None) -> dict:
+    from hil.actors.evaluate import evaluate
+    from hil.budgets.card import DEFAULT_CARD, card_hash, load_card
+    from hil.budgets.report import build_report, write_report
+    from hil.config import ConfigError
+
     cfg = load_config(config, overrides or [])
+    card_path = Path(card_path or DEFAULT_CARD)
+    try:
+        card = load_card(card_path)
+    except ConfigError as exc:
+        raise BlockError(str(exc)) from exc
     out = Path(out)
-    if (out / "summary.json").exists():
+    if (out / "summary.json").exists() or (out / "report").exists():
         raise BlockError(f"{out} already holds a finished block; choose another --out (runs are never overwritten)")
     out.mkdir(parents=True, exist_ok=True)
+    # The card is frozen here: its failure slice, baseline and evaluation size rule the block.
+    card_bytes_hash = _card_file_hash(card_path)
+    (out / "card.toml").write_bytes(card_path.read_bytes())
+    (out / "card.sha256").write_text(card_hash(card) + "\n")
+    cfg = replace(cfg, cell=replace(cfg.cell, slice=card.failure_slice),
+                  block=replace(cfg.block, baseline=card.baseline, eval_episodes=card.eval_episodes))
+    echo(f"card {card.id} v{card.version} ({card_hash(card)[:12]}): evaluating the baseline on "
+         f"{card.failure_slice} ({card.eval_episodes} episodes) ...")
+    baseline = evaluate(cfg, card.baseline, card.failure_slice, card.eval_episodes, out_dir=out / "eval" / "baseline")
+    echo(f"baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}] "
+         f"(KPI {card.thresholds.kpi_success:.2f})")
+    if baseline.rate >= card.thresholds.kpi_success:
+        echo("the baseline meets the card's KPI: NO_RL, no interaction budget spent on training")
+        report = build_report(out, card, None, "no_rl: the baseline meets the KPI before training",
+                              1.0 / cfg.cell.control_hz, card_hash(card))
+        path = write_report(out, report)
+        echo(f"verdict {report['verdict']}\nreport: {path}")
+        return {"verdict": report["verdict"], "report": str(path)}
     n = cfg.block.actors
     if n < 1:
         raise BlockError("block.actors must be at least 1")
@@ -232,4 +267,13 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     wall = time.monotonic() - t0
     from hil.block_summary import write_summary
 
-    return write_summary(cfg, out, wall, echo)
+    summary = write_summary(cfg, out, wall, echo, baseline=baseline)
+    if _card_file_hash(card_path) != card_bytes_hash:
+        raise BlockError(f"the card {card_path} changed while the block ran: results kept in {out}, no report; "
+                         f"an edited card is a new version and needs a new block")
+    report = build_report(out, card, summary, "complete: env-step quota reached", 1.0 / cfg.cell.control_hz,
+                          card_hash(card))
+    path = write_report(out, report)
+    echo(f"verdict {report['verdict']}: " + "; ".join(report["reasons"]))
+    echo(f"report: {path}")
+    return {**summary, "verdict": report["verdict"], "report": str(path)}

@@ -47,7 +47,7 @@ def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
     return steps, episodes, closed
 
 
-def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
+def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline=None) -> dict:
     from hil.actors.evaluate import evaluate
 
     actors = {}
@@ -83,10 +83,14 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print) -> dict:
     online = received  # every accepted online transition, after de-duplication
     echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
          f"({cfg.block.eval_episodes} episodes each) ...")
-    candidate = evaluate(cfg, final, cfg.cell.slice, cfg.block.eval_episodes) if final else None
-    baseline = evaluate(cfg, cfg.block.baseline, cfg.cell.slice, cfg.block.eval_episodes)
+    candidate = evaluate(cfg, final, cfg.cell.slice, cfg.block.eval_episodes,
+                         out_dir=out / "eval" / "candidate") if final else None
+    if baseline is None:
+        baseline = evaluate(cfg, cfg.block.baseline, cfg.cell.slice, cfg.block.eval_episodes,
+                            out_dir=out / "eval" / "baseline")
     summary = {
         "block": cfg.transport.block,
+        "operator_mode": cfg.operator.mode,
         "wall_clock_s": wall_s,
         "cell_time_s": mcap_total / cfg.cell.control_hz,
         "transitions": {

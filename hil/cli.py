@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  eval          evaluator success of a policy file (or the skill) per slice, with 95% CIs\n"
                "  actor         one actor process (the launcher starts these)\n"
                "  learner       the learner process (the launcher starts it)\n"
+               "  report        regenerate a block's report (verdict, budget, ΔV) from its MCAP files\n"
                "  reward        the success classifier: collect frames, train, challenge (admission)\n"
                "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n",
     )

@@ -26,11 +26,30 @@ def _block_run(args) -> int:
 
     out = args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
     try:
-        summary = run_block(args.config_file, out, args.overrides)
+        summary = run_block(args.config_file, out, args.overrides, card_path=args.card)
     except BlockError as exc:
         print(f"hil block run: {exc}", file=sys.stderr)
         return 130 if "interrupted" in str(exc) else 1
-    return 0 if summary["transitions"]["match"] else 1
+    return 0 if summary.get("transitions", {}).get("match", True) else 1
+
+
+def _report(args) -> int:
+    from hil.budgets.card import load_card
+    from hil.budgets.report import build_report, write_report
+
+    run = Path(args.run_dir)
+    if not (run / "card.toml").is_file():
+        print(f"hil report: {run} holds no frozen card (card.toml): not a block folder", file=sys.stderr)
+        return 2
+    card = load_card(run / "card.toml")
+    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else None
+    old = json.loads((run / "report" / "report.json").read_text()) if (run / "report" / "report.json").is_file() else {}
+    report = build_report(run, card, summary, old.get("halt_reason", "regenerated"),
+                          frozen_card_hash=(run / "card.sha256").read_text().strip())
+    path = write_report(run, report)
+    print(f"verdict {report['verdict']}: " + "; ".join(report["reasons"]))
+    print(f"report: {path}")
+    return 0
 
 
 def _demos_record(args) -> int:
@@ -86,7 +105,15 @@ def add_commands(sub, add_config_args) -> None:
                      help="output folder, never overwritten (default: runs/block-<date>-<time>)")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config field, e.g. --set block.total_env_steps=2000")
+    run.add_argument("--card", type=Path, default=None,
+                     help="experiment card TOML (default: budgets/cards/default.toml); frozen and hashed at start")
     run.set_defaults(handler=_block_run)
+    rep = sub.add_parser("report", help="regenerate a block's report from its raw MCAP files (blinded)",
+                         description="Recompute DIR/report/report.json and report.md from the MCAP files of a "
+                                     "finished block: evaluation episodes are scored under shuffled arm codes, "
+                                     "the meters come from the training episodes.")
+    rep.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    rep.set_defaults(handler=_report)
 
     demos = sub.add_parser("demos", help="demonstrations", description="Record demonstrations.")
     dsub = demos.add_subparsers(dest="demos_command", required=True, metavar="ACTION")

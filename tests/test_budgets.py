@@ -1,0 +1,99 @@
+"""Experiment card, verdicts, the block-end report and `hil report` from raw MCAP."""
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.budgets.card import DEFAULT_CARD, load_card
+from hil.budgets.report import decide, gain_interval
+
+REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "interventions", "reset_ledger",
+                 "delta_v", "verdict", "reasons", "checklist")
+
+
+def _arm(k, n, force=0.0, stops=0.0):
+    return {"episodes": n, "successes": k, "rate": k / n, "peak_force_events_per_episode": force,
+            "protective_stops_per_episode": stops, "mean_episode_s": 5.0}
+
+
+def test_verdicts_follow_the_pre_registered_thresholds():
+    card = load_card(DEFAULT_CARD)
+    base = _arm(9, 30)
+    assert decide(card, _arm(28, 30), None, 0, None)[0] == "NO_RL"  # the baseline itself meets the KPI
+    assert decide(card, base, _arm(25, 30), 0, 10.0)[0] == "PROMOTE"
+    assert decide(card, base, _arm(12, 30), 0, 10.0)[0] == "NO_RL"  # gain too small / not significant
+    verdict, reasons = decide(card, base, _arm(25, 30, force=2.0), 0, 10.0)
+    assert verdict == "REVISE" and "peak-force" in reasons[-1]  # improves but fails non-inferiority
+    assert decide(card, base, _arm(25, 30), 3, 10.0)[0] == "REVISE"  # deadline misses
+    assert decide(card, base, _arm(25, 30), 0, -5.0)[0] == "REVISE"  # ΔV below the signed minimum
+    lo, hi = gain_interval(25, 30, 9, 30)
+    assert 0 < lo < 25 / 30 - 9 / 30 < hi
+
+
+def _write_card(path: Path, **changes) -> Path:
+    text = DEFAULT_CARD.read_text()
+    for key, value in changes.items():
+        text = "\n".join(f"{key} = {value}" if line.startswith(f"{key} =") else line for line in text.splitlines())
+    path.write_text(text + "\n")
+    return path
+
+
+@pytest.mark.slow
+def test_no_rl_early_when_the_baseline_meets_its_kpis(tmp_path: Path):
+    from hil.block import run_block
+
+    card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', eval_episodes=10)
+    result = run_block(None, tmp_path / "run", [], echo=lambda *a: None, card_path=card)
+    assert result["verdict"] == "NO_RL"
+    assert not (tmp_path / "run" / "actors").exists()  # no interaction budget spent on training
+    report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert all(k in report for k in REPORT_FIELDS)
+    assert report["success"]["nominal"]["baseline"]["rate"] >= 0.9 and "KPI" in report["reasons"][0]
+    assert (tmp_path / "run" / "report" / "report.md").read_text().startswith("# Block report")
+
+
+@pytest.mark.slow
+def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp_path: Path):
+    from hil.block import run_block
+    from hil.cli import main
+
+    card = _write_card(tmp_path / "card.toml", eval_episodes=4)
+    overrides = ["block.total_env_steps=300", "block.actors=1", "learner.warmup_transitions=50",
+                 "learner.hidden=[32, 32]", "learner.batch_size=32", "operator.mode=scripted"]
+    result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
+    first = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert all(k in first for k in REPORT_FIELDS) and first["verdict"] in ("PROMOTE", "REVISE", "NO_RL")
+    assert first["verdict"] == result["verdict"]
+    meters = {m["meter"]: m for m in first["meters"]}
+    assert meters["env_steps"]["used"] == 300 and meters["env_steps"]["limit"] == 12000
+    assert set(first["delta_v"]["terms"]) == {"success", "interventions", "cycle_time", "human", "reset",
+                                              "exposure", "maintenance"}
+    assert len(first["checklist"]) == 10
+    assert main(["report", str(tmp_path / "run")]) == 0
+    again = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger"):
+        assert again[key] == first[key], key
+
+
+@pytest.mark.slow
+def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
+    from hil.block import BlockError, run_block
+
+    card = _write_card(tmp_path / "card.toml", eval_episodes=2)
+    overrides = ["block.total_env_steps=400", "block.actors=1", "learner.warmup_transitions=50",
+                 "learner.hidden=[32, 32]", "learner.batch_size=32"]
+
+    def edit_when_running():
+        while not (tmp_path / "run" / "actors").exists():
+            time.sleep(0.1)
+        card.write_text(card.read_text().replace("min_success_gain = 0.10", "min_success_gain = 0.01"))
+
+    editor = threading.Thread(target=edit_when_running, daemon=True)
+    editor.start()
+    with pytest.raises(BlockError, match="changed while the block ran"):
+        run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
+    assert not (tmp_path / "run" / "report").exists()
+    assert (tmp_path / "run" / "card.toml").read_text() != card.read_text()  # the frozen copy is the original
