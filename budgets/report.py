@@ -195,7 +195,7 @@ def _checklist(r: dict, summary: dict) -> list[dict]:
         f"reward terms logged per step beside the evaluator; reward version {r['reward_version'] or '—'}",
         f"{led['resets']} resets by owner and state, {led['reset_minutes']:.1f} min, "
         f"{led['initial_state_shifts']} initial-state shifts",
-        f"human minutes by role: " + ", ".join(f"{k} {v:.1f}" for k, v in r["human_minutes_by_role"].items()),
+        "human minutes by role: " + ", ".join(f"{k} {v:.1f}" for k, v in r["human_minutes_by_role"].items()),
         "projection counts per actor in summary.json; no offline-support audit yet",
         "simulation only: no real evidence in this report",
         "no shadow stage yet",
