@@ -98,6 +98,11 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     card_bytes_hash = _card_file_hash(card_path)
     (out / "card.toml").write_bytes(card_path.read_bytes())
     (out / "card.sha256").write_text(card_hash(card) + "\n")
+    for field_name, mine, theirs in (("cell.slice", cfg.cell.slice, card.failure_slice),
+                                     ("block.baseline", cfg.block.baseline, card.baseline),
+                                     ("block.eval_episodes", cfg.block.eval_episodes, card.eval_episodes)):
+        if mine != theirs:
+            echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
     cfg = replace(cfg, cell=replace(cfg.cell, slice=card.failure_slice),
                   block=replace(cfg.block, baseline=card.baseline, eval_episodes=card.eval_episodes))
     echo(f"card {card.id} v{card.version} ({card_hash(card)[:12]}): evaluating the baseline on "

@@ -29,10 +29,16 @@ def _hil(*args, timeout=600):
 
 @pytest.mark.slow
 def test_block_run_two_actors_and_learner(tmp_path):
+    from hil.budgets.card import DEFAULT_CARD
+
     out = tmp_path / "block"
+    card = tmp_path / "card.toml"  # the card rules the slice and the evaluation size
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 30", "eval_episodes = 3"))
     sets = [x for s in SMALL + ["block.total_env_steps=1200"] for x in ("--set", s)]
-    r = _hil("block", "run", "--out", str(out), *sets)
+    r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "card sets cell.slice = tight-offset" in r.stdout  # the config's slice was overridden, visibly
+    assert (out / "report" / "report.json").exists() and "report:" in r.stdout
     summary = json.loads((out / "summary.json").read_text())
     t = summary["transitions"]
     assert t["received_deduplicated"] == t["mcap_steps"] == 1200 and t["match"]
