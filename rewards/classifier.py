@@ -14,7 +14,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import safetensors.torch as sttorch
+from safetensors.torch import load as safetensors_load
+from safetensors.torch import save as safetensors_save
 import torch
 from torch import nn
 
@@ -137,7 +138,7 @@ def file_sha256(path: Path) -> str:
 def save_classifier(model: RewardCNN, card: ModelCard, path: Path) -> Path:
     """Weights to `path` (safetensors, card in its metadata) and the card beside it (.card.json)."""
     path = Path(path)
-    blob = sttorch.save({k: v.contiguous() for k, v in model.state_dict().items()},
+    blob = safetensors_save({k: v.contiguous() for k, v in model.state_dict().items()},
                         metadata={"card": json.dumps(asdict(card))})
     atomic_write_bytes(path, blob)
     atomic_write_bytes(path.with_suffix(".card.json"), json.dumps(asdict(card), indent=2).encode())
@@ -149,6 +150,6 @@ def load_classifier(path: Path) -> tuple[RewardCNN, ModelCard]:
     meta = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])["__metadata__"]
     card = ModelCard(**json.loads(meta["card"]))
     model = RewardCNN(card.width)
-    model.load_state_dict(sttorch.load(data))
+    model.load_state_dict(safetensors_load(data))  # safetensors: no pickle
     model.eval()
     return model, card
