@@ -71,7 +71,7 @@ class ActorLoop:
                  learner_cfg: LearnerConfig | None = None, deterministic: bool = False, seed: int = 0,
                  clock: Callable[[], float] = time.monotonic, gate: AuthorityGate | None = None,
                  operator_cfg: OperatorConfig | None = None, reward_model=None, reward_version: str = "",
-                 success_weight: float = 0.0, resets=None) -> None:
+                 success_weight: float = 0.0, resets=None, meter=None) -> None:
         self.id, self.env, self.cfg, self.safety, self.base, self.slot = actor_id, env, cfg, safety, base, slot
         # The cell (or a generic env's adapter) answers safety_context() and protective_stop().
         self.cell = env if hasattr(env, "safety_context") else env.unwrapped
@@ -96,6 +96,7 @@ class ActorLoop:
         self._buffer: list[tuple] = []
         self._frames: dict[str, np.ndarray] = {}
         self.resets = resets  # hil.actors.reset_side.ResetSide: the reset-owner FSM and fault injection
+        self.meter = meter  # hil.actors.metering.MeterLink: the budget keeper meters every step
         self._last_beat = 0.0
         self._control_period = 1.0 / getattr(getattr(self.cell, "cfg", None), "control_hz", 10.0)
         if transport is not None and keys is not None:
@@ -140,6 +141,8 @@ class ActorLoop:
         ep = EpisodeCounts()
         next_tick = self.clock()
         while not self.halted:
+            if self.meter is not None and not self.meter.wait_turn(self._halt_requested):
+                break  # halted by the keeper: the previous step was the last
             if self.slot.swap_if_newer():  # step boundary: the only place a policy changes
                 versions.add(self.slot.version)
             self._service()
@@ -194,6 +197,8 @@ class ActorLoop:
                     terminated=bool(terminated), truncated=bool(truncated or quota_hit), verdict_reason=record.verdict.reason, force_n=record.force_n,
                     checkpoint_version=self.slot.version, classifier_prob=prob, reward_version=self.reward_version))
                 self.stats.mcap_steps += 1
+            if self.meter is not None:
+                self.meter.charge(episode, t, record.force_n, projection.flags.rejected_stale)
             if authority != "estop":  # E-stop steps are nobody's action: kept out of replay
                 self._buffer.append((pobs, policy_action, reward, pobs2, terminated, truncated or quota_hit,
                                      intervened, bool(info["is_success"]), episode, t))
@@ -217,7 +222,7 @@ class ActorLoop:
             self.gate.end_episode()
         self._record_authority(writer)
         quarantined, reset_state = False, ""
-        if self.resets is not None and record is not None:
+        if self.resets is not None and record is not None and not self.halted:  # a halt: safe hold, no reset
             if self.gate is not None and self.gate.estop and not self._wait_estop_clear(episode + 1):
                 self.halted = True
             quarantined = self.resets.end_episode(episode, t, reward_events, writer)
@@ -227,7 +232,7 @@ class ActorLoop:
                 self._buffer.clear()
         self._flush()
         params = asdict(self.cell.params) if getattr(self.cell, "params", None) is not None else {}
-        success = bool(info["is_success"])
+        success = bool(info.get("is_success", False))  # {} when a halt came before the first step
         summary = EpisodeRecord(self.id, episode, seed, params.get("slice", ""), t, success,
                                 record.verdict.reason if record else "", ret, sorted(versions), params,
                                 ep.takeovers, ep.operator_steps, ep.estop_steps, self.reward_version,
@@ -236,7 +241,7 @@ class ActorLoop:
             writer.close(summary, t_ns=int(t * self._control_period * 1e9))
         self.stats.episodes += 1
         self.stats.successes += int(summary.success)
-        self.stats.episode_success.append((self.stats.steps, summary.success))
+        self.stats.episode_success.append((self.stats.steps, success))
         self.stats.interventions.append((self.stats.steps, ep.takeovers, ep.operator_steps, t))
         return summary
 
@@ -356,6 +361,8 @@ class ActorLoop:
             "operator_rejected": dict(self.gate.rejections.counts) if self.gate else {},
             "reward_version": self.reward_version,
             "reward_events": self._reward_event_counts(),
+            "metered_ticks": self.meter.tick if self.meter else 0,
+            "keeper_wait_s": self.meter.waited_s if self.meter else 0.0,
             "classifier_disagreement": self.reward_model.monitor.disagreements if self.reward_model else 0,
             "classifier_steps": self.reward_model.monitor.total if self.reward_model else 0,
         }

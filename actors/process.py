@@ -13,6 +13,7 @@ import torch
 
 from hil.actors.authority import AuthorityGate
 from hil.actors.build import CELL_ID, make_components
+from hil.actors.metering import MeterLink
 from hil.actors.reset_side import ResetSide
 from hil.rewards.frames import CAMERAS
 from hil.rewards.runtime import ClassifierReward, reward_version
@@ -43,10 +44,12 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     keys = Keys(cfg.transport.block)
     cell = env.unwrapped
     resets = ResetSide(actor_id, cfg, env, cell, transport, keys, seed) if hasattr(cell, "true_state") else None
+    meter = (MeterLink(actor_id, transport, keys, 1.0 / cfg.cell.control_hz, cfg.operator.mode != "none")
+             if cfg.block.keeper else None)
     loop = ActorLoop(actor_id, env, cfg.actor, safety, base, slot, out / "episodes", transport,
                      keys, cfg.learner, deterministic=False, seed=seed, gate=gate,
                      operator_cfg=cfg.operator, reward_model=reward_model, reward_version=reward_version(cfg),
-                     success_weight=cfg.cell.reward.success, resets=resets)
+                     success_weight=cfg.cell.reward.success, resets=resets, meter=meter)
     stop = {"flag": False}
 
     def on_signal(signum, frame):  # finish the current step, close the record, then leave

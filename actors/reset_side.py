@@ -83,7 +83,7 @@ class ResetSide:
         self.records.append(record)
         self.charges.extend(charges)
         events = self.fsm.drain_events()
-        self._publish(events + charges)
+        self._publish([*events, record, *charges])
         if writer:
             t_ns = int(self.fsm.cell_time_s * 1e9)
             for ev in events:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.budgets.card import ExperimentCard, card_hash
+from hil.budgets.card import ExperimentCard, card_hash, load_card
 from hil.records import RESET_TOPIC, STEP_TOPIC, EPISODE_TOPIC, read_topics
 from hil.resets.ledger import reset_ledger
 from hil.stats import wilson_interval
@@ -181,10 +181,20 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
         "verdict": verdict,
         "reasons": reasons,
         "wall_clock_s": summary.get("wall_clock_s"),
+        "keeper": _keeper_status(run_dir),
         "cell_time_s": train["env_steps"] * period_s,
     }
     report["checklist"] = _checklist(report, summary)
     return report
+
+
+def _keeper_status(run_dir: Path) -> dict | None:
+    f = Path(run_dir) / "keeper" / "status.json"
+    if not f.is_file():
+        return None
+    k = json.loads(f.read_text())
+    return {"halt": k["halt"], "overshoot_steps": k["overshoot_steps"], "wall_clock_s": k["wall_clock_s"],
+            "deadline_misses": k["deadline_misses"]}
 
 
 def _checklist(r: dict, summary: dict) -> list[dict]:
@@ -233,5 +243,10 @@ def write_report(run_dir: Path, report: dict) -> Path:
                                      for k, v in report["reset_ledger"]["by_state"].items() if v["count"]]
     lines += ["", "## Promotion checklist", ""] + [f"- [{'x' if c['status'] == 'pass' else ' '}] {c['item']} — "
                                                    f"{c['this_block']}" for c in report["checklist"]]
+    from hil.budgets.plots import write_plots
+
+    card = load_card(Path(run_dir) / "card.toml")
+    pngs = write_plots(run_dir, card, report)
+    lines += ["", "## Plots", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return out / "report.md"

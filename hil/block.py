@@ -22,7 +22,7 @@ from pathlib import Path
 from hil.codec import CodecError
 from hil.config import config_hash, load_config, to_toml
 from hil.keys import Keys
-from hil.messages import Heartbeat
+from hil.messages import Halt, Heartbeat
 from hil.transport import ZenohTransport
 
 __all__ = ["BlockError", "run_block", "free_ports"]
@@ -78,7 +78,7 @@ def _card_file_hash(path: Path) -> str:
 
 
 def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print,
-              card_path: Path | None = None) -> dict:
+              card_path: Path | None = None, viz: str | None = None) -> dict:
     from hil.actors.evaluate import evaluate
     from hil.budgets.card import DEFAULT_CARD, card_hash, load_card
     from hil.budgets.report import build_report, write_report
@@ -137,14 +137,14 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         echo(f"recording {cfg.block.demo_episodes} successful nominal-skill demos on {cfg.cell.slice} ...")
         record_demos(cfg, out / "demos", cfg.block.demo_episodes, only_success=True, seed=cfg.block.seed + 777)
         cfg = replace(cfg, block=replace(cfg.block, demos=str(out / "demos")))
-    cfg = replace(cfg, transport=replace(cfg.transport, block=block_id))
+    cfg = replace(cfg, transport=replace(cfg.transport, block=block_id), block=replace(cfg.block, keeper=True))
     frozen = out / "config.toml"
     frozen.write_text(to_toml(cfg))
     (out / "config.sha256").write_text(config_hash(cfg) + "\n")
 
     operators = [] if cfg.operator.mode == "none" else [f"op-a{i}" for i in range(n)]
-    ports = free_ports(n + 2 + len(operators))  # learner, launcher, actors, operators
-    names = ["learner", "launcher", *[f"a{i}" for i in range(n)], *operators]
+    ports = free_ports(n + 3 + len(operators))  # learner, launcher, keeper, actors, operators
+    names = ["learner", "launcher", "keeper", *[f"a{i}" for i in range(n)], *operators]
     ep = dict(zip(names, _endpoints(ports)))
 
     def transport_args(name: str) -> list[str]:
@@ -156,6 +156,9 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     keys = Keys(block_id)
     health: queue.Queue = queue.Queue()
     me.subscribe(keys.all_health, health)
+    halts: queue.Queue = queue.Queue()
+    me.subscribe(keys.halt, halts)
+    halt_reason = {"text": "complete: env-step quota reached", "by": ""}
     procs: dict[str, _Proc] = {}
     beats: dict[str, dict] = {}
     t0 = time.monotonic()
@@ -198,18 +201,21 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
             if interrupted["flag"]:
                 raise BlockError("interrupted")
             time.sleep(0.05)
+        procs["keeper"] = _spawn("keeper", ["hil.budgets.keeper", "--config", str(frozen), "--card",
+                                            str(out / "card.toml"), "--out", str(out / "keeper"),
+                                            *transport_args("keeper")], out / "logs" / "keeper.log")
         for op in operators:  # before the actors, so that no state goes unanswered
             procs[op] = _spawn(op, ["hil.operator.process", "--mode", cfg.operator.mode, "--actor", op[3:],
                                     "--config", str(frozen), "--out", str(out / "operators" / op[3:]),
                                     *transport_args(op)], out / "logs" / f"{op}.log")
-        while operators and not all(op in beats for op in operators):
+        while not all(p in beats for p in ("keeper", *operators)):
             read_health()
-            for op in operators:
+            for op in ("keeper", *operators):
                 if procs[op].popen.poll() is not None:
                     raise BlockError(f"operator {op} exited with code {procs[op].popen.returncode} during start-up:\n"
                                      f"{_tail(procs[op].log)}")
             if time.monotonic() - t0 > cfg.block.startup_timeout_s:
-                raise BlockError(f"operators sent no heartbeat within {cfg.block.startup_timeout_s:.0f} s")
+                raise BlockError(f"keeper/operators sent no heartbeat within {cfg.block.startup_timeout_s:.0f} s")
             time.sleep(0.05)
         quota = -(-cfg.block.total_env_steps // n)
         for i in range(n):
@@ -226,11 +232,20 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
             read_health()
             if interrupted["flag"]:
                 raise BlockError("interrupted (Ctrl-C): processes stopped, records closed")
-            for op in operators:
+            while not halts.empty():
+                try:
+                    h = Halt.from_bytes(halts.get_nowait()[1])
+                except CodecError:
+                    continue
+                if h.by == "keeper" and not halt_reason["by"]:
+                    halt_reason.update(text=f"halted by the keeper: {h.reason}", by="keeper")
+                    echo(f"  HALT: {h.reason}; actors finish their step, hold and close their records")
+            for op in ("keeper", *operators):
                 if procs[op].popen.poll() is not None and procs[op].popen.returncode != 0:
                     raise BlockError(f"operator {op} exited with code {procs[op].popen.returncode}:\n"
                                      f"{_tail(procs[op].log)}")
-            done = [a for a in procs if a not in operators and a != "learner" and procs[a].popen.poll() is not None]
+            done = [a for a in procs if a not in operators and a not in ("learner", "keeper")
+                    and procs[a].popen.poll() is not None]
             for a in done:
                 if procs[a].popen.returncode != 0:
                     raise BlockError(f"actor {a} exited with code {procs[a].popen.returncode}:\n{_tail(procs[a].log)}")
@@ -250,7 +265,7 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
                      f"(success {succ}/{eps})  learner: received {lb.get('received', 0)} updates "
                      f"{lb.get('updates', 0)} v{lb.get('version', 0)}")
             time.sleep(0.1)
-        me.publish(keys.halt, b"complete")
+        me.publish(keys.halt, Halt("launcher", "complete").to_bytes())
         try:
             procs["learner"].popen.wait(timeout=120)
         except subprocess.TimeoutExpired as exc:
@@ -258,7 +273,7 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         if procs["learner"].popen.returncode != 0:
             raise BlockError(f"learner exited with code {procs['learner'].popen.returncode}:\n"
                              f"{_tail(procs['learner'].log)}")
-        for op in operators:
+        for op in ("keeper", *operators):
             try:
                 procs[op].popen.wait(timeout=10)
             except subprocess.TimeoutExpired:
@@ -276,9 +291,12 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     if _card_file_hash(card_path) != card_bytes_hash:
         raise BlockError(f"the card {card_path} changed while the block ran: results kept in {out}, no report; "
                          f"an edited card is a new version and needs a new block")
-    report = build_report(out, card, summary, "complete: env-step quota reached", 1.0 / cfg.cell.control_hz,
-                          card_hash(card))
+    report = build_report(out, card, summary, halt_reason["text"], 1.0 / cfg.cell.control_hz, card_hash(card))
     path = write_report(out, report)
     echo(f"verdict {report['verdict']}: " + "; ".join(report["reasons"]))
+    if viz:
+        from hil.budgets.viz import write_rerun
+
+        echo(f"rerun: {write_rerun(out, viz)}")
     echo(f"report: {path}")
     return {**summary, "verdict": report["verdict"], "report": str(path)}

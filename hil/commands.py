@@ -26,7 +26,7 @@ def _block_run(args) -> int:
 
     out = args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
     try:
-        summary = run_block(args.config_file, out, args.overrides, card_path=args.card)
+        summary = run_block(args.config_file, out, args.overrides, card_path=args.card, viz=args.viz)
     except BlockError as exc:
         print(f"hil block run: {exc}", file=sys.stderr)
         return 130 if "interrupted" in str(exc) else 1
@@ -49,6 +49,10 @@ def _report(args) -> int:
     path = write_report(run, report)
     print(f"verdict {report['verdict']}: " + "; ".join(report["reasons"]))
     print(f"report: {path}")
+    if args.viz:
+        from hil.budgets.viz import write_rerun
+
+        print(f"rerun: {write_rerun(run, args.viz)}")
     return 0
 
 
@@ -107,12 +111,16 @@ def add_commands(sub, add_config_args) -> None:
                      help="override a config field, e.g. --set block.total_env_steps=2000")
     run.add_argument("--card", type=Path, default=None,
                      help="experiment card TOML (default: budgets/cards/default.toml); frozen and hashed at start")
+    run.add_argument("--viz", default=None, metavar="PATH.rrd|spawn",
+                     help="at the end, write the block to a rerun .rrd file (or spawn a viewer): trajectories, "
+                          "forces, reward vs evaluator, authority")
     run.set_defaults(handler=_block_run)
     rep = sub.add_parser("report", help="regenerate a block's report from its raw MCAP files (blinded)",
                          description="Recompute DIR/report/report.json and report.md from the MCAP files of a "
                                      "finished block: evaluation episodes are scored under shuffled arm codes, "
                                      "the meters come from the training episodes.")
     rep.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    rep.add_argument("--viz", default=None, metavar="PATH.rrd|spawn", help="also write the run to rerun")
     rep.set_defaults(handler=_report)
 
     demos = sub.add_parser("demos", help="demonstrations", description="Record demonstrations.")

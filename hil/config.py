@@ -203,6 +203,7 @@ class BlockConfig:
     seed: int = 0
     eval_episodes: int = 20  # evaluator success of the final checkpoint, per actor slice
     startup_timeout_s: float = 60.0
+    keeper: bool = False  # actors wait for the budget keeper to meter each step (`hil block run` turns it on)
 
 
 @dataclass(frozen=True)

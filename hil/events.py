@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 from hil.codec import MessageSpec, decode, encode
 
-__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "Event",
+__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "StepCharge", "Event",
            "encode_event", "decode_event"]
 
 # One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
@@ -95,10 +95,25 @@ class ResetRecord:
     human_s: float  # person time spent on it (reset role)
 
 
+@dataclass(frozen=True)
+class StepCharge:
+    """What one control step costs, for the budget keeper's meters (one per step, in order)."""
+
+    actor: str
+    tick: int  # per-actor step counter across episodes, from 1
+    episode: int
+    step: int  # step within the episode, from 1
+    period_s: float  # cell time of the step
+    force_n: float
+    contact_onset: bool  # the wrist force rose above 2 N this step
+    supervised: bool  # an operator watched this step (the supervision shift)
+    deadline_miss: bool  # Π_C rejected a stale action
+
+
 _EVENT = MessageSpec("event", {}, ("type", "record"))
 _TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge, "RewardEvent": RewardEvent,
-          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord}
-Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord
+          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord, "StepCharge": StepCharge}
+Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord | StepCharge
 
 
 def encode_event(record: "Event") -> bytes:

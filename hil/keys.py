@@ -7,6 +7,7 @@
     hil/<block>/state/<actor>         actor → operator    what a supervisor sees
     hil/<block>/events/<proc>         all → keeper        authority, reset, safety, budget charges
     hil/<block>/freeze                actors → learner    training freeze / release (reward ambiguity)
+    hil/<block>/keeper                keeper → actors     metered ticks per actor + the budget left
     hil/<block>/halt                  keeper → all        halt with reason
     hil/<block>/health/<proc>         all → launcher      heartbeat with progress counters
 """
@@ -51,6 +52,14 @@ class Keys:
 
     def events(self, proc: str) -> str:
         return self._k("events", proc)
+
+    @property
+    def keeper(self) -> str:
+        return self._k("keeper")
+
+    @property
+    def all_events(self) -> str:
+        return f"hil/{self.block}/events/*"
 
     @property
     def freeze(self) -> str:

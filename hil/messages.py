@@ -12,7 +12,8 @@ import numpy as np
 
 from hil.codec import CodecError, MessageSpec, TensorSpec, decode, encode
 
-__all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "transition_spec",
+__all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "KeeperAck", "Halt",
+           "transition_spec",
            "MAX_BATCH"]
 
 MAX_BATCH = 4096
@@ -155,3 +156,45 @@ class TrainingFreeze:
     def from_bytes(cls, payload: bytes) -> "TrainingFreeze":
         m = decode(payload, _FREEZE, max_bytes=64 * 1024).meta
         return cls(str(m["actor"]), int(m["seq"]), bool(m["frozen"]), str(m["reason"]))
+
+
+_KEEPER = MessageSpec("keeper", {}, ("metered", "budget_left"))
+
+
+@dataclass(frozen=True)
+class KeeperAck:
+    """The keeper's word to the actors: every tick up to metered[actor] is on the meters;
+    budget_left is the smallest fraction left over all meters (for the operator's window)."""
+
+    metered: dict[str, int]
+    budget_left: float
+
+    def to_bytes(self) -> bytes:
+        return encode("keeper", {"metered": self.metered, "budget_left": self.budget_left})
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> "KeeperAck":
+        m = decode(payload, _KEEPER, max_bytes=64 * 1024).meta
+        return cls({str(k): int(v) for k, v in dict(m["metered"]).items()}, float(m["budget_left"]))
+
+
+_HALT = MessageSpec("halt", {}, ("by", "reason"))
+
+
+@dataclass(frozen=True)
+class Halt:
+    by: str  # "keeper" | "launcher"
+    reason: str  # e.g. "meter env_steps reached its limit (12000 ≥ 12000 steps)" or "complete"
+    meter: str = ""
+    used: float = 0.0
+    limit: float = 0.0
+
+    def to_bytes(self) -> bytes:
+        return encode("halt", {"by": self.by, "reason": self.reason, "meter": self.meter, "used": self.used,
+                               "limit": self.limit})
+
+    @classmethod
+    def from_bytes(cls, payload: bytes) -> "Halt":
+        m = decode(payload, _HALT, max_bytes=64 * 1024).meta
+        return cls(str(m["by"]), str(m["reason"]), str(m.get("meter", "")), float(m.get("used", 0.0)),
+                   float(m.get("limit", 0.0)))

@@ -15,6 +15,8 @@ from hil.policy import policy_dims
 from hil.keys import Keys
 from hil.learner.demos import demo_files, load_demo_transitions
 from hil.learner.service import LearnerService
+from hil.codec import CodecError
+from hil.messages import Halt
 from hil.transport import Bus, Transport, open_transport
 
 __all__ = ["run_learner", "main"]
@@ -38,7 +40,21 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
                 flag["stop"] = True
             signal.signal(signal.SIGTERM, on_signal)
             signal.signal(signal.SIGINT, on_signal)
-        counters = service.run(lambda: flag["stop"] or not halt.empty() or (stop is not None and stop()))
+        def should_stop() -> bool:
+            # A keeper halt stops the updates (and writes a checkpoint) but the learner keeps
+            # persisting what the actors still send; the launcher's halt ends it.
+            while not halt.empty():
+                try:
+                    h = Halt.from_bytes(halt.get_nowait()[1])
+                except CodecError:
+                    return True
+                if h.by == "keeper":
+                    service.halt(h.reason)
+                else:
+                    return True
+            return flag["stop"] or (stop is not None and stop())
+
+        counters = service.run(should_stop)
         (Path(out) / "status.json").write_text(json.dumps(counters, indent=2))
         return counters
     finally:

@@ -65,6 +65,7 @@ class LearnerService:
         transport.subscribe(self.keys.freeze, self.freeze_inbox)
         self.frozen_by: set[str] = set()
         self.freezes, self.frozen_steps, self.frozen_s, self._frozen_since = 0, 0, 0.0, 0.0
+        self.halted_by = ""
         if demos is not None:
             self.replay.add_demos(demos)
         self._resume()
@@ -157,12 +158,22 @@ class LearnerService:
     def frozen(self) -> bool:
         return bool(self.frozen_by)
 
+    def halt(self, reason: str) -> None:
+        """The keeper halted the block: no more updates; the policy so far is checkpointed."""
+        if self.halted_by:
+            return
+        self.halted_by = reason
+        log.info("halted (%s): updates stop, final checkpoint", reason)
+        self.checkpoint()
+
     def step(self, max_updates: int = 8) -> dict:
         self.drain()
         self._read_freezes()
         metrics: dict = {}
-        if self.frozen_by:  # reward ambiguity: no policy update until adjudicated
+        if self.frozen_by or self.halted_by:  # reward ambiguity (until adjudicated) or a budget halt
             self.frozen_steps += 1
+            if self.halted_by and self.replay.has_pending:
+                self.persist()  # the actors' last transitions after a halt: durable and acked at once
             now = self.clock()
             if now - self._last_beat >= 0.25:
                 self.beat()
@@ -228,6 +239,7 @@ class LearnerService:
             "rejected": dict(self.rejections.counts), "resumed_from": self.resumed_from,
             "reward_version": self.reward_version,
             "freezes": self.freezes, "frozen_s": self.frozen_s, "frozen_now": sorted(self.frozen_by),
+            "halted_by": self.halted_by,
             "resumed_transitions": self.resumed_transitions,
             "incarnation": self.incarnation,
         }

@@ -23,7 +23,7 @@ from pathlib import Path
 from hil.codec import CodecError, Rejections
 from hil.config import ConfigError, HilConfig, load_config
 from hil.keys import Keys
-from hil.messages import Heartbeat
+from hil.messages import Heartbeat, KeeperAck
 from hil.operator.protocol import ActorState
 from hil.transport import Bus, Transport, open_transport
 
@@ -47,6 +47,8 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
     halt: queue.Queue = queue.Queue()
     transport.subscribe(keys.state(actor_id), states)
     transport.subscribe(keys.halt, halt)
+    budget: queue.Queue = queue.Queue()
+    transport.subscribe(keys.keeper, budget)
     sender = f"op-{actor_id}"
     rejections = Rejections(f"operator {sender}")
     brain = core = stub = window = None
@@ -115,6 +117,11 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
                 sent += len(msgs)
                 replies += st is not None
             if window is not None:
+                while not budget.empty():
+                    try:
+                        window.budget_line = f"budget left: {KeeperAck.from_bytes(budget.get_nowait()[1]).budget_left:.0%}"
+                    except CodecError:
+                        pass
                 window.draw(last_state, core)
             if core is not None and core.quit:
                 break

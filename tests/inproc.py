@@ -1,11 +1,12 @@
 """Test helper: a whole block in one process over the in-process bus."""
 
 
-def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0):
+def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0, card=None):
     """A block in one process over the in-process bus: the learner in a thread, then each
     actor (id, out folder, steps, seed) in turn, with its operator in a thread when
-    cfg.operator.mode names one. Returns (learner counters, actor statuses); operator
-    statuses are in `run_in_process_block.operators` (one per actor)."""
+    cfg.operator.mode names one, and the budget keeper in a thread when a card is given.
+    Returns (learner counters, actor statuses); operator statuses are in
+    `run_in_process_block.operators` (one per actor), the keeper's in `.keeper`."""
     import threading
     import time
 
@@ -25,6 +26,19 @@ def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0):
         "learner", run_learner(cfg, tmp_path / "learner", bus=bus, stop=lambda: stop["v"])))
     learner.start()
     beats.get(timeout=60)  # the learner is subscribed (as the launcher waits for its heartbeat)
+    keeper = None
+    run_in_process_block.keeper = None
+    if card is not None:
+        from dataclasses import replace
+
+        from hil.budgets.keeper import run_keeper
+
+        cfg = replace(cfg, block=replace(cfg.block, keeper=True))
+        keeper_result = {}
+        keeper = threading.Thread(target=lambda: keeper_result.setdefault("s", run_keeper(
+            cfg, card, tmp_path / "keeper", bus=bus, stop=lambda: stop["v"])))
+        keeper.start()
+        time.sleep(0.3)
     run_in_process_block.operators = []
     try:
         statuses = []
@@ -45,4 +59,7 @@ def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0):
     finally:
         stop["v"] = True
         learner.join(timeout=120)
+        if keeper is not None:
+            keeper.join(timeout=30)
+            run_in_process_block.keeper = keeper_result.get("s")
     return result["learner"], statuses

@@ -72,10 +72,31 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     assert set(first["delta_v"]["terms"]) == {"success", "interventions", "cycle_time", "human", "reset",
                                               "exposure", "maintenance"}
     assert len(first["checklist"]) == 10
-    assert main(["report", str(tmp_path / "run")]) == 0
+    for png in ("success", "interventions", "force_events", "budget"):
+        assert (tmp_path / "run" / "report" / f"{png}.png").read_bytes()[:4] == b"\x89PNG"
+    assert first["keeper"]["halt"] is None and first["halt_reason"].startswith("complete")
+    rrd = tmp_path / "run.rrd"
+    assert main(["report", str(tmp_path / "run"), "--viz", str(rrd)]) == 0
+    assert rrd.read_bytes()[:4] == b"RRF2" and rrd.stat().st_size > 10_000
     again = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
-    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger"):
+    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger", "keeper"):
         assert again[key] == first[key], key
+
+
+@pytest.mark.slow
+def test_a_keeper_halt_over_zenoh_stops_the_block_and_the_report_says_why(tmp_path: Path):
+    from hil.block import run_block
+
+    card = _write_card(tmp_path / "card.toml", eval_episodes=2, env_steps=250)
+    overrides = ["block.total_env_steps=2000", "block.actors=2", "learner.warmup_transitions=50",
+                 "learner.hidden=[32, 32]", "learner.batch_size=32"]
+    result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
+    report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert report["halt_reason"].startswith("halted by the keeper: meter env_steps")
+    assert all(v <= 1 for v in report["keeper"]["overshoot_steps"].values())
+    steps = {m["meter"]: m for m in report["meters"]}["env_steps"]["used"]
+    assert 250 <= steps <= 252  # the limit plus at most one step per actor
+    assert result["transitions"]["match"]  # nothing lost: received = MCAP steps
 
 
 @pytest.mark.slow

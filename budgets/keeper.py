@@ -1,0 +1,181 @@
+"""The budget keeper (`python -m hil.budgets.keeper`): its own process in a block.
+
+It subscribes to every actor's `events/<actor>` (step charges, takeovers, human time,
+resets), keeps the card's meters, and acknowledges each metered step on
+`hil/<block>/keeper`. Actors take step k only once step k−1 is metered, so when a meter
+reaches its limit the keeper halts the block (`halt`, with the reason) and no actor
+runs more than one control step past the limit. Meters count cell time; the
+keeper's status.json has wall-clock beside it, and each actor's overshoot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from hil.budgets.card import Budget, ExperimentCard, load_card
+from hil.codec import CodecError, Rejections
+from hil.config import ConfigError, HilConfig, load_config
+from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
+from hil.keys import Keys
+from hil.messages import Halt, Heartbeat, KeeperAck
+from hil.transport import Bus, Transport, open_transport
+
+__all__ = ["BudgetKeeper", "run_keeper", "METER_UNITS", "main"]
+log = logging.getLogger("hil.keeper")
+
+METER_UNITS = {"env_steps": "steps", "episodes": "episodes", "takeovers": "takeovers", "human_minutes": "min",
+               "reset_minutes": "min (cell time)", "contact_cycles": "cycles", "force_impulse_ns": "N·s",
+               "peak_force_events": "events", "protective_stops": "stops"}
+
+
+class BudgetKeeper:
+    """Meters from typed events; `charge(record)` returns a Halt the first time a meter
+    reaches its limit."""
+
+    def __init__(self, budget: Budget, peak_force_n: float) -> None:
+        self.budget, self.peak_force_n = budget, peak_force_n
+        self.used = {k: 0.0 for k in METER_UNITS}
+        self.human_by_role: dict[str, float] = {}  # seconds of cell time
+        self.deadline_misses = 0
+        self.metered: dict[str, int] = {}  # actor → last metered tick
+        self.halt: Halt | None = None
+        self.halt_ticks: dict[str, int] = {}  # actor → metered tick when the halt was decided
+        self.last_tick: dict[str, int] = {}  # actor → last tick seen (also after the halt)
+
+    def charge(self, rec) -> Halt | None:
+        u = self.used
+        if isinstance(rec, StepCharge):
+            self.last_tick[rec.actor] = rec.tick
+            if self.halt is not None:
+                return None  # past the halt: counted as overshoot, not metered
+            u["env_steps"] += 1
+            u["episodes"] += rec.step == 1
+            u["contact_cycles"] += rec.contact_onset
+            u["force_impulse_ns"] += rec.force_n * rec.period_s
+            u["peak_force_events"] += rec.force_n > self.peak_force_n
+            self.deadline_misses += rec.deadline_miss
+            if rec.supervised:
+                self._human("supervision", rec.period_s)
+            self.metered[rec.actor] = rec.tick
+        elif isinstance(rec, AuthorityEvent) and rec.kind == "controller_acceptance":
+            u["takeovers"] += 1
+        elif isinstance(rec, HumanCharge):
+            self._human(rec.role, rec.seconds)
+        elif isinstance(rec, ResetRecord):
+            u["reset_minutes"] += rec.duration_s / 60.0
+            u["protective_stops"] += rec.state == "protective_stop"
+        if self.halt is None:
+            for meter, unit in METER_UNITS.items():
+                limit = getattr(self.budget, meter)
+                if u[meter] >= limit:
+                    self.halt = Halt("keeper", f"meter {meter} reached its limit ({u[meter]:.1f} ≥ {limit} {unit})",
+                                     meter, float(u[meter]), float(limit))
+                    self.halt_ticks = dict(self.metered)
+                    return self.halt
+        return None
+
+    def _human(self, role: str, seconds: float) -> None:
+        self.human_by_role[role] = self.human_by_role.get(role, 0.0) + seconds
+        self.used["human_minutes"] += seconds / 60.0
+
+    def budget_left(self) -> float:
+        return min(max(0.0, 1.0 - self.used[m] / getattr(self.budget, m)) for m in METER_UNITS)
+
+    def overshoot(self) -> dict[str, int]:
+        """Steps each actor ran past the tick metered when the halt was decided."""
+        return {a: self.last_tick.get(a, 0) - self.halt_ticks.get(a, self.last_tick.get(a, 0))
+                for a in self.last_tick} if self.halt else {}
+
+    def status(self) -> dict:
+        return {"meters": [{"meter": m, "used": self.used[m], "limit": getattr(self.budget, m),
+                            "unit": METER_UNITS[m]} for m in METER_UNITS],
+                "human_seconds_by_role": self.human_by_role, "deadline_misses": self.deadline_misses,
+                "halt": None if self.halt is None else {"meter": self.halt.meter, "reason": self.halt.reason,
+                                                        "used": self.halt.used, "limit": self.halt.limit},
+                "overshoot_steps": self.overshoot(), "metered_ticks": self.metered}
+
+
+def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus | None = None,
+               transport: Transport | None = None, stop: Callable[[], bool] = lambda: False) -> dict:
+    own = transport is None
+    transport = transport or open_transport(cfg.transport, bus)
+    keys = Keys(cfg.transport.block)
+    events: queue.Queue = queue.Queue()
+    halts: queue.Queue = queue.Queue()
+    transport.subscribe(keys.all_events, events)
+    transport.subscribe(keys.halt, halts)
+    keeper = BudgetKeeper(card.budget, card.thresholds.peak_force_n)
+    rejections = Rejections("keeper")
+    t0 = time.monotonic()
+    last_beat = 0.0
+    done_at: float | None = None
+    try:
+        while not stop():
+            try:
+                key, payload = events.get(timeout=0.05)
+                batch = [(key, payload)]
+            except queue.Empty:
+                batch = []
+            while not events.empty():
+                batch.append(events.get_nowait())
+            for key, payload in batch:
+                try:
+                    halt = keeper.charge(decode_event(payload))
+                except CodecError as exc:
+                    rejections.add(key, exc)
+                    continue
+                if halt is not None:
+                    log.info("halt: %s", halt.reason)
+                    transport.publish(keys.halt, halt.to_bytes())
+            if batch and keeper.halt is None:
+                transport.publish(keys.keeper, KeeperAck(keeper.metered, keeper.budget_left()).to_bytes())
+            if not halts.empty() and done_at is None:
+                done_at = time.monotonic()  # a halt (ours or the launcher's): count the stragglers, then leave
+            if done_at is not None and time.monotonic() - done_at > 1.0:
+                break
+            now = time.monotonic()
+            if now - last_beat > 0.5:
+                last_beat = now
+                transport.publish(keys.health("keeper"), Heartbeat("keeper", "keeper", {
+                    "budget_left": keeper.budget_left(), "halt": keeper.halt.reason if keeper.halt else ""}).to_bytes())
+    finally:
+        status = {**keeper.status(), "wall_clock_s": time.monotonic() - t0, "rejected": dict(rejections.counts)}
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "status.json").write_text(json.dumps(status, indent=2))
+        if own:
+            transport.close()
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hil.budgets.keeper",
+                                description="The budget keeper of a block (started by `hil block run`).")
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--card", type=Path, required=True, help="the block's frozen card.toml")
+    p.add_argument("--out", type=Path, required=True, help="folder for status.json")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[keeper] %(message)s")
+    try:
+        cfg, card = load_config(args.config, args.overrides), load_card(args.card)
+    except ConfigError as exc:
+        print(f"keeper: {exc}", file=sys.stderr)
+        return 2
+    flag = {"stop": False}
+    signal.signal(signal.SIGTERM, lambda s, f: flag.__setitem__("stop", True))
+    signal.signal(signal.SIGINT, lambda s, f: flag.__setitem__("stop", True))
+    run_keeper(cfg, card, args.out, stop=lambda: flag["stop"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
