@@ -118,3 +118,32 @@ def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
         run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
     assert not (tmp_path / "run" / "report").exists()
     assert (tmp_path / "run" / "card.toml").read_text() != card.read_text()  # the frozen copy is the original
+
+
+@pytest.mark.slow
+def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_non_inferiority(tmp_path: Path):
+    from dataclasses import replace
+
+    from hil.block import run_block
+    from hil.budgets.report import build_report
+    from hil.policy import PolicyNet, save_policy
+
+    # The approved baseline of this small card is a policy that holds still (it never inserts);
+    # the candidate is a residual on the nominal skill, which inserts on the nominal slice.
+    weak = tmp_path / "hold-still.safetensors"
+    save_policy(weak, PolicyNet(25, 4), 1, {"actor": {"mode": "policy"}})
+    card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', baseline=f'"{weak}"', eval_episodes=8)
+    # warm-up beyond the block: the candidate is the fresh residual (≈ 0), i.e. the skill itself
+    overrides = ["block.total_env_steps=300", "block.actors=1", "actor.mode=residual", "learner.warmup_transitions=1000",
+                 "learner.hidden=[32, 32]", "learner.batch_size=32"]
+    result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
+    report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    arms = report["success"]["nominal"]
+    assert arms["baseline"]["rate"] == 0.0 and arms["candidate"]["rate"] >= 0.75
+    assert result["verdict"] == "PROMOTE", report["reasons"]
+    # The same evidence under a card that allows no increase in peak-force events at all.
+    strict = load_card(card)
+    strict = replace(strict, thresholds=replace(strict.thresholds, max_force_event_increase=-1.0))
+    again = build_report(tmp_path / "run", strict, json.loads((tmp_path / "run" / "summary.json").read_text()),
+                         "complete")
+    assert again["verdict"] == "REVISE" and "peak-force" in again["reasons"][-1]
