@@ -197,6 +197,10 @@ class ActorLoop:
                     terminated=bool(terminated), truncated=bool(truncated or quota_hit), verdict_reason=record.verdict.reason, force_n=record.force_n,
                     checkpoint_version=self.slot.version, classifier_prob=prob, reward_version=self.reward_version))
                 self.stats.mcap_steps += 1
+                every = self.cfg.record_frames_every
+                if every and t % every == 0:
+                    for cam, image in self._frames.items():
+                        writer.write_frame(cam, image, int(t * self._control_period * 1e9))
             if self.meter is not None:
                 self.meter.charge(episode, t, record.force_n, projection.flags.rejected_stale)
             if authority != "estop":  # E-stop steps are nobody's action: kept out of replay

@@ -2,8 +2,8 @@
 the TCP trajectory, wrist force, reward beside the evaluator, and authority (0 policy,
 1 operator, 2 E-stop) on one `step` timeline; the report's verdict as a text log.
 
-It reads the run's MCAP files, so it works the same at block end and afterwards.
-Cameras are not in the MCAP records (state only), so they are not shown.
+It reads the run's MCAP files, so it works the same at block end and afterwards;
+camera frames are shown when the block's cell had cameras (they are then in the MCAP).
 """
 
 from __future__ import annotations
@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.records import EPISODE_TOPIC, STEP_TOPIC, read_topics
+import base64
+
+from hil.records import CAMERA_TOPIC, EPISODE_TOPIC, STEP_TOPIC, read_topics
 
 __all__ = ["write_rerun"]
 
@@ -44,8 +46,15 @@ def write_rerun(run_dir: Path, target: str, max_episodes: int = 400) -> str:
             color = (40, 180, 60) if ep.get("success") else (200, 60, 40)
             rr.set_time("step", sequence=tick + len(steps))
             rr.log(f"{actor}/trajectory/ep{steps[0]['episode']:05d}", rr.LineStrips3D([pts], colors=[color]))
+            frames = {}
+            for m in topics.get(CAMERA_TOPIC, []):
+                frames.setdefault(m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"], []).append(m)
             for s in steps:
                 tick += 1
+                for m in frames.get(int(s["cell_time_s"] * 1e9), []):  # the writer's own stamp
+                    rr.set_time("step", sequence=tick)
+                    img = np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"], 3)
+                    rr.log(f"{actor}/camera/{m['frame_id']}", rr.Image(img))
                 rr.set_time("step", sequence=tick)
                 rr.log(f"{actor}/force_n", rr.Scalars(s["force_n"]))
                 rr.log(f"{actor}/reward", rr.Scalars(s["reward"]))

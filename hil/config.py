@@ -167,6 +167,7 @@ class ActorConfig:
     resend_after_s: float = 3.0  # re-send unacknowledged batches this long after sending
     torch_threads: int = 1
     max_lead_steps: int = 400  # flow control: steps an actor may run ahead of the learner's UTD
+    record_frames_every: int = 1  # camera frames to MCAP every N steps when the cell has cameras (0 = never)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ last moments; `read_episode` recovers every complete message of a truncated file
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ from hil.events import AuthorityEvent, HumanCharge, ResetEvent, ResetRecord, Rew
 
 __all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "STEP_TOPIC",
            "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC",
-           "RESET_EVENT_TOPIC", "RESET_TOPIC"]
+           "RESET_EVENT_TOPIC", "RESET_TOPIC", "CAMERA_TOPIC"]
 
 STEP_TOPIC = "/hil/step"
 EPISODE_TOPIC = "/hil/episode"
@@ -31,6 +32,7 @@ CHARGE_TOPIC = "/hil/charge"  # hil.events.HumanCharge
 REWARD_EVENT_TOPIC = "/hil/reward_event"  # hil.events.RewardEvent
 RESET_EVENT_TOPIC = "/hil/reset_event"  # hil.events.ResetEvent: every transition of the reset FSM
 RESET_TOPIC = "/hil/reset"  # hil.events.ResetRecord: one per reset (the ledger's rows)
+CAMERA_TOPIC = "/hil/camera"  # foxglove.RawImage JSON: the cameras' frames, when the cell has cameras
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,7 @@ class EpisodeWriter:
                                (ResetRecord, RESET_TOPIC))
         }
         self._seq = 0
+        self._camera_ch: int | None = None
         self.closed = False
 
     def _add(self, channel: int, record: Any, t_ns: int) -> None:
@@ -120,6 +123,22 @@ class EpisodeWriter:
 
     def write_step(self, record: StepRecord) -> None:
         self._add(self._step_ch, record, int(record.cell_time_s * 1e9))
+
+    def write_frame(self, camera: str, image, t_ns: int) -> None:
+        """One camera frame (H, W, 3) uint8 as a foxglove.RawImage (Foxglove and rerun show it)."""
+        if self._camera_ch is None:
+            schema = self._w.register_schema("foxglove.RawImage", "jsonschema", json.dumps({
+                "title": "foxglove.RawImage", "type": "object",
+                "properties": {k: {} for k in ("timestamp", "frame_id", "width", "height", "encoding", "step",
+                                               "data")}}).encode())
+            self._camera_ch = self._w.register_channel(CAMERA_TOPIC, "json", schema)
+        h, w = image.shape[:2]
+        msg = {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}, "frame_id": camera,
+               "width": w, "height": h, "encoding": "rgb8", "step": 3 * w,
+               "data": base64.b64encode(image.tobytes()).decode()}
+        self._seq += 1
+        self._w.add_message(self._camera_ch, log_time=t_ns, data=json.dumps(msg).encode(), publish_time=t_ns,
+                            sequence=self._seq)
 
     def write_event(self, record: Any, t_ns: int) -> None:
         """An AuthorityEvent or HumanCharge, at cell time t_ns."""

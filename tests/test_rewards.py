@@ -122,6 +122,16 @@ def test_actor_logs_classifier_and_the_learner_refuses_other_reward_versions(cla
     steps = [s for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap")) for s in read_episode(f)[0]]
     assert all(0.0 <= s["classifier_prob"] <= 1.0 and s["reward_version"] == version for s in steps)
     assert statuses[0]["classifier_steps"] == len(steps)
+    # with cameras, the frames are in the MCAP too (foxglove.RawImage), and the rerun view shows them
+    from hil.budgets.viz import write_rerun
+    from hil.records import CAMERA_TOPIC, read_topics
+
+    frames = [m for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap")) for m in read_topics(f)[CAMERA_TOPIC]]
+    assert len(frames) == 2 * len(steps) and {m["frame_id"] for m in frames} == {"front", "wrist"}
+    (tmp_path / "actors").mkdir()
+    (tmp_path / "a0").rename(tmp_path / "actors" / "a0")
+    write_rerun(tmp_path, str(tmp_path / "v.rrd"))
+    assert (tmp_path / "v.rrd").read_bytes()[:4] == b"RRF2" and (tmp_path / "v.rrd").stat().st_size > 100_000
 
     # a batch under another reward version is refused by the learner and never reaches replay
     from hil.learner.service import LearnerService
