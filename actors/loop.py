@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ from hil.actors.outbox import Outbox
 from hil.actors.slot import PolicySlot
 from hil.codec import CodecError
 from hil.config import ActorConfig, LearnerConfig, OperatorConfig
-from hil.events import encode_event
+from hil.events import RewardEvent, encode_event
 from hil.keys import Keys
 from hil.messages import Ack, Heartbeat, TransitionBatch
 from hil.operator.protocol import ActorState
@@ -372,11 +373,7 @@ class ActorLoop:
         }
 
     def _reward_event_counts(self) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for rec in self.authority_log:
-            if type(rec).__name__ == "RewardEvent":
-                out[rec.kind] = out.get(rec.kind, 0) + 1
-        return out
+        return dict(Counter(rec.kind for rec in self.authority_log if isinstance(rec, RewardEvent)))
 
     def _halt_requested(self) -> bool:
         if not self.halt_inbox.empty():
