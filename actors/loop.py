@@ -227,9 +227,9 @@ class ActorLoop:
             self.gate.end_episode()
         self._record_authority(writer)
         quarantined, reset_state = False, ""
+        if self.gate is not None and self.gate.estop and not self.halted and not self._wait_estop_clear(episode + 1):
+            self.halted = True  # never cleared: the cell stays held, no reset runs under a latched E-stop
         if self.resets is not None and record is not None and not self.halted:  # a halt: safe hold, no reset
-            if self.gate is not None and self.gate.estop and not self._wait_estop_clear(episode + 1):
-                self.halted = True
             quarantined = self.resets.end_episode(episode, t, reward_events, writer)
             reset_state = self.resets.records[-1].state
             if quarantined:  # kept out of replay: never sent to the learner

@@ -242,7 +242,7 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
                     echo(f"  HALT: {h.reason}; actors finish their step, hold and close their records")
             for op in ("keeper", *operators):
                 if procs[op].popen.poll() is not None and procs[op].popen.returncode != 0:
-                    raise BlockError(f"operator {op} exited with code {procs[op].popen.returncode}:\n"
+                    raise BlockError(f"{op} exited with code {procs[op].popen.returncode}:\n"
                                      f"{_tail(procs[op].log)}")
             done = [a for a in procs if a not in operators and a not in ("learner", "keeper")
                     and procs[a].popen.poll() is not None]
