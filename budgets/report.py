@@ -174,6 +174,8 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
         "meters": meters,
         "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
         "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
+        "candidate_checkpoint": summary.get("checkpoints", {}).get("candidate", ""),
+        "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
         "interventions": iv,
         "reset_ledger": ledger,
         "delta_v": delta_v,
@@ -231,7 +233,9 @@ def write_report(run_dir: Path, report: dict) -> Path:
              f"**Verdict: {report['verdict']}**", ""] + [f"- {x}" for x in report["reasons"]] + [
         "", f"Halt reason: {report['halt_reason']}. Reward version: {report['reward_version'] or '—'}.", "",
         f"## Success on {report['card']['failure_slice']} (evaluator, blinded)", "",
-        f"- baseline: {_fmt_arm(s['baseline'])}", f"- candidate: {_fmt_arm(s['candidate'])}", "",
+        f"- baseline: {_fmt_arm(s['baseline'])}",
+        f"- candidate: {_fmt_arm(s['candidate'])} — {Path(report['candidate_checkpoint']).name or '—'}, chosen "
+        f"among {len(report['checkpoint_selection']) or 1} checkpoints on validation seeds disjoint from these", "",
         "## Budget", "", "| meter | used | limit | unit |", "|---|---|---|---|"]
     lines += [f"| {m['meter']} | {m['used']:.1f} | {m['limit']} | {m['unit']} |" for m in report["meters"]]
     if report["delta_v"]:

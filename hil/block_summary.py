@@ -12,7 +12,7 @@ from hil.config import HilConfig
 from hil.records import read_episode
 from hil.resets.ledger import reset_ledger
 
-__all__ = ["write_summary", "count_mcap_steps", "intervention_table"]
+__all__ = ["write_summary", "count_mcap_steps", "intervention_table", "select_checkpoint"]
 
 
 def intervention_table(episodes: list[tuple[int, int, int, int, bool]], bins: int = 5) -> dict:
@@ -45,6 +45,30 @@ def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
         episodes += 1
         closed += summary is not None
     return steps, episodes, closed
+
+
+VALIDATION_SEED0 = 70_000  # selection seeds: disjoint from the evaluation seeds (50 000 + i)
+
+
+def select_checkpoint(cfg: HilConfig, policies: list[Path], echo=print) -> tuple[str, list[dict]]:
+    """The candidate: the best of `block.select_checkpoints` streamed checkpoints (evenly spaced,
+    the final one included) on `block.select_episodes` validation seeds; ties go to the later one.
+    Late checkpoints can be worse than earlier ones, so the final one is not taken on trust."""
+    from hil.actors.evaluate import evaluate
+
+    k = cfg.block.select_checkpoints
+    if k <= 1 or len(policies) == 1:
+        return str(policies[-1]), []
+    idx = sorted({round(i * (len(policies) - 1) / (k - 1)) for i in range(k)})
+    rows = []
+    for i in idx:
+        r = evaluate(cfg, str(policies[i]), cfg.cell.slice, cfg.block.select_episodes, seed0=VALIDATION_SEED0)
+        rows.append({"checkpoint": str(policies[i]), "validation_success": r.rate})
+    best = max(range(len(rows)), key=lambda j: (rows[j]["validation_success"], j))
+    echo("checkpoint selection on validation seeds: " + ", ".join(
+        f"{Path(r['checkpoint']).stem.split('-')[1].lstrip('0')}→{r['validation_success']:.2f}" for r in rows)
+         + f"; candidate {Path(rows[best]['checkpoint']).name}")
+    return rows[best]["checkpoint"], rows
 
 
 def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline=None) -> dict:
@@ -83,8 +107,9 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline
     online = received  # every accepted online transition, after de-duplication
     echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
          f"({cfg.block.eval_episodes} episodes each) ...")
-    candidate = evaluate(cfg, final, cfg.cell.slice, cfg.block.eval_episodes,
-                         out_dir=out / "eval" / "candidate") if final else None
+    chosen, selection = select_checkpoint(cfg, policies, echo) if policies else ("", [])
+    candidate = evaluate(cfg, chosen, cfg.cell.slice, cfg.block.eval_episodes,
+                         out_dir=out / "eval" / "candidate") if chosen else None
     if baseline is None:
         baseline = evaluate(cfg, cfg.block.baseline, cfg.cell.slice, cfg.block.eval_episodes,
                             out_dir=out / "eval" / "baseline")
@@ -120,7 +145,8 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline
         "learner": {"updates": learner["updates"], "final_version": learner["version"],
                     "utd_achieved": learner["updates"] / max(1, received - cfg.learner.warmup_transitions),
                     "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from")},
-        "checkpoints": {"final": final, "versions": [int(p.stem.split("-")[1]) for p in policies]},
+        "checkpoints": {"final": final, "candidate": chosen, "selection": selection,
+                        "versions": [int(p.stem.split("-")[1]) for p in policies]},
         "actors": actors,
         "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
                        "baseline": asdict(baseline) | {"rate": baseline.rate}},
@@ -145,7 +171,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline
             echo(f"  steps ≤ {row['steps_upto']:>6}: episodes {row['episodes']:>4}  takeovers/episode "
                  f"{row['takeovers_per_episode']:.2f}  intervention rate {row['rate']:.3f}  success {row['success']:.2f}")
     if c:
-        echo(f"final checkpoint v{learner['version']}: success {c['rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
+        echo(f"candidate {Path(chosen).name}: success {c['rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
              f"; baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}]")
     echo(f"summary: {out / 'summary.json'}")
     return summary

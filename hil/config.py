@@ -202,7 +202,9 @@ class BlockConfig:
     demo_episodes: int = 0  # when > 0 and demos == "": record this many successful skill demos first
     baseline: str = ""  # approved baseline policy file (BC); "" = the nominal skill
     seed: int = 0
-    eval_episodes: int = 20  # evaluator success of the final checkpoint, per actor slice
+    eval_episodes: int = 20  # evaluator success of the candidate checkpoint, per actor slice
+    select_checkpoints: int = 6  # the candidate is the best of this many streamed checkpoints (1 = the final one)
+    select_episodes: int = 10  # validation episodes per checkpoint, on seeds disjoint from the evaluation's
     startup_timeout_s: float = 60.0
     keeper: bool = False  # actors wait for the budget keeper to meter each step (`hil block run` turns it on)
 
