@@ -39,6 +39,10 @@ def test_block_run_two_actors_and_learner(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "card sets cell.slice = tight-offset" in r.stdout  # the config's slice was overridden, visibly
     assert (out / "report" / "report.json").exists() and "report:" in r.stdout
+    sel = json.loads((out / "summary.json").read_text())["checkpoints"]
+    best = max(row["validation_success"] for row in sel["selection"])
+    assert sel["candidate"] in [row["checkpoint"] for row in sel["selection"] if row["validation_success"] == best]
+    assert sel["selection"][-1]["checkpoint"] == sel["final"]  # the final checkpoint is always a contender
     summary = json.loads((out / "summary.json").read_text())
     t = summary["transitions"]
     assert t["received_deduplicated"] == t["mcap_steps"] == 1200 and t["match"]
