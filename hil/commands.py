@@ -99,10 +99,13 @@ def _eval(args) -> int:
 def add_commands(sub, add_config_args) -> None:
     block = sub.add_parser("block", help="training blocks", description="Run a supervised training block.")
     bsub = block.add_subparsers(dest="block_command", required=True, metavar="ACTION")
-    run = bsub.add_parser("run", help="learner + N actors over zenoh; summary.json at the end",
-                          description="Start the learner and N actors as separate processes on one zenoh "
-                                      "session config (peer mode, loopback), show progress, stop cleanly on "
-                                      "completion, Ctrl-C or a dead process, and write DIR/summary.json.")
+    run = bsub.add_parser("run", help="a training block under an experiment card; report + verdict at the end",
+                          description="Freeze the experiment card, evaluate the baseline (NO_RL at once if it "
+                                      "meets the card's KPI), then start the learner, the budget keeper, N actors "
+                                      "and their operators as separate processes on one zenoh session config "
+                                      "(peer mode, loopback); show progress; stop cleanly on completion, a budget "
+                                      "halt, Ctrl-C or a dead process; write DIR/summary.json and "
+                                      "DIR/report/report.{md,json} with the verdict (PROMOTE / REVISE / NO_RL).")
     run.add_argument("config_file", type=Path, nargs="?", default=None, metavar="CONFIG",
                      help="block config TOML (default: built-in defaults)")
     run.add_argument("--out", type=Path, default=None,
