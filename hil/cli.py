@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Human-in-the-loop online RL harness for a simulated robot insertion cell.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Subcommands:\n"
-               "  block run     run a training block: learner + N actors over zenoh, then summary.json\n"
+               "  block run     a training block under an experiment card, ending in a report and a verdict\n"
                "  cell check    validate the MuJoCo cell and report the nominal skill's success per slice\n"
                "  cell slices   list the slices and parameters of the randomization manifest\n"
                "  demos record  record nominal-skill demos to MCAP, one file per episode\n"
