@@ -38,10 +38,11 @@ D, A = 25, 4
 
 
 SHM = os.environ.get("HIL_BENCH_SHM", "1") == "1"
+LOW_LATENCY = os.environ.get("HIL_BENCH_LOWLATENCY", "0") == "1"
 
 
 def _transport(me: str, endpoints: dict[str, str]) -> ZenohTransport:
-    return ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM,
+    return ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM, low_latency=LOW_LATENCY,
                                           connect=tuple(v for k, v in endpoints.items() if k != me)))
 
 
@@ -69,7 +70,7 @@ def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float,
                 seq += 1
                 for i in range(25):  # record first, as the actor does, then stamp and publish
                     writer.write_step(StepRecord(name, 1, step + i, (step + i) * 0.1, [], [], [], [], [], [], [], [],
-                                                 [], "", False, 0.0, {}, False, False, False, "", 0.0, 0))
+                                                 [], "", False, "policy", 0.0, {}, False, False, False, "", 0.0, 0))
                 tr.publish(keys.transitions(name), _batch(name, seq, 25, 1, step).to_bytes())
                 step += 25
                 next_t += 1 / 40

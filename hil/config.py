@@ -150,6 +150,9 @@ class TransportConfig:
     shared_memory: bool = True
     block: str = "block"  # key prefix: hil/<block>/...
     max_message_bytes: int = 64 * 1024 * 1024  # decoders reject anything larger
+    # zenoh's lowlatency unicast transport (no batching, no QoS): p99 ~4× lower in bench/transport.py,
+    # but it does not fragment, so it needs shared memory (one host) for checkpoints over 64 KB.
+    low_latency: bool = False
 
 
 @dataclass(frozen=True)

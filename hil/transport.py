@@ -43,6 +43,9 @@ class ZenohTransport:
 
         if cfg.mode not in ("peer", "client"):
             raise ValueError(f"transport mode must be 'peer' or 'client', got {cfg.mode!r}")
+        if cfg.low_latency and not cfg.shared_memory:
+            raise ValueError("transport.low_latency needs transport.shared_memory: the lowlatency transport does not "
+                             "fragment, so checkpoints over 64 KB would be dropped on TCP (measured)")
         if cfg.mode == "client" and not cfg.connect:
             raise ValueError("client mode needs transport.connect = [router endpoint]")
         conf = zenoh.Config()
@@ -52,6 +55,9 @@ class ZenohTransport:
             conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+        if cfg.low_latency:  # zenoh requires QoS off for the lowlatency transport
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         self._zenoh = zenoh
         self._session = zenoh.open(conf)
         self._publishers: dict[str, object] = {}
