@@ -58,14 +58,22 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
                       episodes: int) -> list[dict]:
     from hil.block import run_block
 
+    from hil.budgets.card import DEFAULT_CARD
+
     mode = ["actor.mode=policy"] if variant == "rlpd" else ["actor.mode=residual", "actor.residual_base=nominal"]
+    # This bench evaluates the checkpoints itself: a card with a one-episode evaluation and
+    # no checkpoint selection keeps the block's own evaluation out of the way.
+    card = out / "bench-card.toml"
+    out.mkdir(parents=True, exist_ok=True)
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 30", "eval_episodes = 1")
+                    .replace("env_steps = 12000", f"env_steps = {10 * steps}"))
     rows = []
     for s in seeds:
         run_dir = out / f"{variant}-{s}"
         t0 = time.time()
         run_block(None, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
                                   f"block.demos={demos}", f"block.seed={s}", f"learner.seed={s}",
-                                  "block.eval_episodes=0"], echo=lambda *a: None)
+                                  "block.select_checkpoints=1"], echo=lambda *a: None, card_path=card)
         cfg = load_config(run_dir / "config.toml")
         policies = sorted((run_dir / "learner" / "checkpoints").glob("policy-*.safetensors"))
         from hil.policy import load_policy
