@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 from pathlib import Path
 
@@ -18,7 +17,8 @@ from hil.actors.reset_side import ResetSide
 from hil.rewards.frames import CAMERAS
 from hil.rewards.runtime import ClassifierReward, reward_version
 from hil.actors.loop import ActorLoop
-from hil.config import ConfigError, HilConfig, load_config
+from hil.config import HilConfig
+from hil.proc import load_config_or_none, settle_gc, stop_on_signals
 from hil.keys import Keys
 from hil.transport import Bus, Transport, open_transport
 
@@ -50,15 +50,10 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
                      keys, cfg.learner, deterministic=False, seed=seed, gate=gate,
                      operator_cfg=cfg.operator, reward_model=reward_model, reward_version=reward_version(cfg),
                      success_weight=cfg.cell.reward.success, resets=resets, meter=meter)
-    stop = {"flag": False}
-
-    def on_signal(signum, frame):  # finish the current step, close the record, then leave
-        loop.halted = True
-        stop["flag"] = True
-
-    if bus is None:
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+    if bus is None:  # a process of its own: its signals and its GC are ours
+        # A signal finishes the current step, closes the record, then leaves.
+        stop_on_signals(on_stop=lambda: setattr(loop, "halted", True))
+        settle_gc()
     try:
         episode = 0
         while loop.stats.steps < steps and not loop.halted:
@@ -103,10 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format=f"[actor {args.id}] %(message)s")
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"hil actor: {exc}", file=sys.stderr)
+    cfg = load_config_or_none("hil actor", args.config, args.overrides)
+    if cfg is None:
         return 2
     status = run_actor(cfg, args.id, args.out, args.steps, args.seed)
     return 0 if status["drained"] else 3

@@ -1,6 +1,7 @@
 """Transport figures over real zenoh processes on loopback (peer mode, explicit endpoints).
 
-1. latency: 4 actor processes publish 25-transition batches at 40 Hz each; the learner side
+1. latency: interleaved rounds of raw TCP (length-prefixed frames: the floor of this machine)
+   and zenoh. 4 actor processes publish 25-transition batches at 40 Hz each; the learner side
    (this process: decode + de-duplicate + replay insert) records sent→ingested latency
    p50/p99. Each actor also writes its transitions to an MCAP file; received counts are
    checked against those files (loss must be zero).
@@ -8,7 +9,7 @@
 3. checkpoint swap: this process publishes policies of ~0.3 MB and ~3 MB; an actor-side
    process polls its PolicySlot (as at every step boundary) and reports publish→swap latency.
 
-    python bench/transport.py [--seconds 5] [--json out.json]     (HIL_BENCH_SHM=0: TCP only, no shared memory)
+    python bench/transport.py [--seconds 5] [--rounds 3] [--json out.json]     (HIL_BENCH_SHM=0: TCP only, no shared memory)
 """
 
 from __future__ import annotations
@@ -17,7 +18,10 @@ import argparse
 import json
 import os
 import queue
+import socket
+import struct
 import subprocess
+import threading
 import sys
 import tempfile
 import time
@@ -30,6 +34,7 @@ from hil.block import free_ports
 from hil.config import TransportConfig
 from hil.keys import Keys
 from hil.messages import CheckpointMessage, TransitionBatch
+from hil.proc import settle_gc
 from hil.records import EpisodeWriter, StepRecord, read_episode
 from hil.transport import ZenohTransport
 
@@ -55,14 +60,28 @@ def _batch(actor: str, seq: int, n: int, episode: int, first_step: int) -> Trans
                            np.arange(first_step, first_step + n, dtype=np.int64), sent_at=time.time())
 
 
+def _raw_sender(endpoint: str):
+    """The floor: a plain TCP connection to the receiver, frames prefixed with their length."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    sock = socket.create_connection((host, int(port)))
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return sock, lambda key, payload: sock.sendall(struct.pack("<I", len(payload)) + payload)
+
+
 def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float, out: Path) -> None:
-    tr = _transport(name, endpoints)
+    settle_gc()  # as the actor process does
+    if phase == "raw":
+        sock, publish = _raw_sender(endpoints["raw"])
+        tr = None
+    else:
+        tr = _transport(name, endpoints)
+        publish = tr.publish
     keys = Keys(BLOCK)
     time.sleep(1.5)  # let the mesh connect
     seq = 0
     try:
-        if phase == "latency":
-            writer = EpisodeWriter(out / f"{name}.mcap")
+        if phase in ("latency", "raw"):
+            writer = EpisodeWriter(out / f"{name}-{phase}.mcap")
             step = 0
             t_end = time.monotonic() + seconds
             next_t = time.monotonic()
@@ -71,7 +90,7 @@ def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float,
                 for i in range(25):  # record first, as the actor does, then stamp and publish
                     writer.write_step(StepRecord(name, 1, step + i, (step + i) * 0.1, [], [], [], [], [], [], [], [],
                                                  [], "", False, "policy", 0.0, {}, False, False, False, "", 0.0, 0))
-                tr.publish(keys.transitions(name), _batch(name, seq, 25, 1, step).to_bytes())
+                publish(keys.transitions(name), _batch(name, seq, 25, 1, step).to_bytes())
                 step += 25
                 next_t += 1 / 40
                 time.sleep(max(0.0, next_t - time.monotonic()))
@@ -93,7 +112,38 @@ def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float,
             print(json.dumps([lat for _, lat in slot.swaps]))
         time.sleep(1.0)
     finally:
-        tr.close()
+        if tr is not None:
+            tr.close()
+        else:
+            sock.close()
+
+
+class _RawReceiver:
+    """Accepts the raw senders; one reader thread per connection puts (key, payload) into the
+    inbox, as a zenoh subscriber callback does, so both paths end in the same queue and loop."""
+
+    def __init__(self, endpoint: str, inbox: queue.Queue) -> None:
+        host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+        self._server = socket.create_server((host, int(port)))
+        self._inbox = inbox
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self._server.accept()
+            except OSError:
+                return
+            threading.Thread(target=self._read, args=(conn,), daemon=True).start()
+
+    def _read(self, conn: socket.socket) -> None:
+        f = conn.makefile("rb")
+        while (head := f.read(4)) and len(head) == 4:
+            self._inbox.put(("raw", f.read(struct.unpack("<I", head)[0])))
+        conn.close()
+
+    def close(self) -> None:
+        self._server.close()
 
 
 def _spawn(name, endpoints, phase, seconds, out, extra=()):
@@ -105,13 +155,18 @@ def _spawn(name, endpoints, phase, seconds, out, extra=()):
 def learner_side(phase: str, seconds: float, out: Path) -> dict:
     from hil.learner.replay import ReplayStore
 
-    names = ["learner", *[f"a{i}" for i in range(4)]]
+    names = ["learner", *[f"a{i}" for i in range(4)], "raw"]
     endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
-    tr = _transport("learner", endpoints)
     inbox: queue.Queue = queue.Queue()
-    tr.subscribe(Keys(BLOCK).all_transitions, inbox)
+    if phase == "raw":
+        tr = _RawReceiver(endpoints["raw"], inbox)
+    else:
+        endpoints.pop("raw")  # zenoh peers connect to every endpoint they are given
+        tr = _transport("learner", endpoints)
+        tr.subscribe(Keys(BLOCK).all_transitions, inbox)
+    settle_gc()  # as the learner process does
     store = ReplayStore(D, A, 2_000_000)
-    procs = [_spawn(n, endpoints, phase, seconds, out) for n in names[1:]]
+    procs = [_spawn(n, endpoints, phase, seconds, out) for n in names[1:5]]
     latencies, first, last, sent_expected = [], None, None, 0
     deadline = time.monotonic() + seconds + 30
     try:
@@ -134,12 +189,12 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
         tr.close()
     lat = np.array(latencies) * 1e3
     result = {"phase": phase, "received": store.received, "duplicates": store.duplicates}
-    if phase == "latency":
-        mcap_steps = sum(len(read_episode(f)[0]) for f in out.glob("a*.mcap"))
+    if phase in ("latency", "raw"):
+        mcap_steps = sum(len(read_episode(f)[0]) for f in out.glob(f"a*-{phase}.mcap"))
         steady = lat[len(lat) // 10:]  # after the first 10 %: links and routes are up
         result |= {"steady_p50_ms": float(np.percentile(steady, 50)), "steady_p99_ms": float(np.percentile(steady, 99)),
                    "first_ms": [float(x) for x in lat[:5]]}
-        result |= {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+        result |= {"latencies_ms": steady, "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
                    "max_ms": float(lat.max()), "mcap_steps": mcap_steps, "lost": mcap_steps - store.received}
     else:
         sent_expected = 4 * int(seconds * 100) * 100
@@ -167,13 +222,15 @@ def swap_side(hidden: list[int], seconds: float, out: Path) -> dict:
     stdout, _ = proc.communicate(timeout=60)
     tr.close()
     lat = np.array(json.loads(stdout.strip().splitlines()[-1])) * 1e3
-    return {"megabytes": size / 1e6, "published": n, "swapped": int(lat.size),
+    lat = lat if lat.size else np.array([np.nan])  # none swapped: report NaN, not a crash
+    return {"megabytes": size / 1e6, "published": n, "swapped": int(np.isfinite(lat).sum()),
             "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99))}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved raw-TCP / zenoh latency rounds")
     ap.add_argument("--json", default=None)
     ap.add_argument("--role", default="main")
     ap.add_argument("--phase", default="")
@@ -184,10 +241,25 @@ def main() -> None:
         actor_main(args.role, json.loads(args.endpoints), args.phase, args.seconds, Path(args.out))
         return
     out = Path(tempfile.mkdtemp(prefix="hil-bench-"))
-    lat = learner_side("latency", args.seconds, out)
-    print(f"latency (4 actors x 40 batches/s x 25 transitions): p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
-          f"max {lat['max_ms']:.1f} ms (after the first 10 %: p50 {lat['steady_p50_ms']:.2f}, p99 {lat['steady_p99_ms']:.2f} ms; "
-          f"first five {[round(x) for x in lat['first_ms']]} ms); received {lat['received']} vs MCAP steps {lat['mcap_steps']} (lost {lat['lost']})")
+    # Interleaved rounds, raw TCP then zenoh, so both see the same machine noise: the ratio
+    # is the figure that means something on a shared VM; the raw p99 is this machine's floor.
+    rounds: dict[str, list[dict]] = {"raw": [], "latency": []}
+    for k in range(args.rounds):
+        for phase in ("raw", "latency"):
+            (out / f"r{k}").mkdir(exist_ok=True)
+            r = learner_side(phase, args.seconds, out / f"r{k}")
+            rounds[phase].append(r)
+            print(f"round {k + 1} {'raw TCP' if phase == 'raw' else 'zenoh  '}: p50 {r['p50_ms']:.2f} ms, "
+                  f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.1f} ms; received {r['received']} vs MCAP steps "
+                  f"{r['mcap_steps']} (lost {r['lost']})", flush=True)
+    pooled = {ph: np.concatenate([r["latencies_ms"] for r in rs]) for ph, rs in rounds.items()}
+    q = {ph: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for ph, v in pooled.items()}
+    lat = {"zenoh_p50_ms": q["latency"][0], "zenoh_p99_ms": q["latency"][1], "raw_p50_ms": q["raw"][0],
+           "raw_p99_ms": q["raw"][1], "p99_ratio": q["latency"][1] / q["raw"][1],
+           "lost": sum(r["lost"] for rs in rounds.values() for r in rs)}
+    print(f"latency (4 actors x 40 batches/s x 25 transitions, {args.rounds} rounds pooled, sent→ingested): "
+          f"zenoh p50 {lat['zenoh_p50_ms']:.2f} / p99 {lat['zenoh_p99_ms']:.2f} ms; raw TCP p50 {lat['raw_p50_ms']:.2f} / "
+          f"p99 {lat['raw_p99_ms']:.2f} ms; p99 ratio zenoh/raw {lat['p99_ratio']:.2f}; lost {lat['lost']}")
     ing = learner_side("ingest", 2.0, out)
     print(f"ingest (4 actors flooding 100-transition batches): {ing['transitions_per_s']:.0f} transitions/s decoded, "
           f"de-duplicated and stored; received {ing['received']}/{ing['expected']} (lost {ing['lost']})")
@@ -196,7 +268,9 @@ def main() -> None:
         print(f"checkpoint {s['megabytes']:.2f} MB: publish→swap p50 {s['p50_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms "
               f"({s['swapped']}/{s['published']} swapped)")
     if args.json:
-        Path(args.json).write_text(json.dumps({"latency": lat, "ingest": ing, "swap": swaps}, indent=2))
+        per_round = [{k: v for k, v in r.items() if k != "latencies_ms"} for rs in rounds.values() for r in rs]
+        Path(args.json).write_text(json.dumps({"latency": lat, "rounds": per_round, "ingest": ing, "swap": swaps},
+                                              indent=2))
 
 
 if __name__ == "__main__":

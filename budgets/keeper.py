@@ -14,7 +14,6 @@ import argparse
 import json
 import logging
 import queue
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -22,7 +21,8 @@ from pathlib import Path
 
 from hil.budgets.card import Budget, ExperimentCard, load_card
 from hil.codec import CodecError, Rejections
-from hil.config import ConfigError, HilConfig, load_config
+from hil.config import ConfigError, HilConfig
+from hil.proc import load_config_or_none, settle_gc, stop_on_signals
 from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
 from hil.keys import Keys
 from hil.messages import Halt, Heartbeat, KeeperAck
@@ -165,15 +165,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="folder for status.json")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[keeper] %(message)s")
+    cfg = load_config_or_none("keeper", args.config, args.overrides)
     try:
-        cfg, card = load_config(args.config, args.overrides), load_card(args.card)
+        card = load_card(args.card)
     except ConfigError as exc:
         print(f"keeper: {exc}", file=sys.stderr)
         return 2
-    flag = {"stop": False}
-    signal.signal(signal.SIGTERM, lambda s, f: flag.__setitem__("stop", True))
-    signal.signal(signal.SIGINT, lambda s, f: flag.__setitem__("stop", True))
-    run_keeper(cfg, card, args.out, stop=lambda: flag["stop"])
+    if cfg is None:
+        return 2
+    stop = stop_on_signals()
+    settle_gc()
+    run_keeper(cfg, card, args.out, stop=stop)
     return 0
 
 

@@ -6,11 +6,11 @@ import argparse
 import json
 import logging
 import queue
-import signal
 import sys
 from pathlib import Path
 
-from hil.config import ConfigError, HilConfig, load_config
+from hil.config import HilConfig
+from hil.proc import load_config_or_none, settle_gc, stop_on_signals
 from hil.policy import policy_dims
 from hil.keys import Keys
 from hil.learner.demos import demo_files, load_demo_transitions
@@ -34,12 +34,10 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
         service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos)
         halt: queue.Queue = queue.Queue()
         transport.subscribe(Keys(cfg.transport.block).halt, halt)
-        flag = {"stop": False}
-        if bus is None:
-            def on_signal(signum, frame):
-                flag["stop"] = True
-            signal.signal(signal.SIGTERM, on_signal)
-            signal.signal(signal.SIGINT, on_signal)
+        signalled = lambda: False  # noqa: E731
+        if bus is None:  # a process of its own: its signals and its GC are ours
+            signalled = stop_on_signals()
+            settle_gc()
         def should_stop() -> bool:
             # A keeper halt stops the updates (and writes a checkpoint) but the learner keeps
             # persisting what the actors still send; the launcher's halt ends it.
@@ -52,7 +50,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
                     service.halt(h.reason)
                 else:
                     return True
-            return flag["stop"] or (stop is not None and stop())
+            return signalled() or (stop is not None and stop())
 
         counters = service.run(should_stop)
         (Path(out) / "status.json").write_text(json.dumps(counters, indent=2))
@@ -68,10 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="folder for checkpoints/, replay/ and status.json")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[learner] %(message)s")
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"hil learner: {exc}", file=sys.stderr)
+    cfg = load_config_or_none("hil learner", args.config, args.overrides)
+    if cfg is None:
         return 2
     run_learner(cfg, args.out)
     return 0

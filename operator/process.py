@@ -13,7 +13,6 @@ import json
 import logging
 import os
 import queue
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -21,7 +20,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from hil.codec import CodecError, Rejections
-from hil.config import ConfigError, HilConfig, load_config
+from hil.config import HilConfig
+from hil.proc import load_config_or_none, settle_gc, stop_on_signals
 from hil.keys import Keys
 from hil.messages import Heartbeat, KeeperAck
 from hil.operator.protocol import ActorState
@@ -166,16 +166,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="folder for status.json")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format=f"[operator {args.actor}] %(message)s")
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"hil operator: {exc}", file=sys.stderr)
+    cfg = load_config_or_none("hil operator", args.config, args.overrides)
+    if cfg is None:
         return 2
-    flag = {"stop": False}
-    signal.signal(signal.SIGTERM, lambda s, f: flag.__setitem__("stop", True))
-    signal.signal(signal.SIGINT, lambda s, f: flag.__setitem__("stop", True))
+    stop = stop_on_signals()
+    settle_gc()
     try:
-        run_operator(cfg, args.actor, args.mode, args.out, stop=lambda: flag["stop"], script=args.script)
+        run_operator(cfg, args.actor, args.mode, args.out, stop=stop, script=args.script)
     except (ValueError, OSError) as exc:
         print(f"hil operator: {exc}", file=sys.stderr)
         return 2
