@@ -27,6 +27,8 @@ __all__ = ["ResetSide"]
 
 
 class ResetSide:
+    FREEZE_RESEND_S = 0.25  # while a freeze holds, it is published again this often
+
     def __init__(self, actor_id: str, cfg: HilConfig, env, cell, transport=None, keys=None, seed: int = 0) -> None:
         self.id, self.cfg, self.env, self.cell = actor_id, cfg, env, cell
         self.transport, self.keys = transport, keys
@@ -37,6 +39,7 @@ class ResetSide:
         self.charges: list = []
         self.next_obs: dict | None = None
         self.freeze_seq = 0
+        self._last_freeze: TrainingFreeze | None = None
 
     # -- in the episode --------------------------------------------------------------------------
     def begin(self, episode: int) -> None:
@@ -98,7 +101,12 @@ class ResetSide:
         obs, _ = self.env.reset()
         self.next_obs = obs
         if state == "reward_ambiguity":
-            time.sleep(self.cfg.resets.adjudication_wall_s)  # the learner stays frozen meanwhile
+            # The learner stays frozen meanwhile. The freeze is re-sent while it holds, so a
+            # learner that (re)subscribed after the first message still honours it.
+            end = time.monotonic() + self.cfg.resets.adjudication_wall_s
+            while (left := end - time.monotonic()) > 0:
+                time.sleep(min(self.FREEZE_RESEND_S, left))
+                self._resend_freeze()
             return True, "adjudicated by the evaluator owner (evaluator verdict kept)"
         if state == "camera_fault":
             ok = self.faults.probe(self.cell) and self.rng.random() >= self.cfg.resets.probe_fail_prob
@@ -114,11 +122,14 @@ class ResetSide:
         return ok, "initial state in the card's bin" if ok else "initial state outside the card's bin"
 
     def _freeze(self, frozen: bool, reason: str) -> None:
-        if self.transport is None:
-            return
         self.freeze_seq += 1
-        msg = TrainingFreeze(self.id, self.freeze_seq, frozen, reason)
-        self.transport.publish(self.keys.freeze, msg.to_bytes())
+        self._last_freeze = TrainingFreeze(self.id, self.freeze_seq, frozen, reason)
+        self._resend_freeze()
+
+    def _resend_freeze(self) -> None:
+        """Publish the latest freeze message again (same seq: the learner counts it once)."""
+        if self.transport is not None and self._last_freeze is not None:
+            self.transport.publish(self.keys.freeze, self._last_freeze.to_bytes())
 
     def _publish(self, records: list) -> None:
         if self.transport is None:

@@ -65,6 +65,7 @@ class LearnerService:
         transport.subscribe(self.keys.freeze, self.freeze_inbox)
         self.frozen_by: set[str] = set()
         self.freezes, self.frozen_steps, self.frozen_s, self._frozen_since = 0, 0, 0.0, 0.0
+        self._freeze_seqs: dict[str, int] = {}  # newest freeze seq seen per actor
         self.halted_by = ""
         if demos is not None:
             self.replay.add_demos(demos)
@@ -141,10 +142,14 @@ class LearnerService:
             except CodecError as exc:
                 self.rejections.add(key, exc)
                 continue
+            last = self._freeze_seqs.get(msg.actor, 0)
+            if msg.seq < last:  # an older message overtaken by a newer one: its state is stale
+                continue
+            self._freeze_seqs[msg.actor] = msg.seq
             was = bool(self.frozen_by)
             if msg.frozen:
                 self.frozen_by.add(msg.actor)
-                self.freezes += 1
+                self.freezes += msg.seq > last  # re-sends repeat the seq: one freeze, counted once
             else:
                 self.frozen_by.discard(msg.actor)
             if was != bool(self.frozen_by):

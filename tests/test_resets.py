@@ -171,6 +171,10 @@ def test_a_reward_ambiguity_freeze_stops_updates_until_adjudicated(tmp_path: Pat
     for _ in range(5):
         service.step()
     assert service.frozen and service.agent.critic_updates == 0 and service.replay.received == n
-    pub.publish(service.keys.freeze, TrainingFreeze("a0", 2, False, "adjudicated").to_bytes())
+    pub.publish(service.keys.freeze, TrainingFreeze("a0", 1, True, "ambiguous").to_bytes())  # a re-send
     service.step()
-    assert not service.frozen and service.agent.critic_updates > 0
+    assert service.freezes == 1  # the same seq again is the same freeze
+    pub.publish(service.keys.freeze, TrainingFreeze("a0", 2, False, "adjudicated").to_bytes())
+    pub.publish(service.keys.freeze, TrainingFreeze("a0", 1, True, "ambiguous").to_bytes())  # late, overtaken
+    service.step()
+    assert not service.frozen and service.agent.critic_updates > 0 and service.freezes == 1
