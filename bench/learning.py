@@ -84,8 +84,8 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
             path, at, wall = candidates[0]
             r = evaluate(cfg, str(path), SLICE, episodes, seed0=900_000 + 1000 * s)
             rows.append({"variant": variant, "seed": s, "milestone": m, "env_steps": at, "wall_s": wall,
-                         "success": r.rate, "ci95": r.ci95})
-            print(f"  {variant} seed {s}: {at} steps, {wall:.0f} s → success {r.rate:.2f}", flush=True)
+                         "success": r.rate, "ci95": r.ci95, "reasons": r.reasons})
+            print(f"  {variant} seed {s}: {at} steps, {wall:.0f} s → success {r.rate:.2f} {r.reasons}", flush=True)
     return rows
 
 

@@ -18,39 +18,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hil.budgets.card import ExperimentCard  # noqa: E402
-from hil.records import CHARGE_TOPIC, EPISODE_TOPIC, RESET_TOPIC, STEP_TOPIC, read_topics  # noqa: E402
+from hil.budgets.timeline import training_timeline  # noqa: E402
 
-__all__ = ["training_timeline", "write_plots"]
-
-
-def training_timeline(run_dir: Path, card: ExperimentCard, period_s: float, supervised: bool = False) -> list[dict]:
-    """One row per training episode, actors interleaved round-robin, with cumulative steps."""
-    per_actor = []
-    for actor_dir in sorted(Path(run_dir).glob("actors/*/episodes")):
-        rows = []
-        for f in sorted(actor_dir.glob("*.mcap")):
-            t = read_topics(f)
-            st = t.get(STEP_TOPIC, [])
-            ep = (t.get(EPISODE_TOPIC) or [{}])[-1]
-            forces = [s["force_n"] for s in st]
-            rows.append({"steps": len(st), "success": bool(ep.get("success", False)),
-                         "operator_steps": sum(s["intervened"] for s in st),
-                         "takeovers": ep.get("takeovers", 0),
-                         "peaks": sum(x > card.thresholds.peak_force_n for x in forces),
-                         "impulse": sum(forces) * period_s,
-                         "contacts": sum(1 for a, b in zip([0.0] + forces, forces) if b > 2.0 >= a),
-                         "reset_s": sum(r["duration_s"] for r in t.get(RESET_TOPIC, [])),
-                         "human_s": sum(c["seconds"] for c in t.get(CHARGE_TOPIC, []))
-                         + (len(st) * period_s if supervised else 0.0),
-                         "pstops": sum(r["state"] == "protective_stop" for r in t.get(RESET_TOPIC, []))})
-        per_actor.append(rows)
-    merged, total = [], 0
-    for i in range(max((len(r) for r in per_actor), default=0)):
-        for rows in per_actor:
-            if i < len(rows):
-                total += rows[i]["steps"]
-                merged.append({**rows[i], "cum_steps": total})
-    return merged
+__all__ = ["write_plots"]
 
 
 def _rolling(x: np.ndarray, w: int) -> np.ndarray:
@@ -63,7 +33,8 @@ def _rolling(x: np.ndarray, w: int) -> np.ndarray:
 def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: float = 0.1) -> list[Path]:
     out = Path(run_dir) / "report"
     out.mkdir(parents=True, exist_ok=True)
-    rows = training_timeline(run_dir, card, period_s, "supervision" in report.get("human_minutes_by_role", {}))
+    rows = training_timeline(run_dir, card.thresholds.peak_force_n, period_s,
+                             "supervision" in report.get("human_minutes_by_role", {}))
     x = np.array([r["cum_steps"] for r in rows], float)
     w = 20
     paths = []

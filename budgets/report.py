@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from hil.budgets.card import ExperimentCard, card_hash, load_card
-from hil.records import RESET_TOPIC, STEP_TOPIC, EPISODE_TOPIC, read_topics
+from hil.budgets.timeline import training_timeline
+from hil.records import STEP_TOPIC, EPISODE_TOPIC, read_topics
 from hil.resets.ledger import reset_ledger
 from hil.stats import wilson_interval
 
@@ -108,25 +109,12 @@ def decide(card: ExperimentCard, base: dict, cand: dict | None, deadline_misses:
 
 
 def _training_meters(run_dir: Path, card: ExperimentCard, period_s: float) -> tuple[dict, list[dict], int]:
-    steps = episodes = contacts = peaks = 0
-    impulse = 0.0
-    resets: list[dict] = []
-    for f in sorted(Path(run_dir).glob("actors/*/episodes/*.mcap")):
-        topics = read_topics(f)
-        st = topics.get(STEP_TOPIC, [])
-        episodes += 1
-        steps += len(st)
-        resets.extend(topics.get(RESET_TOPIC, []))
-        touching = False
-        for s in st:
-            force = s["force_n"]
-            impulse += force * period_s
-            peaks += force > card.thresholds.peak_force_n
-            if force > 2.0 and not touching:
-                contacts += 1
-            touching = force > 2.0
-    return {"env_steps": steps, "episodes": episodes, "contact_cycles": contacts, "force_impulse_ns": impulse,
-            "peak_force_events": peaks}, resets, episodes
+    rows = training_timeline(run_dir, card.thresholds.peak_force_n, period_s)
+    meters = {"env_steps": sum(r["steps"] for r in rows), "episodes": len(rows),
+              "contact_cycles": sum(r["contacts"] for r in rows),
+              "force_impulse_ns": sum(r["impulse"] for r in rows),
+              "peak_force_events": sum(r["peaks"] for r in rows)}
+    return meters, [x for r in rows for x in r["reset_rows"]], len(rows)
 
 
 def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,
