@@ -89,7 +89,8 @@ class RewardWeights:
     pose_progress: float = 10.0  # per metre of approach to the hole mouth
     depth_progress: float = 40.0  # per metre of insertion
     success: float = 5.0
-    force: float = 0.1  # per unit of the force penalty
+    force: float = 0.1  # per unit of the force penalty φ(F) = max(0, F − force_free_n) / force_free_n
+    force_free_n: float = 5.0  # wrist force (N) below which the force penalty is zero
     jerk: float = 0.05
     outside: float = 1.0
 
@@ -104,7 +105,7 @@ class SafetyConfig:
     joint_margin_rad: float = 0.05
     force_limit_n: float = 60.0  # wrist force that raises a protective stop
     deadline_s: float = 0.05  # actions older than this are rejected
-    force_free_n: float = 5.0  # force below this carries no penalty
+    force_free_n: float = 5.0  # wrist force (N) below which the arm counts as free (reset evidence)
 
 
 @dataclass(frozen=True)

@@ -329,7 +329,7 @@ class InsertionCellEnv(gym.Env):
             footprint_half=self._footprint_half,
             success_depth=self.cfg.evaluator.success_depth_m,
             force_n=force,
-            force_free_n=self._safety.force_free_n,
+            force_free_n=self.cfg.reward.force_free_n,
             actions=self._actions,
             outside=outside,
         )
