@@ -190,6 +190,7 @@ class LearnerConfig:
     layer_norm: bool = True
     init_temperature: float = 0.01  # small: entropy must not outweigh the shaped per-step reward
     init_log_std: float = -2.5  # initial exploration noise (std ≈ 0.08 before tanh: 0.4 mm at α = 0.5)
+    policy_ema: float = 0.0  # > 0: publish an average of the actor's weights (rate per actor update)
     warmup_transitions: int = 200  # online transitions before updates start
     checkpoint_every_updates: int = 250
     checkpoint_every_s: float = 10.0

@@ -3,10 +3,16 @@
 Shapes: B = batch, D = obs size, A = action size, E = ensemble size.
 One `update` call = `utd` critic updates (each on a fresh batch) then one actor and
 temperature update, as in RLPD. Target entropy −|A|/2.
+
+With `policy_ema` > 0 the agent also keeps an exponential moving average of the actor's
+weights (rate `policy_ema` per actor update) and that average is the published policy:
+SAC's actor wanders between updates (success of single checkpoints rose and fell by
+0.1–0.2 between neighbouring milestones), the average moves smoothly.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Callable
 from typing import Any
@@ -66,6 +72,7 @@ class RLPDAgent:
         self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
         self.target = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
         self.target.load_state_dict(self.critic.state_dict())
+        self.policy_ema = copy.deepcopy(self.actor) if cfg.policy_ema > 0 else None
         self.log_alpha = nn.Parameter(torch.tensor(float(np.log(cfg.init_temperature))))
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
@@ -76,6 +83,13 @@ class RLPDAgent:
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
         self.actor.set_normalization(mean, std)
+        if self.policy_ema is not None:
+            self.policy_ema.set_normalization(mean, std)
+
+    @property
+    def published_policy(self) -> PolicyNet:
+        """What actors run and checkpoints hold: the averaged actor when `policy_ema` > 0."""
+        return self.policy_ema if self.policy_ema is not None else self.actor
 
     def _q(self, net: EnsembleCritic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return net(self.actor.normalize(obs), action)
@@ -112,6 +126,10 @@ class RLPDAgent:
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.alpha_opt.step()
+        if self.policy_ema is not None:
+            with torch.no_grad():
+                for p, ep in zip(self.actor.parameters(), self.policy_ema.parameters()):
+                    ep.lerp_(p, self.cfg.policy_ema)
         return {"actor_loss": actor_loss.item(), "alpha": alpha.item(), "entropy": -logp.mean().item()}
 
     def update(self, sample: Callable[[], Batch]) -> dict[str, float]:
@@ -122,10 +140,14 @@ class RLPDAgent:
         return out
 
     # -- persistence: every tensor to safetensors, every scalar to JSON -------------------------
+    def _modules(self) -> list[tuple[str, nn.Module]]:
+        mods: list[tuple[str, nn.Module]] = [("actor", self.actor), ("critic", self.critic), ("target", self.target)]
+        return mods + ([("policy_ema", self.policy_ema)] if self.policy_ema is not None else [])
+
     def state_tensors(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         tensors: dict[str, np.ndarray] = {}
         meta: dict[str, Any] = {"critic_updates": self.critic_updates, "generator": self.generator.get_state().tolist()}
-        for name, mod in (("actor", self.actor), ("critic", self.critic), ("target", self.target)):
+        for name, mod in self._modules():
             for k, v in mod.state_dict().items():
                 tensors[f"{name}.{k}"] = v.detach().cpu().numpy().copy()
         tensors["log_alpha"] = self.log_alpha.detach().numpy().reshape(1).copy()
@@ -139,8 +161,11 @@ class RLPDAgent:
         return tensors, meta
 
     def load_state_tensors(self, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
-        for name, mod in (("actor", self.actor), ("critic", self.critic), ("target", self.target)):
+        for name, mod in self._modules():
             prefix = f"{name}."
+            if name == "policy_ema" and not any(k.startswith(prefix) for k in tensors):
+                mod.load_state_dict(self.actor.state_dict())  # a state saved before the average was on
+                continue
             mod.load_state_dict({k[len(prefix):]: torch.from_numpy(v.copy()) for k, v in tensors.items()
                                  if k.startswith(prefix)}, strict=True)
         with torch.no_grad():

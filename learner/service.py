@@ -207,7 +207,7 @@ class LearnerService:
         Durable before visible: a crash between the two can never leave actors holding a
         version the restarted learner does not have."""
         self.version += 1
-        policy = self.agent.actor
+        policy = self.agent.published_policy
         save_policy(self.ckpt_dir / f"policy-{self.version:06d}.safetensors", policy, self.version,
                     {"kind": "rlpd", "updates": self.agent.critic_updates, "transitions": self.replay.received,
                      "actor": to_dict(self.cfg.actor), "config_hash": config_hash(self.cfg)})
