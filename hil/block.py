@@ -28,6 +28,9 @@ from hil.transport import ZenohTransport
 __all__ = ["BlockError", "run_block", "free_ports"]
 
 
+_REFUSED_LIMIT = 20  # batches refused for their reward version, with none accepted: the block cannot learn
+
+
 class BlockError(RuntimeError):
     """A block that could not complete: a process died, timed out, or was interrupted."""
 
@@ -252,6 +255,13 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
             if procs["learner"].popen.poll() is not None:
                 raise BlockError(f"learner exited with code {procs['learner'].popen.returncode} mid-block:\n"
                                  f"{_tail(procs['learner'].log)}")
+            learner = beats.get("learner", {})
+            refused = learner.get("rejected", {}).get("reward_version", 0)
+            if refused >= _REFUSED_LIMIT and learner.get("received", 0) == 0:
+                # Nothing would ever be learned: actors and learner disagree on the reward.
+                raise BlockError(f"the learner refused all {refused} batches so far for their reward version "
+                                 f"(learner: {learner.get('reward_version', '?')}); actors and learner must run "
+                                 f"the same code and config — see {out / 'logs' / 'learner.log'}")
             if len(done) == n:
                 break
             now = time.monotonic()

@@ -89,8 +89,11 @@ class RewardWeights:
     pose_progress: float = 10.0  # per metre of approach to the hole mouth
     depth_progress: float = 40.0  # per metre of insertion
     success: float = 5.0
-    force: float = 0.1  # per unit of the force penalty φ(F) = max(0, F − force_free_n) / force_free_n
-    force_free_n: float = 5.0  # wrist force (N) below which the force penalty is zero
+    # The knee sits above the skill's own 15 N push: a 5 N knee (with weight 0.1, then 1.0)
+    # either barely counted the 60 N spikes that end episodes in protective stops, or taught
+    # the residual not to push at all (success 0.00). Measured in NOTES.md (third session).
+    force: float = 1.0  # per unit of the force penalty φ(F) = max(0, F − force_free_n) / force_free_n
+    force_free_n: float = 20.0  # wrist force (N) below which the force penalty is zero
     jerk: float = 0.05
     outside: float = 1.0
 
