@@ -166,12 +166,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[keeper] %(message)s")
     cfg = load_config_or_none("keeper", args.config, args.overrides)
+    if cfg is None:
+        return 2
     try:
         card = load_card(args.card)
     except ConfigError as exc:
         print(f"keeper: {exc}", file=sys.stderr)
-        return 2
-    if cfg is None:
         return 2
     stop = stop_on_signals()
     settle_gc()
