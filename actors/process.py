@@ -18,7 +18,7 @@ from hil.rewards.frames import CAMERAS
 from hil.rewards.runtime import ClassifierReward, reward_version
 from hil.actors.loop import ActorLoop
 from hil.config import HilConfig
-from hil.proc import load_config_or_none, settle_gc, stop_on_signals
+from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
 from hil.keys import Keys
 from hil.transport import Bus, Transport, open_transport
 
@@ -85,8 +85,7 @@ def _charges_by_role(log_records: list) -> dict[str, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="TOML config (the block's frozen config)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(p)
     p.add_argument("--id", required=True, help="actor id, e.g. a0 (used in keys and file names)")
     p.add_argument("--out", type=Path, required=True, help="folder for episodes/*.mcap and status.json")
     p.add_argument("--steps", type=int, required=True, help="transitions to send before stopping")

@@ -22,7 +22,7 @@ from pathlib import Path
 from hil.budgets.card import Budget, ExperimentCard, load_card
 from hil.codec import CodecError, Rejections
 from hil.config import ConfigError, HilConfig
-from hil.proc import load_config_or_none, settle_gc, stop_on_signals
+from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
 from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
 from hil.keys import Keys
 from hil.messages import Halt, Heartbeat, KeeperAck
@@ -159,8 +159,7 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m hil.budgets.keeper",
                                 description="The budget keeper of a block (started by `hil block run`).")
-    p.add_argument("--config", type=Path, default=None)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(p)
     p.add_argument("--card", type=Path, required=True, help="the block's frozen card.toml")
     p.add_argument("--out", type=Path, required=True, help="folder for status.json")
     args = p.parse_args(argv)

@@ -10,6 +10,7 @@ objects out of every later collection; what the loop allocates is still collecte
 
 from __future__ import annotations
 
+import argparse
 import gc
 import signal
 import sys
@@ -18,7 +19,14 @@ from typing import Callable
 
 from hil.config import ConfigError, HilConfig, load_config
 
-__all__ = ["settle_gc", "stop_on_signals", "load_config_or_none"]
+__all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none"]
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """`--config FILE` and repeatable `--set KEY=VALUE`, as every block process takes them."""
+    p.add_argument("--config", type=Path, default=None, help="TOML config (the block's frozen config.toml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. --set learner.utd=4 (repeatable)")
 
 
 def settle_gc() -> None:

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from hil.config import HilConfig
-from hil.proc import load_config_or_none, settle_gc, stop_on_signals
+from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
 from hil.policy import policy_dims
 from hil.keys import Keys
 from hil.learner.demos import demo_files, load_demo_transitions
@@ -61,8 +61,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="hil learner", description="Run the learner of a block (RLPD over zenoh).")
-    p.add_argument("--config", type=Path, default=None)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="folder for checkpoints/, replay/ and status.json")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[learner] %(message)s")

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from hil.codec import CodecError, Rejections
 from hil.config import HilConfig
-from hil.proc import load_config_or_none, settle_gc, stop_on_signals
+from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
 from hil.keys import Keys
 from hil.messages import Heartbeat, KeeperAck
 from hil.operator.protocol import ActorState
@@ -160,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                     "  stub      teleop driven by a JSON-lines event script (headless)\n\nteleop keys:" + KEY_HELP)
     p.add_argument("--mode", choices=MODES, required=True)
     p.add_argument("--actor", required=True, help="actor id, e.g. a0")
-    p.add_argument("--config", type=Path, default=None, help="TOML config (the block's frozen config.toml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(p)
     p.add_argument("--script", default=None, help="stub mode: JSON-lines event script")
     p.add_argument("--out", type=Path, default=None, help="folder for status.json")
     args = p.parse_args(argv)
