@@ -155,7 +155,8 @@ def _spawn(name, endpoints, phase, seconds, out, extra=()):
 def learner_side(phase: str, seconds: float, out: Path) -> dict:
     from hil.learner.replay import ReplayStore
 
-    names = ["learner", *[f"a{i}" for i in range(4)], "raw"]
+    actors = [f"a{i}" for i in range(4)]
+    names = ["learner", *actors, "raw"]  # "raw": the raw-TCP receiver's port
     endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
     inbox: queue.Queue = queue.Queue()
     if phase == "raw":
@@ -166,7 +167,7 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
         tr.subscribe(Keys(BLOCK).all_transitions, inbox)
     settle_gc()  # as the learner process does
     store = ReplayStore(D, A, 2_000_000)
-    procs = [_spawn(n, endpoints, phase, seconds, out) for n in names[1:5]]
+    procs = [_spawn(n, endpoints, phase, seconds, out) for n in actors]
     latencies, first, last, sent_expected = [], None, None, 0
     deadline = time.monotonic() + seconds + 30
     try:
