@@ -1,6 +1,7 @@
 """Learning efficiency on the failure slice: evaluator success against env steps and wall-clock.
 
-Variants (each over --seeds seeds, evaluated with --eval-episodes seeded episodes per point):
+Variants (each over --seeds seeds; every point of every seed is evaluated on the same
+--eval-episodes seeded episodes, 700 000 onwards, so that seeds differ by training only):
   bc        the approved baseline: BC on --demos successful nominal-skill demos
   nominal   the nominal skill itself (residual zero)
   rlpd      RLPD in policy mode with the demos, a real block (`hil block run`, 1 actor + learner)
@@ -9,7 +10,8 @@ Variants (each over --seeds seeds, evaluated with --eval-episodes seeded episode
             `pip install stable-baselines3` for this benchmark only)
 
     python bench/learning.py [--variants bc,nominal,rlpd,residual,sb3] [--seeds 3] [--steps 20000]
-                             [--sb3-steps 60000] [--eval-episodes 50] [--out bench-out/learning]
+                             [--sb3-steps 60000] [--eval-episodes 200] [--out bench-out/learning]
+                             [--reuse]  (re-evaluate the finished blocks under --out, train nothing)
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from hil.config import load_config
 from hil.safety import SafetyLayer
 
 SLICE = "tight-offset"
+EVAL_SEED0 = 700_000  # shared by all seeds and variants; disjoint from demos (4242) and training streams
 
 
 def _milestones(total: int) -> list[int]:
@@ -42,7 +45,7 @@ def run_bc(cfg, demos: Path, out: Path, seeds: int, episodes: int) -> list[dict]
         path = out / f"bc-{s}.safetensors"
         t0 = time.time()
         train_bc(demos, path, BCConfig(seed=s))
-        r = evaluate(cfg, str(path), SLICE, episodes, seed0=900_000 + 1000 * s)
+        r = evaluate(cfg, str(path), SLICE, episodes, seed0=EVAL_SEED0)
         rows.append({"variant": "bc", "seed": s, "env_steps": 0, "wall_s": time.time() - t0, "success": r.rate,
                      "ci95": r.ci95})
     return rows
@@ -50,12 +53,12 @@ def run_bc(cfg, demos: Path, out: Path, seeds: int, episodes: int) -> list[dict]
 
 def run_nominal(cfg, seeds: int, episodes: int) -> list[dict]:
     return [{"variant": "nominal", "seed": s, "env_steps": 0, "wall_s": 0.0,
-             "success": (r := evaluate(cfg, "", SLICE, episodes, seed0=900_000 + 1000 * s)).rate, "ci95": r.ci95}
+             "success": (r := evaluate(cfg, "", SLICE, episodes, seed0=EVAL_SEED0)).rate, "ci95": r.ci95}
             for s in range(seeds)]
 
 
 def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out: Path, seeds: range, steps: int,
-                      episodes: int) -> list[dict]:
+                      episodes: int, reuse: bool = False) -> list[dict]:
     from hil.block import run_block
 
     from hil.budgets.card import DEFAULT_CARD
@@ -66,14 +69,19 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
     card = out / "bench-card.toml"
     out.mkdir(parents=True, exist_ok=True)
     card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 30", "eval_episodes = 1")
-                    .replace("env_steps = 12000", f"env_steps = {10 * steps}"))
+                    .replace("env_steps = 12000", f"env_steps = {10 * steps}")
+                    .replace("takeovers = 400", "takeovers = 100000"))
     rows = []
     for s in seeds:
         run_dir = out / f"{variant}-{s}"
-        t0 = time.time()
-        run_block(None, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
-                                  f"block.demos={demos}", f"block.seed={s}", f"learner.seed={s}",
-                                  "block.select_checkpoints=1"], echo=lambda *a: None, card_path=card)
+        if reuse:
+            if not (run_dir / "summary.json").exists():
+                raise SystemExit(f"--reuse: {run_dir} holds no finished block")
+        else:
+            run_block(None, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
+                                      f"block.demos={demos}", f"block.seed={s}", f"learner.seed={s}",
+                                      "block.select_checkpoints=1"], echo=lambda *a: None, card_path=card)
+        t0 = (run_dir / "config.toml").stat().st_mtime  # frozen when the block starts
         cfg = load_config(run_dir / "config.toml")
         policies = sorted((run_dir / "learner" / "checkpoints").glob("policy-*.safetensors"))
         from hil.policy import load_policy
@@ -82,7 +90,7 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
         for m in _milestones(steps):
             candidates = [x for x in info if x[1] >= m] or info[-1:]
             path, at, wall = candidates[0]
-            r = evaluate(cfg, str(path), SLICE, episodes, seed0=900_000 + 1000 * s)
+            r = evaluate(cfg, str(path), SLICE, episodes, seed0=EVAL_SEED0)
             rows.append({"variant": variant, "seed": s, "milestone": m, "env_steps": at, "wall_s": wall,
                          "success": r.rate, "ci95": r.ci95, "reasons": r.reasons})
             print(f"  {variant} seed {s}: {at} steps, {wall:.0f} s → success {r.rate:.2f} {r.reasons}", flush=True)
@@ -150,7 +158,7 @@ def run_sb3(cfg, seeds: int, steps: int, episodes: int) -> list[dict]:
             model.learn(total_timesteps=m - done, reset_num_timesteps=False)
             done = m
             wall = time.time() - t0
-            rate, ci = _eval_sb3(model, cfg, episodes, 900_000 + 1000 * s)
+            rate, ci = _eval_sb3(model, cfg, episodes, EVAL_SEED0)
             rows.append({"variant": "sb3", "seed": s, "milestone": m, "env_steps": m, "wall_s": wall, "success": rate,
                          "ci95": ci})
             print(f"  sb3 seed {s}: {m} steps, {wall:.0f} s → success {rate:.2f}", flush=True)
@@ -177,10 +185,11 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--sb3-steps", type=int, default=60_000)
-    ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--eval-episodes", type=int, default=200)
     ap.add_argument("--demos", type=int, default=20)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", type=Path, default=Path("bench-out/learning"))
+    ap.add_argument("--reuse", action="store_true", help="re-evaluate the blocks already under --out")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     base = [f"cell.slice={SLICE}", *args.overrides]
@@ -189,6 +198,7 @@ def main() -> None:
     if not list(demos.glob("*.mcap")):
         record_demos(cfg, demos, args.demos, only_success=True, seed=4242)
     rows: list[dict] = []
+    suffix = "-reeval" if args.reuse else ""  # keep the rows of the original evaluation
     for v in args.variants.split(","):
         print(f"== {v}", flush=True)
         if v == "bc":
@@ -197,12 +207,12 @@ def main() -> None:
             rows += run_nominal(cfg, args.seeds, args.eval_episodes)
         elif v in ("rlpd", "residual"):
             seeds = range(args.first_seed, args.first_seed + args.seeds)
-            rows += run_block_variant(v, base, demos, args.out, seeds, args.steps, args.eval_episodes)
+            rows += run_block_variant(v, base, demos, args.out, seeds, args.steps, args.eval_episodes, args.reuse)
         elif v == "sb3":
             rows += run_sb3(replace(cfg), args.seeds, args.sb3_steps, args.eval_episodes)
-        (args.out / "rows.json").write_text(json.dumps(rows, indent=2))
+        (args.out / f"rows{suffix}.json").write_text(json.dumps(rows, indent=2))
     table = summarize(rows)
-    (args.out / "table.json").write_text(json.dumps(table, indent=2))
+    (args.out / f"table{suffix}.json").write_text(json.dumps(table, indent=2))
     print(f"{'variant':<10} {'env steps':>10} {'seeds':>5} {'success':>8} {'min':>6} {'wall s':>8}")
     for t in table:
         print(f"{t['variant']:<10} {t['env_steps']:>10} {t['seeds']:>5} {t['success_mean']:>8.3f} "

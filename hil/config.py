@@ -96,6 +96,7 @@ class RewardWeights:
     force_free_n: float = 20.0  # wrist force (N) below which the force penalty is zero
     jerk: float = 0.05
     outside: float = 1.0
+    protective_stop: float = 0.0  # once, on the step a protective stop ends the episode
 
 
 @dataclass(frozen=True)
@@ -195,6 +196,7 @@ class LearnerConfig:
     init_log_std: float = -2.5  # initial exploration noise (std ≈ 0.08 before tanh: 0.4 mm at α = 0.5)
     policy_ema: float = 0.0  # > 0: publish an average of the actor's weights (rate per actor update)
     warmup_transitions: int = 200  # online transitions before updates start
+    actor_warmup_updates: int = 0  # critic-only updates first: an untrained critic misleads the actor
     checkpoint_every_updates: int = 250
     checkpoint_every_s: float = 10.0
     torch_threads: int = 1

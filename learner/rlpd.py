@@ -133,9 +133,11 @@ class RLPDAgent:
         return {"actor_loss": actor_loss.item(), "alpha": alpha.item(), "entropy": -logp.mean().item()}
 
     def update(self, sample: Callable[[], Batch]) -> dict[str, float]:
-        """`utd` critic updates, then one actor/temperature update; each on a fresh batch."""
+        """`utd` critic updates, then one actor/temperature update; each on a fresh batch.
+
+        The actor waits until the critic has had `actor_warmup_updates` updates."""
         losses = [self.critic_step(sample()) for _ in range(self.cfg.utd)]
-        out = self.actor_step(sample())
+        out = self.actor_step(sample()) if self.critic_updates >= self.cfg.actor_warmup_updates else {}
         out["critic_loss"] = float(np.mean(losses))
         return out
 

@@ -99,3 +99,17 @@ def test_protective_stop_latches_and_holds(make_env):
     assert term and info["record"].protective_stop and info["record"].stop_reason == "test"
     assert np.linalg.norm(env.data.site_xpos[env._tcp] - before) < 2e-3
     assert not info["is_success"] and info["record"].verdict.reason == "protective stop"
+    assert info["record"].reward_terms.protective_stop == 1.0
+
+
+def test_protective_stop_costs_its_reward_weight(make_env):
+    from hil.config import RewardWeights
+
+    free, charged = make_env(), make_env(reward=RewardWeights(protective_stop=5.0))
+    totals = []
+    for env in (free, charged):
+        env.reset(seed=3)
+        env.protective_stop("test")
+        _, reward, *_ = env.step(np.zeros(4, np.float32))
+        totals.append(reward)
+    assert totals[1] == pytest.approx(totals[0] - 5.0)

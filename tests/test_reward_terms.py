@@ -37,3 +37,14 @@ def test_penalties_and_total():
     expected = -W.force * 2.0 - W.jerk * 16.0 - W.outside
     assert t.total == pytest.approx(expected)
     assert compute_reward_terms(_in((0.55, 0, 0.05)), _in((0.55, 0, 0.05), force=4.0), W).force_penalty == 0.0
+
+
+def test_protective_stop_is_charged_once_on_the_step_it_latches():
+    w = RewardWeights(protective_stop=5.0)
+    here = (0.55, 0.0, 0.03)
+    stopped = RewardInput(tcp=here, hole_mouth=MOUTH, footprint_half=0.012, success_depth=0.018, force_n=0.0,
+                          force_free_n=5.0, actions=(Z4, Z4, Z4), outside=False, protective_stop=True)
+    t = compute_reward_terms(_in(here), stopped, w)
+    assert t.protective_stop == 1.0 and t.total == pytest.approx(-5.0)
+    assert compute_reward_terms(stopped, stopped, w).protective_stop == 0.0  # latched: not charged again
+    assert compute_reward_terms(_in(here), stopped, W).total == 0.0  # weight 0: the term is logged, not paid

@@ -1,4 +1,4 @@
-"""The RLPD agent's averaged policy: published when on, persisted and restored with the state."""
+"""The RLPD agent: the averaged policy (published, persisted, restored) and the actor warm-up."""
 
 from __future__ import annotations
 
@@ -45,3 +45,17 @@ def test_the_average_trails_the_actor_by_its_rate_and_survives_a_restart():
     late.load_state_tensors(plain_tensors, plain_meta)
     for p, ema in zip(late.actor.parameters(), late.policy_ema.parameters()):
         assert torch.equal(p, ema)
+
+
+def test_the_actor_waits_for_its_warmup_of_critic_updates():
+    cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=2, actor_warmup_updates=4)
+    agent = RLPDAgent(6, 2, cfg)
+    start = [p.detach().clone() for p in agent.actor.parameters()]
+    critic_start = [p.detach().clone() for p in agent.critic.parameters()]
+    out = agent.update(lambda: _batch(seed=agent.critic_updates))  # 2 critic updates: still warming up
+    assert "actor_loss" not in out and "critic_loss" in out
+    assert all(torch.equal(a, b) for a, b in zip(start, agent.actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_start, agent.critic.parameters()))
+    out = agent.update(lambda: _batch(seed=agent.critic_updates))  # 4 critic updates: the actor moves
+    assert "actor_loss" in out
+    assert any(not torch.equal(a, b) for a, b in zip(start, agent.actor.parameters()))

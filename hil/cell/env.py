@@ -332,6 +332,7 @@ class InsertionCellEnv(gym.Env):
             force_free_n=self.cfg.reward.force_free_n,
             actions=self._actions,
             outside=outside,
+            protective_stop=self._pstop,
         )
 
     def _judge(self) -> Verdict:

@@ -1,6 +1,6 @@
 """Reward terms of the insertion cell, each computed and logged separately (seed §3.2).
 
-r = w_p·Δp + w_d·Δd + w_c·1[success] − w_f·φ(F) − w_j·ψ(jerk) − w_o·1[outside]
+r = w_p·Δp + w_d·Δd + w_c·1[success] − w_f·φ(F) − w_j·ψ(jerk) − w_o·1[outside] − w_s·1[stop]
 
 This is a shaped proxy, not the objective: its success indicator only checks depth
 inside the hole footprint, deliberately independent of `hil.evaluator` (which this
@@ -27,6 +27,7 @@ class RewardTerms:
     force_penalty: float  # φ(F) = max(0, |F| − F_free) / F_free
     jerk_penalty: float  # ψ = ‖a_t − 2a_{t−1} + a_{t−2}‖² (normalized action units)
     outside: float  # 1.0 when the TCP is outside the workspace box
+    protective_stop: float  # 1.0 on the step a protective stop ended the episode
     total: float
 
 
@@ -42,6 +43,7 @@ class RewardInput:
     force_free_n: float
     actions: tuple[np.ndarray, np.ndarray, np.ndarray]  # a_t, a_{t-1}, a_{t-2}, each (4,)
     outside: bool
+    protective_stop: bool = False  # latched by Π_C or the arm reflex: the episode ends here
 
 
 def _depth_in_footprint(tcp: tuple[float, ...], mouth: tuple[float, ...], half: float) -> float:
@@ -62,6 +64,7 @@ def compute_reward_terms(prev: RewardInput, now: RewardInput, w: RewardWeights) 
     force = max(0.0, now.force_n - now.force_free_n) / now.force_free_n
     success = 1.0 if depth_now >= now.success_depth else 0.0
     outside = 1.0 if now.outside else 0.0
+    stop = 1.0 if now.protective_stop and not prev.protective_stop else 0.0
     pose = d_prev - d_now
     depth = depth_now - depth_prev
     total = (
@@ -71,5 +74,6 @@ def compute_reward_terms(prev: RewardInput, now: RewardInput, w: RewardWeights) 
         - w.force * force
         - w.jerk * jerk
         - w.outside * outside
+        - w.protective_stop * stop
     )
-    return RewardTerms(pose, depth, success, force, jerk, outside, total)
+    return RewardTerms(pose, depth, success, force, jerk, outside, stop, total)
