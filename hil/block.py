@@ -166,7 +166,10 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
     beats: dict[str, dict] = {}
     t0 = time.monotonic()
     interrupted = {"flag": False}
-    old_handler = signal.signal(signal.SIGINT, lambda s, f: interrupted.__setitem__("flag", True))
+    # SIGTERM (kill, timeout, a scheduler) stops the block like Ctrl-C: the processes run in
+    # their own sessions, so a launcher that just died would leave them running.
+    old_handlers = {sig: signal.signal(sig, lambda s, f: interrupted.__setitem__("flag", True))
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def read_health() -> None:
         while True:
@@ -219,6 +222,8 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
                                      f"{_tail(procs[op].log)}")
             if time.monotonic() - t0 > cfg.block.startup_timeout_s:
                 raise BlockError(f"keeper/operators sent no heartbeat within {cfg.block.startup_timeout_s:.0f} s")
+            if interrupted["flag"]:
+                raise BlockError("interrupted")
             time.sleep(0.05)
         quota = -(-cfg.block.total_env_steps // n)
         for i in range(n):
@@ -234,7 +239,7 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         while True:
             read_health()
             if interrupted["flag"]:
-                raise BlockError("interrupted (Ctrl-C): processes stopped, records closed")
+                raise BlockError("interrupted (Ctrl-C or SIGTERM): processes stopped, records closed")
             while not halts.empty():
                 try:
                     h = Halt.from_bytes(halts.get_nowait()[1])
@@ -292,7 +297,8 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         stop_all()
         raise
     finally:
-        signal.signal(signal.SIGINT, old_handler)
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
         me.close()
     wall = time.monotonic() - t0
     from hil.block_summary import write_summary

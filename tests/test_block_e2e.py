@@ -110,3 +110,43 @@ def test_killing_the_learner_mid_block_loses_nothing(tmp_path):
     assert status["resumed_from"] is not None  # the restarted learner loaded its persisted state ...
     assert 0 < status["resumed_transitions"] < steps  # ... and replay, and the actors re-sent the rest
     assert status["version"] > status["resumed_from"]  # training went on after the restart
+
+
+def _processes_under(folder) -> list[int]:
+    """PIDs whose command line names `folder` (the block's processes all take --out under it)."""
+    pids = []
+    for proc in os.listdir("/proc"):
+        if proc.isdigit():
+            try:
+                cmd = open(f"/proc/{proc}/cmdline", "rb").read().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if str(folder) in cmd and "hil.cli" not in cmd:
+                pids.append(int(proc))
+    return pids
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_launcher_stops_every_block_process(tmp_path):
+    out = tmp_path / "block"
+    sets = [x for s in SMALL + ["block.total_env_steps=200000"] for x in ("--set", s)]
+    launcher = subprocess.Popen([sys.executable, "-m", "hil.cli", "block", "run", "--out", str(out), *sets],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    try:
+        deadline = time.time() + 180
+        while not list(out.glob("actors/*/episodes/ep-*.mcap")) and time.time() < deadline:
+            assert launcher.poll() is None, launcher.stdout.read()[-3000:]
+            time.sleep(0.2)
+        assert len(_processes_under(out)) >= 4  # learner, keeper, two actors
+        launcher.send_signal(signal.SIGTERM)
+        text = launcher.communicate(timeout=60)[0]
+        left = _processes_under(out)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        for pid in _processes_under(out):  # never leave a failed run's processes behind
+            os.kill(pid, signal.SIGKILL)
+    assert launcher.returncode != 0 and "interrupted" in text, text[-3000:]
+    assert left == []
+    steps, episodes, closed = count_mcap_steps(out / "actors")
+    assert steps > 0 and closed == episodes  # every episode record was closed, none left torn
