@@ -104,7 +104,7 @@ def add_commands(sub, add_config_args) -> None:
                                       "meets the card's KPI), then start the learner, the budget keeper, N actors "
                                       "and their operators as separate processes on one zenoh session config "
                                       "(peer mode, loopback); show progress; stop cleanly on completion, a budget "
-                                      "halt, Ctrl-C or a dead process; write DIR/summary.json and "
+                                      "halt, Ctrl-C, SIGTERM or a dead process; write DIR/summary.json and "
                                       "DIR/report/report.{md,json} with the verdict (PROMOTE / REVISE / NO_RL).")
     run.add_argument("config_file", type=Path, nargs="?", default=None, metavar="CONFIG",
                      help="block config TOML (default: built-in defaults)")
