@@ -186,6 +186,7 @@ class LearnerConfig:
     utd: int = 2  # critic updates per env transition received
     demo_ratio: float = 0.5  # fraction of each batch drawn from the demo buffer
     gamma: float = 0.95
+    n_step: int = 1  # reward summed along the episode over up to this many steps before bootstrapping
     lr: float = 3e-4
     tau: float = 0.005
     ensemble: int = 4
@@ -202,6 +203,13 @@ class LearnerConfig:
     torch_threads: int = 1
     replay_capacity: int = 200_000
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "utd", "n_step", "ensemble", "replay_capacity"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"learner.{name} must be at least 1, got {getattr(self, name)}")
+        if not 1 <= self.subset <= self.ensemble:
+            raise ConfigError(f"learner.subset must be within 1..ensemble ({self.ensemble}), got {self.subset}")
 
 
 @dataclass(frozen=True)

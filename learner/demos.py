@@ -43,8 +43,8 @@ def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.nda
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",
                           alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)) -> dict[str, np.ndarray]:
-    rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated")}
-    for f in files:
+    rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "episode", "step")}
+    for episode, f in enumerate(files):
         steps, _ = read_episode(f)
         for i, s in enumerate(steps):
             if mode == "residual":
@@ -63,10 +63,13 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
             rows["action"].append(np.asarray(action, np.float32))
             rows["reward"].append(s["reward"])
             rows["terminated"].append(float(s["terminated"]))
+            rows["episode"].append(episode)  # the keys the learner's n-step walk follows
+            rows["step"].append(i)
     out = {
         "obs": np.asarray(rows["obs"], np.float32), "action": np.asarray(rows["action"], np.float32),
         "reward": np.asarray(rows["reward"], np.float32), "next_obs": np.asarray(rows["next_obs"], np.float32),
         "terminated": np.asarray(rows["terminated"], np.float32),
+        "episode": np.asarray(rows["episode"], np.int64), "step": np.asarray(rows["step"], np.int64),
     }
     for k, v in out.items():
         if not np.all(np.isfinite(v)):

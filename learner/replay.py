@@ -4,7 +4,14 @@ Batches mix both at `demo_ratio` (RLPD's symmetric sampling, 0.5). Intervened
 transitions go to both buffers (HIL-SERL). Transitions are de-duplicated by
 (actor, episode, step), persisted as append-only safetensors segments, and
 reloaded on restart, so nothing an actor sent is lost or counted twice.
-Shapes: N transitions, D obs size, A action size.
+
+With `n_step` > 1 a sampled transition's reward becomes the discounted sum of up to n
+rewards along its own episode, and `discount` (γ^k, k ≤ n) the factor on the bootstrap.
+The walk follows the stored (source, episode, step) keys, so it stops at an episode's
+end, at a gap (a batch from another actor stored in between) or at a terminal step; it
+never joins two episodes. The returns are uncorrected for the behaviour policy, as in
+n-step SAC and DrQ-v2.
+Shapes: N transitions, D obs size, A action size, B batch.
 """
 
 from __future__ import annotations
@@ -23,10 +30,13 @@ from hil.policy import atomic_write_bytes
 __all__ = ["Buffer", "ReplayStore"]
 
 _FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+_KEYS = ("source", "episode", "step")  # where a row came from: the n-step walk follows these
+_BATCH = (*_FIELDS, "discount")
+_DEMO_SOURCE = -1  # demos' source code; actors get 0, 1, ... in order of arrival
 
 
 class Buffer:
-    """Fixed-capacity ring of transitions (numpy, float32)."""
+    """Fixed-capacity ring of transitions (numpy, float32) with their int64 origin keys."""
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int) -> None:
         self.capacity = capacity
@@ -37,6 +47,8 @@ class Buffer:
             "next_obs": np.zeros((capacity, obs_dim), np.float32),
             "terminated": np.zeros(capacity, np.float32),
         }
+        # -1 episode never matches a real key, so an unkeyed row is a one-step row.
+        self.keys = {k: np.full(capacity, -1, np.int64) for k in _KEYS}
         self.size = 0
         self._next = 0
 
@@ -44,16 +56,42 @@ class Buffer:
         return self.size
 
     def add(self, **arrays: np.ndarray) -> None:
+        """Append rows (a ring: the oldest go first). Keys absent from `arrays` are stored as -1."""
         n = len(arrays["reward"])
         idx = (self._next + np.arange(n)) % self.capacity
         for k in _FIELDS:
             self.data[k][idx] = arrays[k]
+        for k in _KEYS:
+            self.keys[k][idx] = arrays[k] if k in arrays else -1
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
-    def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def sample(self, n: int, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.99) -> dict[str, np.ndarray]:
+        """n rows; with n_step > 1 their reward, next_obs, terminated and discount look ahead."""
         idx = rng.integers(0, self.size, size=n)
-        return {k: v[idx] for k, v in self.data.items()}
+        out = {k: v[idx] for k, v in self.data.items()}
+        out["discount"] = np.full(n, gamma, np.float32)
+        if n_step > 1:
+            self._look_ahead(out, idx, n_step, gamma)
+        return out
+
+    def _look_ahead(self, out: dict[str, np.ndarray], idx: np.ndarray, n_step: int, gamma: float) -> None:
+        src, ep, st = (self.keys[k][idx] for k in _KEYS)
+        alive = (out["terminated"] == 0) & (ep >= 0)  # rows that may still extend
+        reward = out["reward"].astype(np.float64)
+        for j in range(1, n_step):
+            k = (idx + j) % self.capacity
+            ok = alive & (self.keys["source"][k] == src) & (self.keys["episode"][k] == ep) & (self.keys["step"][k] == st + j)
+            if self.size < self.capacity:
+                ok &= idx + j < self.size
+            if not ok.any():
+                break
+            reward = np.where(ok, reward + gamma ** j * self.data["reward"][k], reward)
+            out["next_obs"] = np.where(ok[:, None], self.data["next_obs"][k], out["next_obs"])
+            out["terminated"] = np.where(ok, self.data["terminated"][k], out["terminated"])
+            out["discount"] = np.where(ok, np.float32(gamma ** (j + 1)), out["discount"])
+            alive = ok & (self.data["terminated"][k] == 0)
+        out["reward"] = reward.astype(np.float32)
 
 
 class ReplayStore:
@@ -67,6 +105,7 @@ class ReplayStore:
         self.intervened = 0
         self._pending: list[dict[str, np.ndarray]] = []
         self._pending_actors: list[str] = []
+        self._sources: dict[str, int] = {}  # actor → source code for the n-step keys
 
     def contiguous_seq(self, actor: str) -> int:
         """Highest seq s such that every seq 1..s of this actor has arrived (0 if none)."""
@@ -76,8 +115,13 @@ class ReplayStore:
         return s
 
     def add_demos(self, arrays: dict[str, np.ndarray]) -> None:
-        if len(arrays["reward"]):
-            self.demo.add(**{k: arrays[k] for k in _FIELDS})
+        """Demo rows; with `episode` and `step` arrays they also take part in n-step returns."""
+        n = len(arrays["reward"])
+        if n:
+            keys = {k: arrays[k] for k in ("episode", "step") if k in arrays}
+            if len(keys) == 2:
+                keys["source"] = np.full(n, _DEMO_SOURCE, np.int64)
+            self.demo.add(**{k: arrays[k] for k in _FIELDS}, **keys)
 
     def ingest(self, batch: TransitionBatch) -> int:
         """Add the batch's new transitions; returns how many were new."""
@@ -101,19 +145,26 @@ class ReplayStore:
 
     def _insert(self, actor: str, arrays: dict[str, np.ndarray]) -> None:
         n = len(arrays["reward"])
-        self.online.add(**{k: arrays[k] for k in _FIELDS})
+        source = self._sources.setdefault(actor, len(self._sources))
+        rows = {k: arrays[k] for k in _FIELDS}
+        keys = {"source": np.full(n, source, np.int64), "episode": arrays["episode"].astype(np.int64),
+                "step": arrays["step"].astype(np.int64)}
+        self.online.add(**rows, **keys)
         self.received += n
         hit = arrays["intervened"].astype(bool)
         if hit.any():  # interventions also join the demo buffer
-            self.demo.add(**{k: arrays[k][hit] for k in _FIELDS})
+            self.demo.add(**{k: v[hit] for k, v in rows.items()}, **{k: v[hit] for k, v in keys.items()})
             self.intervened += int(hit.sum())
 
-    def sample(self, batch_size: int, demo_ratio: float, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    def sample(self, batch_size: int, demo_ratio: float, rng: np.random.Generator, n_step: int = 1,
+               gamma: float = 0.99) -> dict[str, torch.Tensor]:
+        """A mixed batch: obs (B,D), action (B,A), reward (B,), next_obs (B,D), terminated (B,),
+        discount (B,) = γ^k on the bootstrap of a k-step return (k = 1 when n_step = 1)."""
         n_demo = int(round(batch_size * demo_ratio)) if len(self.demo) else 0
-        parts = [self.online.sample(batch_size - n_demo, rng)]
+        parts = [self.online.sample(batch_size - n_demo, rng, n_step, gamma)]
         if n_demo:
-            parts.append(self.demo.sample(n_demo, rng))
-        return {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in _FIELDS}
+            parts.append(self.demo.sample(n_demo, rng, n_step, gamma))
+        return {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in _BATCH}
 
     # -- persistence -------------------------------------------------------------------------
     @property

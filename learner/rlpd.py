@@ -26,7 +26,8 @@ from hil.policy import PolicyNet
 
 __all__ = ["EnsembleCritic", "RLPDAgent", "Batch"]
 
-Batch = dict[str, torch.Tensor]  # obs (B,D), action (B,A), reward (B,), next_obs (B,D), terminated (B,)
+Batch = dict[str, torch.Tensor]  # obs (B,D), action (B,A), reward (B,), next_obs (B,D), terminated (B,),
+#                                 and optionally discount (B,): γ^k for a k-step return (else γ)
 
 
 class EnsembleCritic(nn.Module):
@@ -102,7 +103,8 @@ class RLPDAgent:
             subset = torch.randperm(cfg.ensemble, generator=self.generator)[: cfg.subset]
             q_min = q_next[subset].min(0).values
             alpha = self.log_alpha.exp()
-            y = b["reward"] + cfg.gamma * (1.0 - b["terminated"]) * (q_min - alpha * next_logp)
+            discount = b["discount"] if "discount" in b else cfg.gamma
+            y = b["reward"] + discount * (1.0 - b["terminated"]) * (q_min - alpha * next_logp)
         q = self._q(self.critic, b["obs"], b["action"])
         loss = ((q - y.unsqueeze(0)) ** 2).mean()
         self.critic_opt.zero_grad(set_to_none=True)

@@ -187,7 +187,8 @@ class LearnerService:
         if owed > 0 and not self.normalized:
             self._normalize_once()
         for _ in range(min(max_updates, max(0, owed) // self.lc.utd)):
-            metrics = self.agent.update(lambda: self.replay.sample(self.lc.batch_size, self.lc.demo_ratio, self.rng))
+            metrics = self.agent.update(lambda: self.replay.sample(
+                self.lc.batch_size, self.lc.demo_ratio, self.rng, self.lc.n_step, self.lc.gamma))
         now = self.clock()
         due_updates = self.agent.critic_updates - self._last_ckpt_updates >= self.lc.checkpoint_every_updates
         due_time = now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.agent.critic_updates > self._last_ckpt_updates

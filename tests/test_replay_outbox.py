@@ -71,3 +71,63 @@ def test_outbox_resends_what_never_arrived():
     clock[0] = 2.0
     box.tick()
     assert sent == [b"x", b"x"]
+
+
+def _steps(actor, episode, steps, rewards, terminal_at=None):
+    """A batch whose obs[:, 0] and next_obs[:, 0] name the row: 100·episode + step (+0.5 for next)."""
+    from dataclasses import replace
+
+    n = len(steps)
+    b = _batch(n=n)
+    obs = np.zeros((n, 25), np.float32)
+    obs[:, 0] = [100 * episode + s for s in steps]
+    nxt = obs.copy()
+    nxt[:, 0] += 0.5
+    term = np.array([s == terminal_at for s in steps], np.uint8)
+    return replace(b, actor=actor, obs=obs, next_obs=nxt, reward=np.asarray(rewards, np.float32), terminated=term,
+                   intervened=np.zeros(n, np.uint8), episode=np.full(n, episode, np.int64),
+                   step=np.asarray(steps, np.int64))
+
+
+def _rows_by_name(batch):
+    return {float(o): (float(r), float(nx), float(t), float(d)) for o, r, nx, t, d in zip(
+        batch["obs"][:, 0], batch["reward"], batch["next_obs"][:, 0], batch["terminated"], batch["discount"])}
+
+
+def test_n_step_returns_follow_one_episode_and_stop_at_gaps_ends_and_terminals():
+    store = ReplayStore(25, 4, 1000)
+    store.ingest(_steps("a0", 1, [0, 1, 2], [1, 2, 4]))
+    store.ingest(_steps("a1", 5, [0, 1], [100, 100]))  # another actor's rows in between: a gap for a0
+    store.ingest(_steps("a0", 1, [3, 4], [8, 16]))
+    store.ingest(_steps("a0", 2, [0, 1, 2], [1, 1, 1], terminal_at=1))  # a new episode, terminal at step 1
+    rows = _rows_by_name(store.sample(4000, 0.0, np.random.default_rng(0), n_step=3, gamma=0.5))
+    assert len(rows) == 10
+    assert rows[100] == (1 + 0.5 * 2 + 0.25 * 4, 102.5, 0, 0.125)  # three steps
+    assert rows[101] == (2 + 0.5 * 4, 102.5, 0, 0.25)  # stops at the gap (a1's rows stored next)
+    assert rows[102] == (4, 102.5, 0, 0.5)
+    assert rows[103] == (8 + 0.5 * 16, 104.5, 0, 0.25)  # stops at the stored end of episode 1
+    assert rows[200] == (1 + 0.5 * 1, 201.5, 1, 0.25)  # stops at the terminal step, which it includes
+    assert rows[201] == (1, 201.5, 1, 0.5)
+    one = _rows_by_name(store.sample(4000, 0.0, np.random.default_rng(0), n_step=1, gamma=0.5))
+    assert one[100] == (1, 100.5, 0, 0.5)  # n_step = 1 is the plain one-step transition
+
+
+def test_n_step_demo_rows_walk_their_own_episode():
+    store = ReplayStore(3, 1, 100)
+    obs = np.arange(6, dtype=np.float32)[:, None].repeat(3, 1)
+    store.add_demos({"obs": obs, "action": np.zeros((6, 1), np.float32), "reward": np.ones(6, np.float32),
+                     "next_obs": obs + 0.5, "terminated": np.zeros(6, np.float32),
+                     "episode": np.array([0, 0, 0, 1, 1, 1]), "step": np.array([0, 1, 2, 0, 1, 2])})
+    rows = _rows_by_name(store.sample(2000, 1.0, np.random.default_rng(1), n_step=2, gamma=0.9))
+    assert rows[0] == (np.float32(1.9), 1.5, 0, np.float32(0.81))
+    assert rows[2] == (1, 2.5, 0, np.float32(0.9))  # the last row of demo 0 does not run into demo 1
+
+
+def test_learner_config_rejects_a_zero_n_step():
+    import pytest
+
+    from hil.config import ConfigError, load_config
+
+    assert load_config(None, ["learner.n_step=3"]).learner.n_step == 3
+    with pytest.raises(ConfigError, match="n_step"):
+        load_config(None, ["learner.n_step=0"])

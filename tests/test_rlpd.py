@@ -59,3 +59,16 @@ def test_the_actor_waits_for_its_warmup_of_critic_updates():
     out = agent.update(lambda: _batch(seed=agent.critic_updates))  # 4 critic updates: the actor moves
     assert "actor_loss" in out
     assert any(not torch.equal(a, b) for a, b in zip(start, agent.actor.parameters()))
+
+
+def test_the_critic_bootstraps_with_the_batch_discount():
+    """discount 0 (as a k-step row with nothing left to bootstrap would carry) fits Q to the reward."""
+    cfg = replace(LearnerConfig(), hidden=(32, 32), batch_size=16, utd=1, lr=3e-3)
+    agent = RLPDAgent(6, 2, cfg)
+    b = _batch(n=16) | {"discount": torch.zeros(16)}
+    for _ in range(400):
+        agent.critic_step(b)
+    q = agent._q(agent.critic, b["obs"], b["action"]).mean(0)
+    assert torch.allclose(q, b["reward"], atol=0.1)
+    b["discount"] = torch.full((16,), 0.95)
+    assert agent.critic_step(b) > 10 * agent.critic_step(b | {"discount": torch.zeros(16)})
