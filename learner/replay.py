@@ -62,7 +62,7 @@ class Buffer:
         for k in _FIELDS:
             self.data[k][idx] = arrays[k]
         for k in _KEYS:
-            self.keys[k][idx] = arrays[k] if k in arrays else -1
+            self.keys[k][idx] = arrays.get(k, -1)
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 

@@ -103,8 +103,7 @@ class RLPDAgent:
             subset = torch.randperm(cfg.ensemble, generator=self.generator)[: cfg.subset]
             q_min = q_next[subset].min(0).values
             alpha = self.log_alpha.exp()
-            discount = b["discount"] if "discount" in b else cfg.gamma
-            y = b["reward"] + discount * (1.0 - b["terminated"]) * (q_min - alpha * next_logp)
+            y = b["reward"] + b.get("discount", cfg.gamma) * (1.0 - b["terminated"]) * (q_min - alpha * next_logp)
         q = self._q(self.critic, b["obs"], b["action"])
         loss = ((q - y.unsqueeze(0)) ** 2).mean()
         self.critic_opt.zero_grad(set_to_none=True)
