@@ -88,6 +88,7 @@ def test_checkpoint_round_trip_and_architecture_check():
     rebuilt = policy_from_message(back, 25, 4)
     obs = np.ones(25, np.float32)
     assert np.allclose(rebuilt.act(obs), net.act(obs))
+    assert all(t.device.type == "cpu" for t in rebuilt.state_dict().values())  # built on meta, all weights real
     with pytest.raises(CodecError, match="architecture"):
         policy_from_message(back, 33, 4)
     broken = CheckpointMessage(3, {**net.architecture(), "hidden": [16, 8]}, net.weights())
