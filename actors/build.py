@@ -31,7 +31,7 @@ def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
 
 def dims(cfg: HilConfig) -> tuple[int, int]:
     """(policy observation size, action size) for this config."""
-    return policy_dims(cfg.actor.mode, cfg.actor.env_id)
+    return policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock)
 
 
 def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: str = ""):

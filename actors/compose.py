@@ -2,7 +2,8 @@
 
 The learner's action space is the policy's output: the full action in policy mode,
 δa in residual mode. Residual policies also see the base action and the skill
-phase (one-hot), so `policy_obs` is state ⊕ base ⊕ phase there. With δa = 0 the
+phase (one-hot), so `policy_obs` is state ⊕ base ⊕ phase there; with
+`actor.episode_clock` every mode also sees t / max_episode_steps. With δa = 0 the
 composition returns the base action exactly (residual-zero rollback).
 """
 
@@ -57,10 +58,14 @@ class BaseSource:
         return BaseAction(np.asarray(action, np.float32), self.skill.phase.name.lower(), int(self.skill.phase))
 
 
-def policy_obs(state: np.ndarray, base: BaseAction, residual: bool) -> np.ndarray:
-    if not residual:
-        return np.asarray(state, np.float32)
-    return np.concatenate([state, base.action, phase_one_hot(base.phase_index)]).astype(np.float32)
+def policy_obs(state: np.ndarray, base: BaseAction, residual: bool, clock: float | None = None) -> np.ndarray:
+    """state (S,) [⊕ base action (4) ⊕ phase one-hot (4) in residual mode] [⊕ clock (1), 0..1]."""
+    parts = [np.asarray(state, np.float32)]
+    if residual:
+        parts += [base.action, phase_one_hot(base.phase_index)]
+    if clock is not None:
+        parts.append(np.array([clock], np.float32))
+    return np.concatenate(parts).astype(np.float32) if len(parts) > 1 else parts[0]
 
 
 def compose(mode: str, base: BaseAction, policy_action: np.ndarray, alpha: tuple[float, ...]) -> np.ndarray:

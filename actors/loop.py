@@ -100,6 +100,9 @@ class ActorLoop:
         self.meter = meter  # hil.actors.metering.MeterLink: the budget keeper meters every step
         self._last_beat = 0.0
         self._control_period = 1.0 / getattr(getattr(self.cell, "cfg", None), "control_hz", 10.0)
+        self._horizon = int(getattr(getattr(self.cell, "cfg", None), "max_episode_steps", 0)) if cfg.episode_clock else 0
+        if cfg.episode_clock and self._horizon <= 0:
+            raise ValueError("actor.episode_clock needs the insertion cell (its max_episode_steps)")
         if transport is not None and keys is not None:
             self.outbox = Outbox(actor_id, lambda b: transport.publish(keys.transitions(actor_id), b),
                                  cfg.resend_after_s, clock)
@@ -110,6 +113,10 @@ class ActorLoop:
                 transport.subscribe(keys.operator(actor_id), gate.inbox)
 
     # -- the step -----------------------------------------------------------------------------
+    def _clock_at(self, t: int) -> float | None:
+        """The episode clock the policy sees at step t (None when actor.episode_clock is off)."""
+        return t / self._horizon if self._horizon else None
+
     def _policy_action(self, pobs: np.ndarray) -> np.ndarray:
         n = self.safety.act_dim
         if self.cfg.mode == "nominal":
@@ -137,7 +144,7 @@ class ActorLoop:
         state = obs["state"]
         self._frames = {k: v for k, v in obs.items() if k != "state"}
         base = self.base(state)
-        pobs = policy_obs(state, base, self.residual)
+        pobs = policy_obs(state, base, self.residual, self._clock_at(0))
         versions, ret, t, record = {self.slot.version}, 0.0, 0, None
         ep = EpisodeCounts()
         next_tick = self.clock()
@@ -185,7 +192,7 @@ class ActorLoop:
                 reward = float(reward) + self.success_weight * (float(decided) - record.reward_terms.success)
             state2 = obs2["state"]
             base2 = self.base(state2)
-            pobs2 = policy_obs(state2, base2, self.residual)
+            pobs2 = policy_obs(state2, base2, self.residual, self._clock_at(t))
             quota_hit = max_steps is not None and self.stats.steps + 1 >= max_steps
             if writer:
                 writer.write_step(StepRecord(

@@ -30,14 +30,17 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 RESIDUAL_EXTRA = 8  # residual policies also see the base action (4) and the skill phase (one-hot 4)
 
 
-def policy_obs_dim(state_dim: int, mode: str) -> int:
-    """Size of what the policy sees: the env state, plus base action and phase in residual mode."""
-    return state_dim + (RESIDUAL_EXTRA if mode == "residual" else 0)
+def policy_obs_dim(state_dim: int, mode: str, episode_clock: bool = False) -> int:
+    """Size of what the policy sees: the env state, plus base action and phase in residual mode,
+    plus the episode clock (1) when asked."""
+    return state_dim + (RESIDUAL_EXTRA if mode == "residual" else 0) + int(episode_clock)
 
 
-def policy_dims(mode: str, env_id: str = "hil/InsertionCell-v0") -> tuple[int, int]:
+def policy_dims(mode: str, env_id: str = "hil/InsertionCell-v0", episode_clock: bool = False) -> tuple[int, int]:
     """(policy observation size, action size) for an actor mode on an env."""
     if env_id != "hil/InsertionCell-v0":
+        if episode_clock:
+            raise ValueError(f"actor.episode_clock needs the insertion cell's horizon, not env {env_id!r}")
         import gymnasium as gym
 
         env = gym.make(env_id)
@@ -47,7 +50,7 @@ def policy_dims(mode: str, env_id: str = "hil/InsertionCell-v0") -> tuple[int, i
             env.close()
     from hil.cell.env import STATE_DIM
 
-    return policy_obs_dim(STATE_DIM, mode), 4
+    return policy_obs_dim(STATE_DIM, mode, episode_clock), 4
 
 
 class PolicyNet(nn.Module):

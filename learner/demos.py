@@ -42,7 +42,10 @@ def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.nda
 
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",
-                          alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)) -> dict[str, np.ndarray]:
+                          alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0),
+                          clock_horizon: int = 0) -> dict[str, np.ndarray]:
+    """Transition arrays of demo episodes; with clock_horizon > 0 (the cell's max_episode_steps)
+    obs and next_obs end with the episode clock t / clock_horizon, as the actor's do."""
     rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "episode", "step")}
     for episode, f in enumerate(files):
         steps, _ = read_episode(f)
@@ -58,6 +61,9 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
             else:
                 obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)
                 action = np.asarray(s["sent"], np.float32)
+            if clock_horizon > 0:  # step i's obs is at clock i, its next_obs at i + 1
+                obs = np.append(obs, np.float32(i / clock_horizon)).astype(np.float32)
+                next_obs = np.append(next_obs, np.float32((i + 1) / clock_horizon)).astype(np.float32)
             rows["obs"].append(obs)
             rows["next_obs"].append(next_obs)
             rows["action"].append(np.asarray(action, np.float32))

@@ -25,10 +25,12 @@ __all__ = ["run_learner", "main"]
 def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Transport | None = None,
                 stop=None) -> dict:
     """Serve until a halt message (or SIGTERM/SIGINT, or `stop()`); returns final counters."""
-    obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id)
+    obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock)
     demos = None
     if cfg.block.demos:
-        demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha)
+        horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
+        demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha,
+                                      clock_horizon=horizon)
     transport = transport or open_transport(cfg.transport, bus)
     try:
         service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos)

@@ -64,3 +64,36 @@ def test_a_block_shorter_than_the_warmup_still_drains(tmp_path: Path):
     counters, (status,) = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 120, 0)], drain_timeout_s=20)
     assert status["drained"] and status["unacked_transitions"] == 0
     assert counters["received"] == 120 and counters["updates"] == 0
+
+
+def test_episode_clock_reaches_demo_rows_replay_and_the_checkpoint(tmp_path: Path):
+    """actor.episode_clock: the actor's transitions and the demo rows both end with t / horizon,
+    the learner's checkpoint is one input wider, and evaluation restores the clock from it."""
+    import pytest
+
+    from hil.actors.evaluate import evaluate, record_demos
+    from hil.learner.demos import demo_files, load_demo_transitions
+    from hil.policy import load_policy, policy_dims
+
+    cfg = _small_cfg("actor.episode_clock=true", f"block.demos={tmp_path / 'demos'}")
+    horizon = cfg.cell.max_episode_steps
+    record_demos(cfg, tmp_path / "demos", 2, seed=7)
+    files = demo_files(tmp_path / "demos")
+    plain = load_demo_transitions(files, "residual", cfg.actor.residual_alpha)
+    clocked = load_demo_transitions(files, "residual", cfg.actor.residual_alpha, clock_horizon=horizon)
+    obs_dim = policy_dims("residual", episode_clock=True)[0]
+    assert clocked["obs"].shape == (len(plain["obs"]), obs_dim) == (len(plain["obs"]), plain["obs"].shape[1] + 1)
+    np.testing.assert_array_equal(clocked["obs"][:, :-1], plain["obs"])
+    np.testing.assert_allclose(clocked["obs"][:, -1], clocked["step"] / horizon, rtol=1e-6)
+    np.testing.assert_allclose(clocked["next_obs"][:, -1], (clocked["step"] + 1) / horizon, rtol=1e-6)
+
+    counters, (status,) = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 240, 0)])
+    assert counters["received"] == 240 and status["drained"]
+    newest = sorted((tmp_path / "learner" / "checkpoints").glob("policy-*.safetensors"))[-1]
+    policy, _, manifest = load_policy(newest)
+    assert policy.obs_dim == obs_dim and manifest["actor"]["episode_clock"] is True
+    # The clock is restored from the manifest: a config without it still evaluates the policy.
+    plain_cfg = _small_cfg()
+    assert evaluate(plain_cfg, str(newest), "nominal", 1, seed0=5).episodes == 1
+    with pytest.raises(ValueError, match="episode_clock"):
+        policy_dims("policy", "Pendulum-v1", episode_clock=True)
