@@ -12,6 +12,10 @@ Variants (each over --seeds seeds; every point of every seed is evaluated on the
     python bench/learning.py [--variants bc,nominal,rlpd,residual,sb3] [--seeds 3] [--steps 20000]
                              [--sb3-steps 60000] [--eval-episodes 200] [--out bench-out/learning]
                              [--reuse]  (re-evaluate the finished blocks under --out, train nothing)
+
+The variant that reaches 0.90 (NOTES.md, seventh session), one seed per process:
+    python bench/learning.py --variants residual --first-seed 0 --seeds 1 --set learner.utd=4 \
+        --set learner.policy_ema=0.002 --set learner.batch_size=512 --set learner.torch_threads=2
 """
 
 from __future__ import annotations
