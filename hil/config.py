@@ -177,7 +177,7 @@ class ActorConfig:
     max_lead_steps: int = 400  # flow control: steps an actor may run ahead of the learner's UTD
     record_frames_every: int = 1  # camera frames to MCAP every N steps when the cell has cameras (0 = never)
     # Append the episode clock t / cell.max_episode_steps (0..1) to the policy observation (cell
-    # only). Without it a deterministic policy that cancels the base action sits still forever.
+    # only): a deterministic policy that cancels the base action otherwise sits still to the end.
     episode_clock: bool = False
 
 
