@@ -65,7 +65,7 @@ def policy_obs(state: np.ndarray, base: BaseAction, residual: bool, clock: float
         parts += [base.action, phase_one_hot(base.phase_index)]
     if clock is not None:
         parts.append(np.array([clock], np.float32))
-    return np.concatenate(parts).astype(np.float32) if len(parts) > 1 else parts[0]
+    return np.concatenate(parts, dtype=np.float32) if len(parts) > 1 else parts[0]
 
 
 def compose(mode: str, base: BaseAction, policy_action: np.ndarray, alpha: tuple[float, ...]) -> np.ndarray:

@@ -62,8 +62,8 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
                 obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)
                 action = np.asarray(s["sent"], np.float32)
             if clock_horizon > 0:  # step i's obs is at clock i, its next_obs at i + 1
-                obs = np.append(obs, np.float32(i / clock_horizon)).astype(np.float32)
-                next_obs = np.append(next_obs, np.float32((i + 1) / clock_horizon)).astype(np.float32)
+                obs = np.append(obs, np.float32(i / clock_horizon))
+                next_obs = np.append(next_obs, np.float32((i + 1) / clock_horizon))
             rows["obs"].append(obs)
             rows["next_obs"].append(next_obs)
             rows["action"].append(np.asarray(action, np.float32))
