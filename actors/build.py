@@ -41,7 +41,7 @@ def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: 
     ac = cfg.actor
     bc = load_policy(ac.base_checkpoint)[0] if ac.mode == "residual" and ac.residual_base == "bc" else None
     base_kind = ac.residual_base if ac.mode == "residual" else ("nominal" if ac.mode == "nominal" else "none")
-    base = BaseSource(base_kind, NominalSkill(cfg.cell.action), bc, act_dim)
+    base = BaseSource(base_kind, NominalSkill(cfg.cell.action, cfg.cell.skill), bc, act_dim)
     policy, version = None, 0
     if policy_file:
         policy, version, _ = load_policy(policy_file)

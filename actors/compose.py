@@ -55,7 +55,7 @@ class BaseSource:
             return BaseAction(np.zeros(self.act_dim, np.float32), "none", -1)
         skill_action = self.skill.act(state)  # the phase is tracked even under a BC base
         action = self.bc.act(state, deterministic=True) if self.kind == "bc" else skill_action
-        return BaseAction(np.asarray(action, np.float32), self.skill.phase.name.lower(), int(self.skill.phase))
+        return BaseAction(np.asarray(action, np.float32), self.skill.phase_name, int(self.skill.phase))
 
 
 def policy_obs(state: np.ndarray, base: BaseAction, residual: bool, clock: float | None = None) -> np.ndarray:

@@ -60,7 +60,7 @@ def measure_step_ratio(slice_name: str, episodes: int, rounds: int, wrapped: boo
     cfg = CellConfig(slice=slice_name)
     env = gym.make(ENV_ID, config=cfg) if wrapped else hil.cell.InsertionCellEnv(cfg)
     cell = env.unwrapped
-    skill = NominalSkill(cfg.action)
+    skill = NominalSkill(cfg.action, cfg.skill)
     runs = [_one_round(env, cell, skill, episodes) for _ in range(rounds)]
     env.close()
     env_min = np.min([r[0] for r in runs], axis=0)
@@ -94,7 +94,7 @@ def measure_camera(frames: int) -> dict:
     per_frame = (time.perf_counter() - t0) / frames
     renderer.close()
     # Whole env step with both cameras on, for context.
-    skill = NominalSkill(cfg.action)
+    skill = NominalSkill(cfg.action, cfg.skill)
     obs, _ = env.reset(seed=1)
     t0 = time.perf_counter()
     n = 0

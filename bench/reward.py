@@ -34,7 +34,7 @@ def main() -> None:
     cell_cfg = replace(cfg.cell, slice="tight", cameras=replace(cfg.cell.cameras, names=CAMERAS))
     env = gym.make("hil/InsertionCell-v0", config=cell_cfg, disable_env_checker=True)
     reward = ClassifierReward(args.classifier, cfg.reward)
-    skill = NominalSkill(cfg.cell.action)
+    skill = NominalSkill(cfg.cell.action, cfg.cell.skill)
     obs, _ = env.reset(seed=0)
     skill.reset()
     infer, stepping = [], []

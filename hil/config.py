@@ -22,6 +22,7 @@ __all__ = [
     "ConfigError",
     "ControllerConfig",
     "ActionConfig",
+    "SkillConfig",
     "CameraConfig",
     "RewardWeights",
     "SafetyConfig",
@@ -122,6 +123,32 @@ class EvaluatorConfig:
 
 
 @dataclass(frozen=True)
+class SkillConfig:
+    """The nominal skill (hil/cell/skill.py): the demo source, the residual base and the
+    scripted supervisor's correction. Distances in m, per-step amounts per control step."""
+
+    hover_m: float = 0.015  # above the fixture top while aligning
+    contact_m: float = 0.002  # where the slow insert phase starts
+    approach_tol_m: float = 0.002
+    align_tol_m: float = 0.0003
+    yaw_tol_rad: float = 0.01
+    settle_speed: float = 0.01  # m/s below which the TCP counts as settled
+    gain: float = 0.8  # fraction of the remaining error commanded per step
+    insert_speed_m: float = 0.003  # per step, downwards
+    descend_speed_m: float = 0.006
+    push_force_n: float = 15.0  # insert pushes down only while the wrist force is below this
+    # Spiral search when the insert stalls on the fixture top (the peg landed beside the hole):
+    search: bool = True
+    search_stall_force_n: float = 9.0  # pressing at least this hard ...
+    search_stall_steps: int = 3  # ... this many steps, still above the drop depth, starts it
+    search_drop_m: float = 0.0005  # below the fixture top by this much: in the chamfer, search over
+    search_pitch_m: float = 0.0015  # spiral pitch: under the 2.9 mm capture width (chamfer + clearance)
+    search_step_m: float = 0.0005  # arc length per step; faster sweeps skip over the chamfer
+    search_force_n: float = 5.0  # press lightly while sliding (friction)
+    search_radius_m: float = 0.004  # restart from the estimate beyond this (3σ of the large calibration error)
+
+
+@dataclass(frozen=True)
 class CellConfig:
     control_hz: float = 10.0
     physics_dt: float = 0.002
@@ -137,6 +164,7 @@ class CellConfig:
     start_yaw: float = 0.15  # uniform half-range of TCP yaw
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
+    skill: SkillConfig = field(default_factory=SkillConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     reward: RewardWeights = field(default_factory=RewardWeights)
     safety: SafetyConfig = field(default_factory=SafetyConfig)

@@ -55,7 +55,7 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
     if mode == "scripted":
         from hil.operator.scripted import ScriptedSupervisor
 
-        brain = ScriptedSupervisor(sender, oc.supervisor, cfg.cell.action)
+        brain = ScriptedSupervisor(sender, oc.supervisor, cfg.cell.action, skill=cfg.cell.skill)
     else:
         from hil.operator.teleop import StubScript, TeleopCore, load_stub_script
 

@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 from hil.cell.env import state_slice
 from hil.cell.skill import NominalSkill
-from hil.config import ActionConfig, SupervisorConfig
+from hil.config import ActionConfig, SkillConfig, SupervisorConfig
 from hil.operator.protocol import ActorState, OperatorMessage
 
 __all__ = ["ScriptedSupervisor"]
@@ -27,9 +27,9 @@ class ScriptedSupervisor:
     """`on_state(state) -> messages` for one actor; exactly one reply per state (lockstep)."""
 
     def __init__(self, sender: str, cfg: SupervisorConfig, action: ActionConfig | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time, skill: SkillConfig | None = None) -> None:
         self.sender, self.cfg, self.clock = sender, cfg, clock
-        self.skill = NominalSkill(action or ActionConfig())
+        self.skill = NominalSkill(action or ActionConfig(), skill)
         self.seq = 0
         self.episode = -1
         self.holding = False

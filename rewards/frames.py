@@ -116,7 +116,7 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
     for s_i, name in enumerate(slices):
         env = gym.make("hil/InsertionCell-v0", config=_camera_cfg(cfg, name), disable_env_checker=True)
         cell = env.unwrapped
-        skill = NominalSkill(cfg.cell.action)
+        skill = NominalSkill(cfg.cell.action, cfg.cell.skill)
         for e in range(episodes_per_slice):
             ep_id += 1
             obs, info = env.reset(seed=seed * 100_000 + s_i * 10_000 + e)

@@ -45,7 +45,7 @@ def test_protective_stop_is_never_success():
 
 def test_simulated_insertion_is_judged_success(make_env):
     env = make_env()
-    skill = NominalSkill(env.cfg.action)
+    skill = NominalSkill(env.cfg.action, env.cfg.skill)
     obs, _ = env.reset(seed=21)
     for _ in range(env.cfg.max_episode_steps):
         obs, _, term, trunc, info = env.step(skill.act(obs["state"]))

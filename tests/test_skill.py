@@ -12,7 +12,7 @@ def _rate(slice_name: str, n: int) -> float:
     cfg = CellConfig(slice=slice_name)
     env = gym.make(ENV_ID, config=cfg)
     try:
-        result = run_slice(env, NominalSkill(cfg.action), SafetyLayer(cfg.safety), range(500, 500 + n))
+        result = run_slice(env, NominalSkill(cfg.action, cfg.skill), SafetyLayer(cfg.safety), range(500, 500 + n))
     finally:
         env.close()
     assert sum(result.reasons.values()) == n

@@ -115,7 +115,7 @@ def success_table(cfg: CellConfig, slices: list[str], episodes: int, seed0: int 
     for name in slices:
         env = gym.make(ENV_ID, config=replace(cfg, slice=name), disable_env_checker=True)
         try:
-            skill = NominalSkill(cfg.action)
+            skill = NominalSkill(cfg.action, cfg.skill)
             safety = SafetyLayer(cfg.safety)
             cb = (lambda i, n, k, name=name: progress(name, i, n, k)) if progress else None
             results.append(run_slice(env, skill, safety, range(seed0, seed0 + episodes), cb))

@@ -4,20 +4,21 @@ It sees only what a policy sees (the state vector, so the fixture pose is the
 calibrated estimate) and acts through the same normalized action interface. It is
 the demo source, the base of residual policies (`a = a_nominal + α(phase)·δa`) and
 the scripted supervisor's correction. Under a calibration error larger than the
-clearance plus chamfer it lands beside the hole and pushes in vain: that slice is
-where learning may add value.
+clearance plus chamfer it lands beside the hole; with `search` on (the default) it then
+runs the usual industrial spiral search around the estimate, pressing lightly, until
+the peg drops into the chamfer, and finishes the insert about the point where it
+dropped. Jams in the chamfer and holes far beyond it remain: that slice is where
+learning may add value.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from hil.cell.env import state_slice
-from hil.config import ActionConfig
+from hil.config import ActionConfig, SkillConfig
 
 __all__ = ["Phase", "SkillConfig", "NominalSkill"]
 
@@ -34,30 +35,48 @@ class Phase(enum.IntEnum):
     INSERT = 3
 
 
-@dataclass(frozen=True)
-class SkillConfig:
-    hover_m: float = 0.015  # above the fixture top while aligning
-    contact_m: float = 0.002  # where the slow insert phase starts
-    approach_tol_m: float = 0.002
-    align_tol_m: float = 0.0003
-    yaw_tol_rad: float = 0.01
-    settle_speed: float = 0.01  # m/s below which the TCP counts as settled
-    gain: float = 0.8  # fraction of the remaining error commanded per step
-    insert_speed_m: float = 0.003  # per step, downwards
-    descend_speed_m: float = 0.006
-    push_force_n: float = 15.0  # insert pushes down only while the wrist force is below this
-
-
 class NominalSkill:
-    """Stateful (the phase) map from a state vector (25,) to an action (4,) in [-1, 1]."""
+    """Stateful (phase, search) map from a state vector (25,) to an action (4,) in [-1, 1]."""
 
     def __init__(self, action: ActionConfig | None = None, cfg: SkillConfig | None = None) -> None:
         self.action = action or ActionConfig()
         self.cfg = cfg or SkillConfig()
-        self.phase = Phase.APPROACH
+        self.reset()
 
     def reset(self) -> None:
         self.phase = Phase.APPROACH
+        self.searching = False  # spiral search on the fixture top (a part of INSERT)
+        self._stalled = 0  # consecutive insert steps pressing on the top
+        self._theta = 0.0  # spiral angle, rad
+        self._anchor = (0.0, 0.0)  # insert aim in the estimated fixture frame (m): the estimate, or where the peg dropped
+
+    @property
+    def phase_name(self) -> str:
+        return "search" if self.searching else self.phase.name.lower()
+
+    def _insert_aim(self, dx: float, dy: float, dz: float, force: float) -> tuple[float, float, float]:
+        """Lateral aim (m, fixture frame) and the force below which the insert pushes down (N)."""
+        c = self.cfg
+        if dz < -c.search_drop_m:  # in the chamfer or the hole
+            if self.searching:  # found it: finish about where the peg dropped
+                self._anchor = (dx, dy)
+                self.searching = False
+            return (*self._anchor, c.push_force_n)
+        if not c.search:
+            return (*self._anchor, c.push_force_n)
+        self._stalled = self._stalled + 1 if force >= c.search_stall_force_n else 0
+        if self._stalled >= c.search_stall_steps:
+            self.searching = True
+        if not self.searching:
+            return (*self._anchor, c.push_force_n)
+        # Archimedean spiral r = pitch·θ/2π about the estimate, about `search_step_m` of arc per step.
+        radius = c.search_pitch_m * self._theta / (2 * math.pi)
+        self._theta += c.search_step_m / max(radius, c.search_pitch_m / 2)
+        radius = c.search_pitch_m * self._theta / (2 * math.pi)
+        if radius > c.search_radius_m:
+            self._theta, radius = 0.0, 0.0
+        self._anchor = (radius * math.cos(self._theta), radius * math.sin(self._theta))
+        return (*self._anchor, c.search_force_n)
 
     def act(self, state: np.ndarray) -> np.ndarray:
         c = self.cfg
@@ -79,8 +98,9 @@ class NominalSkill:
             dz_cmd = max(-c.descend_speed_m, c.contact_m - dz)
         else:
             force = float(np.linalg.norm(state[_WRENCH][:3]))
-            dz_cmd = -c.insert_speed_m if force < c.push_force_n else c.insert_speed_m / 2
-            dx_cmd, dy_cmd = -dx, -dy
+            aim_x, aim_y, push_n = self._insert_aim(dx, dy, dz, force)
+            dz_cmd = -c.insert_speed_m if force < push_n else c.insert_speed_m / 2
+            dx_cmd, dy_cmd = aim_x - dx, aim_y - dy
         # Fixture-frame lateral command to world frame.
         yaw = float(state[_EST][2])
         cy, sy = math.cos(yaw), math.sin(yaw)
