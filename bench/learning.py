@@ -69,10 +69,12 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
 
     mode = ["actor.mode=policy"] if variant == "rlpd" else ["actor.mode=residual", "actor.residual_base=nominal"]
     # This bench evaluates the checkpoints itself: a card with a one-episode evaluation and
-    # no checkpoint selection keeps the block's own evaluation out of the way.
+    # no checkpoint selection keeps the block's own evaluation out of the way, and a KPI no
+    # rate can meet keeps that one episode from halting the block as NO_RL.
     card = out / "bench-card.toml"
     out.mkdir(parents=True, exist_ok=True)
     card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 30", "eval_episodes = 1")
+                    .replace("kpi_success = 0.9", "kpi_success = 1.01")
                     .replace("env_steps = 12000", f"env_steps = {10 * steps}")
                     .replace("takeovers = 400", "takeovers = 100000"))
     rows = []

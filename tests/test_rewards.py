@@ -27,9 +27,11 @@ def classifiers(tmp_path_factory):
     """A good and a weak classifier trained on real cell frames, and their challenge verdicts."""
     tmp = tmp_path_factory.mktemp("rewards")
     cfg = load_config()
-    data = collect_frames(cfg, ("nominal", "tight", "tight-offset"), 30, seed=0)
-    good, good_card = train_classifier(data, TrainConfig(epochs=8, target_fpr=0.01))
-    weak, weak_card = train_classifier(data, TrainConfig(epochs=8, target_fpr=0.01,
+    # 40 episodes a slice and 12 epochs: at 30 and 8 the good model's false positives under the
+    # camera-shift challenge sit at the 5 % limit (3 of 4 training seeds over it since the skill searches).
+    data = collect_frames(cfg, ("nominal", "tight", "tight-offset"), 40, seed=0)
+    good, good_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01))
+    weak, weak_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01,
                                                          exclude_categories=("near_miss", "partial", "almost")))
     paths = {"good": save_classifier(good, good_card, tmp / "good.safetensors"),
              "weak": save_classifier(weak, weak_card, tmp / "weak.safetensors")}

@@ -1,6 +1,10 @@
-"""The nominal skill solves the nominal bin and fails measurably more on the failure slice."""
+"""The nominal skill solves the nominal bin, fails measurably more on the failure slice, and its
+spiral search finds holes the calibration error hid beyond the chamfer."""
+
+from dataclasses import replace
 
 import gymnasium as gym
+import numpy as np
 
 from hil.cell import ENV_ID, NominalSkill
 from hil.cell.rollout import run_slice
@@ -8,8 +12,9 @@ from hil.config import CellConfig
 from hil.safety import SafetyLayer
 
 
-def _rate(slice_name: str, n: int) -> float:
+def _rate(slice_name: str, n: int, search: bool = True) -> float:
     cfg = CellConfig(slice=slice_name)
+    cfg = replace(cfg, skill=replace(cfg.skill, search=search))
     env = gym.make(ENV_ID, config=cfg)
     try:
         result = run_slice(env, NominalSkill(cfg.action, cfg.skill), SafetyLayer(cfg.safety), range(500, 500 + n))
@@ -24,3 +29,42 @@ def test_nominal_bin_nearly_always_and_failure_slice_much_less():
     failure = _rate("tight-offset", 20)
     assert nominal >= 0.9
     assert failure <= nominal - 0.3
+
+
+def _search_episode(cfg: CellConfig, seed: int) -> tuple[bool, list[str], float]:
+    """(success, phase names per step, |calibration error| in m) of one episode."""
+    env = gym.make(ENV_ID, config=cfg)
+    cell = env.unwrapped
+    skill, safety = NominalSkill(cfg.action, cfg.skill), SafetyLayer(cfg.safety)
+    try:
+        obs, info = env.reset(seed=seed)
+        p = info["params"]
+        error = float(np.hypot(*(np.subtract(p.fixture_estimate[:2], p.fixture_pose[:2]))))
+        phases = []
+        while True:
+            projection = safety.project(skill.act(obs["state"]), cell.safety_context())
+            phases.append(skill.phase_name)
+            obs, _, terminated, truncated, info = env.step(projection.sent.astype(np.float32))
+            if terminated or truncated:
+                return bool(info["is_success"]), phases, error
+    finally:
+        env.close()
+
+
+def test_spiral_search_finds_holes_beyond_the_chamfer_and_is_idle_when_the_peg_drops_in():
+    cfg = CellConfig(slice="tight-offset")
+    off = replace(cfg, skill=replace(cfg.skill, search=False))
+    beyond = [s for s in range(700_000, 700_040) if _search_episode(off, s)[2] > 0.0018][:6]
+    assert len(beyond) >= 4  # the large calibration error puts the estimate 1.8 mm+ away this often
+    found = 0
+    for seed in beyond:
+        ok_off, phases_off, _ = _search_episode(off, seed)
+        ok_on, phases_on, _ = _search_episode(cfg, seed)
+        assert not ok_off and "search" not in phases_off  # lands beside the hole and pushes in vain
+        assert "search" in phases_on  # stalled on the top, so it searched
+        found += ok_on
+    assert found >= len(beyond) // 2
+    # Where the peg drops into the chamfer the search never starts: the same episode to the step.
+    ok_on, phases_on, _ = _search_episode(replace(cfg, slice="nominal"), 500)
+    ok_off, phases_off, _ = _search_episode(replace(off, slice="nominal"), 500)
+    assert ok_on and ok_off and phases_on == phases_off and "search" not in phases_on
