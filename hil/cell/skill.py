@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import enum
 import math
+
 import numpy as np
 
 from hil.cell.env import state_slice
