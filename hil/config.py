@@ -65,7 +65,10 @@ class ControllerConfig:
     stiffness_rot: float = 80.0  # N·m/rad
     damping_rot: float = 4.0  # N·m·s/rad
     nullspace_stiffness: float = 1.0  # N·m/rad towards the home posture
-    max_target_lag_m: float = 0.015  # anti-windup: target stays within this of the TCP
+    # Anti-windup: the target stays within this of the TCP, so a peg pressed on the fixture top
+    # or jammed meets at most ~24 N from the spring when it slips (8 mm × 3000 N/m). 15 mm (45 N)
+    # doubled the skill's protective stops on tight-offset and the learned residual's (NOTES.md).
+    max_target_lag_m: float = 0.008
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ def test_help_names_every_subcommand():
 @pytest.mark.slow
 def test_cell_check_passes_and_writes_json(tmp_path):
     path = tmp_path / "check.json"
-    r = _hil("cell", "check", "--episodes", "24", "--json", str(path))
+    r = _hil("cell", "check", "--episodes", "40", "--json", str(path))
     assert r.returncode == 0, r.stdout + r.stderr
     data = json.loads(path.read_text())
     assert data["ok"] is True

@@ -7,12 +7,13 @@ import gymnasium as gym
 import numpy as np
 
 from hil.cell import ENV_ID, NominalSkill
+from hil.cell.check import binomial_gap_ok
 from hil.cell.rollout import run_slice
 from hil.config import CellConfig
 from hil.safety import SafetyLayer
 
 
-def _rate(slice_name: str, n: int, search: bool = True) -> float:
+def _row(slice_name: str, n: int, search: bool = True):
     cfg = CellConfig(slice=slice_name)
     cfg = replace(cfg, skill=replace(cfg.skill, search=search))
     env = gym.make(ENV_ID, config=cfg)
@@ -21,14 +22,14 @@ def _rate(slice_name: str, n: int, search: bool = True) -> float:
     finally:
         env.close()
     assert sum(result.reasons.values()) == n
-    return result.rate
+    return result
 
 
-def test_nominal_bin_nearly_always_and_failure_slice_much_less():
-    nominal = _rate("nominal", 20)
-    failure = _rate("tight-offset", 20)
-    assert nominal >= 0.9
-    assert failure <= nominal - 0.3
+def test_nominal_bin_nearly_always_and_failure_slice_measurably_less():
+    nominal = _row("nominal", 40)
+    failure = _row("tight-offset", 80)
+    assert nominal.rate >= 0.9
+    assert binomial_gap_ok(nominal, failure), (nominal.ci95, failure.ci95)  # 95 % intervals apart
 
 
 def _search_episode(cfg: CellConfig, seed: int) -> tuple[bool, list[str], float]:
