@@ -13,11 +13,13 @@ Variants (each over --seeds seeds; every point of every seed is evaluated on the
                              [--sb3-steps 60000] [--eval-episodes 200] [--out bench-out/learning]
                              [--reuse]  (re-evaluate the finished blocks under --out, train nothing)
 
-The best variant so far (0.89 at 20 k over six seeds, on the nominal skill with its spiral
-search, the default since the eighth session; NOTES.md), one seed per process:
+The best variant so far (0.92 at 20 k over six seeds: the nominal skill with its spiral
+search and the 8 mm impedance-target clip, both defaults since the eighth session; NOTES.md),
+one seed per process:
     python bench/learning.py --variants residual --first-seed 0 --seeds 1 --set learner.utd=4 \
         --set learner.policy_ema=0.002 --set learner.batch_size=256
-`--set cell.skill.search=false` gives the skill of the earlier figures (0.86-0.87).
+`--set cell.skill.search=false --set cell.controller.max_target_lag_m=0.015` gives the cell of
+the earlier figures (0.86-0.87).
 """
 
 from __future__ import annotations
