@@ -27,8 +27,8 @@ def classifiers(tmp_path_factory):
     """A good and a weak classifier trained on real cell frames, and their challenge verdicts."""
     tmp = tmp_path_factory.mktemp("rewards")
     cfg = load_config()
-    # 40 episodes a slice and 12 epochs: at 30 and 8 the good model's false positives under the
-    # camera-shift challenge sit at the 5 % limit (3 of 4 training seeds over it since the skill searches).
+    # 40 episodes a slice and 12 epochs: at 30 and 8, since the skill searches, the good model's
+    # false positives under the camera-shift challenge sat at or over the 5 % limit (training seeds 0-2).
     data = collect_frames(cfg, ("nominal", "tight", "tight-offset"), 40, seed=0)
     good, good_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01))
     weak, weak_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01,

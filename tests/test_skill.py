@@ -13,9 +13,8 @@ from hil.config import CellConfig
 from hil.safety import SafetyLayer
 
 
-def _row(slice_name: str, n: int, search: bool = True):
+def _row(slice_name: str, n: int):
     cfg = CellConfig(slice=slice_name)
-    cfg = replace(cfg, skill=replace(cfg.skill, search=search))
     env = gym.make(ENV_ID, config=cfg)
     try:
         result = run_slice(env, NominalSkill(cfg.action, cfg.skill), SafetyLayer(cfg.safety), range(500, 500 + n))
