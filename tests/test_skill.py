@@ -8,7 +8,7 @@ import numpy as np
 
 from hil.cell import ENV_ID, NominalSkill
 from hil.cell.check import binomial_gap_ok
-from hil.cell.rollout import run_slice
+from hil.cell.rollout import run_skill_episode, run_slice
 from hil.config import CellConfig
 from hil.safety import SafetyLayer
 
@@ -31,22 +31,28 @@ def test_nominal_bin_nearly_always_and_failure_slice_measurably_less():
     assert binomial_gap_ok(nominal, failure), (nominal.ci95, failure.ci95)  # 95 % intervals apart
 
 
+class _PhaseLog(NominalSkill):
+    """The skill, logging its phase name after every step it acts on."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.phases: list[str] = []
+
+    def act(self, state):
+        action = super().act(state)
+        self.phases.append(self.phase_name)
+        return action
+
+
 def _search_episode(cfg: CellConfig, seed: int) -> tuple[bool, list[str], float]:
-    """(success, phase names per step, |calibration error| in m) of one episode."""
+    """(success, phase names per step, |calibration error| in m) of one episode, through the
+    same loop as `hil cell check`."""
     env = gym.make(ENV_ID, config=cfg)
-    cell = env.unwrapped
-    skill, safety = NominalSkill(cfg.action, cfg.skill), SafetyLayer(cfg.safety)
+    skill = _PhaseLog(cfg.action, cfg.skill)
     try:
-        obs, info = env.reset(seed=seed)
-        p = info["params"]
-        error = float(np.hypot(*(np.subtract(p.fixture_estimate[:2], p.fixture_pose[:2]))))
-        phases = []
-        while True:
-            projection = safety.project(skill.act(obs["state"]), cell.safety_context())
-            phases.append(skill.phase_name)
-            obs, _, terminated, truncated, info = env.step(projection.sent.astype(np.float32))
-            if terminated or truncated:
-                return bool(info["is_success"]), phases, error
+        ep = run_skill_episode(env, skill, SafetyLayer(cfg.safety), seed)
+        p = env.unwrapped.params
+        return ep.success, skill.phases, float(np.hypot(*np.subtract(p.fixture_estimate[:2], p.fixture_pose[:2])))
     finally:
         env.close()
 
