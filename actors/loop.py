@@ -375,6 +375,7 @@ class ActorLoop:
             "reward_events": self._reward_event_counts(),
             "metered_ticks": self.meter.tick if self.meter else 0,
             "keeper_wait_s": self.meter.waited_s if self.meter else 0.0,
+            "keeper_resent": self.meter.resent if self.meter else 0,
             "classifier_disagreement": self.reward_model.monitor.disagreements if self.reward_model else 0,
             "classifier_steps": self.reward_model.monitor.total if self.reward_model else 0,
         }

@@ -53,6 +53,8 @@ class BudgetKeeper:
     def charge(self, rec) -> Halt | None:
         u = self.used
         if isinstance(rec, StepCharge):
+            if rec.tick <= self.last_tick.get(rec.actor, 0):
+                return None  # a resent charge: each tick counts once
             self.last_tick[rec.actor] = rec.tick
             if self.halt is not None:
                 return None  # past the halt: counted as overshoot, not metered
@@ -104,7 +106,12 @@ class BudgetKeeper:
 
 
 def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus | None = None,
-               transport: Transport | None = None, stop: Callable[[], bool] = lambda: False) -> dict:
+               transport: Transport | None = None, stop: Callable[[], bool] = lambda: False,
+               linger_s: float = 60.0) -> dict:
+    """Meter the block until the launcher's halt (or `stop()`). After its own halt the keeper
+    stays: an actor that charges a step after it (one that started late, say, and subscribed
+    after the halt went out) gets the halt again instead of waiting for an acknowledgement.
+    With no launcher halt it leaves `linger_s` after the last such charge."""
     own = transport is None
     transport = transport or open_transport(cfg.transport, bus)
     keys = Keys(cfg.transport.block)
@@ -116,7 +123,8 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     rejections = Rejections("keeper")
     t0 = time.monotonic()
     last_beat = 0.0
-    done_at: float | None = None
+    done_at: float | None = None  # when the launcher halted the block
+    last_charge = t0
     try:
         while not stop():
             try:
@@ -126,22 +134,37 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
                 batch = []
             while not events.empty():
                 batch.append(events.get_nowait())
+            straggler = False
             for key, payload in batch:
                 try:
-                    halt = keeper.charge(decode_event(payload))
+                    rec = decode_event(payload)
                 except CodecError as exc:
                     rejections.add(key, exc)
                     continue
+                straggler |= keeper.halt is not None and isinstance(rec, StepCharge)
+                halt = keeper.charge(rec)
                 if halt is not None:
                     log.info("halt: %s", halt.reason)
                     transport.publish(keys.halt, halt.to_bytes())
-            if batch and keeper.halt is None:
-                transport.publish(keys.keeper, KeeperAck(keeper.metered, keeper.budget_left()).to_bytes())
-            if not halts.empty() and done_at is None:
-                done_at = time.monotonic()  # a halt (ours or the launcher's): count the stragglers, then leave
-            if done_at is not None and time.monotonic() - done_at > 1.0:
-                break
             now = time.monotonic()
+            if batch:
+                last_charge = now
+            if straggler:
+                transport.publish(keys.halt, keeper.halt.to_bytes())
+            elif batch and keeper.halt is None:
+                transport.publish(keys.keeper, KeeperAck(keeper.metered, keeper.budget_left()).to_bytes())
+            while not halts.empty() and done_at is None:
+                try:
+                    by = Halt.from_bytes(halts.get_nowait()[1]).by
+                except CodecError:
+                    continue
+                if by != "keeper":
+                    done_at = now  # the launcher's halt: count the stragglers, then leave
+            if done_at is not None and now - done_at > 1.0:
+                break
+            if done_at is None and keeper.halt is not None and now - last_charge > linger_s:
+                log.info("no launcher halt and no charge for %.0f s after the halt: leaving", linger_s)
+                break
             if now - last_beat > 0.5:
                 last_beat = now
                 transport.publish(keys.health("keeper"), Heartbeat("keeper", "keeper", {
