@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -77,10 +78,11 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
     # rate can meet keeps that one episode from halting the block as NO_RL.
     card = out / "bench-card.toml"
     out.mkdir(parents=True, exist_ok=True)
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 30", "eval_episodes = 1")
-                    .replace("kpi_success = 0.9", "kpi_success = 1.01")
-                    .replace("env_steps = 12000", f"env_steps = {10 * steps}")
-                    .replace("takeovers = 400", "takeovers = 100000"))
+    text = DEFAULT_CARD.read_text()
+    for key, value in (("eval_episodes", 1), ("kpi_success", 1.01), ("env_steps", 10 * steps),
+                       ("takeovers", 100000)):
+        text = re.sub(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
+    card.write_text(text)
     rows = []
     for s in seeds:
         run_dir = out / f"{variant}-{s}"

@@ -233,6 +233,16 @@ def write_report(run_dir: Path, report: dict) -> Path:
                   f"Signed by: {', '.join(report['delta_v']['signed_by']) or '—'}"]
     lines += ["", "## Resets", ""] + [f"- {k}: {v['count']} ({v['duration_s'] / 60:.1f} min)"
                                      for k, v in report["reset_ledger"]["by_state"].items() if v["count"]]
+    iv = report["interventions"]
+    if iv.get("takeovers"):
+        where = "the demo and online buffers" if iv.get("to_demo_buffer", True) else "the online buffer only"
+        lines += ["", "## Interventions", "",
+                  f"{iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps (rate {iv['rate']:.3f}); "
+                  f"the learner replays them from {where} (`learner.interventions_to_demo`).", "",
+                  "| steps up to | episodes | takeovers / episode | intervention rate | success (supervised) |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r['steps_upto']} | {r['episodes']} | {r['takeovers_per_episode']:.2f} | {r['rate']:.3f} | "
+                  f"{r['success']:.2f} |" for r in iv.get("by_steps", [])]
     lines += ["", "## Promotion checklist", ""] + [f"- [{'x' if c['status'] == 'pass' else ' '}] {c['item']} — "
                                                    f"{c['this_block']}" for c in report["checklist"]]
     from hil.budgets.plots import write_plots

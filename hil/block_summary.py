@@ -36,6 +36,10 @@ def intervention_table(episodes: list[tuple[int, int, int, int, bool]], bins: in
             "rate": op_steps / max(1, total_steps), "by_steps": rows}
 
 
+def _routing(iv: dict) -> str:
+    return "demo and online buffers" if iv.get("to_demo_buffer", True) else "online buffer only"
+
+
 def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
     """(steps, episodes, closed episodes) over every MCAP file below folder."""
     steps = episodes = closed = 0
@@ -127,7 +131,9 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline
             "quarantined_steps": quarantined_total,
             "match": online == mcap_total - estop_total - quarantined_total,
         },
-        "interventions": intervention_table(episodes_table),
+        "interventions": {**intervention_table(episodes_table),
+                          "to_demo_buffer": cfg.learner.interventions_to_demo,
+                          "learner_intervened_steps": learner.get("intervened", 0)},
         "reset_ledger": reset_ledger(reset_rows, sum(a["episodes"] for a in actors.values())),
         "training_freezes": {"count": learner.get("freezes", 0), "frozen_s": learner.get("frozen_s", 0.0)},
         "reward": {
@@ -166,7 +172,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline
     iv = summary["interventions"]
     if iv["takeovers"]:
         echo(f"interventions: {iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps "
-             f"(rate {iv['rate']:.3f}); by block progress:")
+             f"(rate {iv['rate']:.3f}), replayed from the {_routing(iv)}; by block progress:")
         for row in iv["by_steps"]:
             echo(f"  steps ≤ {row['steps_upto']:>6}: episodes {row['episodes']:>4}  takeovers/episode "
                  f"{row['takeovers_per_episode']:.2f}  intervention rate {row['rate']:.3f}  success {row['success']:.2f}")

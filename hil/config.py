@@ -219,6 +219,7 @@ class LearnerConfig:
     batch_size: int = 128
     utd: int = 2  # critic updates per env transition received
     demo_ratio: float = 0.5  # fraction of each batch drawn from the demo buffer
+    interventions_to_demo: bool = True  # HIL-SERL: intervention steps join the demo buffer too
     gamma: float = 0.95
     n_step: int = 1  # reward summed along the episode over up to this many steps before bootstrapping
     lr: float = 3e-4

@@ -95,9 +95,10 @@ class Buffer:
 
 
 class ReplayStore:
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, interventions_to_demo: bool = True) -> None:
         self.demo = Buffer(obs_dim, act_dim, capacity)
         self.online = Buffer(obs_dim, act_dim, capacity)
+        self.interventions_to_demo = interventions_to_demo
         self.seen: set[tuple[str, int, int]] = set()
         self.seqs: dict[str, set[int]] = defaultdict(set)  # received seqs per actor
         self.received = 0  # accepted online transitions
@@ -152,9 +153,9 @@ class ReplayStore:
         self.online.add(**rows, **keys)
         self.received += n
         hit = arrays["intervened"].astype(bool)
-        if hit.any():  # interventions also join the demo buffer
+        self.intervened += int(hit.sum())
+        if hit.any() and self.interventions_to_demo:  # HIL-SERL: interventions also join the demo buffer
             self.demo.add(**{k: v[hit] for k, v in rows.items()}, **{k: v[hit] for k, v in keys.items()})
-            self.intervened += int(hit.sum())
 
     def sample(self, batch_size: int, demo_ratio: float, rng: np.random.Generator, n_step: int = 1,
                gamma: float = 0.99) -> dict[str, torch.Tensor]:

@@ -48,7 +48,7 @@ class LearnerService:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.set_num_threads(self.lc.torch_threads)
         self.agent = RLPDAgent(obs_dim, act_dim, self.lc, seed=self.lc.seed)
-        self.replay = ReplayStore(obs_dim, act_dim, self.lc.replay_capacity)
+        self.replay = ReplayStore(obs_dim, act_dim, self.lc.replay_capacity, self.lc.interventions_to_demo)
         self.rng = np.random.default_rng(self.lc.seed)
         self.rejections = Rejections("learner")
         self.incarnation = uuid.uuid4().hex[:8]

@@ -61,20 +61,26 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     from hil.cli import main
 
     card = _write_card(tmp_path / "card.toml", eval_episodes=4)
-    overrides = ["block.total_env_steps=300", "block.actors=1", "learner.warmup_transitions=50",
-                 "learner.hidden=[32, 32]", "learner.batch_size=32", "operator.mode=scripted"]
+    # residual on the skill: on tight-offset the supervisor takes over in about half the episodes
+    overrides = ["block.total_env_steps=900", "block.actors=1", "learner.warmup_transitions=50",
+                 "learner.hidden=[32, 32]", "learner.batch_size=32", "operator.mode=scripted", "actor.mode=residual"]
     result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
     first = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
     assert all(k in first for k in REPORT_FIELDS) and first["verdict"] in ("PROMOTE", "REVISE", "NO_RL")
     assert first["verdict"] == result["verdict"]
     meters = {m["meter"]: m for m in first["meters"]}
-    assert meters["env_steps"]["used"] == 300 and meters["env_steps"]["limit"] == 12000
+    assert meters["env_steps"]["used"] == 900 and meters["env_steps"]["limit"] == 24000
     assert set(first["delta_v"]["terms"]) == {"success", "interventions", "cycle_time", "human", "reset",
                                               "exposure", "maintenance"}
     assert len(first["checklist"]) == 10
     for png in ("success", "interventions", "force_events", "budget"):
         assert (tmp_path / "run" / "report" / f"{png}.png").read_bytes()[:4] == b"\x89PNG"
     assert first["keeper"]["halt"] is None and first["halt_reason"].startswith("complete")
+    iv = first["interventions"]
+    assert iv["takeovers"] > 0 and iv["to_demo_buffer"] is True  # the default: HIL-SERL's both buffers
+    assert iv["learner_intervened_steps"] == iv["intervention_steps"]  # what the actors flagged reached replay
+    md = (tmp_path / "run" / "report" / "report.md").read_text()
+    assert "## Interventions" in md and "demo and online buffers" in md
     rrd = tmp_path / "run.rrd"
     assert main(["report", str(tmp_path / "run"), "--viz", str(rrd)]) == 0
     assert rrd.read_bytes()[:4] == b"RRF2" and rrd.stat().st_size > 10_000

@@ -14,6 +14,9 @@ def test_duplicates_are_dropped_and_interventions_join_both_buffers():
     assert store.ingest(b) == 5
     assert store.ingest(b) == 0 and store.duplicates == 5
     assert len(store.online) == 5 and len(store.demo) == 5 and store.intervened == 5
+    online_only = ReplayStore(25, 4, 1000, interventions_to_demo=False)  # learner.interventions_to_demo
+    assert online_only.ingest(b) == 5
+    assert len(online_only.online) == 5 and len(online_only.demo) == 0 and online_only.intervened == 5
 
 
 def test_contiguous_seq_waits_for_gaps():
