@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.budgets.card import ExperimentCard, card_hash, load_card
+from hil.block_summary import intervention_routing
 from hil.budgets.timeline import training_timeline
 from hil.records import STEP_TOPIC, EPISODE_TOPIC, read_topics
 from hil.resets.ledger import reset_ledger
@@ -235,10 +236,9 @@ def write_report(run_dir: Path, report: dict) -> Path:
                                      for k, v in report["reset_ledger"]["by_state"].items() if v["count"]]
     iv = report["interventions"]
     if iv.get("takeovers"):
-        where = "the demo and online buffers" if iv.get("to_demo_buffer", True) else "the online buffer only"
         lines += ["", "## Interventions", "",
                   f"{iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps (rate {iv['rate']:.3f}); "
-                  f"the learner replays them from {where} (`learner.interventions_to_demo`).", "",
+                  f"the learner replays them from {intervention_routing(iv)} (`learner.interventions_to_demo`).", "",
                   "| steps up to | episodes | takeovers / episode | intervention rate | success (supervised) |",
                   "|---|---|---|---|---|"]
         lines += [f"| {r['steps_upto']} | {r['episodes']} | {r['takeovers_per_episode']:.2f} | {r['rate']:.3f} | "

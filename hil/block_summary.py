@@ -12,7 +12,7 @@ from hil.config import HilConfig
 from hil.records import read_episode
 from hil.resets.ledger import reset_ledger
 
-__all__ = ["write_summary", "count_mcap_steps", "intervention_table", "select_checkpoint"]
+__all__ = ["write_summary", "count_mcap_steps", "intervention_table", "intervention_routing", "select_checkpoint"]
 
 
 def intervention_table(episodes: list[tuple[int, int, int, int, bool]], bins: int = 5) -> dict:
@@ -36,8 +36,9 @@ def intervention_table(episodes: list[tuple[int, int, int, int, bool]], bins: in
             "rate": op_steps / max(1, total_steps), "by_steps": rows}
 
 
-def _routing(iv: dict) -> str:
-    return "demo and online buffers" if iv.get("to_demo_buffer", True) else "online buffer only"
+def intervention_routing(iv: dict) -> str:
+    """Where the learner replayed a block's intervention steps from (`learner.interventions_to_demo`)."""
+    return "the demo and online buffers" if iv.get("to_demo_buffer", True) else "the online buffer only"
 
 
 def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
@@ -172,7 +173,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, echo=print, baseline
     iv = summary["interventions"]
     if iv["takeovers"]:
         echo(f"interventions: {iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps "
-             f"(rate {iv['rate']:.3f}), replayed from the {_routing(iv)}; by block progress:")
+             f"(rate {iv['rate']:.3f}), replayed from {intervention_routing(iv)}; by block progress:")
         for row in iv["by_steps"]:
             echo(f"  steps ≤ {row['steps_upto']:>6}: episodes {row['episodes']:>4}  takeovers/episode "
                  f"{row['takeovers_per_episode']:.2f}  intervention rate {row['rate']:.3f}  success {row['success']:.2f}")
