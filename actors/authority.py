@@ -24,7 +24,7 @@ import numpy as np
 from hil.codec import CodecError, Rejections
 from hil.config import OperatorConfig
 from hil.events import AuthorityEvent, HumanCharge
-from hil.operator.protocol import ALLOWED_ROLES, OperatorMessage
+from hil.messages import ALLOWED_ROLES, OperatorMessage
 
 __all__ = ["AuthorityGate", "residual_equivalent"]
 log = logging.getLogger("hil.actor")

@@ -6,18 +6,18 @@ from dataclasses import replace
 
 import gymnasium as gym
 
-import hil.cell  # noqa: F401  (registers hil/InsertionCell-v0)
 from hil.actors.compose import BaseSource
 from hil.actors.generic import GenericEnvAdapter
 from hil.actors.slot import PolicySlot
 from hil.cell import NominalSkill
+from hil import ENV_ID
 from hil.config import HilConfig
 from hil.policy import load_policy, policy_dims
 from hil.safety import SafetyLayer
 
 __all__ = ["make_env", "make_components", "dims"]
 
-CELL_ID = "hil/InsertionCell-v0"
+CELL_ID = ENV_ID  # kept for callers of this module
 
 
 def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:

@@ -28,7 +28,7 @@ from hil.config import ActorConfig, LearnerConfig, OperatorConfig
 from hil.events import RewardEvent, encode_event
 from hil.keys import Keys
 from hil.messages import Ack, Heartbeat, TransitionBatch
-from hil.operator.protocol import ActorState
+from hil.messages import ActorState
 from hil.records import EpisodeRecord, EpisodeWriter, StepRecord
 from hil.safety import SafetyLayer
 from hil.transport import Transport

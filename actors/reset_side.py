@@ -15,13 +15,13 @@ from dataclasses import asdict
 
 import numpy as np
 
+from hil.cell.layout import wrist_force_n
 from hil.config import HilConfig
-from hil.events import encode_event
+from hil.events import ResetRecord, encode_event
 from hil.messages import TrainingFreeze
 from hil.resets.faults import FaultInjector
 from hil.resets.fsm import ResetFSM
 from hil.resets.procedure import initial_state_in_bin, run_reset
-from hil.events import ResetRecord
 
 __all__ = ["ResetSide"]
 
@@ -112,10 +112,10 @@ class ResetSide:
             ok = self.faults.probe(self.cell) and self.rng.random() >= self.cfg.resets.probe_fail_prob
             return ok, "probe and calibration epoch " + ("pass" if ok else "fail")
         if state == "protective_stop":
-            ok = not getattr(self.cell, "_pstop", False)
+            ok = not self.cell.stopped
             return ok, "controller and safety status ok" if ok else "protective stop still latched"
         if state == "jam":
-            force = float(np.linalg.norm(obs["state"][12:15]))
+            force = wrist_force_n(obs["state"])
             ok = force < self.cfg.cell.safety.force_free_n
             return ok, f"wrist force {force:.1f} N after the retreat"
         ok = initial_state_in_bin(self.cell, self.cfg.cell)

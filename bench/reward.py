@@ -32,7 +32,7 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = load_config()
     cell_cfg = replace(cfg.cell, slice="tight", cameras=replace(cfg.cell.cameras, names=CAMERAS))
-    env = gym.make("hil/InsertionCell-v0", config=cell_cfg, disable_env_checker=True)
+    env = gym.make(hil.ENV_ID, config=cell_cfg, disable_env_checker=True)
     reward = ClassifierReward(args.classifier, cfg.reward)
     skill = NominalSkill(cfg.cell.action, cfg.cell.skill)
     obs, _ = env.reset(seed=0)

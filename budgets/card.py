@@ -16,7 +16,7 @@ from pathlib import Path
 
 from hil.config import ConfigError, from_dict, to_dict
 
-__all__ = ["Thresholds", "DeltaVWeights", "Budget", "ExperimentCard", "load_card", "card_hash", "DEFAULT_CARD"]
+__all__ = ["Thresholds", "DeltaVWeights", "Budget", "METER_UNITS", "ExperimentCard", "load_card", "card_hash", "DEFAULT_CARD"]
 
 DEFAULT_CARD = Path(__file__).parent / "cards" / "default.toml"
 
@@ -60,6 +60,12 @@ class Budget:
     force_impulse_ns: float = 50_000.0
     peak_force_events: int = 5_000
     protective_stops: int = 100
+
+
+# Every meter of a Budget with its unit, in report order (the keeper meters exactly these).
+METER_UNITS = {"env_steps": "steps", "episodes": "episodes", "takeovers": "takeovers", "human_minutes": "min",
+               "reset_minutes": "min (cell time)", "contact_cycles": "cycles", "force_impulse_ns": "N·s",
+               "peak_force_events": "events", "protective_stops": "stops"}
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from hil.budgets.card import Budget, ExperimentCard, load_card
+from hil.budgets.card import METER_UNITS, Budget, ExperimentCard, load_card
 from hil.codec import CodecError, Rejections
 from hil.config import ConfigError, HilConfig
 from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
@@ -31,9 +31,6 @@ from hil.transport import Bus, Transport, open_transport
 __all__ = ["BudgetKeeper", "run_keeper", "METER_UNITS", "main"]
 log = logging.getLogger("hil.keeper")
 
-METER_UNITS = {"env_steps": "steps", "episodes": "episodes", "takeovers": "takeovers", "human_minutes": "min",
-               "reset_minutes": "min (cell time)", "contact_cycles": "cycles", "force_impulse_ns": "N·s",
-               "peak_force_events": "events", "protective_stops": "stops"}
 
 
 class BudgetKeeper:

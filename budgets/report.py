@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.budgets.card import ExperimentCard, card_hash, load_card
-from hil.block_summary import intervention_routing
+from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, load_card
+from hil.budgets.interventions import intervention_routing
 from hil.budgets.timeline import training_timeline
 from hil.records import STEP_TOPIC, EPISODE_TOPIC, read_topics
 from hil.resets.ledger import reset_ledger
@@ -137,9 +137,7 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
     human_min = sum(human.values()) / 60.0
     used = {**train, "takeovers": iv["takeovers"], "human_minutes": human_min,
             "reset_minutes": ledger["reset_minutes"], "protective_stops": pstops}
-    units = {"env_steps": "steps", "episodes": "episodes", "takeovers": "takeovers", "human_minutes": "min",
-             "reset_minutes": "min (cell time)", "contact_cycles": "cycles", "force_impulse_ns": "N·s",
-             "peak_force_events": "events", "protective_stops": "stops"}
+    units = METER_UNITS
     meters = [{"meter": k, "used": used[k], "limit": getattr(card.budget, k), "unit": units[k],
                "exhausted": used[k] >= getattr(card.budget, k)} for k in units]
     delta_v = None

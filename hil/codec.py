@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 import safetensors.numpy as stnp
 
-__all__ = ["SCHEMA_VERSION", "CodecError", "TensorSpec", "MessageSpec", "Message", "encode", "decode", "Rejections"]
+__all__ = ["SCHEMA_VERSION", "CodecError", "TensorSpec", "MessageSpec", "Message", "encode", "decode", "Rejections",
+           "safetensors_metadata"]
 
 SCHEMA_VERSION = 1
 _MAX_HEADER = 1 << 20
@@ -65,10 +66,8 @@ def encode(kind: str, meta: dict[str, Any], tensors: dict[str, np.ndarray] | Non
     return stnp.save(arrays, metadata=header)
 
 
-def decode(payload: bytes, spec: MessageSpec, max_bytes: int = 64 << 20) -> Message:
-    """Validate and decode; raises CodecError with a short reason on any mismatch."""
-    if len(payload) > max_bytes:
-        raise CodecError("oversized", f"{len(payload)} bytes > {max_bytes}")
+def _header(payload: bytes) -> dict[str, Any]:
+    """The JSON header of a safetensors blob, bounds-checked before it is parsed."""
     if len(payload) < 8:
         raise CodecError("truncated", f"{len(payload)} bytes")
     (header_len,) = struct.unpack("<Q", payload[:8])
@@ -76,6 +75,24 @@ def decode(payload: bytes, spec: MessageSpec, max_bytes: int = 64 << 20) -> Mess
         raise CodecError("truncated", f"header of {header_len} bytes in a {len(payload)}-byte payload")
     try:
         header = json.loads(payload[8 : 8 + header_len])
+    except Exception as exc:
+        raise CodecError("malformed", f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(header, dict):
+        raise CodecError("malformed", "the header is not a JSON object")
+    return header
+
+
+def safetensors_metadata(data: bytes) -> dict[str, str]:
+    """The string metadata of a safetensors file (policy, state, replay segment, frame set, classifier)."""
+    return _header(data).get("__metadata__") or {}
+
+
+def decode(payload: bytes, spec: MessageSpec, max_bytes: int = 64 << 20) -> Message:
+    """Validate and decode; raises CodecError with a short reason on any mismatch."""
+    if len(payload) > max_bytes:
+        raise CodecError("oversized", f"{len(payload)} bytes > {max_bytes}")
+    header = _header(payload)
+    try:
         tensors = stnp.load(payload)
     except Exception as exc:  # safetensors raises its own error type for malformed input
         raise CodecError("malformed", f"{type(exc).__name__}: {exc}") from None

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from hil import ENV_ID
+
 __all__ = [
     "ConfigError",
     "ControllerConfig",
@@ -193,7 +195,7 @@ class TransportConfig:
 
 @dataclass(frozen=True)
 class ActorConfig:
-    env_id: str = "hil/InsertionCell-v0"
+    env_id: str = ENV_ID
     mode: str = "policy"  # "policy" | "residual" | "nominal" (no learning: the skill alone)
     residual_base: str = "nominal"  # residual on "nominal" (the skill) or "bc" (base_checkpoint)
     base_checkpoint: str = ""  # BC checkpoint file for residual_base = "bc"

@@ -20,7 +20,8 @@ import safetensors.numpy as stnp
 import torch
 from torch import nn
 
-from hil.codec import CodecError
+from hil import ENV_ID
+from hil.codec import CodecError, safetensors_metadata
 from hil.messages import CheckpointMessage
 
 __all__ = ["PolicyNet", "policy_from_message", "save_policy", "load_policy", "atomic_write_bytes",
@@ -36,9 +37,9 @@ def policy_obs_dim(state_dim: int, mode: str, episode_clock: bool = False) -> in
     return state_dim + (RESIDUAL_EXTRA if mode == "residual" else 0) + int(episode_clock)
 
 
-def policy_dims(mode: str, env_id: str = "hil/InsertionCell-v0", episode_clock: bool = False) -> tuple[int, int]:
+def policy_dims(mode: str, env_id: str = ENV_ID, episode_clock: bool = False) -> tuple[int, int]:
     """(policy observation size, action size) for an actor mode on an env."""
-    if env_id != "hil/InsertionCell-v0":
+    if env_id != ENV_ID:
         if episode_clock:
             raise ValueError(f"actor.episode_clock needs the insertion cell's horizon, not env {env_id!r}")
         import gymnasium as gym
@@ -170,8 +171,7 @@ def load_policy(path: Path) -> tuple[PolicyNet, int, dict[str, Any]]:
     data = Path(path).read_bytes()
     try:
         weights = stnp.load(data)
-        header_len = int.from_bytes(data[:8], "little")
-        meta = json.loads(data[8 : 8 + header_len]).get("__metadata__", {})
+        meta = safetensors_metadata(data)
         arch = json.loads(meta["architecture"])
         version = int(meta["version"])
         manifest = json.loads(meta.get("manifest", "{}"))

@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from hil.events import AuthorityEvent, HumanCharge, ResetEvent, ResetRecord, RewardEvent
 
-__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "STEP_TOPIC",
+__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "count_mcap_steps", "STEP_TOPIC",
            "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC",
            "RESET_EVENT_TOPIC", "RESET_TOPIC", "CAMERA_TOPIC"]
 
@@ -173,3 +173,14 @@ def read_episode(path: Path) -> tuple[list[dict[str, Any]], dict[str, Any] | Non
     topics = read_topics(path)
     episodes = topics.get(EPISODE_TOPIC, [])
     return topics.get(STEP_TOPIC, []), (episodes[-1] if episodes else None)
+
+
+def count_mcap_steps(folder: Path) -> tuple[int, int, int]:
+    """(steps, episodes, closed episodes) over every MCAP file below folder."""
+    steps = episodes = closed = 0
+    for f in sorted(Path(folder).rglob("*.mcap")):
+        s, summary = read_episode(f)
+        steps += len(s)
+        episodes += 1
+        closed += summary is not None
+    return steps, episodes, closed

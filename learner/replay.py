@@ -24,6 +24,7 @@ import numpy as np
 import safetensors.numpy as stnp
 import torch
 
+from hil.codec import safetensors_metadata
 from hil.messages import TransitionBatch
 from hil.policy import atomic_write_bytes
 
@@ -190,7 +191,7 @@ class ReplayStore:
     def load_segment(self, path: Path) -> None:
         data = path.read_bytes()
         tensors = stnp.load(data)
-        header = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+        header = safetensors_metadata(data)
         names = json.loads(header["actors"])
         for i, actor in enumerate(names):
             rows = tensors["actor_index"] == i

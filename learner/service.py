@@ -23,7 +23,7 @@ import numpy as np
 import safetensors.numpy as stnp
 import torch
 
-from hil.codec import CodecError, Rejections
+from hil.codec import CodecError, Rejections, safetensors_metadata
 from hil.config import HilConfig, config_hash, to_dict
 from hil.keys import Keys
 from hil.messages import Ack, CheckpointMessage, Heartbeat, TrainingFreeze, TransitionBatch
@@ -84,7 +84,7 @@ class LearnerService:
             return
         data = states[-1].read_bytes()
         tensors = stnp.load(data)
-        meta = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+        meta = safetensors_metadata(data)
         info = json.loads(meta["learner"])
         self.agent.load_state_tensors(tensors, json.loads(meta["agent"]))
         self.version = int(info["version"])

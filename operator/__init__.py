@@ -5,6 +5,6 @@ PYTHONSAFEPATH=1 (setup.sh does): otherwise the current directory comes first on
 sys.path and this folder would shadow the standard library's `operator`.
 """
 
-from hil.operator.protocol import ALLOWED_ROLES, KINDS, ROLES, ActorState, OperatorMessage
+from hil.messages import ALLOWED_ROLES, KINDS, ROLES, ActorState, OperatorMessage
 
 __all__ = ["ALLOWED_ROLES", "KINDS", "ROLES", "ActorState", "OperatorMessage"]

@@ -24,7 +24,7 @@ from hil.config import HilConfig
 from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
 from hil.keys import Keys
 from hil.messages import Heartbeat, KeeperAck
-from hil.operator.protocol import ActorState
+from hil.messages import ActorState
 from hil.transport import Bus, Transport, open_transport
 
 __all__ = ["run_operator", "main", "MODES"]

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from hil.cell.env import state_slice
 from hil.cell.skill import NominalSkill
 from hil.config import ActionConfig, SkillConfig, SupervisorConfig
-from hil.operator.protocol import ActorState, OperatorMessage
+from hil.messages import ActorState, OperatorMessage
 
 __all__ = ["ScriptedSupervisor"]
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.config import OperatorConfig
-from hil.operator.protocol import ActorState, OperatorMessage
+from hil.messages import ActorState, OperatorMessage
 
 __all__ = ["KEY_HELP", "StubScript", "StubEvent", "TeleopCore", "load_stub_script"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil.operator.protocol import ActorState
+from hil.messages import ActorState
 
 __all__ = ["TeleopWindow"]
 

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 
+from hil.cell.layout import DEPTH, wrist_force_n
+from hil.cell.protocol import Cell
 from hil.config import ResetConfig
 
 __all__ = ["FAULTS", "FaultInjector", "FAULT_STATE"]
@@ -29,7 +30,8 @@ FAULT_STATE = {"jam": "jam", "force_spike": "protective_stop", "camera_freeze": 
 
 class FaultInjector:
     """One per actor. `begin(episode)` draws this episode's fault; `after_step(...)` applies
-    its physical effect and runs the detectors; `detected` names the reset state found."""
+    its physical effect and runs the detectors; `detected` names the reset state found.
+    It acts on the cell only through `hil.cell.protocol.Cell`."""
 
     def __init__(self, cfg: ResetConfig, rng: np.random.Generator) -> None:
         self.cfg, self.rng = cfg, rng
@@ -48,8 +50,8 @@ class FaultInjector:
         self._last_dz = math.inf
         self._last_state: np.ndarray | None = None
 
-    def begin(self, episode: int, cell) -> None:
-        self._restore(cell)
+    def begin(self, episode: int, cell: Cell) -> None:
+        cell.clear_perturbations()
         self.detected, self.reason, self._applied, self._stuck_steps = None, "", False, 0
         self._last_dz, self._last_state = math.inf, None
         self.active = self.schedule.get(episode)
@@ -62,28 +64,21 @@ class FaultInjector:
         if self.active is not None:
             self.injected[self.active] = self.injected.get(self.active, 0) + 1
 
-    def _restore(self, cell) -> None:
-        cell.data.xfrc_applied[:] = 0.0
-        cell.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
-
-    def before_step(self, t: int, cell) -> None:
-        """Apply the fault's physical push before the step that should feel it."""
-        cell.data.xfrc_applied[:] = 0.0
+    def before_step(self, t: int, cell: Cell) -> None:
+        """Apply the fault's physical push before the step that should feel it (one step long)."""
+        cell.push_peg((0.0, 0.0, 0.0))
         if self.active == "force_spike" and not self._applied and t >= 8:
-            cell.data.xfrc_applied[cell._peg_body, :3] = (250.0, 0.0, 0.0)
+            cell.push_peg((250.0, 0.0, 0.0))
             self._applied = True
 
-
-    def after_step(self, t: int, cell, obs: dict) -> dict:
+    def after_step(self, t: int, cell: Cell, obs: dict) -> dict:
         """Returns the observation as the actor receives it (cameras may be faulted)."""
-        true = cell.true_state()
-        dz = float(true[23])
+        dz = float(cell.true_state()[DEPTH])
         if self.active == "jam" and not self._applied and dz < -0.003:
-            self._wedge(cell)
+            cell.wedge_peg()  # the hole closes onto the peg; the next env.reset restores the fixture
             self._applied = True
         if self.active == "calibration_drift" and not self._applied and t >= 5:
-            cell._estimate = (cell._estimate[0] + 0.003, *cell._estimate[1:])
-            cell._state[18] += 0.003
+            cell.shift_estimate(0.003)
             self._applied = True
         if self.active == "camera_freeze" and t >= 6:
             if any(k != "state" for k in obs):
@@ -94,30 +89,13 @@ class FaultInjector:
         self._last_state = obs["state"].copy()
         return obs
 
-    @staticmethod
-    def _wedge(cell) -> None:
-        """Close the hole onto the peg (0.3 mm interference, high friction): it sticks where it is.
-        The next env.reset restores the fixture from the episode's parameters."""
-        from hil.cell.model import fixture_wall_layout
-
-        m = cell.model
-        for gid, (_, pos, size, _) in zip(cell._walls, fixture_wall_layout(cell.geometry, -0.0003)):
-            m.geom_pos[gid] = pos
-            m.geom_size[gid] = size
-            m.geom_rbound[gid] = float(np.linalg.norm(size))
-            m.geom_aabb[gid] = (0.0, 0.0, 0.0, *size)
-        m.geom_friction[cell._walls, 0] = 2.0
-        # The walls now reach past the bounding volumes compiled into the model: without the
-        # midphase MuJoCo tests every geom pair, so the new contact is found.
-        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
-
-    def _detect(self, cell, obs: dict, dz: float) -> None:
+    def _detect(self, cell: Cell, obs: dict, dz: float) -> None:
         if self.detected:
             return
         c = self.cfg
-        force = float(np.linalg.norm(obs["state"][12:15]))
-        if getattr(cell, "_pstop", False):
-            self.detected, self.reason = "protective_stop", f"controller: {cell._stop_reason}"
+        force = wrist_force_n(obs["state"])
+        if cell.stopped:
+            self.detected, self.reason = "protective_stop", f"controller: {cell.stop_reason}"
             return
         inside = dz < -0.002
         progress = self._last_dz - dz
@@ -132,20 +110,20 @@ class FaultInjector:
         elif self._last_state is not None and np.array_equal(obs["state"], self._last_state):
             self.detected, self.reason = "camera_fault", "observation frozen"
 
-    def probe(self, cell) -> bool:
+    def probe(self, cell: Cell) -> bool:
         """The calibration probe: touch the fixture, compare with the estimate (True = pass)."""
         # In sim the probe's measurement is the epoch's calibration; a drift is the distance
         # of the estimate in use from it.
-        est = np.array(cell._estimate[:2])
-        epoch = np.array(cell.params.fixture_estimate[:2])
+        est = np.array(cell.estimate[:2])
+        epoch = np.array(cell.calibrated_estimate[:2])
         ok = float(np.linalg.norm(est - epoch)) <= self.cfg.probe_tolerance_m
         if not ok and not self.detected:
             self.detected, self.reason = "camera_fault", "calibration probe: fixture estimate drifted"
         return ok
 
-    def episode_end(self, cell) -> None:
+    def episode_end(self, cell: Cell) -> None:
         if not self.detected:
             self.probe(cell)
         if self.active == "reward_ambiguity" and not self.detected:
             self.detected, self.reason = "reward_ambiguity", "ambiguous reward label (injected)"
-        self._restore(cell)
+        cell.clear_perturbations()

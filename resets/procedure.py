@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.cell.layout import TCP_IN_FIXTURE
+from hil.cell.protocol import Cell
 from hil.config import CellConfig, ResetConfig
 from hil.events import HumanCharge, ResetRecord
 from hil.resets.fsm import RESET_TABLE, ResetFSM
@@ -16,13 +18,13 @@ from hil.resets.fsm import RESET_TABLE, ResetFSM
 __all__ = ["ResetRecord", "run_reset", "initial_state_in_bin"]
 
 
-def initial_state_in_bin(cell, cfg: CellConfig) -> bool:
+def initial_state_in_bin(cell: Cell, cfg: CellConfig) -> bool:
     """The task card's initial-state bin: TCP start relative to the true hole mouth."""
-    dx, dy, dz, _ = (float(v) for v in cell.true_state()[21:25])
+    dx, dy, dz, _ = (float(v) for v in cell.true_state()[TCP_IN_FIXTURE])
     slack = 0.003  # the arm settles a few mm from its commanded start
     lo, hi = cfg.start_height
     return (abs(dx) <= cfg.start_offset_xy + slack and abs(dy) <= cfg.start_offset_xy + slack
-            and lo - slack <= dz <= hi + slack and abs(cell._yaw()) <= cfg.start_yaw + 0.05)
+            and lo - slack <= dz <= hi + slack and abs(cell.tcp_yaw()) <= cfg.start_yaw + 0.05)
 
 
 def run_reset(fsm: ResetFSM, cfg: ResetConfig, cell_cfg: CellConfig, rng: np.random.Generator, reason: str,

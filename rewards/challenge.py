@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.cell.protocol import cell_of
 from hil.config import ChallengeLimits, HilConfig
 from hil.policy import atomic_write_bytes
 from hil.rewards.classifier import RewardCNN, file_sha256
@@ -39,25 +40,18 @@ class AdmissionError(RuntimeError):
 
 
 def _camera_shift(env, rng, obs, step=False):
-    cell = env.unwrapped
+    cell = cell_of(env)
     if not step:
-        if not hasattr(cell, "_cam_pos0"):
-            cell._cam_pos0 = cell.model.cam_pos.copy()
-        cell.model.cam_pos[:] = cell._cam_pos0 + rng.uniform(-0.015, 0.015, cell._cam_pos0.shape)
-        cell._capture()
-        obs = {**obs, **{k: v.copy() for k, v in cell._frames.items()}}
+        cell.shift_cameras(rng.uniform(-0.015, 0.015, (cell.n_cameras, 3)))
+        obs = {**obs, **cell.recapture()}
     return obs
 
 
 def _lighting(env, rng, obs, step=False):
-    cell = env.unwrapped
+    cell = cell_of(env)
     if not step:
-        if not hasattr(cell, "_light0"):
-            cell._light0 = cell.model.light_diffuse.copy()
-        scale = rng.uniform(0.45, 0.6) if rng.random() < 0.5 else rng.uniform(1.5, 1.8)
-        cell.model.light_diffuse[:] = np.clip(cell._light0 * scale, 0, 1)
-        cell._capture()
-        obs = {**obs, **{k: v.copy() for k, v in cell._frames.items()}}
+        cell.scale_lights(rng.uniform(0.45, 0.6) if rng.random() < 0.5 else rng.uniform(1.5, 1.8))
+        obs = {**obs, **cell.recapture()}
     return obs
 
 

@@ -19,6 +19,7 @@ from safetensors.torch import save as safetensors_save
 import torch
 from torch import nn
 
+from hil.codec import safetensors_metadata
 from hil.policy import atomic_write_bytes
 from hil.rewards.frames import CATEGORIES, FrameSet
 
@@ -147,7 +148,7 @@ def save_classifier(model: RewardCNN, card: ModelCard, path: Path) -> Path:
 
 def load_classifier(path: Path) -> tuple[RewardCNN, ModelCard]:
     data = Path(path).read_bytes()
-    meta = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+    meta = safetensors_metadata(data)
     card = ModelCard(**json.loads(meta["card"]))
     model = RewardCNN(card.width)
     model.load_state_dict(safetensors_load(data))  # safetensors: no pickle

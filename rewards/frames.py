@@ -26,8 +26,11 @@ import gymnasium as gym
 import numpy as np
 import safetensors.numpy as stnp
 
-import hil.cell  # noqa: F401  (registers the env)
+from hil import ENV_ID
 from hil.cell import NominalSkill
+from hil.cell.layout import DEPTH, TCP_IN_FIXTURE
+from hil.cell.protocol import cell_of
+from hil.codec import safetensors_metadata
 from hil.config import HilConfig
 from hil.policy import atomic_write_bytes
 
@@ -75,7 +78,7 @@ class FrameSet:
     def load(cls, path: Path) -> "FrameSet":
         data = Path(path).read_bytes()
         t = stnp.load(data)
-        meta = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+        meta = safetensors_metadata(data)
         return cls(t["images"], t["label"], t["category"], t["episode"], t["step"], t["depth_m"],
                    meta["label_policy"], tuple(json.loads(meta["categories"])))
 
@@ -88,7 +91,7 @@ class FrameSet:
 
 def frame_category(step: int, success: bool, true_state: np.ndarray, clearance: float, chamfer: float,
                    success_depth: float = 0.018) -> str:
-    dx, dy, dz = (float(v) for v in true_state[21:24])
+    dx, dy, dz = (float(v) for v in true_state[TCP_IN_FIXTURE][:3])
     if success:
         return "success"
     if step == 0:
@@ -114,8 +117,8 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
     rng = np.random.default_rng(seed)
     ep_id = 0
     for s_i, name in enumerate(slices):
-        env = gym.make("hil/InsertionCell-v0", config=_camera_cfg(cfg, name), disable_env_checker=True)
-        cell = env.unwrapped
+        env = gym.make(ENV_ID, config=_camera_cfg(cfg, name), disable_env_checker=True)
+        cell = cell_of(env)
         skill = NominalSkill(cfg.cell.action, cfg.cell.skill)
         for e in range(episodes_per_slice):
             ep_id += 1
@@ -136,7 +139,7 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
                                                                              cfg.cell.evaluator.success_depth_m)))
                     rows["episode"].append(ep_id)
                     rows["step"].append(t)
-                    rows["depth_m"].append(float(true[23]))
+                    rows["depth_m"].append(float(true[DEPTH]))
                 if success:
                     hold += 1
                     if hold > 2:

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from hil.block import free_ports
-from hil.block_summary import count_mcap_steps
+from hil.records import count_mcap_steps
 from hil.config import TransportConfig, load_config, to_toml
 from hil.keys import Keys
 from hil.transport import ZenohTransport

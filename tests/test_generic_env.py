@@ -4,7 +4,7 @@
 import gymnasium as gym
 import numpy as np
 
-from hil.block_summary import count_mcap_steps
+from hil.records import count_mcap_steps
 from hil.config import load_config
 from hil.records import read_episode
 from inproc import run_in_process_block

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.block_summary import count_mcap_steps
+from hil.records import count_mcap_steps
 from hil.budgets.card import DEFAULT_CARD, load_card
 from hil.config import load_config
 from inproc import run_in_process_block

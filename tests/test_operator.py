@@ -11,7 +11,7 @@ import safetensors.numpy as stnp
 from hil.actors.authority import AuthorityGate
 from hil.codec import CodecError
 from hil.config import OperatorConfig, load_config
-from hil.operator.protocol import ActorState, OperatorMessage
+from hil.messages import ActorState, OperatorMessage
 from hil.records import AUTHORITY_TOPIC, STEP_TOPIC, read_topics
 from inproc import run_in_process_block
 

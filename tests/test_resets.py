@@ -111,7 +111,7 @@ def _block_cfg(*extra):
 
 @pytest.mark.slow
 def test_each_injected_fault_in_a_block_gives_its_state_owner_and_ledger_entry(tmp_path: Path):
-    from hil.block_summary import count_mcap_steps
+    from hil.records import count_mcap_steps
     from hil.records import RESET_EVENT_TOPIC, RESET_TOPIC, read_topics
     from hil.resets.ledger import reset_ledger
     from inproc import run_in_process_block

@@ -106,7 +106,7 @@ def test_the_ambiguity_event_fires_on_a_constructed_conflict(classifiers):
 
 @pytest.mark.slow
 def test_actor_logs_classifier_and_the_learner_refuses_other_reward_versions(classifiers, tmp_path):
-    from hil.block_summary import count_mcap_steps
+    from hil.records import count_mcap_steps
     from hil.messages import TransitionBatch
     from hil.records import read_episode
     from hil.rewards.runtime import reward_version

@@ -1,18 +1,26 @@
-"""The MuJoCo insertion cell; importing this registers `hil/InsertionCell-v0` with Gymnasium."""
+"""The MuJoCo insertion cell (`hil/InsertionCell-v0`, registered by `import hil`) and its public protocol.
+
+The state layout (`hil.cell.layout`) and the protocol (`hil.cell.protocol`) import no
+MuJoCo; the env, the skill and the manifest load on first use of their names here.
+"""
 
 from __future__ import annotations
 
-import gymnasium as gym
+import importlib
 
-from hil.cell.env import STATE_DIM, STATE_LAYOUT, CellStepInfo, InsertionCellEnv, SafetyContext, state_slice
-from hil.cell.randomization import CellParams, Manifest, load_manifest
-from hil.cell.skill import NominalSkill, Phase, SkillConfig
+from hil import ENV_ID
+from hil.cell.layout import STATE_DIM, STATE_LAYOUT, state_slice
+from hil.cell.protocol import Cell, SafetyCell, SafetyContext, cell_of, safety_cell_of
 
 __all__ = [
     "ENV_ID",
     "InsertionCellEnv",
     "CellStepInfo",
     "SafetyContext",
+    "Cell",
+    "SafetyCell",
+    "cell_of",
+    "safety_cell_of",
     "STATE_LAYOUT",
     "STATE_DIM",
     "state_slice",
@@ -24,6 +32,12 @@ __all__ = [
     "SkillConfig",
 ]
 
-ENV_ID = "hil/InsertionCell-v0"
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="hil.cell.env:InsertionCellEnv")
+_LAZY = {"InsertionCellEnv": "hil.cell.env", "CellStepInfo": "hil.cell.env", "CellParams": "hil.cell.randomization",
+         "Manifest": "hil.cell.randomization", "load_manifest": "hil.cell.randomization",
+         "NominalSkill": "hil.cell.skill", "Phase": "hil.cell.skill", "SkillConfig": "hil.cell.skill"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'hil.cell' has no attribute {name!r}")

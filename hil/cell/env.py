@@ -23,6 +23,8 @@ import mujoco
 import numpy as np
 
 from hil.cell.controller import CartesianImpedance, rotation_error
+from hil.cell.layout import FIXTURE_ESTIMATE, FORCE, STATE_DIM, STATE_LAYOUT, TCP_IN_FIXTURE, state_slice
+from hil.cell.protocol import SafetyContext
 from hil.cell.model import PANDA_Q_HOME, CellGeometry, build_mjcf, fixture_wall_layout
 from hil.cell.randomization import CellParams, load_manifest
 from hil.cell.reward_terms import RewardInput, RewardTerms, compute_reward_terms
@@ -31,28 +33,8 @@ from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
 
 __all__ = ["InsertionCellEnv", "CellStepInfo", "SafetyContext", "STATE_LAYOUT", "STATE_DIM", "state_slice", "R_DOWN"]
 
-STATE_LAYOUT: tuple[tuple[str, int], ...] = (
-    ("tcp_pos", 3),  # m, world
-    ("tcp_rotvec", 3),  # rad, rotation from "peg straight down, yaw 0" (z ≈ yaw)
-    ("tcp_linvel", 3),  # m/s
-    ("tcp_angvel", 3),  # rad/s
-    ("wrench", 6),  # N, N·m in the tool frame, tared at reset
-    ("fixture_estimate", 3),  # x, y (m), yaw (rad): calibrated estimate, not truth
-    ("tcp_in_fixture", 4),  # dx, dy, dz (m) in the estimated fixture frame, dyaw (rad)
-)
-STATE_DIM = sum(n for _, n in STATE_LAYOUT)
 R_DOWN = np.diag([1.0, -1.0, -1.0])
 _IK_DAMPING = 1e-6 * np.eye(6)
-
-
-def state_slice(name: str) -> slice:
-    """Index range of one named field of the state vector."""
-    start = 0
-    for field_name, n in STATE_LAYOUT:
-        if field_name == name:
-            return slice(start, start + n)
-        start += n
-    raise KeyError(name)
 
 
 def _peg_down(yaw: float) -> np.ndarray:
@@ -74,20 +56,9 @@ class CellStepInfo:
     params: CellParams
 
 
-@dataclass(frozen=True)
-class SafetyContext:
-    """What the projection Π_C needs to know about the arm right now."""
-
-    tcp_pos: np.ndarray  # (3,) m
-    q: np.ndarray  # (7,) rad
-    jacobian: np.ndarray  # (6, 7) TCP Jacobian at the last linearization
-    wrist_force_n: float
-    scale_pos_m: float
-    scale_yaw_rad: float
-    period_s: float  # control period, s
-
-
 class InsertionCellEnv(gym.Env):
+    """The cell; besides Gymnasium's API it implements `hil.cell.protocol.Cell`."""
+
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, config: CellConfig | None = None, render_mode: str | None = None, **overrides) -> None:
@@ -122,6 +93,8 @@ class InsertionCellEnv(gym.Env):
         self._peg_body_mass = float(m.body_mass[self._peg_body])
         self._peg_inertia_nominal = m.body_inertia[self._peg_body].copy()
         self._flange_mass = self._peg_body_mass - self.manifest.params["mass"].nominal
+        self._cam_pos0 = m.cam_pos.copy()  # nominal views: perturbations are offsets from these
+        self._light0 = m.light_diffuse.copy()
         self._renderer: mujoco.Renderer | None = None  # observation cameras
         self._view_renderer: mujoco.Renderer | None = None  # render() for people
         self._safety = cfg.safety
@@ -193,7 +166,7 @@ class InsertionCellEnv(gym.Env):
         self._marks = sorted({self._delay_sub, self._capture_sub if cams else 0, self.n_substeps})
         # Constant within an episode: what the state shows of the fixture, and where the hole is.
         ex, ey, eyaw = p.fixture_estimate
-        self._state[18:21] = (ex, ey, eyaw)
+        self._state[FIXTURE_ESTIMATE] = (ex, ey, eyaw)
         self._estimate = (ex, ey, math.cos(eyaw), math.sin(eyaw), eyaw)
         self._hole_mouth = (p.fixture_pose[0], p.fixture_pose[1], self.geometry.hole_depth)
         self._footprint_half = (self.geometry.peg_side + p.clearance) / 2 + self.geometry.chamfer
@@ -250,7 +223,7 @@ class InsertionCellEnv(gym.Env):
         self._actions = (a, self._actions[0], self._actions[1])
 
         obs = self._observe(capture=False)
-        fx, fy, fz = self._state[12:15]
+        fx, fy, fz = self._state[FORCE]
         force = math.sqrt(fx * fx + fy * fy + fz * fz)
         if force > cfg.hardware_force_limit_n and not self._pstop:
             self.protective_stop(f"arm reflex: wrist force {force:.0f} N > {cfg.hardware_force_limit_n:.0f} N")
@@ -304,7 +277,7 @@ class InsertionCellEnv(gym.Env):
         np.subtract(d.sensordata[:6], self._tare, out=s[12:18])
         ex, ey, c, sn, eyaw = self._estimate
         dx, dy = s[0] - ex, s[1] - ey
-        s[21:25] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth, wrap_square_yaw(self._yaw() - eyaw))
+        s[TCP_IN_FIXTURE] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth, wrap_square_yaw(self._yaw() - eyaw))
         obs = {"state": s.astype(np.float32)}
         if self.cfg.cameras.names:
             if capture:
@@ -358,10 +331,73 @@ class InsertionCellEnv(gym.Env):
         hx, hy, hyaw = self.params.fixture_pose  # type: ignore[union-attr]
         c, sn = math.cos(hyaw), math.sin(hyaw)
         dx, dy = float(s[0]) - hx, float(s[1]) - hy
-        s[18:21] = (hx, hy, hyaw)
-        s[21:25] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth,
+        s[FIXTURE_ESTIMATE] = (hx, hy, hyaw)
+        s[TCP_IN_FIXTURE] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth,
                     wrap_square_yaw(self._yaw() - hyaw))
         return s
+
+    # -- the Cell protocol: status and perturbations (hil.cell.protocol) --------------------------
+    @property
+    def stopped(self) -> bool:
+        return self._pstop
+
+    @property
+    def stop_reason(self) -> str:
+        return self._stop_reason
+
+    def tcp_yaw(self) -> float:
+        return self._yaw()
+
+    @property
+    def estimate(self) -> tuple[float, float, float]:
+        ex, ey, _, _, eyaw = self._estimate
+        return ex, ey, eyaw
+
+    @property
+    def calibrated_estimate(self) -> tuple[float, float, float]:
+        return tuple(self.params.fixture_estimate)  # type: ignore[union-attr,return-value]
+
+    def shift_estimate(self, dx: float, dy: float = 0.0, dyaw: float = 0.0) -> None:
+        ex, ey, c, sn, eyaw = self._estimate
+        if dyaw:
+            eyaw += dyaw
+            c, sn = math.cos(eyaw), math.sin(eyaw)
+        self._estimate = (ex + dx, ey + dy, c, sn, eyaw)
+        self._state[FIXTURE_ESTIMATE] = (ex + dx, ey + dy, eyaw)
+
+    def push_peg(self, force_n: tuple[float, float, float]) -> None:
+        self.data.xfrc_applied[self._peg_body, :3] = force_n
+
+    def wedge_peg(self) -> None:
+        """Close the hole onto the peg (0.3 mm interference, high friction): it sticks where it is."""
+        m = self.model
+        for gid, (_, pos, size, _) in zip(self._walls, fixture_wall_layout(self.geometry, -0.0003)):
+            m.geom_pos[gid] = pos
+            m.geom_size[gid] = size
+            m.geom_rbound[gid] = float(np.linalg.norm(size))
+            m.geom_aabb[gid] = (0.0, 0.0, 0.0, *size)
+        m.geom_friction[self._walls, 0] = 2.0
+        # The walls now reach past the bounding volumes compiled into the model: without the
+        # midphase MuJoCo tests every geom pair, so the new contact is found.
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
+
+    def clear_perturbations(self) -> None:
+        self.data.xfrc_applied[:] = 0.0
+        self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+
+    @property
+    def n_cameras(self) -> int:
+        return int(self.model.ncam)
+
+    def shift_cameras(self, offsets_m: np.ndarray) -> None:
+        self.model.cam_pos[:] = self._cam_pos0 + np.asarray(offsets_m).reshape(self._cam_pos0.shape)
+
+    def scale_lights(self, scale: float) -> None:
+        self.model.light_diffuse[:] = np.clip(self._light0 * scale, 0, 1)
+
+    def recapture(self) -> dict[str, np.ndarray]:
+        self._capture()
+        return {k: v.copy() for k, v in self._frames.items()}
 
     # -- for Π_C, rendering, cleanup ------------------------------------------------------------
     def safety_context(self) -> SafetyContext:
@@ -369,7 +405,7 @@ class InsertionCellEnv(gym.Env):
             tcp_pos=self.data.site_xpos[self._tcp].copy(),
             q=self.data.qpos[:7].copy(),
             jacobian=self.controller.jacobian.copy(),
-            wrist_force_n=float(np.linalg.norm(self._state[12:15])),
+            wrist_force_n=float(np.linalg.norm(self._state[FORCE])),
             scale_pos_m=self.cfg.action.scale_pos_m,
             scale_yaw_rad=self.cfg.action.scale_yaw_rad,
             period_s=1.0 / self.cfg.control_hz,
