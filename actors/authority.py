@@ -14,7 +14,6 @@ it. Human time is charged by role in cell time (`HumanCharge`).
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -22,19 +21,13 @@ from collections.abc import Callable
 import numpy as np
 
 from hil.codec import CodecError, Rejections
+from hil.inbox import Inbox
 from hil.config import OperatorConfig
 from hil.events import AuthorityEvent, HumanCharge
 from hil.messages import ALLOWED_ROLES, OperatorMessage
 
-__all__ = ["AuthorityGate", "residual_equivalent"]
+__all__ = ["AuthorityGate"]
 log = logging.getLogger("hil.actor")
-
-
-def residual_equivalent(operator_action: np.ndarray, base_action: np.ndarray, alpha: float) -> np.ndarray:
-    """δa in the learner's action space that composes to the operator's action (clipped to [-1, 1])."""
-    if alpha <= 0.0:
-        return np.zeros_like(base_action)
-    return np.clip((operator_action - base_action) / alpha, -1.0, 1.0).astype(np.float32)
 
 
 class AuthorityGate:
@@ -43,8 +36,8 @@ class AuthorityGate:
 
     def __init__(self, actor_id: str, cfg: OperatorConfig, clock: Callable[[], float] = time.time) -> None:
         self.id, self.cfg, self.clock = actor_id, cfg, clock
-        self.inbox: queue.Queue = queue.Queue()
         self.rejections = Rejections(f"actor {actor_id} operator inbox")
+        self.inbox: Inbox[OperatorMessage] = Inbox(OperatorMessage.from_bytes, self.rejections)
         self.holder = "policy"  # "policy" | "operator"
         self.estop = False
         self.replied = -1  # highest state step an operator message answered (lockstep)
@@ -68,17 +61,7 @@ class AuthorityGate:
     def poll(self, block_s: float = 0.0) -> bool:
         """Apply every waiting message (waiting up to block_s for the first). True when an
         authority-changing message (takeover, handback, E-stop) was applied."""
-        raw: list[tuple[str, bytes]] = []  # (key, payload) samples from the transport
-        try:
-            raw.append(self.inbox.get(timeout=block_s) if block_s > 0 else self.inbox.get_nowait())
-        except queue.Empty:
-            return False
-        while True:
-            try:
-                raw.append(self.inbox.get_nowait())
-            except queue.Empty:
-                break
-        valid = [m for m in (self._validate(payload) for _, payload in raw) if m is not None]
+        valid = [m for m in (self._validate(msg) for msg in self.inbox.drain(block_s)) if m is not None]
         valid.sort(key=lambda m: m.kind != "estop")  # stable: E-stop first, the rest in order
         changed = False
         for msg in valid:
@@ -126,12 +109,7 @@ class AuthorityGate:
             self._release("episode end")
 
     # -- validation and effects ------------------------------------------------------------------
-    def _validate(self, payload: bytes) -> OperatorMessage | None:
-        try:
-            msg = OperatorMessage.from_bytes(payload)
-        except CodecError as exc:
-            self.rejections.add("operator", exc)
-            return None
+    def _validate(self, msg: OperatorMessage) -> OperatorMessage | None:
         self.replied = max(self.replied, msg.reply_to)
         now = self.clock()
         reason = ""

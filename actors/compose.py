@@ -13,26 +13,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.cell.skill import NominalSkill, Phase
+from hil.cell.skill import NominalSkill
 from hil.policy import PolicyNet
+from hil.residual import alpha_at, compose_residual, phase_one_hot, residual_features
 
 __all__ = ["BaseAction", "BaseSource", "compose", "policy_obs", "phase_one_hot"]
-
-_PHASES = len(Phase)
-
 
 @dataclass(frozen=True)
 class BaseAction:
     action: np.ndarray  # (4,) float32
     phase: str
     phase_index: int
-
-
-def phase_one_hot(index: int) -> np.ndarray:
-    v = np.zeros(_PHASES, np.float32)
-    if 0 <= index < _PHASES:
-        v[index] = 1.0
-    return v
 
 
 class BaseSource:
@@ -60,12 +51,11 @@ class BaseSource:
 
 def policy_obs(state: np.ndarray, base: BaseAction, residual: bool, clock: float | None = None) -> np.ndarray:
     """state (S,) [⊕ base action (4) ⊕ phase one-hot (4) in residual mode] [⊕ clock (1), 0..1]."""
-    parts = [np.asarray(state, np.float32)]
     if residual:
-        parts += [base.action, phase_one_hot(base.phase_index)]
+        return residual_features(state, base.action, base.phase_index, clock)
     if clock is not None:
-        parts.append(np.array([clock], np.float32))
-    return np.concatenate(parts, dtype=np.float32) if len(parts) > 1 else parts[0]
+        return np.concatenate([np.asarray(state, np.float32), np.array([clock], np.float32)], dtype=np.float32)
+    return np.asarray(state, np.float32)
 
 
 def compose(mode: str, base: BaseAction, policy_action: np.ndarray, alpha: tuple[float, ...]) -> np.ndarray:
@@ -74,5 +64,4 @@ def compose(mode: str, base: BaseAction, policy_action: np.ndarray, alpha: tuple
         return np.asarray(policy_action, np.float32)
     if mode == "nominal":
         return base.action
-    a = alpha[base.phase_index] if 0 <= base.phase_index < len(alpha) else alpha[-1]
-    return (base.action + np.float32(a) * np.asarray(policy_action, np.float32)).astype(np.float32)
+    return compose_residual(base.action, policy_action, alpha_at(alpha, base.phase_index))

@@ -11,11 +11,12 @@ from pathlib import Path
 
 from hil.actors.build import make_components
 from hil.actors.loop import ActorLoop
+from hil.actors.recording import Recorder
 from hil.config import HilConfig
 from hil.policy import load_policy
 from hil.stats import SuccessRow, wilson_interval
 
-__all__ = ["evaluate", "config_for_policy", "record_demos"]
+__all__ = ["evaluate", "config_for_policy", "record_demos", "recording_loop"]
 
 
 def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
@@ -28,11 +29,20 @@ def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
     return replace(cfg, actor=replace(cfg.actor, **fields))
 
 
+def recording_loop(name: str, env, cfg: HilConfig, safety, base, slot, out_dir: Path | None,
+                   seed: int) -> ActorLoop:
+    """A deterministic actor loop with no transport; it records MCAP files when given a folder."""
+    loop = ActorLoop(name, env, cfg.actor, safety, base, slot, deterministic=True, seed=seed)
+    if out_dir is not None:
+        loop.attach([Recorder(name, Path(out_dir), loop.events, cfg.actor.record_frames_every)])
+    return loop
+
+
 def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = 50_000,
              out_dir: Path | None = None, progress=None) -> SuccessRow:
     run_cfg = config_for_policy(cfg, policy_file)
     env, safety, base, slot = make_components(run_cfg, slice_name, policy_file)
-    loop = ActorLoop("eval", env, run_cfg.actor, safety, base, slot, out_dir, deterministic=True, seed=seed0)
+    loop = recording_loop("eval", env, run_cfg, safety, base, slot, out_dir, seed0)
     reasons: dict[str, int] = {}
     steps = 0
     try:
@@ -54,7 +64,7 @@ def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = 
     """Record nominal-skill episodes to out/ep-*.mcap; keeps only successes when asked. Returns kept."""
     run_cfg = replace(cfg, actor=replace(cfg.actor, mode="nominal"))
     env, safety, base, slot = make_components(run_cfg)
-    loop = ActorLoop("demo", env, run_cfg.actor, safety, base, slot, Path(out), deterministic=True, seed=seed)
+    loop = recording_loop("demo", env, run_cfg, safety, base, slot, Path(out), seed)
     kept, attempt = 0, 0
     limit = max_attempts or episodes * 50
     try:

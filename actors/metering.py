@@ -6,12 +6,13 @@ costs a second, not the block."""
 
 from __future__ import annotations
 
-import queue
 import time
 from collections.abc import Callable
 
-from hil.codec import CodecError
+from hil.actors.hooks import ActorHook, StepDone, StepStart
+from hil.codec import Rejections
 from hil.events import StepCharge, encode_event
+from hil.inbox import Inbox
 from hil.keys import Keys
 from hil.messages import KeeperAck
 
@@ -22,13 +23,20 @@ class KeeperLost(RuntimeError):
     """No word from the keeper for too long: the actor stops rather than run unmetered."""
 
 
-class MeterLink:
+class MeterLink(ActorHook):
+    """Before a step: wait for the keeper to have metered the previous one (or stop on a
+    halt). After it: charge it."""
+
+    RANK = {"before": 0, "after": 50}  # the turn comes first; the charge after the record
+
     def __init__(self, actor_id: str, transport, keys: Keys, period_s: float, supervised: bool,
-                 timeout_s: float = 10.0, resend_s: float = 1.0) -> None:
+                 timeout_s: float = 10.0, resend_s: float = 1.0, halted: Callable[[], bool] = lambda: False,
+                 rejections: Rejections | None = None) -> None:
         self.id, self.transport, self.keys = actor_id, transport, keys
         self.period_s, self.supervised, self.timeout_s, self.resend_s = period_s, supervised, timeout_s, resend_s
-        self.inbox: queue.Queue = queue.Queue()
-        transport.subscribe(keys.keeper, self.inbox)
+        self.halted = halted
+        self.acks: Inbox[KeeperAck] = Inbox(KeeperAck.from_bytes, rejections or Rejections(f"actor {actor_id} meter"))
+        self.acks.subscribe(transport, keys.keeper)
         self.tick = 0  # steps charged so far
         self.metered = 0  # the keeper's last metered tick for this actor
         self.budget_left = 1.0
@@ -38,22 +46,13 @@ class MeterLink:
         self.resent = 0
 
     def _read(self, block_s: float) -> None:
-        try:
-            items = [self.inbox.get(timeout=block_s) if block_s > 0 else self.inbox.get_nowait()]
-        except queue.Empty:
-            return
-        while not self.inbox.empty():
-            items.append(self.inbox.get_nowait())
-        for _, payload in items:
-            try:
-                ack = KeeperAck.from_bytes(payload)
-            except CodecError:
-                continue
+        for ack in self.acks.drain(block_s):
             self.metered = max(self.metered, ack.metered.get(self.id, 0))
             self.budget_left = ack.budget_left
 
-    def wait_turn(self, halted: Callable[[], bool]) -> bool:
+    def wait_turn(self, halted: Callable[[], bool] | None = None) -> bool:
         """Before a step: True once the previous step is metered; False on a halt."""
+        halted = halted or self.halted
         start = last_send = time.monotonic()
         self._read(0.0)
         while self.metered < self.tick:
@@ -78,3 +77,15 @@ class MeterLink:
                          deadline_miss)
         self._last_charge = encode_event(rec)
         self.transport.publish(self.keys.events(self.id), self._last_charge)
+
+    # -- as an actor hook -----------------------------------------------------------------------
+    def before(self, step: StepStart) -> StepStart:
+        return step if self.wait_turn() else StepStart(step.episode, step.t, step.state, step.base, step.next_tick,
+                                                       go=False)
+
+    def after(self, step: StepDone) -> StepDone:
+        self.charge(step.episode, step.t, step.record.force_n, step.projection.flags.rejected_stale)
+        return step
+
+    def counters(self) -> dict:
+        return {"metered_ticks": self.tick, "keeper_wait_s": self.waited_s, "keeper_resent": self.resent}

@@ -38,7 +38,7 @@ class Outbox:
     learner: str | None = None  # incarnation of the learner we last heard from
     arrived: int = 0  # highest seq the learner holds in memory (1..arrived all there)
     learner_received: int = 0
-    learner_updates: int = 0
+    learner_covered: float = 0.0  # transitions the learner's updates pay for (its ack says)
 
     def send(self, payload_for_seq: Callable[[int], bytes], n: int) -> int:
         self.seq += 1
@@ -55,7 +55,7 @@ class Outbox:
         restarted = self.learner is not None and ack.learner != self.learner
         self.learner = ack.learner
         self.arrived = ack.arrived.get(self.actor, 0)
-        self.learner_received, self.learner_updates = ack.received, ack.updates
+        self.learner_received, self.learner_covered = ack.received, ack.covered
         if restarted:  # a new learner incarnation lost whatever it had not persisted
             self.resend(lambda e: True)
 
@@ -70,7 +70,6 @@ class Outbox:
         self.resent_batches += n
         return n
 
-
     def tick(self) -> None:
         """Re-send batches that have not arrived `resend_after_s` after their last send (lost in transit)."""
         now = self.clock()
@@ -81,11 +80,11 @@ class Outbox:
                 e.sent_at, e.sends = now, e.sends + 1
                 self.resent_batches += 1
 
-    def lead(self, warmup: int, utd: int) -> float:
+    def lead(self) -> float:
         """How far (in transitions) the actors are ahead of what the learner's updates cover:
         what the learner holds plus what of ours has not arrived, minus what its updates paid for."""
         in_flight = sum(e.size for s, e in self.pending.items() if s > self.arrived)
-        return (self.learner_received + in_flight) - (warmup + self.learner_updates / max(1, utd))
+        return (self.learner_received + in_flight) - self.learner_covered
 
     @property
     def unacked(self) -> int:

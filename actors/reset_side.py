@@ -1,23 +1,26 @@
 """The actor's side of resets: the reset-owner FSM, fault injection and the reset procedure
 between episodes, with the learner's training freeze for reward ambiguity.
 
-The loop calls `begin` after the first env.reset, `before_step`/`after_step` around each
-env.step (a detected fault ends the episode), `authorize` before sending a command, and
-`end_episode` after the last step: it runs the reset of the state the episode ended in
-(which performs the next env.reset and checks its evidence) and says whether the
-episode's transitions are quarantined.
+As an actor hook: `begin` hands the loop the observation of the reset it already ran
+(or resets the cell for the first episode) and starts the FSM; `before` enforces who may
+command the cell and applies a fault's push; `after` lets the fault act on what the
+actor observes (a detected fault ends the episode); `end` runs the reset of the state
+the episode ended in (which performs the next env.reset and checks its evidence) and
+says whether the episode's transitions are quarantined.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 
+from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone, StepStart
 from hil.cell.layout import wrist_force_n
+from hil.cell.protocol import Cell
 from hil.config import HilConfig
-from hil.events import ResetRecord, encode_event
+from hil.events import ResetRecord
 from hil.messages import TrainingFreeze
 from hil.resets.faults import FaultInjector
 from hil.resets.fsm import ResetFSM
@@ -26,11 +29,14 @@ from hil.resets.procedure import initial_state_in_bin, run_reset
 __all__ = ["ResetSide"]
 
 
-class ResetSide:
+class ResetSide(ActorHook):
     FREEZE_RESEND_S = 0.25  # while a freeze holds, it is published again this often
+    # Faults act on the observation before anyone reads it; the reset follows the classifier's verdict.
+    RANK = {"begin": 20, "before": 40, "after": 10, "end": 30}
 
-    def __init__(self, actor_id: str, cfg: HilConfig, env, cell, transport=None, keys=None, seed: int = 0) -> None:
-        self.id, self.cfg, self.env, self.cell = actor_id, cfg, env, cell
+    def __init__(self, actor_id: str, cfg: HilConfig, env, cell: Cell, events: Events, transport=None, keys=None,
+                 seed: int = 0) -> None:
+        self.id, self.cfg, self.env, self.cell, self.events = actor_id, cfg, env, cell, events
         self.transport, self.keys = transport, keys
         self.rng = np.random.default_rng(seed + 4242)
         self.fsm = ResetFSM(actor_id)
@@ -41,12 +47,33 @@ class ResetSide:
         self.freeze_seq = 0
         self._last_freeze: TrainingFreeze | None = None
 
-    # -- in the episode --------------------------------------------------------------------------
-    def begin(self, episode: int) -> None:
-        self.fsm.start_episode(episode)
-        self.faults.begin(episode, self.cell)
-        self._publish(self.fsm.drain_events())
+    # -- as an actor hook -----------------------------------------------------------------------
+    def begin(self, start: EpisodeStart) -> EpisodeStart:
+        obs, self.next_obs = self.next_obs, None  # the reset procedure already reset the cell
+        if obs is None:
+            obs, _ = self.env.reset(seed=start.seed)
+        self.fsm.start_episode(start.episode)
+        self.faults.begin(start.episode, self.cell)
+        self.events.emit(self.fsm.drain_events())
+        return replace(start, obs=obs)
 
+    def before(self, step: StepStart) -> StepStart:
+        self.authorize(step.authority, step.authority == "operator", step.authority == "estop",
+                       step.t / self.cfg.cell.control_hz)
+        self.faults.before_step(step.t, self.cell)
+        return step
+
+    def after(self, step: StepDone) -> StepDone:
+        obs, fault = self.after_step(step.t, step.obs)
+        return replace(step, obs=obs, truncated=step.truncated or (fault and not step.terminated))
+
+    def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        if end.steps == 0 or end.halted:  # a halt: safe hold, no reset
+            return end
+        quarantined = self.end_episode(end.episode, end.steps, list(end.reward_events))
+        return replace(end, quarantined=quarantined, reset_state=self.records[-1].state)
+
+    # -- in the episode --------------------------------------------------------------------------
     def authorize(self, authority: str, operator_holds: bool, estop: bool, cell_time_s: float) -> None:
         """Enforce who may command this step (raises ResetViolation otherwise)."""
         self.fsm.cell_time_s = cell_time_s
@@ -55,16 +82,13 @@ class ResetSide:
             self.fsm.set_operator(operator_holds)
             self.fsm.check(authority)
 
-    def before_step(self, t: int) -> None:
-        self.faults.before_step(t, self.cell)
-
     def after_step(self, t: int, obs: dict) -> tuple[dict, bool]:
         """(observation as the actor sees it, fault detected: end the episode now)."""
         obs = self.faults.after_step(t, self.cell, obs)
         return obs, self.faults.detected is not None
 
     # -- between episodes ------------------------------------------------------------------------
-    def end_episode(self, episode: int, t: int, reward_events: list, writer) -> bool:
+    def end_episode(self, episode: int, t: int, reward_events: list) -> bool:
         """Run the reset; returns True when the episode is quarantined (kept out of replay)."""
         self.fsm.cell_time_s = t / self.cfg.cell.control_hz
         self.fsm.set_estop(False)
@@ -85,15 +109,7 @@ class ResetSide:
             self._freeze(False, "adjudication recorded")
         self.records.append(record)
         self.charges.extend(charges)
-        events = self.fsm.drain_events()
-        self._publish([*events, record, *charges])
-        if writer:
-            t_ns = int(self.fsm.cell_time_s * 1e9)
-            for ev in events:
-                writer.write_event(ev, t_ns)
-            writer.write_event(record, t_ns)
-            for ch in charges:
-                writer.write_event(ch, t_ns)
+        self.events.emit([*self.fsm.drain_events(), record, *charges], t_ns=int(self.fsm.cell_time_s * 1e9))
         return record.quarantined
 
     def _evidence(self) -> tuple[bool, str]:
@@ -130,12 +146,6 @@ class ResetSide:
         """Publish the latest freeze message again (same seq: the learner counts it once)."""
         if self.transport is not None and self._last_freeze is not None:
             self.transport.publish(self.keys.freeze, self._last_freeze.to_bytes())
-
-    def _publish(self, records: list) -> None:
-        if self.transport is None:
-            return
-        for rec in records:
-            self.transport.publish(self.keys.events(self.id), encode_event(rec))
 
     def status(self) -> dict:
         return {"resets": [asdict(r) for r in self.records], "faults_injected": dict(self.faults.injected),

@@ -4,10 +4,10 @@ boundary; rejects (and counts) older, repeated, out-of-order or malformed ones."
 from __future__ import annotations
 
 import logging
-import queue
 import time
 
 from hil.codec import CodecError, Rejections
+from hil.inbox import Inbox
 from hil.messages import CheckpointMessage
 from hil.policy import PolicyNet, policy_from_message
 
@@ -20,26 +20,22 @@ class PolicySlot:
                  version: int = 0) -> None:
         self.obs_dim, self.act_dim, self.max_bytes = obs_dim, act_dim, max_bytes
         self.policy, self.version = policy, version
-        self.inbox: queue.Queue = queue.Queue()
-        self.rejections = Rejections("actor checkpoint slot")
+        self.rejections = Rejections("actor")  # the actor's one count of refused messages, by reason
+        self.inbox: Inbox[CheckpointMessage] = Inbox(lambda p: CheckpointMessage.from_bytes(p, max_bytes),
+                                                     self.rejections)
         self.stale = 0
         self.swaps: list[tuple[int, float]] = []  # (version, publish→swap latency in s)
 
     def swap_if_newer(self) -> bool:
         """Call at a step boundary: take the newest valid checkpoint waiting, if any."""
         newest: tuple[PolicyNet, CheckpointMessage] | None = None
-        while True:
+        for key, msg in self.inbox.drain_keyed():
+            best = newest[1].version if newest else self.version
+            if msg.version <= best:
+                self.stale += 1
+                log.info("rejected checkpoint v%d (have v%d)", msg.version, best)
+                continue
             try:
-                key, payload = self.inbox.get_nowait()
-            except queue.Empty:
-                break
-            try:
-                msg = CheckpointMessage.from_bytes(payload, self.max_bytes)
-                best = newest[1].version if newest else self.version
-                if msg.version <= best:
-                    self.stale += 1
-                    log.info("rejected checkpoint v%d (have v%d)", msg.version, best)
-                    continue
                 newest = (policy_from_message(msg, self.obs_dim, self.act_dim), msg)
             except CodecError as exc:
                 self.rejections.add(key, exc)

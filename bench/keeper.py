@@ -18,12 +18,12 @@ import numpy as np
 from hil.actors.build import make_components
 from hil.actors.loop import ActorLoop
 from hil.actors.metering import MeterLink
-from hil.block import free_ports
 from hil.budgets.card import DEFAULT_CARD, load_card
 from hil.budgets.keeper import run_keeper
 from hil.config import load_config
 from hil.keys import Keys
-from hil.transport import ZenohTransport
+from hil.inbox import HaltListener
+from hil.transport import ZenohTransport, free_ports
 
 
 def _pair(block: str):
@@ -50,8 +50,9 @@ def run(steps: int, limit: int | None, block: str) -> tuple[float, dict | None]:
         time.sleep(1.0)
     env, safety, base, slot = make_components(cfg)
     keys = Keys(block)
-    meter = MeterLink("a0", ta, keys, 0.1, False) if limit is not None else None
-    loop = ActorLoop("a0", env, cfg.actor, safety, base, slot, None, ta, keys, None, seed=0, meter=meter)
+    loop = ActorLoop("a0", env, cfg.actor, safety, base, slot, seed=0, halt=HaltListener(ta, keys, slot.rejections).halted)
+    if limit is not None:
+        loop.attach([MeterLink("a0", ta, keys, 0.1, False, halted=loop.halt_requested)])
     t0 = time.perf_counter()
     episode = 0
     while loop.stats.steps < steps and not loop.halted:

@@ -25,12 +25,14 @@ import numpy as np
 
 from hil.actors.authority import AuthorityGate
 from hil.actors.build import make_components
+from hil.actors.hooks import Events
 from hil.actors.loop import ActorLoop
-from hil.block import free_ports
 from hil.config import load_config, to_toml
 from hil.events import AuthorityEvent
 from hil.keys import Keys
-from hil.transport import ZenohTransport
+from hil.actors.supervision import OperatorLink
+from hil.inbox import HaltListener
+from hil.transport import ZenohTransport, free_ports
 
 
 def main() -> None:
@@ -60,8 +62,13 @@ def main() -> None:
     transport = ZenohTransport(cfg.transport)
     env, safety, base, slot = make_components(cfg)
     gate = AuthorityGate("a0", cfg.operator)
-    loop = ActorLoop("a0", env, cfg.actor, safety, base, slot, None, transport, Keys("opbench"), None,
-                     seed=0, gate=gate, operator_cfg=cfg.operator)
+    keys = Keys("opbench")
+    transport.subscribe(keys.operator("a0"), gate.inbox)
+    loop = ActorLoop("a0", env, cfg.actor, safety, base, slot, seed=0,
+                     halt=HaltListener(transport, keys, slot.rejections).halted)
+    loop.events = Events("a0", transport, keys)
+    loop.attach([OperatorLink("a0", gate, cfg.operator, transport, keys, loop.events, env.unwrapped,
+                              1.0 / cfg.cell.control_hz, halted=loop.halt_requested)])
     duration = 2.0 + args.takeovers * args.every + 1.0
     stop_at = time.monotonic() + duration
     timer = threading.Timer(duration + 1.0, lambda: setattr(loop, "halted", True))
@@ -76,8 +83,8 @@ def main() -> None:
     transport.close()
     status = json.loads((tmp / "op" / "status.json").read_text())
     presses = [t for t, key in status["key_events"] if key == "t"]
-    recoveries = [e for e in loop.authority_log if isinstance(e, AuthorityEvent) and e.kind == "human_recovery"]
-    requests = [e for e in loop.authority_log if isinstance(e, AuthorityEvent) and e.kind == "intervention_request"]
+    recoveries = [e for e in loop.events.log if isinstance(e, AuthorityEvent) and e.kind == "human_recovery"]
+    requests = [e for e in loop.events.log if isinstance(e, AuthorityEvent) and e.kind == "intervention_request"]
     # Match each recovery to the last key press before its request's stamp.
     lat, transport_lat = [], []
     for req, rec in zip(requests, recoveries):

@@ -10,21 +10,20 @@ keeper's status.json has wall-clock beside it, and each actor's overshoot.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import queue
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from hil.budgets.card import METER_UNITS, Budget, ExperimentCard, load_card
-from hil.codec import CodecError, Rejections
+from hil.codec import Rejections
 from hil.config import ConfigError, HilConfig
-from hil.proc import add_config_arguments, load_config_or_none, settle_gc, stop_on_signals
 from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
+from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
+from hil.proc import process_main
 from hil.messages import Halt, Heartbeat, KeeperAck
 from hil.transport import Bus, Transport, open_transport
 
@@ -112,32 +111,19 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     own = transport is None
     transport = transport or open_transport(cfg.transport, bus)
     keys = Keys(cfg.transport.block)
-    events: queue.Queue = queue.Queue()
-    halts: queue.Queue = queue.Queue()
-    transport.subscribe(keys.all_events, events)
-    transport.subscribe(keys.halt, halts)
     keeper = BudgetKeeper(card.budget, card.thresholds.peak_force_n)
     rejections = Rejections("keeper")
+    events = Inbox(decode_event, rejections).subscribe(transport, keys.all_events)
+    halts = HaltListener(transport, keys, rejections)
     t0 = time.monotonic()
     last_beat = 0.0
     done_at: float | None = None  # when the launcher halted the block
     last_charge = t0
     try:
         while not stop():
-            try:
-                key, payload = events.get(timeout=0.05)
-                batch = [(key, payload)]
-            except queue.Empty:
-                batch = []
-            while not events.empty():
-                batch.append(events.get_nowait())
+            batch = events.drain(block_s=0.05)
             straggler = False
-            for key, payload in batch:
-                try:
-                    rec = decode_event(payload)
-                except CodecError as exc:
-                    rejections.add(key, exc)
-                    continue
+            for rec in batch:
                 straggler |= keeper.halt is not None and isinstance(rec, StepCharge)
                 halt = keeper.charge(rec)
                 if halt is not None:
@@ -150,13 +136,8 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
                 transport.publish(keys.halt, keeper.halt.to_bytes())
             elif batch and keeper.halt is None:
                 transport.publish(keys.keeper, KeeperAck(keeper.metered, keeper.budget_left()).to_bytes())
-            while not halts.empty() and done_at is None:
-                try:
-                    by = Halt.from_bytes(halts.get_nowait()[1]).by
-                except CodecError:
-                    continue
-                if by != "keeper":
-                    done_at = now  # the launcher's halt: count the stragglers, then leave
+            if done_at is None and any(h.by != "keeper" for h in halts.poll()):
+                done_at = now  # the launcher's halt: count the stragglers, then leave
             if done_at is not None and now - done_at > 1.0:
                 break
             if done_at is None and keeper.halt is not None and now - last_charge > linger_s:
@@ -176,26 +157,19 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     return status
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hil.budgets.keeper",
-                                description="The budget keeper of a block (started by `hil block run`).")
-    add_config_arguments(p)
+def _add_arguments(p) -> None:
     p.add_argument("--card", type=Path, required=True, help="the block's frozen card.toml")
     p.add_argument("--out", type=Path, required=True, help="folder for status.json")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="[keeper] %(message)s")
-    cfg = load_config_or_none("keeper", args.config, args.overrides)
-    if cfg is None:
-        return 2
-    try:
-        card = load_card(args.card)
-    except ConfigError as exc:
-        print(f"keeper: {exc}", file=sys.stderr)
-        return 2
-    stop = stop_on_signals()
-    settle_gc()
-    run_keeper(cfg, card, args.out, stop=stop)
+
+
+def _run(cfg: HilConfig, args, stop) -> int:
+    run_keeper(cfg, load_card(args.card), args.out, stop=stop)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return process_main("keeper", "The budget keeper of a block (started by `hil block run`).", _add_arguments,
+                        _run, argv, log_name=lambda a: "keeper", usage_errors=(ConfigError,))
 
 
 if __name__ == "__main__":

@@ -82,7 +82,7 @@ class TransitionBatch:
                    sent_at=float(m.get("sent_at", 0.0)), reward_version=str(m.get("reward_version", "")))
 
 
-_ACK = MessageSpec("ack", {}, ("learner", "persisted", "arrived", "updates", "received"))
+_ACK = MessageSpec("ack", {}, ("learner", "persisted", "arrived", "updates", "received", "covered"))
 _HEARTBEAT = MessageSpec("heartbeat", {}, ("proc", "role", "counters"))
 _CHECKPOINT = MessageSpec("checkpoint", None, ("version", "architecture"))
 
@@ -96,16 +96,24 @@ class Ack:
     arrived: dict[str, int]  # actor → highest seq s with 1..s all in memory (no need to re-send)
     received: int  # transitions accepted (after de-duplication)
     updates: int  # critic updates done
+    covered: float = 0.0  # transitions its updates pay for: warmup + updates / UTD (actors' flow control)
 
     def to_bytes(self) -> bytes:
         return encode("ack", {"learner": self.learner, "persisted": self.persisted, "arrived": self.arrived,
-                              "received": self.received, "updates": self.updates})
+                              "received": self.received, "updates": self.updates, "covered": self.covered})
 
     @classmethod
     def from_bytes(cls, payload: bytes) -> "Ack":
         m = decode(payload, _ACK).meta
-        return cls(str(m["learner"]), {str(k): int(v) for k, v in dict(m["persisted"]).items()},
-                   {str(k): int(v) for k, v in dict(m["arrived"]).items()}, int(m["received"]), int(m["updates"]))
+        try:
+            ack = cls(str(m["learner"]), {str(k): int(v) for k, v in dict(m["persisted"]).items()},
+                      {str(k): int(v) for k, v in dict(m["arrived"]).items()}, int(m["received"]), int(m["updates"]),
+                      float(m["covered"]))
+        except (TypeError, ValueError) as exc:
+            raise CodecError("bad_meta", str(exc)) from exc
+        if not math.isfinite(ack.covered):
+            raise CodecError("nonfinite", "covered holds NaN/inf")
+        return ack
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,6 @@
-"""What every block process does before its loop: load the config, catch signals, settle the GC.
-
-The actor, learner, keeper and operator processes share this start-up, so it lives
-here once. `settle_gc` matters for latency: CPython's full (generation 2) collection
+"""What every block process does before its loop: parse its arguments, load the config,
+catch signals, settle the GC — `process_main`, shared by the actor, learner, keeper and
+operator processes. `settle_gc` matters for latency: CPython's full (generation 2) collection
 walks every tracked object, and after `import torch` that is several hundred thousand
 of them — a pause of ~150 ms that stalled every in-flight transition at once
 (measured with `bench/transport.py`). Freezing what start-up allocated takes those
@@ -12,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import logging
 import signal
 import sys
 from pathlib import Path
@@ -19,7 +19,7 @@ from typing import Callable
 
 from hil.config import ConfigError, HilConfig, load_config
 
-__all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none"]
+__all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main"]
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,18 +35,55 @@ def settle_gc() -> None:
     gc.freeze()
 
 
-def stop_on_signals(on_stop: Callable[[], None] | None = None) -> Callable[[], bool]:
-    """Install SIGTERM/SIGINT handlers that set a flag (and call `on_stop`); returns the flag's reader."""
-    flag = {"stop": False}
+class StopFlag:
+    """Set by SIGTERM/SIGINT; call it to read. `on_stop`, when set, runs in the handler too
+    (an actor sets it to finish the current step and close its record)."""
 
-    def handler(signum, frame) -> None:
-        flag["stop"] = True
-        if on_stop is not None:
-            on_stop()
+    def __init__(self) -> None:
+        self.stopped = False
+        self.on_stop: Callable[[], None] | None = None
 
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-    return lambda: flag["stop"]
+    def __call__(self) -> bool:
+        return self.stopped
+
+    def set(self, signum=None, frame=None) -> None:
+        self.stopped = True
+        if self.on_stop is not None:
+            self.on_stop()
+
+
+def stop_on_signals(on_stop: Callable[[], None] | None = None) -> StopFlag:
+    """Install SIGTERM/SIGINT handlers that set a flag (and call `on_stop`); returns the flag."""
+    flag = StopFlag()
+    flag.on_stop = on_stop
+    signal.signal(signal.SIGTERM, flag.set)
+    signal.signal(signal.SIGINT, flag.set)
+    return flag
+
+
+def process_main(prog: str, description: str, add_arguments: Callable[[argparse.ArgumentParser], None],
+                 run: Callable[[HilConfig, argparse.Namespace, StopFlag], int], argv: list[str] | None,
+                 log_name: Callable[[argparse.Namespace], str], epilog: str | None = None,
+                 usage_errors: tuple[type[Exception], ...] = ()) -> int:
+    """The entry of a block process: arguments (`--config`, `--set` and its own), logging,
+    the config (exit 2 with the reason on a bad one), signals, GC; then `run(cfg, args, stop)`.
+    An exception of `usage_errors` is printed as `prog: <why>` and exits 2."""
+    p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_arguments(p)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format=f"[{log_name(args)}] %(message)s")
+    cfg = load_config_or_none(prog, args.config, args.overrides)
+    if cfg is None:
+        return 2
+    stop = stop_on_signals()
+    settle_gc()
+    try:
+        return run(cfg, args, stop)
+    except usage_errors as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
 
 
 def load_config_or_none(prog: str, path: Path | None, overrides: list[str]) -> HilConfig | None:

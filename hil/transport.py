@@ -11,12 +11,14 @@ from __future__ import annotations
 import json
 import queue
 import re
+import socket
 import threading
 from typing import Protocol
 
 from hil.config import TransportConfig
 
-__all__ = ["Transport", "Sample", "ZenohTransport", "InProcessTransport", "Bus", "open_transport", "key_matches"]
+__all__ = ["Transport", "Sample", "ZenohTransport", "InProcessTransport", "Bus", "open_transport", "key_matches",
+           "free_ports", "loopback_endpoints"]
 
 Sample = tuple[str, bytes]  # (key, payload)
 
@@ -134,3 +136,19 @@ def open_transport(cfg: TransportConfig, bus: Bus | None = None) -> Transport:
     """In-process when a bus is given (tests), zenoh otherwise."""
     return bus.transport() if bus is not None else ZenohTransport(cfg)
 
+
+def free_ports(n: int) -> list[int]:
+    """n distinct free TCP ports on loopback (held open together, then released)."""
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+def loopback_endpoints(ports: list[int]) -> list[str]:
+    return [f"tcp/127.0.0.1:{p}" for p in ports]

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from hil.records import read_episode
+from hil.residual import PHASES, alpha_at, residual_equivalent, residual_features
 
 __all__ = ["demo_files", "load_demo_transitions", "data_hash"]
 
-_PHASE = {"approach": 0, "align": 1, "descend": 2, "insert": 3}
 
 
 def demo_files(folder: str | Path) -> list[Path]:
@@ -34,11 +34,12 @@ def data_hash(files: list[Path]) -> str:
     return h.hexdigest()
 
 
+def _phase_index(phase: str) -> int:
+    return PHASES.index(phase) if phase in PHASES else -1
+
+
 def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.ndarray:
-    one_hot = np.zeros(4, np.float32)
-    if phase in _PHASE:
-        one_hot[_PHASE[phase]] = 1.0
-    return np.concatenate([np.asarray(step[obs_key], np.float32), np.asarray(base, np.float32), one_hot])
+    return residual_features(np.asarray(step[obs_key], np.float32), np.asarray(base, np.float32), _phase_index(phase))
 
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",
@@ -54,10 +55,8 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
                 nxt = steps[i + 1] if i + 1 < len(steps) else s
                 obs = _features(s, "obs", s["base_action"], s["phase"])
                 next_obs = _features(s, "next_obs", nxt["base_action"], nxt["phase"])
-                a = alpha[_PHASE.get(s["phase"], len(alpha) - 1)]
-                diff = np.asarray(s["sent"]) - np.asarray(s["base_action"])
-                # Where α = 0 the residual has no effect: its demo label is zero, not diff / 0.
-                action = np.clip(diff / a, -1, 1) if a > 0 else np.zeros_like(diff)
+                action = residual_equivalent(np.asarray(s["sent"]), np.asarray(s["base_action"]),
+                                             alpha_at(alpha, _phase_index(s["phase"])))
             else:
                 obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)
                 action = np.asarray(s["sent"], np.float32)

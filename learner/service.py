@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import time
 import uuid
 from collections.abc import Callable
@@ -25,6 +24,7 @@ import torch
 
 from hil.codec import CodecError, Rejections, safetensors_metadata
 from hil.config import HilConfig, config_hash, to_dict
+from hil.inbox import Inbox
 from hil.keys import Keys
 from hil.messages import Ack, CheckpointMessage, Heartbeat, TrainingFreeze, TransitionBatch
 from hil.policy import atomic_write_bytes, save_policy
@@ -61,8 +61,7 @@ class LearnerService:
         from hil.rewards.runtime import reward_version
 
         self.reward_version = reward_version(cfg)
-        self.freeze_inbox: queue.Queue = queue.Queue()
-        transport.subscribe(self.keys.freeze, self.freeze_inbox)
+        self.freezes_in = Inbox(TrainingFreeze.from_bytes, self.rejections).subscribe(transport, self.keys.freeze)
         self.frozen_by: set[str] = set()
         self.freezes, self.frozen_steps, self.frozen_s, self._frozen_since = 0, 0, 0.0, 0.0
         self._freeze_seqs: dict[str, int] = {}  # newest freeze seq seen per actor
@@ -70,8 +69,8 @@ class LearnerService:
         if demos is not None:
             self.replay.add_demos(demos)
         self._resume()
-        self.inbox: queue.Queue = queue.Queue()
-        transport.subscribe(self.keys.all_transitions, self.inbox)
+        self.inbox = Inbox(lambda p: TransitionBatch.from_bytes(p, obs_dim, act_dim, cfg.transport.max_message_bytes),
+                           self.rejections).subscribe(transport, self.keys.all_transitions)
         self._last_ckpt_t = clock()
         self._last_ckpt_updates = self.agent.critic_updates
         self._last_beat = 0.0
@@ -100,17 +99,7 @@ class LearnerService:
     # -- one iteration -----------------------------------------------------------------------
     def drain(self, max_items: int = 200) -> int:
         got = 0
-        for _ in range(max_items):
-            try:
-                key, payload = self.inbox.get_nowait()
-            except queue.Empty:
-                break
-            try:
-                batch = TransitionBatch.from_bytes(payload, self.obs_dim, self.act_dim,
-                                                   self.cfg.transport.max_message_bytes)
-            except CodecError as exc:
-                self.rejections.add(key, exc)
-                continue
+        for key, batch in self.inbox.drain_keyed(max_items=max_items):
             if batch.reward_version != self.reward_version:  # a block never mixes reward versions
                 self.rejections.add(key, CodecError("reward_version", f"batch from {batch.actor} has reward "
                                                     f"{batch.reward_version!r}, this block {self.reward_version!r}"))
@@ -132,16 +121,7 @@ class LearnerService:
         self.normalized = True
 
     def _read_freezes(self) -> None:
-        while True:
-            try:
-                key, payload = self.freeze_inbox.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                msg = TrainingFreeze.from_bytes(payload)
-            except CodecError as exc:
-                self.rejections.add(key, exc)
-                continue
+        for msg in self.freezes_in.drain():
             last = self._freeze_seqs.get(msg.actor, 0)
             if msg.seq < last:  # an older message overtaken by a newer one: its state is stale
                 continue
@@ -234,7 +214,9 @@ class LearnerService:
 
     def ack(self) -> None:
         arrived = {a: self.replay.contiguous_seq(a) for a in self.replay.seqs}
-        msg = Ack(self.incarnation, self.persisted, arrived, self.replay.received, self.agent.critic_updates)
+        updates = self.agent.critic_updates
+        covered = self.lc.warmup_transitions + updates / max(1, self.lc.utd)  # what the updates pay for
+        msg = Ack(self.incarnation, self.persisted, arrived, self.replay.received, updates, covered)
         self.transport.publish(self.keys.acks, msg.to_bytes())
 
     def counters(self) -> dict:

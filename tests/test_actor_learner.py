@@ -42,10 +42,10 @@ def test_residual_zero_reproduces_the_nominal_skill_exactly(tmp_path: Path):
     # A residual-mode actor with no checkpoint sends δa = 0 on top of the same skill.
 
     from hil.actors.build import make_components
-    from hil.actors.loop import ActorLoop
+    from hil.actors.evaluate import recording_loop
 
     env, safety, base, slot = make_components(cfg)
-    loop = ActorLoop("r", env, cfg.actor, safety, base, slot, tmp_path / "residual", deterministic=True, seed=123)
+    loop = recording_loop("r", env, cfg, safety, base, slot, tmp_path / "residual", 123)
     for i in range(3):
         loop.run_episode(i + 1, 123 + i)
     env.close()

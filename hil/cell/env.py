@@ -113,6 +113,8 @@ class InsertionCellEnv(gym.Env):
         self.params: CellParams | None = None
         self._vel = np.zeros(6)
         self._state = np.zeros(STATE_DIM, dtype=np.float64)
+        self._pstop, self._stop_reason = False, ""
+        self._estimate = (0.0, 0.0, 1.0, 0.0, 0.0)  # x, y, cos yaw, sin yaw, yaw: set by every reset
 
     # -- reset ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -355,7 +357,7 @@ class InsertionCellEnv(gym.Env):
 
     @property
     def calibrated_estimate(self) -> tuple[float, float, float]:
-        return tuple(self.params.fixture_estimate)  # type: ignore[union-attr,return-value]
+        return tuple(self.params.fixture_estimate) if self.params is not None else self.estimate  # type: ignore
 
     def shift_estimate(self, dx: float, dy: float = 0.0, dyaw: float = 0.0) -> None:
         ex, ey, c, sn, eyaw = self._estimate

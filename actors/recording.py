@@ -1,0 +1,56 @@
+"""The actor's MCAP recorder: one file per episode — every step's observation, proposal,
+projected and sent action, reward terms and evaluator verdict; camera frames every
+`actor.record_frames_every` steps; the timeline's events; the episode summary at close."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone
+from hil.records import EpisodeWriter, StepRecord
+
+__all__ = ["Recorder"]
+
+
+class Recorder(ActorHook):
+    RANK = {"begin": 30, "after": 40, "end": 90}  # opens after the reset; closes last
+
+    def __init__(self, actor_id: str, out_dir: Path, events: Events, frames_every: int = 0,
+                 reward_version: str = "") -> None:
+        self.id, self.out_dir, self.events, self.frames_every = actor_id, Path(out_dir), events, frames_every
+        self.reward_version = reward_version  # every step record carries it
+        self.writer: EpisodeWriter | None = None
+        self.steps = 0
+
+    def begin(self, start: EpisodeStart) -> EpisodeStart:
+        self.writer = EpisodeWriter(self.out_dir / f"ep-{start.episode:06d}.mcap")
+        self.events.writer = self.writer
+        return start
+
+    def after(self, step: StepDone) -> StepDone:
+        p, rec = step.projection, step.record
+        self.writer.write_step(StepRecord(
+            actor=self.id, episode=step.episode, step=step.t, cell_time_s=step.cell_time_s,
+            obs=step.state.tolist(), next_obs=step.obs["state"].tolist(), policy_action=step.policy_action.tolist(),
+            base_action=step.base.action.tolist(), proposal=step.proposal.tolist(), projected=p.sent.tolist(),
+            sent=p.sent.tolist(), projection_delta=p.delta.tolist(), projection_flags=list(p.flags.names()),
+            phase=step.base.phase, intervened=step.authority == "operator", authority=step.authority,
+            reward=step.reward, reward_terms=asdict(rec.reward_terms), success=step.success,
+            terminated=step.terminated, truncated=step.truncated or step.quota_hit,
+            verdict_reason=rec.verdict.reason, force_n=rec.force_n, checkpoint_version=step.checkpoint_version,
+            classifier_prob=step.classifier_prob, reward_version=self.reward_version))
+        self.steps += 1
+        if self.frames_every and step.t % self.frames_every == 0:
+            for cam, image in step.frames.items():
+                self.writer.write_frame(cam, image, int(step.cell_time_s * 1e9))
+        return step
+
+    def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        self.writer.close(end.record(), t_ns=int(end.cell_time_s * 1e9))
+        self.writer = self.events.writer = None
+        return end
+
+    def counters(self) -> dict:
+        return {"mcap_steps": self.steps}
+

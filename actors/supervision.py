@@ -1,0 +1,102 @@
+"""The actor's side of supervision: what the operator sees, and who commands each step.
+
+Before every step the actor publishes what a person at the cell sees (`state/<actor>`),
+takes the operator's messages at the step boundary (`AuthorityGate`) and says who acts.
+In lockstep (simulation) it waits for the operator's reply to every state; in realtime
+it waits for the control tick, and a takeover or E-stop preempts the wait. Between
+episodes a latched E-stop holds the cell until the safety operator clears it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from hil.actors.authority import AuthorityGate
+from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepStart
+from hil.cell.layout import STATE_DIM, wrist_force_n
+from hil.cell.protocol import Cell
+from hil.config import OperatorConfig
+from hil.keys import Keys
+from hil.messages import ActorState
+
+__all__ = ["OperatorLink"]
+
+
+class OperatorLink(ActorHook):
+    RANK = {"begin": 10, "before": 30, "end": 20}  # the E-stop wait comes before the reset
+
+    def __init__(self, actor_id: str, gate: AuthorityGate, cfg: OperatorConfig, transport, keys: Keys,
+                 events: Events, cell: Cell | None, period_s: float, halted: Callable[[], bool] = lambda: False,
+                 clock: Callable[[], float] = time.monotonic, service: Callable[[], None] = lambda: None) -> None:
+        self.id, self.gate, self.cfg, self.transport, self.keys = actor_id, gate, cfg, transport, keys
+        self.events, self.cell, self.period_s, self.halted, self.clock = events, cell, period_s, halted, clock
+        self.service = service  # keeps acks and heartbeats flowing while the E-stop holds
+
+    # -- as an actor hook -----------------------------------------------------------------------
+    def begin(self, start: EpisodeStart) -> EpisodeStart:
+        if self.gate.estop and not self._wait_estop_clear(start.episode):
+            return replace(start, halted=True)
+        return start
+
+    def before(self, step: StepStart) -> StepStart:
+        authority, action = self._listen(step)
+        return replace(step, authority=authority, operator_action=action)
+
+    def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        self.gate.at(end.episode, end.steps, end.cell_time_s)
+        self.gate.end_episode()
+        self.events.emit(self.gate.drain_records())
+        if self.gate.estop and not end.halted and not self._wait_estop_clear(end.episode + 1):
+            return replace(end, halted=True)  # never cleared: the cell stays held, no reset runs
+        return end
+
+    # -- the operator side ----------------------------------------------------------------------
+    def _listen(self, step: StepStart) -> tuple[str, np.ndarray | None]:
+        """Show the operator this state, take its messages at the step boundary, say who acts."""
+        gate, t = self.gate, step.t
+        gate.at(step.episode, t, t * self.period_s)
+        self._publish_state(step.episode, t, step.state, step.base.phase, step.frames)
+        if self.cfg.lockstep:
+            gate.wait_reply(t, self.cfg.reply_timeout_s,
+                            lambda: self._publish_state(step.episode, t, step.state, step.base.phase, step.frames))
+        else:
+            # Realtime: wait for the tick, but a takeover or E-stop preempts the wait, so the
+            # operator's first command goes out without waiting out the policy's period.
+            while self.clock() < step.next_tick:
+                if gate.poll(block_s=max(0.0, min(0.01, step.next_tick - self.clock()))):
+                    if gate.holder == "operator":
+                        gate.poll(block_s=0.01)  # the operator's first command follows its takeover
+                    break
+        gate.poll()
+        authority, action = gate.command()
+        self.events.emit(gate.drain_records())
+        return authority, action
+
+    def _publish_state(self, episode: int, t: int, state: np.ndarray, phase: str,
+                       frames: dict[str, np.ndarray]) -> None:
+        gate = self.gate
+        true_state = self.cell.true_state() if self.cell is not None else state
+        authority = "estop" if gate.estop else gate.holder
+        msg = ActorState(self.id, episode, t, phase, authority, gate.estop, wrist_force_n(state), time.time(),
+                         state, true_state, frames)
+        self.transport.publish(self.keys.state(self.id), msg.to_bytes())
+
+    def _wait_estop_clear(self, episode: int) -> bool:
+        """Between episodes under a latched E-stop: keep showing the state until the safety
+        operator clears it (True) or the wait runs out (False: the actor halts)."""
+        deadline = self.clock() + self.cfg.estop_wait_s
+        state = np.zeros(STATE_DIM, np.float32)  # no episode running: nothing to show but the E-stop
+        while self.gate.estop and self.clock() < deadline and not self.halted():
+            self.gate.at(episode, 0, 0.0)
+            self._publish_state(episode, -1, state, "estop", {})
+            self.gate.poll(block_s=0.05)
+            self.service()
+        self.events.emit(self.gate.drain_records(), record=False)
+        return not self.gate.estop
+
+    def counters(self) -> dict:
+        return {"operator": dict(self.gate.counts), "operator_rejected": dict(self.gate.rejections.counts)}
