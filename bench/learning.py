@@ -68,7 +68,7 @@ def run_nominal(cfg, seeds: int, episodes: int) -> list[dict]:
 
 def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out: Path, seeds: range, steps: int,
                       episodes: int, reuse: bool = False) -> list[dict]:
-    from hil.block import run_block
+    from hil.app.block import run_block
 
     from hil.budgets.card import DEFAULT_CARD
 

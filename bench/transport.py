@@ -30,7 +30,7 @@ from pathlib import Path
 import hil  # noqa: F401
 import numpy as np
 
-from hil.block import free_ports
+from hil.transport import free_ports
 from hil.config import TransportConfig
 from hil.keys import Keys
 from hil.messages import CheckpointMessage, TransitionBatch

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.config import ConfigError, from_dict, to_dict
+from hil.config import from_dict, read_toml, to_dict
 
 __all__ = ["Thresholds", "DeltaVWeights", "Budget", "METER_UNITS", "ExperimentCard", "load_card", "card_hash", "DEFAULT_CARD"]
 
@@ -83,14 +82,7 @@ class ExperimentCard:
 
 
 def load_card(path: str | Path) -> ExperimentCard:
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"experiment card not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    return from_dict(ExperimentCard, data, "card")
+    return from_dict(ExperimentCard, read_toml(path, "experiment card"), "card")
 
 
 def card_hash(card: ExperimentCard) -> str:

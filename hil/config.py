@@ -44,6 +44,7 @@ __all__ = [
     "from_dict",
     "to_dict",
     "load_config",
+    "read_toml",
     "apply_overrides",
     "config_hash",
     "to_toml",
@@ -451,17 +452,20 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     return out
 
 
+def read_toml(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """The TOML table of a file; ConfigError when it is missing or not TOML."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} not found: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> HilConfig:
     """Read a TOML config (or the defaults when path is None) and apply overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    data: dict[str, Any] = read_toml(path) if path is not None else {}
     data = apply_overrides(data, overrides or [])
     return from_dict(HilConfig, data)
 

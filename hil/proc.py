@@ -24,7 +24,8 @@ __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
     """`--config FILE` and repeatable `--set KEY=VALUE`, as every block process takes them."""
-    p.add_argument("--config", type=Path, default=None, help="TOML config (the block's frozen config.toml)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML config file (default: built-in defaults; block processes read the frozen config.toml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config value, e.g. --set learner.utd=4 (repeatable)")
 

@@ -4,9 +4,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.records import count_mcap_steps
 from hil.config import load_config
-from hil.records import read_episode
+from hil.records import count_mcap_steps, read_episode
 from inproc import run_in_process_block
 
 
@@ -31,7 +30,7 @@ def test_in_process_block_counts_match_mcap_and_checkpoints_swap(tmp_path: Path)
     for f in (tmp_path / "actors" / "a1" / "episodes").glob("*.mcap"):
         versions.update(s["checkpoint_version"] for s in read_episode(f)[0])
     assert set(statuses[1]["swapped_versions"]) <= versions | {0}
-    assert (tmp_path / "learner" / "checkpoints").glob("policy-*.safetensors")
+    assert list((tmp_path / "learner" / "checkpoints").glob("policy-*.safetensors"))
 
 
 def test_residual_zero_reproduces_the_nominal_skill_exactly(tmp_path: Path):

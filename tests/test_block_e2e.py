@@ -10,10 +10,11 @@ import time
 
 import pytest
 
-from hil.block import free_ports
+from hil.transport import free_ports
 from hil.records import count_mcap_steps
 from hil.config import TransportConfig, load_config, to_toml
 from hil.keys import Keys
+from hil.messages import Halt
 from hil.transport import ZenohTransport
 
 SMALL = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
@@ -23,7 +24,7 @@ ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 
 
 def _hil(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "hil.app.cli", *args], capture_output=True, text=True,
                           timeout=timeout, env=ENV)
 
 
@@ -96,7 +97,7 @@ def test_killing_the_learner_mid_block_loses_nothing(tmp_path):
         learner = _spawn(learner_args, tmp_path / "learner2.log")
         for a in actors:
             assert a.wait(timeout=300) == 0, (tmp_path / "a0.log").read_text()[-2000:]
-        me.publish(Keys("killtest").halt, b"complete")
+        me.publish(Keys("killtest").halt, Halt("launcher", "complete").to_bytes())
         assert learner.wait(timeout=120) == 0
     finally:
         for p in [learner, *actors]:
@@ -121,7 +122,7 @@ def _processes_under(folder) -> list[int]:
                 cmd = open(f"/proc/{proc}/cmdline", "rb").read().replace(b"\0", b" ").decode()
             except OSError:
                 continue
-            if str(folder) in cmd and "hil.cli" not in cmd:
+            if str(folder) in cmd and "hil.app.cli" not in cmd:
                 pids.append(int(proc))
     return pids
 
@@ -130,7 +131,7 @@ def _processes_under(folder) -> list[int]:
 def test_sigterm_to_the_launcher_stops_every_block_process(tmp_path):
     out = tmp_path / "block"
     sets = [x for s in SMALL + ["block.total_env_steps=200000"] for x in ("--set", s)]
-    launcher = subprocess.Popen([sys.executable, "-m", "hil.cli", "block", "run", "--out", str(out), *sets],
+    launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), *sets],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
     try:
         deadline = time.time() + 180

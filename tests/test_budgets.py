@@ -43,7 +43,7 @@ def _write_card(path: Path, **changes) -> Path:
 
 @pytest.mark.slow
 def test_no_rl_early_when_the_baseline_meets_its_kpis(tmp_path: Path):
-    from hil.block import run_block
+    from hil.app.block import run_block
 
     card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', eval_episodes=10)
     result = run_block(None, tmp_path / "run", [], echo=lambda *a: None, card_path=card)
@@ -57,8 +57,8 @@ def test_no_rl_early_when_the_baseline_meets_its_kpis(tmp_path: Path):
 
 @pytest.mark.slow
 def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp_path: Path):
-    from hil.block import run_block
-    from hil.cli import main
+    from hil.app.block import run_block
+    from hil.app.cli import main
 
     card = _write_card(tmp_path / "card.toml", eval_episodes=4)
     # residual on the skill: on tight-offset the supervisor takes over in about half the episodes
@@ -91,7 +91,7 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
 
 @pytest.mark.slow
 def test_a_keeper_halt_over_zenoh_stops_the_block_and_the_report_says_why(tmp_path: Path):
-    from hil.block import run_block
+    from hil.app.block import run_block
 
     card = _write_card(tmp_path / "card.toml", eval_episodes=2, env_steps=250)
     overrides = ["block.total_env_steps=2000", "block.actors=2", "learner.warmup_transitions=50",
@@ -107,7 +107,7 @@ def test_a_keeper_halt_over_zenoh_stops_the_block_and_the_report_says_why(tmp_pa
 
 @pytest.mark.slow
 def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
-    from hil.block import BlockError, run_block
+    from hil.app.block import BlockError, run_block
 
     card = _write_card(tmp_path / "card.toml", eval_episodes=2)
     overrides = ["block.total_env_steps=400", "block.actors=1", "learner.warmup_transitions=50",
@@ -130,7 +130,7 @@ def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
 def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_non_inferiority(tmp_path: Path):
     from dataclasses import replace
 
-    from hil.block import run_block
+    from hil.app.block import run_block
     from hil.budgets.report import build_report
     from hil.policy import PolicyNet, save_policy
 

@@ -8,16 +8,33 @@ import pytest
 
 def _hil(*args, timeout=300):
     env = {**os.environ, "PYTHONSAFEPATH": "1"}  # the repo root's operator/ must not shadow the stdlib
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout,
+    return subprocess.run([sys.executable, "-m", "hil.app.cli", *args], capture_output=True, text=True, timeout=timeout,
                           env=env)
 
 
-def test_help_names_every_subcommand():
-    out = _hil("--help").stdout
-    assert "cell check" in out and "cell slices" in out
-    check_help = _hil("cell", "check", "--help").stdout
-    for flag in ("--episodes", "--json", "--slices", "--set"):
-        assert flag in check_help
+# Every subcommand, with flags its --help must explain.
+SUBCOMMANDS = {
+    ("block", "run"): ("--card", "--out", "--set", "--viz"), ("report",): ("--viz",),
+    ("demos", "record"): ("--episodes", "--out", "--seed", "--keep-failures"), ("bc", "train"): ("--demos", "--epochs"),
+    ("eval",): ("--slices", "--episodes", "--json"), ("cell", "check"): ("--episodes", "--json", "--slices", "--set"),
+    ("cell", "slices"): ("--config",), ("reward", "collect"): ("--out", "--slices"),
+    ("reward", "train"): ("--data", "--out", "--exclude"), ("reward", "challenge"): ("--episodes", "--set-file"),
+    ("actor",): ("--id", "--steps", "--seed"), ("learner",): ("--out",), ("operator",): ("--mode", "--actor", "--script"),
+}
+
+
+def test_help_names_every_subcommand_and_each_explains_its_flags():
+    from hil.app.cli import build_parser
+
+    top = _hil("--help").stdout
+    parser_commands = set(build_parser()._subparsers._group_actions[0].choices)
+    assert parser_commands == {words[0] for words in SUBCOMMANDS}  # a new subcommand must be listed here
+    for words, flags in SUBCOMMANDS.items():
+        assert " ".join(words) in top, words
+        r = _hil(*words, "--help")
+        assert r.returncode == 0, (words, r.stderr)
+        for flag in flags:
+            assert flag in r.stdout, (words, flag)
 
 
 @pytest.mark.slow
@@ -64,7 +81,7 @@ def test_subpackages_import_and_stdlib_operator_is_not_shadowed():
 def test_operator_help_lists_the_teleop_keys(capsys):
     import pytest
 
-    from hil.cli import main
+    from hil.app.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["operator", "--help"])

@@ -1,6 +1,8 @@
+import dataclasses
+
 import pytest
 
-from hil.config import CellConfig, ConfigError, HilConfig, config_hash, load_config
+from hil.config import CellConfig, ConfigError, HilConfig, config_hash, load_config, to_toml
 
 
 def test_defaults_load_and_hash_is_stable():
@@ -43,5 +45,17 @@ def test_missing_file_is_a_clear_error(tmp_path):
 
 
 def test_cell_config_is_frozen():
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         CellConfig().slice = "x"  # type: ignore[misc]
+
+
+def test_to_toml_round_trips_every_field(tmp_path):
+    """A frozen block config (to_toml) loads back to the same config and hash, overrides included."""
+    cfg = load_config(overrides=["cell.slice=tight-offset", "actor.mode=residual", "learner.hidden=[64, 32]",
+                                 "cell.cameras.names=['front', 'wrist']", "resets.schedule=['3:jam']",
+                                 "transport.connect=['tcp/127.0.0.1:7447']", "block.baseline=bc.safetensors"])
+    p = tmp_path / "frozen.toml"
+    p.write_text(to_toml(cfg))
+    again = load_config(p)
+    assert again == cfg and config_hash(again) == config_hash(cfg)
+    assert again != HilConfig()  # the overrides survived the round trip

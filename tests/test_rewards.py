@@ -77,7 +77,7 @@ def test_the_challenge_set_admits_the_good_classifier_and_rejects_the_weak_one(c
 
 @pytest.mark.slow
 def test_a_block_refuses_an_unadmitted_or_changed_classifier(classifiers, tmp_path):
-    from hil.block import BlockError, run_block
+    from hil.app.block import BlockError, run_block
 
     with pytest.raises(BlockError, match="refused.*not admitted"):
         run_block(None, tmp_path / "b1", [f"reward.classifier={classifiers['paths']['weak']}"])

@@ -27,9 +27,12 @@ def test_newest_wins_and_stale_ones_are_counted():
 def test_nothing_changes_between_step_boundaries():
     slot = PolicySlot(25, 4, 1 << 20)
     slot.inbox.put(("k", _msg(1)))
-    assert slot.policy is None  # arrival alone swaps nothing
-    slot.swap_if_newer()
-    assert slot.policy is not None and slot.policy.act(np.zeros(25, np.float32)).shape == (4,)
+    assert slot.swap_if_newer() and slot.version == 1
+    first = slot.policy
+    slot.inbox.put(("k", _msg(2)))
+    assert slot.policy is first and slot.version == 1  # arrival alone swaps nothing
+    assert slot.swap_if_newer() and slot.policy is not first and slot.version == 2
+    assert slot.policy.act(np.zeros(25, np.float32)).shape == (4,)
 
 
 def test_malformed_and_mismatched_checkpoints_are_rejected():

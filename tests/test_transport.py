@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from hil.block import free_ports
+from hil.transport import free_ports
 from hil.config import TransportConfig
 from hil.keys import Keys
 from hil.transport import Bus, ZenohTransport, key_matches

@@ -393,6 +393,9 @@ class InsertionCellEnv(gym.Env):
 
     def shift_cameras(self, offsets_m: np.ndarray) -> None:
         self.model.cam_pos[:] = self._cam_pos0 + np.asarray(offsets_m).reshape(self._cam_pos0.shape)
+        # Camera poses in `data` are derived at the next step; recompute them now so that a
+        # frame captured before it already sees the move.
+        mujoco.mj_camlight(self.model, self.data)
 
     def scale_lights(self, scale: float) -> None:
         self.model.light_diffuse[:] = np.clip(self._light0 * scale, 0, 1)

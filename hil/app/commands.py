@@ -1,4 +1,4 @@
-"""Handlers of the block, demo, BC, eval and process subcommands of `hil` (see hil/cli.py)."""
+"""Handlers of the block, report, demo, BC, eval and process subcommands of `hil` (see hil/app/cli.py)."""
 
 from __future__ import annotations
 
@@ -8,21 +8,13 @@ import sys
 import time
 from pathlib import Path
 
+from hil.app.console import progress
+
 __all__ = ["add_commands"]
 
 
-def _progress(label: str):
-    def show(i: int, n: int, *extra) -> None:
-        if sys.stderr.isatty():
-            print(f"\r  {label} {i}/{n} {extra if extra else ''}", end="\n" if i == n else "", file=sys.stderr,
-                  flush=True)
-        elif i == n or i % 10 == 0:
-            print(f"  {label} {i}/{n}", file=sys.stderr, flush=True)
-    return show
-
-
 def _block_run(args) -> int:
-    from hil.block import BlockError, run_block
+    from hil.app.block import BlockError, run_block
 
     out = args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
     try:
@@ -62,7 +54,7 @@ def _demos_record(args) -> int:
 
     cfg = load_config(args.config, args.overrides)
     kept = record_demos(cfg, args.out, args.episodes, only_success=not args.keep_failures, seed=args.seed,
-                        progress=_progress("demos"))
+                        progress=progress("demos"))
     print(f"recorded {kept} demo episodes on slice {cfg.cell.slice} to {args.out}")
     return 0
 
@@ -71,7 +63,7 @@ def _bc_train(args) -> int:
     from hil.learner.bc import BCConfig, train_bc
 
     manifest = train_bc(args.demos, args.out, BCConfig(epochs=args.epochs, seed=args.seed),
-                        progress=_progress("epoch"))
+                        progress=progress("epoch"))
     m = manifest["metrics"]
     print(f"BC policy {args.out}: {m['transitions']} transitions from {m['episodes']} episodes, "
           f"val MSE {m['val_mse']:.4f}, data {manifest['data_hash'][:12]}")
@@ -85,7 +77,7 @@ def _eval(args) -> int:
     cfg = load_config(args.config, args.overrides)
     rows = []
     for name in [s.strip() for s in args.slices.split(",") if s.strip()]:
-        r = evaluate(cfg, args.checkpoint, name, args.episodes, progress=_progress(name))
+        r = evaluate(cfg, args.checkpoint, name, args.episodes, progress=progress(name))
         rows.append(r)
     print(f"{'slice':<16} {'success':>8} {'95% CI':>15} {'steps':>6}  policy: {args.checkpoint or 'nominal skill'}")
     for r in rows:
@@ -167,7 +159,7 @@ def add_commands(sub, add_config_args) -> None:
     learner = sub.add_parser("learner", help="the learner process (started by `hil block run`)", add_help=False)
     learner.set_defaults(handler=lambda a: __import__("hil.learner.process", fromlist=["main"]).main(a.rest))
     learner.add_argument("rest", nargs=argparse.REMAINDER)
-    from hil.rewards.commands import add_reward_commands
+    from hil.app.reward_commands import add_reward_commands
 
     add_reward_commands(sub, add_config_args)
     op = sub.add_parser("operator", help="attach a supervisor (scripted, teleop, stub) to an actor", add_help=False)

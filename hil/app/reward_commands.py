@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
+
+from hil.app.console import progress
 
 __all__ = ["add_reward_commands"]
 
 
 def _progress(label: str):
-    def show(i: int, n: int, *extra) -> None:
-        tail = f"  loss {extra[0]:.4f}" if extra else ""
-        print(f"\r  {label} {i}/{n}{tail}", end="\n" if i == n else "", file=sys.stderr, flush=True)
-    return show
+    return progress(label, lambda extra: f"  loss {extra[0]:.4f}")
 
 
 def _collect(args) -> int:

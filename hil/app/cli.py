@@ -13,13 +13,9 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from hil.proc import add_config_arguments as _add_config_args
+
 __all__ = ["main", "build_parser"]
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="TOML config file (default: built-in defaults)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one config field, e.g. --set cell.max_episode_steps=120 (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    from hil.commands import add_commands
+    from hil.app.commands import add_commands
 
     add_commands(sub, _add_config_args)
     cell = sub.add_parser("cell", help="the MuJoCo insertion cell (hil/InsertionCell-v0)",

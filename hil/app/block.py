@@ -1,0 +1,47 @@
+"""`hil block run CONFIG --out DIR`: a block as a pipeline of stages (`hil.app.stages`).
+
+Output: DIR/card.toml + card.sha256 (frozen), DIR/eval/baseline/, DIR/config.toml (frozen)
+and config.sha256, DIR/demos/ (when the block records its own), DIR/logs/,
+DIR/actors/<id>/episodes/*.mcap + status.json, DIR/learner/, DIR/keeper/,
+DIR/eval/candidate/, DIR/summary.json, DIR/report/.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hil.app import stages
+from hil.app.processes import BlockError
+from hil.config import load_config
+
+__all__ = ["BlockError", "run_block", "STAGES"]
+
+# The block, in order. A new stage is one entry here (DESIGN §11).
+STAGES = (
+    stages.freeze_card,  # prepare
+    stages.evaluate_baseline,  # the NO_RL exit when the baseline meets the KPI
+    stages.admit_classifier,
+    stages.record_demos,
+    stages.freeze_config,
+    stages.train,  # processes, supervision, halt
+    stages.select_candidate,  # evaluate
+    stages.evaluate_candidate,
+    stages.summarise,  # report
+    stages.check_card_unchanged,
+    stages.report,
+    stages.visualise,
+)
+
+
+def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print,
+              card_path: Path | None = None, viz: str | None = None) -> dict:
+    """Run every stage of a block; returns the summary with the verdict and the report's path."""
+    from hil.budgets.card import DEFAULT_CARD
+
+    state = stages.BlockState(load_config(config, overrides or []), Path(out), Path(card_path or DEFAULT_CARD),
+                              echo, viz)
+    for stage in STAGES:
+        state = stage(state)
+        if state.finished:
+            break
+    return state.result()

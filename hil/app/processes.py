@@ -1,0 +1,217 @@
+"""The block's processes: start the learner, keeper, operators and actors on one zenoh
+session config, watch them, stop them.
+
+Each process is `python -m <module>` in a session of its own, with its log in
+DIR/logs/. The launcher is a peer on the same loopback mesh: it hears every heartbeat
+and the keeper's halt. SIGINT and SIGTERM stop the block like a dead process would:
+every child is stopped and its records are closed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from hil.codec import Rejections
+from hil.config import HilConfig
+from hil.inbox import HaltListener, Inbox
+from hil.keys import Keys
+from hil.messages import Halt, Heartbeat
+from hil.transport import ZenohTransport, free_ports, loopback_endpoints
+
+__all__ = ["BlockError", "BlockProcesses"]
+
+_REFUSED_LIMIT = 20  # batches refused for their reward version, with none accepted: the block cannot learn
+
+
+class BlockError(RuntimeError):
+    """A block that could not complete: a process died, timed out, or was interrupted."""
+
+
+@dataclass
+class _Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log.read_text().splitlines()[-n:])
+        except OSError:
+            return ""
+
+    def died(self) -> bool:
+        return self.popen.poll() is not None and self.popen.returncode != 0
+
+
+class BlockProcesses:
+    """`start()`, then `watch()` until every actor is done, then `finish()`; `stop()` on error.
+    Use as a context manager: signals are caught inside it and the launcher's link closed after."""
+
+    def __init__(self, cfg: HilConfig, out: Path, frozen_config: Path, echo: Callable[[str], None] = print) -> None:
+        self.cfg, self.out, self.frozen, self.echo = cfg, Path(out), Path(frozen_config), echo
+        n = cfg.block.actors
+        self.actors = [f"a{i}" for i in range(n)]
+        self.operators = [] if cfg.operator.mode == "none" else [f"op-{a}" for a in self.actors]
+        names = ["learner", "launcher", "keeper", *self.actors, *self.operators]
+        self.endpoints = dict(zip(names, loopback_endpoints(free_ports(len(names)))))
+        self.keys = Keys(cfg.transport.block)
+        self.procs: dict[str, _Proc] = {}
+        self.beats: dict[str, dict] = {}
+        self.interrupted = False
+        self.halt_reason = "complete: env-step quota reached"
+        self.t0 = time.monotonic()
+
+    def __enter__(self) -> "BlockProcesses":
+        ep = self.endpoints
+        self.link = ZenohTransport(replace(self.cfg.transport, listen=(ep["launcher"],),
+                                           connect=tuple(v for k, v in ep.items() if k != "launcher")))
+        rejections = Rejections("launcher")
+        self.health = Inbox(Heartbeat.from_bytes, rejections).subscribe(self.link, self.keys.all_health)
+        self.halts = HaltListener(self.link, self.keys, rejections)
+        # SIGTERM (kill, timeout, a scheduler) stops the block like Ctrl-C: the processes run in
+        # their own sessions, so a launcher that just died would leave them running.
+        self._old = {sig: signal.signal(sig, lambda s, f: setattr(self, "interrupted", True))
+                     for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.stop()
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self.link.close()
+
+    # -- start ----------------------------------------------------------------------------------
+    def _transport_args(self, name: str) -> list[str]:
+        ep = self.endpoints
+        others = [v for k, v in ep.items() if k != name]
+        return ["--set", f"transport.listen={json.dumps([ep[name]])}", "--set", f"transport.connect={json.dumps(others)}"]
+
+    def _spawn(self, name: str, args: list[str]) -> None:
+        env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1"}
+        log = self.out / "logs" / f"{name}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "w") as f:
+            popen = subprocess.Popen([sys.executable, "-m", *args, "--config", str(self.frozen),
+                                      *self._transport_args(name)], stdout=f, stderr=subprocess.STDOUT, env=env,
+                                     start_new_session=True)
+        self.procs[name] = _Proc(name, popen, log)
+
+    def _await_beats(self, names: list[str], what: str) -> None:
+        timeout = self.cfg.block.startup_timeout_s
+        while not all(p in self.beats for p in names):
+            self.read_health()
+            for name in names:
+                if self.procs[name].popen.poll() is not None:
+                    raise BlockError(f"{name} exited with code {self.procs[name].popen.returncode} during start-up:\n"
+                                     f"{self.procs[name].tail()}")
+            if time.monotonic() - self.t0 > timeout:
+                raise BlockError(f"{what} sent no heartbeat within {timeout:.0f} s")
+            if self.interrupted:
+                raise BlockError("interrupted")
+            time.sleep(0.05)
+
+    def start(self) -> None:
+        cfg, out = self.cfg, self.out
+        self._spawn("learner", ["hil.learner", "--out", str(out / "learner")])
+        self._await_beats(["learner"], "learner")
+        self._spawn("keeper", ["hil.budgets.keeper", "--card", str(out / "card.toml"), "--out", str(out / "keeper")])
+        for op in self.operators:  # before the actors, so that no state goes unanswered
+            self._spawn(op, ["hil.operator.process", "--mode", cfg.operator.mode, "--actor", op[3:],
+                             "--out", str(out / "operators" / op[3:])])
+        self._await_beats(["keeper", *self.operators], "keeper/operators")
+        quota = -(-cfg.block.total_env_steps // len(self.actors))
+        for i, aid in enumerate(self.actors):
+            self._spawn(aid, ["hil.actors", "--id", aid, "--out", str(out / "actors" / aid), "--steps", str(quota),
+                              "--seed", str(cfg.block.seed * 1000 + i)])
+        self.echo(f"block {cfg.transport.block}: learner + {len(self.actors)} actors"
+                  + (f" + {cfg.operator.mode} operator per actor" if self.operators else "")
+                  + f", {cfg.block.total_env_steps} env steps on {cfg.cell.slice} ({cfg.actor.mode} mode), "
+                    f"output in {out}")
+
+    # -- watch ----------------------------------------------------------------------------------
+    def read_health(self) -> None:
+        for hb in self.health.drain():
+            self.beats[hb.proc] = hb.counters
+
+    def _check(self) -> bool:
+        """Raise BlockError for a dead process or a block that cannot learn; True when all actors are done."""
+        if self.interrupted:
+            raise BlockError("interrupted (Ctrl-C or SIGTERM): processes stopped, records closed")
+        for name in ("keeper", *self.operators, *self.actors):
+            if self.procs[name].died():
+                raise BlockError(f"{name} exited with code {self.procs[name].popen.returncode}:\n"
+                                 f"{self.procs[name].tail()}")
+        learner = self.procs["learner"]
+        if learner.popen.poll() is not None:
+            raise BlockError(f"learner exited with code {learner.popen.returncode} mid-block:\n{learner.tail()}")
+        beat = self.beats.get("learner", {})
+        refused = beat.get("rejected", {}).get("reward_version", 0)
+        if refused >= _REFUSED_LIMIT and beat.get("received", 0) == 0:
+            # Nothing would ever be learned: actors and learner disagree on the reward.
+            raise BlockError(f"the learner refused all {refused} batches so far for their reward version "
+                             f"(learner: {beat.get('reward_version', '?')}); actors and learner must run "
+                             f"the same code and config — see {learner.log}")
+        return all(self.procs[a].popen.poll() is not None for a in self.actors)
+
+    def watch(self) -> str:
+        """Until every actor has finished: progress every 2 s, the keeper's halt noted. Returns the halt reason."""
+        last_print = 0.0
+        while True:
+            self.read_health()
+            for h in self.halts.poll():
+                if h.by == "keeper" and not self.halt_reason.startswith("halted"):
+                    self.halt_reason = f"halted by the keeper: {h.reason}"
+                    self.echo(f"  HALT: {h.reason}; actors finish their step, hold and close their records")
+            if self._check():
+                return self.halt_reason
+            now = time.monotonic()
+            if now - last_print > 2.0:
+                last_print = now
+                self._progress(now)
+            time.sleep(0.1)
+
+    def _progress(self, now: float) -> None:
+        total = {k: sum(self.beats.get(a, {}).get(k, 0) for a in self.actors)
+                 for k in ("sent_transitions", "episodes", "successes")}
+        lb = self.beats.get("learner", {})
+        self.echo(f"  {now - self.t0:6.1f} s  steps {total['sent_transitions']:>6}/{self.cfg.block.total_env_steps}  "
+                  f"episodes {total['episodes']:>4} (success {total['successes']}/{total['episodes']})  learner: "
+                  f"received {lb.get('received', 0)} updates {lb.get('updates', 0)} v{lb.get('version', 0)}")
+
+    # -- stop -----------------------------------------------------------------------------------
+    def finish(self) -> float:
+        """The launcher's halt: the learner writes its final checkpoint; the rest leave. Returns wall-clock s."""
+        self.link.publish(self.keys.halt, Halt("launcher", "complete").to_bytes())
+        learner = self.procs["learner"]
+        try:
+            learner.popen.wait(timeout=120)
+        except subprocess.TimeoutExpired as exc:
+            raise BlockError("learner did not finish its final checkpoint within 120 s") from exc
+        if learner.popen.returncode != 0:
+            raise BlockError(f"learner exited with code {learner.popen.returncode}:\n{learner.tail()}")
+        for name in ("keeper", *self.operators):
+            try:
+                self.procs[name].popen.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.procs[name].popen.terminate()
+        return time.monotonic() - self.t0
+
+    def stop(self, sig=signal.SIGTERM, grace_s: float = 20.0) -> None:
+        for p in self.procs.values():
+            if p.popen.poll() is None:
+                p.popen.send_signal(sig)
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.popen.kill()

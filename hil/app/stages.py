@@ -1,0 +1,235 @@
+"""The stages of a block (DESIGN §11), each a function `BlockState → BlockState`.
+
+    prepare   freeze_card, evaluate_baseline (the NO_RL exit), admit_classifier,
+              record_demos, freeze_config
+    train     train: the processes, supervision, the halt
+    evaluate  select_candidate (validation seeds), evaluate_candidate (evaluation seeds)
+    report    summarise, check_card_unchanged, report, visualise
+
+A stage reads what earlier stages put in the state and adds its own typed result; a
+stage that ends the block early sets `finished`. `hil.app.block.STAGES` lists them in order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+from hil.app.processes import BlockError, BlockProcesses
+from hil.config import ConfigError, HilConfig, config_hash, to_toml
+
+__all__ = ["BlockState", "freeze_card", "evaluate_baseline", "admit_classifier", "record_demos", "freeze_config",
+           "train", "select_candidate", "evaluate_candidate", "summarise", "check_card_unchanged", "report",
+           "visualise", "VALIDATION_SEED0"]
+
+VALIDATION_SEED0 = 70_000  # selection seeds: disjoint from the evaluation seeds (50 000 + i)
+
+
+@dataclass(frozen=True)
+class BlockState:
+    """What the block knows so far. Filled stage by stage; never mutated in place."""
+
+    cfg: HilConfig
+    out: Path
+    card_path: Path
+    echo: Callable[[str], None] = print
+    viz: str | None = None
+    card: object = None  # hil.budgets.card.ExperimentCard, frozen
+    card_file_sha: str = ""  # SHA-256 of the card file's bytes at the freeze
+    baseline: object = None  # hil.stats.SuccessRow on the failure slice
+    frozen_config: Path | None = None
+    halt_reason: str = ""
+    wall_s: float = 0.0
+    candidate_file: str = ""
+    selection: tuple = ()  # ({"checkpoint", "validation_success"}, ...)
+    candidate: object = None  # SuccessRow of the candidate on the evaluation seeds
+    summary: dict | None = None
+    report: dict | None = None
+    report_path: Path | None = None
+    finished: bool = False  # a stage ended the block (NO_RL before training)
+
+    def result(self) -> dict:
+        """What `run_block` returns: the summary, the verdict and the report's path."""
+        return {**(self.summary or {}), "verdict": self.report["verdict"], "report": str(self.report_path)}
+
+
+def _file_sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# -- prepare --------------------------------------------------------------------------------------
+def freeze_card(s: BlockState) -> BlockState:
+    """Refuse a finished --out; freeze the card (copy + hash); the card rules slice, baseline, size."""
+    from hil.budgets.card import card_hash, load_card
+
+    try:
+        card = load_card(s.card_path)
+    except ConfigError as exc:
+        raise BlockError(str(exc)) from exc
+    if (s.out / "summary.json").exists() or (s.out / "report").exists():
+        raise BlockError(f"{s.out} already holds a finished block; choose another --out (runs are never overwritten)")
+    s.out.mkdir(parents=True, exist_ok=True)
+    sha = _file_sha(s.card_path)
+    (s.out / "card.toml").write_bytes(s.card_path.read_bytes())
+    (s.out / "card.sha256").write_text(card_hash(card) + "\n")
+    cfg = s.cfg
+    for field_name, mine, theirs in (("cell.slice", cfg.cell.slice, card.failure_slice),
+                                     ("block.baseline", cfg.block.baseline, card.baseline),
+                                     ("block.eval_episodes", cfg.block.eval_episodes, card.eval_episodes)):
+        if mine != theirs:
+            s.echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
+    cfg = replace(cfg, cell=replace(cfg.cell, slice=card.failure_slice),
+                  block=replace(cfg.block, baseline=card.baseline, eval_episodes=card.eval_episodes))
+    return replace(s, cfg=cfg, card=card, card_file_sha=sha)
+
+
+def evaluate_baseline(s: BlockState) -> BlockState:
+    """The baseline on the failure slice; if it already meets the KPI: NO_RL, no training budget spent."""
+    from hil.actors.evaluate import evaluate
+    from hil.budgets.card import card_hash
+    from hil.budgets.report import build_report, write_report
+
+    card = s.card
+    s.echo(f"card {card.id} v{card.version} ({card_hash(card)[:12]}): evaluating the baseline on "
+           f"{card.failure_slice} ({card.eval_episodes} episodes) ...")
+    baseline = evaluate(s.cfg, card.baseline, card.failure_slice, card.eval_episodes,
+                        out_dir=s.out / "eval" / "baseline")
+    s.echo(f"baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}] "
+           f"(KPI {card.thresholds.kpi_success:.2f})")
+    s = replace(s, baseline=baseline)
+    if baseline.rate < card.thresholds.kpi_success:
+        return s
+    s.echo("the baseline meets the card's KPI: NO_RL, no interaction budget spent on training")
+    rep = build_report(s.out, card, None, "no_rl: the baseline meets the KPI before training",
+                       1.0 / s.cfg.cell.control_hz, card_hash(card))
+    path = write_report(s.out, rep)
+    s.echo(f"verdict {rep['verdict']}\nreport: {path}")
+    return replace(s, report=rep, report_path=path, finished=True)
+
+
+def admit_classifier(s: BlockState) -> BlockState:
+    """Refuse a classifier the challenge set did not admit, before anything runs; render its cameras."""
+    cfg = s.cfg
+    if cfg.block.actors < 1:
+        raise BlockError("block.actors must be at least 1")
+    if not cfg.reward.classifier:
+        return s
+    from hil.rewards.challenge import AdmissionError, admission
+    from hil.rewards.frames import CAMERAS
+
+    try:
+        admission(Path(cfg.reward.classifier))
+    except AdmissionError as exc:
+        raise BlockError(f"reward classifier refused: {exc}") from exc
+    cameras = tuple(dict.fromkeys((*cfg.cell.cameras.names, *CAMERAS)))
+    return replace(s, cfg=replace(cfg, cell=replace(cfg.cell, cameras=replace(cfg.cell.cameras, names=cameras))))
+
+
+def record_demos(s: BlockState) -> BlockState:
+    """The block's own nominal-skill demos, unless the config names a folder of them."""
+    cfg = s.cfg
+    if cfg.block.demo_episodes <= 0 or cfg.block.demos:
+        return s
+    from hil.actors.evaluate import record_demos as record
+
+    s.echo(f"recording {cfg.block.demo_episodes} successful nominal-skill demos on {cfg.cell.slice} ...")
+    record(cfg, s.out / "demos", cfg.block.demo_episodes, only_success=True, seed=cfg.block.seed + 777)
+    return replace(s, cfg=replace(cfg, block=replace(cfg.block, demos=str(s.out / "demos"))))
+
+
+def freeze_config(s: BlockState) -> BlockState:
+    """A block id, the keeper on, and the config every process reads: DIR/config.toml + its hash."""
+    block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
+    cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id), block=replace(s.cfg.block, keeper=True))
+    frozen = s.out / "config.toml"
+    frozen.write_text(to_toml(cfg))
+    (s.out / "config.sha256").write_text(config_hash(cfg) + "\n")
+    return replace(s, cfg=cfg, frozen_config=frozen)
+
+
+# -- train ----------------------------------------------------------------------------------------
+def train(s: BlockState) -> BlockState:
+    """Learner, keeper, operators and actors as processes until the quota or a halt."""
+    with BlockProcesses(s.cfg, s.out, s.frozen_config, s.echo) as procs:
+        procs.start()
+        halt_reason = procs.watch()
+        wall = procs.finish()
+    return replace(s, halt_reason=halt_reason, wall_s=wall)
+
+
+# -- evaluate -------------------------------------------------------------------------------------
+def select_candidate(s: BlockState) -> BlockState:
+    """The best of `block.select_checkpoints` streamed checkpoints (evenly spaced, the final one
+    included) on `block.select_episodes` validation seeds; ties go to the later one. Late
+    checkpoints can be worse than earlier ones, so the final one is not taken on trust."""
+    from hil.actors.evaluate import evaluate
+
+    cfg = s.cfg
+    s.echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
+           f"({cfg.block.eval_episodes} episodes each) ...")
+    policies = sorted((s.out / "learner" / "checkpoints").glob("policy-*.safetensors"))
+    k = cfg.block.select_checkpoints
+    if not policies:
+        return s
+    if k <= 1 or len(policies) == 1:
+        return replace(s, candidate_file=str(policies[-1]))
+    idx = sorted({round(i * (len(policies) - 1) / (k - 1)) for i in range(k)})
+    rows = []
+    for i in idx:
+        r = evaluate(cfg, str(policies[i]), cfg.cell.slice, cfg.block.select_episodes, seed0=VALIDATION_SEED0)
+        rows.append({"checkpoint": str(policies[i]), "validation_success": r.rate})
+    best = max(range(len(rows)), key=lambda j: (rows[j]["validation_success"], j))
+    s.echo("checkpoint selection on validation seeds: " + ", ".join(
+        f"{Path(r['checkpoint']).stem.split('-')[1].lstrip('0')}→{r['validation_success']:.2f}" for r in rows)
+        + f"; candidate {Path(rows[best]['checkpoint']).name}")
+    return replace(s, candidate_file=rows[best]["checkpoint"], selection=tuple(rows))
+
+
+def evaluate_candidate(s: BlockState) -> BlockState:
+    """The candidate on the baseline's evaluation seeds (DIR/eval/candidate, scored blinded later)."""
+    from hil.actors.evaluate import evaluate
+
+    if not s.candidate_file:
+        return s
+    cfg = s.cfg
+    return replace(s, candidate=evaluate(cfg, s.candidate_file, cfg.cell.slice, cfg.block.eval_episodes,
+                                         out_dir=s.out / "eval" / "candidate"))
+
+
+# -- report ---------------------------------------------------------------------------------------
+def summarise(s: BlockState) -> BlockState:
+    from hil.app.summary import echo_summary, write_summary
+
+    summary = write_summary(s.cfg, s.out, s.wall_s, s.baseline, s.candidate, s.candidate_file, list(s.selection))
+    echo_summary(summary, s.out, s.echo)
+    return replace(s, summary=summary)
+
+
+def check_card_unchanged(s: BlockState) -> BlockState:
+    if _file_sha(s.card_path) != s.card_file_sha:
+        raise BlockError(f"the card {s.card_path} changed while the block ran: results kept in {s.out}, no report; "
+                         f"an edited card is a new version and needs a new block")
+    return s
+
+
+def report(s: BlockState) -> BlockState:
+    from hil.budgets.card import card_hash
+    from hil.budgets.report import build_report, write_report
+
+    rep = build_report(s.out, s.card, s.summary, s.halt_reason, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
+    path = write_report(s.out, rep)
+    s.echo(f"verdict {rep['verdict']}: " + "; ".join(rep["reasons"]))
+    return replace(s, report=rep, report_path=path)
+
+
+def visualise(s: BlockState) -> BlockState:
+    if s.viz:
+        from hil.budgets.viz import write_rerun
+
+        s.echo(f"rerun: {write_rerun(s.out, s.viz)}")
+    s.echo(f"report: {s.report_path}")
+    return s

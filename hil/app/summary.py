@@ -1,0 +1,119 @@
+"""The block's summary.json: transition counts sent / received / de-duplicated against the
+MCAP files, checkpoint versions, learner throughput, interventions, resets, reward, and the
+evaluator's success of the candidate beside the baseline. It reads the processes' status
+files and the records; it runs nothing (the evaluation stages did)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from hil.budgets.interventions import intervention_routing, intervention_table
+from hil.config import HilConfig
+from hil.records import count_mcap_steps
+from hil.resets.ledger import reset_ledger
+
+__all__ = ["write_summary", "echo_summary"]
+
+# status.json keys of an actor copied into the summary as they are (key in the summary ← in the status)
+_ACTOR_KEYS = {"sent_transitions": "sent_transitions", "sent_batches": "sent_batches",
+               "resent_batches": "resent_batches", "episodes": "episodes", "successes": "successes",
+               "swapped_versions": "swapped_versions", "stale_checkpoints": "stale_checkpoints",
+               "rejected": "rejected", "drained": "drained", "projection_counts": "projection_counts"}
+_ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "operator": ("operator", {}),
+                   "operator_rejected": ("operator_rejected", {}), "human_charges_s": ("human_charges", {}),
+                   "reward_version": ("reward_version", ""), "reward_events": ("reward_events", {}),
+                   "classifier_steps": ("classifier_steps", 0), "quarantined_steps": ("quarantined_steps", 0),
+                   "faults_injected": ("faults_injected", {}), "reset_violations": ("reset_violations", 0),
+                   "classifier_disagreement": ("classifier_disagreement", 0)}
+
+
+def _actors(out: Path) -> tuple[dict, list, list]:
+    """Per actor: its summary row; all episodes (for the intervention table); all reset rows."""
+    actors, episodes, resets = {}, [], []
+    for status_file in sorted((out / "actors").glob("*/status.json")):
+        st = json.loads(status_file.read_text())
+        steps, eps, closed = count_mcap_steps(status_file.parent / "episodes")
+        row = {k: st[src] for k, src in _ACTOR_KEYS.items()}
+        row.update(mcap_steps=steps, mcap_episodes=eps, mcap_closed=closed)
+        row.update({k: st.get(src, default) for k, (src, default) in _ACTOR_OPTIONAL.items()})
+        actors[status_file.parent.name] = row
+        resets.extend(st.get("resets", []))
+        for (so_far, takeovers, op_steps, length), (_, success) in zip(st.get("interventions", []),
+                                                                         st["episode_success"]):
+            episodes.append((so_far, takeovers, op_steps, length, success))
+    return actors, episodes, resets
+
+
+def _reward(cfg: HilConfig, learner: dict, actors: dict) -> dict:
+    a = actors.values()
+    return {"version": learner.get("reward_version", ""), "classifier": cfg.reward.classifier,
+            "actor_versions": sorted({x["reward_version"] for x in a}),
+            "classifier_disagreement_rate": (sum(x["classifier_disagreement"] for x in a)
+                                             / max(1, sum(x["classifier_steps"] for x in a))),
+            "events": {k: sum(x["reward_events"].get(k, 0) for x in a) for k in ("ambiguity_band", "episode_conflict")},
+            "refused_batches": learner["rejected"].get("reward_version", 0)}
+
+
+def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate, chosen: str,
+                  selection: list[dict]) -> dict:
+    """DIR/summary.json from the status files and records; `baseline`/`candidate` are SuccessRows."""
+    actors, episodes_table, reset_rows = _actors(out)
+    learner = json.loads((out / "learner" / "status.json").read_text())
+    policies = sorted((out / "learner" / "checkpoints").glob("policy-*.safetensors"))
+    mcap_total = sum(a["mcap_steps"] for a in actors.values())
+    estop_total = sum(a["estop_steps"] for a in actors.values())  # E-stop steps never go to replay
+    quarantined_total = sum(a["quarantined_steps"] for a in actors.values())  # nor do quarantined episodes
+    received = learner["received"]  # every accepted online transition, after de-duplication
+    summary = {
+        "block": cfg.transport.block, "operator_mode": cfg.operator.mode, "wall_clock_s": wall_s,
+        "cell_time_s": mcap_total / cfg.cell.control_hz,
+        "transitions": {"sent": sum(a["sent_transitions"] for a in actors.values()), "received_deduplicated": received,
+                        "duplicates_dropped": learner["duplicates"], "mcap_steps": mcap_total,
+                        "estop_steps": estop_total, "quarantined_steps": quarantined_total,
+                        "match": received == mcap_total - estop_total - quarantined_total},
+        "interventions": {**intervention_table(episodes_table), "to_demo_buffer": cfg.learner.interventions_to_demo,
+                          "learner_intervened_steps": learner.get("intervened", 0)},
+        "reset_ledger": reset_ledger(reset_rows, sum(a["episodes"] for a in actors.values())),
+        "training_freezes": {"count": learner.get("freezes", 0), "frozen_s": learner.get("frozen_s", 0.0)},
+        "reward": _reward(cfg, learner, actors),
+        "human_time_s": {role: sum(a["human_charges_s"].get(role, 0.0) for a in actors.values())
+                         for role in sorted({r for a in actors.values() for r in a["human_charges_s"]})},
+        "learner": {"updates": learner["updates"], "final_version": learner["version"],
+                    "utd_achieved": learner["updates"] / max(1, received - cfg.learner.warmup_transitions),
+                    "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from")},
+        "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
+                        "versions": [int(p.stem.split("-")[1]) for p in policies]},
+        "actors": actors,
+        "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
+                       "baseline": asdict(baseline) | {"rate": baseline.rate}},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def echo_summary(summary: dict, out: Path, echo=print) -> None:
+    t = summary["transitions"]
+    echo(f"transitions: sent {t['sent']}, received {t['received_deduplicated']} after de-duplication, "
+         f"MCAP steps {t['mcap_steps']} ({'match' if t['match'] else 'MISMATCH'})")
+    led = summary["reset_ledger"]
+    echo(f"resets: {led['resets']} ({led['reset_minutes']:.1f} cell-minutes, {led['manual_contacts']} manual, "
+         f"{led['replaced_parts']} parts replaced, {led['quarantined_episodes']} episodes quarantined): "
+         + ", ".join(f"{k} {v['count']}" for k, v in led["by_state"].items() if v["count"]))
+    rw = summary["reward"]
+    echo(f"reward version {rw['version']} ({'classifier ' + rw['classifier'] if rw['classifier'] else 'terms'})"
+         + (f": classifier/evaluator disagreement {rw['classifier_disagreement_rate']:.3f}, "
+            f"ambiguity events {rw['events']}" if rw["classifier"] else ""))
+    iv = summary["interventions"]
+    if iv["takeovers"]:
+        echo(f"interventions: {iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps "
+             f"(rate {iv['rate']:.3f}), replayed from {intervention_routing(iv)}; by block progress:")
+        for row in iv["by_steps"]:
+            echo(f"  steps ≤ {row['steps_upto']:>6}: episodes {row['episodes']:>4}  takeovers/episode "
+                 f"{row['takeovers_per_episode']:.2f}  intervention rate {row['rate']:.3f}  success {row['success']:.2f}")
+    c, b = summary["evaluation"]["candidate"], summary["evaluation"]["baseline"]
+    if c:
+        echo(f"candidate {Path(summary['checkpoints']['candidate']).name}: success {c['rate']:.2f} "
+             f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]; baseline {b['rate']:.2f} [{b['ci95'][0]:.2f}, {b['ci95'][1]:.2f}]")
+    echo(f"summary: {out / 'summary.json'}")
