@@ -33,7 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                "  actor         one actor process (the launcher starts these)\n"
                "  learner       the learner process (the launcher starts it)\n"
                "  report        regenerate a block's report (verdict, budget, ΔV) from its MCAP files\n"
-               "  reward        the success classifier: collect frames, train, challenge (admission)\n"
+               "  reward collect    labeled front/wrist frames for the success classifier\n"
+               "  reward train      train the classifier; threshold for the target false-positive rate\n"
+               "  reward challenge  the false-positive challenge set; admits or refuses the classifier\n"
                "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
