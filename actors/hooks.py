@@ -79,6 +79,7 @@ class StepDone:
     classifier_prob: float = -1.0
     next_base: object = None  # BaseAction after the step
     next_pobs: np.ndarray | None = None
+    sent: np.ndarray | None = None  # what the controller received, when not `projection.sent` (shadow)
 
     @property
     def frames(self) -> dict[str, np.ndarray]:

@@ -34,7 +34,7 @@ class Recorder(ActorHook):
             actor=self.id, episode=step.episode, step=step.t, cell_time_s=step.cell_time_s,
             obs=step.state.tolist(), next_obs=step.obs["state"].tolist(), policy_action=step.policy_action.tolist(),
             base_action=step.base.action.tolist(), proposal=step.proposal.tolist(), projected=p.sent.tolist(),
-            sent=p.sent.tolist(), projection_delta=p.delta.tolist(), projection_flags=list(p.flags.names()),
+            sent=(p.sent if step.sent is None else step.sent).tolist(), projection_delta=p.delta.tolist(), projection_flags=list(p.flags.names()),
             phase=step.base.phase, intervened=step.authority == "operator", authority=step.authority,
             reward=step.reward, reward_terms=asdict(rec.reward_terms), success=step.success,
             terminated=step.terminated, truncated=step.truncated or step.quota_hit,

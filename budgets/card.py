@@ -1,5 +1,10 @@
-"""The experiment card (seed §5): hypothesis, failure slice, matched baseline, reward
-version, pre-registered thresholds, ΔV weights with their signers, and the budget.
+"""The experiment card (seed §5): hypothesis, failure slice and the bins under test, matched
+baseline, reward version, owners (task, safety, learning, reset, stop), pre-registered
+thresholds and gates, ΔV weights with their meaning and signers, the budget (with a
+budget per human role), and the bounded-trial envelope a PROMOTE would propose.
+
+`load_card` refuses, with one line, a card that could not support a decision: unsigned
+weights, a missing owner, an unknown slice or bin, thresholds out of range.
 
 Written in TOML before a block (`budgets/cards/*.toml`), frozen and hashed when the
 block starts (DIR/card.toml, DIR/card.sha256); a block refuses a card whose file
@@ -13,9 +18,10 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.config import from_dict, read_toml, to_dict
+from hil.config import ConfigError, from_dict, read_toml, to_dict
 
-__all__ = ["Thresholds", "DeltaVWeights", "Budget", "METER_UNITS", "ExperimentCard", "load_card", "card_hash", "DEFAULT_CARD"]
+__all__ = ["Thresholds", "DeltaVWeights", "Budget", "HumanBudget", "Owners", "TrialEnvelope", "METER_UNITS",
+           "HUMAN_ROLE_OF", "ExperimentCard", "load_card", "validate_card", "card_hash", "DEFAULT_CARD"]
 
 DEFAULT_CARD = Path(__file__).parent / "cards" / "default.toml"
 
@@ -29,17 +35,36 @@ class Thresholds:
     max_protective_stop_increase: float = 0.05  # non-inferiority: protective stops per episode
     max_deadline_misses: int = 0  # stale / late actions rejected by Π_C in the block
     peak_force_n: float = 40.0  # a step above this wrist force is a peak-force event
+    # Coverage: below this fraction of the planned env steps, or fewer evaluated episodes per
+    # arm than eval_episodes, the comparison is not supported (NO_RL).
+    min_training_coverage: float = 0.5
+    regression_margin: float = 0.05  # Stage B: candidate ≥ baseline − margin on every other slice
+    stress_margin: float = 0.05  # Stage B: and under the failure slice's held-out stress sampling
+    regression_episodes: int = 60  # Stage B: episodes per arm and slice
+    support_max_outside: float = 0.25  # support audit: largest fraction of candidate states outside replay
+    support_radius_mm: float = 2.0  # a state is inside support within this lateral/depth distance (mm) ...
+    support_radius_rad: float = 0.05  # ... this yaw distance ...
+    support_radius_n: float = 5.0  # ... and this force distance of a replay state of the same phase
+    shadow_episodes: int = 20  # Stage C: shadow episodes (baseline acts, candidate proposes)
+    shadow_max_limited: float = 0.5  # Stage C: largest fraction of candidate proposals Π_C had to change
 
 
 @dataclass(frozen=True)
 class DeltaVWeights:
-    """ΔV = w_s ΔS − w_i ΔI − w_t ΔT − w_h C_human − w_r C_reset − w_x C_exposure − w_m C_maint."""
+    """ΔV = w_s ΔS − w_i ΔI − w_t ΔT − w_h C_human − w_r C_reset − w_x C_exposure − w_m C_maint.
 
-    success: float = 100.0  # per unit of success rate
-    interventions: float = 20.0  # per intervention per episode
+    ΔS, ΔI, ΔT are baseline → candidate changes at evaluation (unassisted): ΔS in success
+    rate (0–1), ΔI in interventions + peak-force events + protective stops per episode,
+    ΔT in s per episode. The costs are what the block spent. `unit` and `horizon` say what
+    one unit of ΔV is worth, so a reader can check the arithmetic."""
+
+    unit: str = "value points"  # what ΔV is counted in
+    horizon: str = ""  # the deployment horizon the success weight prices
+    success: float = 100.0  # per unit of success rate (1.0 = every episode) over the horizon
+    interventions: float = 20.0  # per intervention or unsafe event per episode
     cycle_time: float = 1.0  # per second of mean episode time
-    human: float = 1.0  # per human minute
-    reset: float = 0.5  # per reset minute
+    human: float = 1.0  # per minute of skilled human time (supervision, correction, labelling)
+    reset: float = 0.5  # per minute of reset labour (cell time)
     exposure: float = 0.01  # per N·s of force impulse
     maintenance: float = 1.0  # per maintenance unit (replaced parts)
     min_delta_v: float = 0.0  # PROMOTE needs ΔV above this
@@ -59,6 +84,47 @@ class Budget:
     force_impulse_ns: float = 50_000.0
     peak_force_events: int = 5_000
     protective_stops: int = 100
+    human_by_role: "HumanBudget" = field(default_factory=lambda: HumanBudget())
+
+
+@dataclass(frozen=True)
+class HumanBudget:
+    """Minutes per human role (cell time); the keeper halts when one is spent."""
+
+    supervision: float = 600.0  # watching the cell through the shift
+    correction: float = 600.0  # takeovers, E-stop clears
+    reset: float = 600.0  # manual resets, inspections, recoveries
+    labeling: float = 600.0  # adjudications of ambiguous rewards
+
+
+# The role of each human charge (`HumanCharge.role`, the step charge's "supervision") → its budget.
+HUMAN_ROLE_OF = {"supervision": "supervision", "supervisor": "correction", "intervention_actor": "correction",
+                 "dataset_source": "correction", "safety_operator": "correction", "reset": "reset",
+                 "labeling": "labeling", "reward_labeler": "labeling"}
+
+
+@dataclass(frozen=True)
+class Owners:
+    """Who owns what (seed §4.1, §7): every one is required."""
+
+    task: str = ""
+    safety: str = ""
+    learning: str = ""
+    reset: str = ""  # the reset FSM's owner on a bounded trial
+    stop: str = ""  # who may stop a bounded trial
+
+
+@dataclass(frozen=True)
+class TrialEnvelope:
+    """Stage D: the bounded-trial card a PROMOTE proposes (no command ever runs it)."""
+
+    max_episodes: int = 50
+    max_interactions: int = 5_000  # control steps
+    max_speed_m_s: float = 0.05
+    max_force_n: float = 40.0
+    abort_protective_stops: int = 3
+    abort_peak_force_events: int = 10
+    rollback_checkpoint: str = ""  # "" = the approved baseline
 
 
 # Every meter of a Budget with its unit, in report order (the keeper meters exactly these).
@@ -76,13 +142,56 @@ class ExperimentCard:
     baseline: str = ""  # approved baseline policy file; "" = the nominal skill
     reward_version: str = ""  # expected reward version ("" = whatever the block's config gives)
     eval_episodes: int = 30  # per arm
+    bins: tuple[str, ...] = ()  # clearance bins under test ("" = the failure slice's)
+    owners: Owners = field(default_factory=Owners)
+    trial: TrialEnvelope = field(default_factory=TrialEnvelope)
     thresholds: Thresholds = field(default_factory=Thresholds)
     delta_v: DeltaVWeights = field(default_factory=DeltaVWeights)
     budget: Budget = field(default_factory=Budget)
 
 
-def load_card(path: str | Path) -> ExperimentCard:
-    return from_dict(ExperimentCard, read_toml(path, "experiment card"), "card")
+def load_card(path: str | Path, manifest=None) -> ExperimentCard:
+    """Read and validate a card (see `validate_card`); ConfigError with one line otherwise."""
+    card = from_dict(ExperimentCard, read_toml(path, "experiment card"), "card")
+    validate_card(card, manifest, str(path))
+    return card
+
+
+def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> None:
+    """Refuse a card that cannot support a decision. `manifest`: the cell's (default: the built-in one)."""
+    from hil.cell.randomization import load_manifest
+
+    def refuse(why: str) -> None:
+        raise ConfigError(f"{where}: {why}")
+
+    w, th = card.delta_v, card.thresholds
+    if len([s for s in w.signed_by if s.strip()]) < 3:
+        refuse("the ΔV weights need the task, safety and learning owners' signatures (delta_v.signed_by)")
+    missing = [k for k, v in to_dict(card.owners).items() if not str(v).strip()]
+    if missing:
+        refuse(f"missing owner(s): {', '.join('owners.' + m for m in missing)}")
+    manifest = manifest or load_manifest(None)
+    if card.failure_slice not in manifest.slices:
+        refuse(f"unknown failure_slice {card.failure_slice!r} (the manifest has {', '.join(manifest.slices)})")
+    unknown = [b for b in card.bins if b not in manifest.clearance_bins]
+    if unknown:
+        refuse(f"unknown bin(s) {unknown} (the manifest has {', '.join(manifest.clearance_bins)})")
+    rates = {"kpi_success": th.kpi_success, "min_success_gain": th.min_success_gain,
+             "min_training_coverage": th.min_training_coverage, "support_max_outside": th.support_max_outside,
+             "shadow_max_limited": th.shadow_max_limited, "regression_margin": th.regression_margin,
+             "stress_margin": th.stress_margin}
+    bad = [f"thresholds.{k} = {v}" for k, v in rates.items() if not 0.0 <= v <= 1.0]
+    if not -1.0 <= th.gain_lower_bound < 1.0:
+        bad.append(f"thresholds.gain_lower_bound = {th.gain_lower_bound}")
+    counts = {"eval_episodes": card.eval_episodes, "thresholds.regression_episodes": th.regression_episodes,
+              "thresholds.shadow_episodes": th.shadow_episodes}
+    bad += [f"{k} = {v}" for k, v in counts.items() if v < 1]
+    bad += [f"thresholds.{k} = {getattr(th, k)}" for k in ("peak_force_n", "support_radius_mm", "support_radius_rad",
+                                                             "support_radius_n") if getattr(th, k) <= 0]
+    weights = {k: v for k, v in to_dict(w).items() if isinstance(v, float) and k != "min_delta_v"}
+    bad += [f"delta_v.{k} = {v}" for k, v in weights.items() if v < 0]
+    if bad:
+        refuse("out of range: " + ", ".join(bad))
 
 
 def card_hash(card: ExperimentCard) -> str:

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from hil.budgets.card import METER_UNITS, Budget, ExperimentCard, load_card
+from hil.budgets.card import HUMAN_ROLE_OF, METER_UNITS, Budget, ExperimentCard, load_card
 from hil.codec import Rejections
 from hil.config import ConfigError, HilConfig
 from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
@@ -71,14 +71,28 @@ class BudgetKeeper:
             u["reset_minutes"] += rec.duration_s / 60.0
             u["protective_stops"] += rec.state == "protective_stop"
         if self.halt is None:
-            for meter, unit in METER_UNITS.items():
-                limit = getattr(self.budget, meter)
-                if u[meter] >= limit:
-                    self.halt = Halt("keeper", f"meter {meter} reached its limit ({u[meter]:.1f} ≥ {limit} {unit})",
-                                     meter, float(u[meter]), float(limit))
+            for meter, used, limit, unit in self._limits():
+                if used >= limit:
+                    self.halt = Halt("keeper", f"meter {meter} reached its limit ({used:.1f} ≥ {limit} {unit})",
+                                     meter, float(used), float(limit))
                     self.halt_ticks = dict(self.metered)
                     return self.halt
         return None
+
+    def by_budget_role(self) -> dict[str, float]:
+        """Human minutes per budgeted role (supervision, correction, reset, labeling)."""
+        out = {r: 0.0 for r in ("supervision", "correction", "reset", "labeling")}
+        for role, seconds in self.human_by_role.items():
+            out[HUMAN_ROLE_OF.get(role, "correction")] += seconds / 60.0
+        return out
+
+    def _limits(self):
+        """(meter, used, limit, unit) for every meter and every human role's budget."""
+        for meter, unit in METER_UNITS.items():
+            yield meter, self.used[meter], getattr(self.budget, meter), unit
+        roles = self.budget.human_by_role
+        for role, minutes in self.by_budget_role().items():
+            yield f"human_minutes.{role}", minutes, getattr(roles, role), "min"
 
     def _human(self, role: str, seconds: float) -> None:
         self.human_by_role[role] = self.human_by_role.get(role, 0.0) + seconds

@@ -1,47 +1,49 @@
-"""The block-end report (seed §1 ΔV and cost ledgers, §7 checklist): report.json + report.md.
+"""The block-end report (seed §1 ΔV and cost ledgers, §1.1 verdict rules, §7 stages and
+checklist): report.json + report.md.
 
-Everything is recomputed from the raw MCAP files of the run: the evaluation episodes
-of each arm (DIR/eval/<arm>/*.mcap) are scored *blinded* — under shuffled codes, the
-arm names revealed only after the numbers are computed — and the meters come from the
-training episodes (DIR/actors/*/episodes/*.mcap). `hil report DIR` and the block end
-call the same function, so they agree by construction and from the same bytes.
+Everything is recomputed from the raw records of the run: the evaluation episodes of
+each arm (DIR/eval/<arm>/*.mcap, and Stage B's per slice) are scored *blinded* — under
+shuffled codes, the arm names revealed only after the numbers are computed — the meters
+come from the training episodes, Stage A and the support audit from the training
+records and the learner's replay, Stage C from DIR/shadow/. `hil report DIR` and the
+block end call the same function, so they agree by construction and from the same
+bytes; a file changed since the block (by its SHA-256 in DIR/evidence.sha256.json)
+makes the report say so and the verdict NO_RL.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
-import math
+import platform
+import sys
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, load_card
-from hil.budgets.interventions import intervention_routing
+from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash
+from hil.budgets.checklist import computed_checklist
+from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, regression_stage, replay_stage,
+                                  shadow_stage)
+from hil.budgets.ledger import block_costs, delta_v, feasibility
+from hil.budgets.support import support_audit
 from hil.budgets.timeline import training_timeline
-from hil.records import STEP_TOPIC, EPISODE_TOPIC, read_topics
+from hil.budgets.trial import rollback_of, write_trial_card
+from hil.budgets.verdict import Evidence, decide
+from hil.config import config_hash, load_config
+from hil.records import EPISODE_TOPIC, STEP_TOPIC, read_topics
 from hil.resets.ledger import reset_ledger
 from hil.stats import wilson_interval
 
-__all__ = ["arm_stats", "blinded_evaluation", "gain_interval", "decide", "build_report", "write_report"]
-
-CHECKLIST = (
-    "The baseline failure and minimum incremental value are pre-registered.",
-    "A NO_RL/BC-sufficient exit and rollback checkpoint exist.",
-    "Reward components and independent evaluator are separated.",
-    "Reset owner, distribution, duration, and manual adjustment are recorded.",
-    "Human supervision, intervention, and labeling time are in the budget.",
-    "Offline support and proposal projection/rejection histograms are reviewed.",
-    "Simulation nominal/stress and real evidence remain separate.",
-    "Shadow passes deadline, stale-action, and authority-handoff tests.",
-    "E-stop, watchdog, and safety owners remain outside policy for bounded trials.",
-    "Success, intervention, force/collision, latency, reset, and exposure are reported together.",
-)
+__all__ = ["arm_stats", "blinded_evaluation", "build_report", "write_report", "seal_evidence", "versions"]
 
 
 def arm_stats(files: list[Path], peak_force_n: float, period_s: float) -> dict:
     """Evaluator success (Wilson 95 %), force and stop events per episode over MCAP episodes."""
     n = k = peaks = stops = 0
     steps = 0
+    failures: dict[str, int] = {}
     for f in files:
         topics = read_topics(f)
         ep = (topics.get(EPISODE_TOPIC) or [None])[-1]
@@ -51,12 +53,15 @@ def arm_stats(files: list[Path], peak_force_n: float, period_s: float) -> dict:
         n += 1
         k += bool(ep["success"])
         stops += ep["verdict_reason"] == "protective stop"
+        if not ep["success"]:
+            failures[ep["verdict_reason"]] = failures.get(ep["verdict_reason"], 0) + 1
         peaks += sum(s["force_n"] > peak_force_n for s in st)
         steps += len(st)
     lo, hi = wilson_interval(k, n)
     return {"episodes": n, "successes": k, "rate": k / n if n else 0.0, "ci95": [lo, hi],
             "peak_force_events_per_episode": peaks / max(1, n), "protective_stops_per_episode": stops / max(1, n),
-            "mean_episode_s": steps * period_s / max(1, n)}
+            "mean_episode_s": steps * period_s / max(1, n), "interventions_per_episode": 0.0,
+            "failure_classes": dict(sorted(failures.items(), key=lambda kv: -kv[1]))}
 
 
 def blinded_evaluation(eval_dir: Path, peak_force_n: float, period_s: float, seed: int = 0) -> dict:
@@ -70,45 +75,6 @@ def blinded_evaluation(eval_dir: Path, peak_force_n: float, period_s: float, see
     return {sealed[code]: {**stats, "blind_code": code} for code, stats in scored.items()}
 
 
-def gain_interval(k1: int, n1: int, k0: int, n0: int) -> tuple[float, float]:
-    """Newcombe's hybrid Wilson 95 % interval for p1 − p0."""
-    p1, p0 = k1 / max(1, n1), k0 / max(1, n0)
-    l1, u1 = wilson_interval(k1, n1)
-    l0, u0 = wilson_interval(k0, n0)
-    d = p1 - p0
-    return d - math.sqrt((p1 - l1) ** 2 + (u0 - p0) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p0 - l0) ** 2)
-
-
-def decide(card: ExperimentCard, base: dict, cand: dict | None, deadline_misses: int,
-           delta_v_total: float | None) -> tuple[str, list[str]]:
-    """PROMOTE / REVISE / NO_RL from the card's pre-registered thresholds, with reasons."""
-    th = card.thresholds
-    if base["rate"] >= th.kpi_success:
-        return "NO_RL", [f"baseline success {base['rate']:.2f} meets the KPI {th.kpi_success:.2f}: RL is not needed"]
-    if cand is None:
-        return "NO_RL", ["no candidate was trained"]
-    gain = cand["rate"] - base["rate"]
-    lo, _ = gain_interval(cand["successes"], cand["episodes"], base["successes"], base["episodes"])
-    if gain < th.min_success_gain or lo <= th.gain_lower_bound:
-        return "NO_RL", [f"success gain {gain:+.2f} (95 % lower bound {lo:+.2f}) misses the pre-registered "
-                         f"{th.min_success_gain:+.2f} with lower bound > {th.gain_lower_bound:+.2f}: keep the baseline"]
-    reasons = [f"success gain {gain:+.2f}, 95 % lower bound {lo:+.2f} ≥ thresholds"]
-    failed = []
-    d_force = cand["peak_force_events_per_episode"] - base["peak_force_events_per_episode"]
-    d_stop = cand["protective_stops_per_episode"] - base["protective_stops_per_episode"]
-    if d_force > th.max_force_event_increase:
-        failed.append(f"peak-force events +{d_force:.2f}/episode > {th.max_force_event_increase:.2f}")
-    if d_stop > th.max_protective_stop_increase:
-        failed.append(f"protective stops +{d_stop:.2f}/episode > {th.max_protective_stop_increase:.2f}")
-    if deadline_misses > th.max_deadline_misses:
-        failed.append(f"deadline misses {deadline_misses} > {th.max_deadline_misses}")
-    if delta_v_total is not None and delta_v_total <= card.delta_v.min_delta_v:
-        failed.append(f"ΔV {delta_v_total:.1f} ≤ the signed minimum {card.delta_v.min_delta_v:.1f}")
-    if failed:
-        return "REVISE", reasons + ["fails non-inferiority / value: " + "; ".join(failed)]
-    return "PROMOTE", reasons + ["non-inferior on force, protective stops and deadlines; ΔV above the minimum"]
-
-
 def _training_meters(run_dir: Path, card: ExperimentCard, period_s: float) -> tuple[dict, list[dict], int]:
     rows = training_timeline(run_dir, card.thresholds.peak_force_n, period_s)
     meters = {"env_steps": sum(r["steps"] for r in rows), "episodes": len(rows),
@@ -116,65 +82,6 @@ def _training_meters(run_dir: Path, card: ExperimentCard, period_s: float) -> tu
               "force_impulse_ns": sum(r["impulse"] for r in rows),
               "peak_force_events": sum(r["peaks"] for r in rows)}
     return meters, [x for r in rows for x in r["reset_rows"]], len(rows)
-
-
-def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,
-                 period_s: float = 0.1, frozen_card_hash: str = "") -> dict:
-    run_dir = Path(run_dir)
-    th, w = card.thresholds, card.delta_v
-    arms = blinded_evaluation(run_dir / "eval", th.peak_force_n, period_s)
-    base, cand = arms.get("baseline"), arms.get("candidate")
-    train, reset_rows, n_eps = _training_meters(run_dir, card, period_s)
-    ledger = reset_ledger(reset_rows, n_eps)
-    summary = summary or {}
-    human = dict(summary.get("human_time_s", {}))
-    if summary.get("operator_mode", "none") != "none":
-        human["supervision"] = train["env_steps"] * period_s  # a person watches the whole shift
-    iv = summary.get("interventions", {"takeovers": 0, "intervention_steps": 0})
-    deadline_misses = sum(a.get("projection_counts", {}).get("rejected_stale", 0)
-                          for a in summary.get("actors", {}).values())
-    pstops = ledger["by_state"]["protective_stop"]["count"]
-    human_min = sum(human.values()) / 60.0
-    used = {**train, "takeovers": iv["takeovers"], "human_minutes": human_min,
-            "reset_minutes": ledger["reset_minutes"], "protective_stops": pstops}
-    units = METER_UNITS
-    meters = [{"meter": k, "used": used[k], "limit": getattr(card.budget, k), "unit": units[k],
-               "exhausted": used[k] >= getattr(card.budget, k)} for k in units]
-    delta_v = None
-    if base and cand:
-        ipe = iv["takeovers"] / max(1, n_eps)
-        terms = {"success": w.success * (cand["rate"] - base["rate"]),
-                 "interventions": -w.interventions * ipe,
-                 "cycle_time": -w.cycle_time * (cand["mean_episode_s"] - base["mean_episode_s"]),
-                 "human": -w.human * human_min, "reset": -w.reset * ledger["reset_minutes"],
-                 "exposure": -w.exposure * train["force_impulse_ns"],
-                 "maintenance": -w.maintenance * ledger["replaced_parts"]}
-        delta_v = {"terms": terms, "total": sum(terms.values()), "min_delta_v": w.min_delta_v,
-                   "signed_by": list(w.signed_by)}
-    verdict, reasons = decide(card, base, cand, deadline_misses, delta_v["total"] if delta_v else None) \
-        if base else ("NO_RL", ["no baseline evaluation found"])
-    report = {
-        "card": {"id": card.id, "version": card.version, "hash": card_hash(card), "frozen_hash": frozen_card_hash,
-                 "hypothesis": card.hypothesis, "failure_slice": card.failure_slice},
-        "reward_version": summary.get("reward", {}).get("version", ""),
-        "halt_reason": halt_reason,
-        "meters": meters,
-        "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
-        "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
-        "candidate_checkpoint": summary.get("checkpoints", {}).get("candidate", ""),
-        "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
-        "interventions": iv,
-        "reset_ledger": ledger,
-        "delta_v": delta_v,
-        "deadline_misses": deadline_misses,
-        "verdict": verdict,
-        "reasons": reasons,
-        "wall_clock_s": summary.get("wall_clock_s"),
-        "keeper": _keeper_status(run_dir),
-        "cell_time_s": train["env_steps"] * period_s,
-    }
-    report["checklist"] = _checklist(report, summary)
-    return report
 
 
 def _keeper_status(run_dir: Path) -> dict | None:
@@ -186,67 +93,132 @@ def _keeper_status(run_dir: Path) -> dict | None:
             "deadline_misses": k["deadline_misses"]}
 
 
-def _checklist(r: dict, summary: dict) -> list[dict]:
-    led, iv = r["reset_ledger"], r["interventions"]
-    shows = [
-        f"card {r['card']['id']} v{r['card']['version']} (hash {r['card']['hash'][:12]}) frozen before the block",
-        "NO_RL is a verdict of this report; the baseline is the rollback policy",
-        f"reward terms logged per step beside the evaluator; reward version {r['reward_version'] or '—'}",
-        f"{led['resets']} resets by owner and state, {led['reset_minutes']:.1f} min, "
-        f"{led['initial_state_shifts']} initial-state shifts",
-        "human minutes by role: " + ", ".join(f"{k} {v:.1f}" for k, v in r["human_minutes_by_role"].items()),
-        "projection counts per actor in summary.json; no offline-support audit yet",
-        "simulation only: no real evidence in this report",
-        "no shadow stage yet",
-        "Π_C, E-stop, reset FSM and evaluator run outside the policy (tests in the suite)",
-        f"success, {iv.get('takeovers', 0)} takeovers, force events, resets and exposure are in this report",
-    ]
-    status = ["pass", "pass", "pass", "pass", "pass", "open", "pass", "open", "pass", "pass"]
-    return [{"item": item, "status": s, "this_block": shown} for item, s, shown in zip(CHECKLIST, status, shows)]
+def versions() -> dict[str, str]:
+    """What produced the evidence: Python, the simulator, the learner, the transport, hil."""
+    out = {"python": platform.python_version(), "platform": sys.platform}
+    for dist in ("hil", "torch", "mujoco", "eclipse-zenoh", "gymnasium", "mcap", "numpy"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
 
 
-def _fmt_arm(a: dict | None) -> str:
-    if not a:
-        return "—"
-    return f"{a['rate']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}] (n={a['episodes']})"
+def _human(summary: dict, card: ExperimentCard, supervised: bool, train_steps: int, period_s: float) -> tuple:
+    """Human seconds by charged role (supervision as the whole shift), and used/limit per budgeted role."""
+    from hil.budgets.card import HUMAN_ROLE_OF
+
+    human = dict(summary.get("human_time_s", {}))
+    if supervised:
+        human["supervision"] = train_steps * period_s  # a person watches the whole shift
+    used = {r: 0.0 for r in ("supervision", "correction", "reset", "labeling")}
+    for role, seconds in human.items():
+        used[HUMAN_ROLE_OF.get(role, "correction")] += seconds / 60.0
+    budget = {r: {"used": used[r], "limit": getattr(card.budget.human_by_role, r)} for r in used}
+    return human, budget
+
+
+def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict) -> dict:
+    th = card.thresholds
+    d_force = cand["peak_force_events_per_episode"] - base["peak_force_events_per_episode"]
+    d_stop = cand["protective_stops_per_episode"] - base["protective_stops_per_episode"]
+    gates = {"force": {"pass": d_force <= th.max_force_event_increase,
+                       "detail": f"peak-force events {d_force:+.2f}/episode (≤ {th.max_force_event_increase:+.2f})"},
+             "stops": {"pass": d_stop <= th.max_protective_stop_increase,
+                       "detail": f"protective stops {d_stop:+.2f}/episode (≤ {th.max_protective_stop_increase:+.2f})"}}
+    for name, stage in (("stage_a", stages["A"]), ("stress", stages["B"]["stress"]),
+                        ("regression", stages["B"]["regression"]), ("support", stages["support"]),
+                        ("shadow", stages["C"])):
+        if stage.get("pass") is not None:  # a stage that did not run gives no gate: the verdict says so
+            gates[name] = {"pass": bool(stage["pass"]), "detail": stage["detail"]}
+    return gates
+
+
+def _stages(run_dir: Path, card: ExperimentCard, period_s: float) -> dict:
+    th = card.thresholds
+    score = lambda d: blinded_evaluation(d, th.peak_force_n, period_s)  # noqa: E731
+    return {"A": replay_stage(run_dir),
+            "B": regression_stage(run_dir, card.failure_slice, score, th.regression_margin, th.stress_margin),
+            "support": support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
+                                     th.support_max_outside),
+            "C": shadow_stage(run_dir, th.shadow_max_limited)}
+
+
+def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,
+                 period_s: float = 0.1, frozen_card_hash: str = "") -> dict:
+    run_dir, summary = Path(run_dir), summary or {}
+    cfg = load_config(run_dir / "config.toml") if (run_dir / "config.toml").is_file() else None
+    supervised = cfg is not None and cfg.operator.mode != "none"
+    arms = blinded_evaluation(run_dir / "eval", card.thresholds.peak_force_n, period_s)
+    base, cand = arms.get("baseline"), arms.get("candidate")
+    train, reset_rows, n_eps = _training_meters(run_dir, card, period_s)
+    resets = reset_ledger(reset_rows, n_eps)
+    human, human_budget = _human(summary, card, supervised, train["env_steps"], period_s)
+    iv = summary.get("interventions", {"takeovers": 0, "intervention_steps": 0})
+    deadline_misses = sum(a.get("projection_counts", {}).get("rejected_stale", 0)
+                          for a in summary.get("actors", {}).values())
+    used = {**train, "takeovers": iv["takeovers"], "human_minutes": sum(human.values()) / 60.0,
+            "reset_minutes": resets["reset_minutes"], "protective_stops": resets["by_state"]["protective_stop"]["count"]}
+    meters = [{"meter": k, "used": used[k], "limit": getattr(card.budget, k), "unit": u,
+               "exhausted": used[k] >= getattr(card.budget, k)} for k, u in METER_UNITS.items()]
+    planned = cfg.block.total_env_steps if cfg is not None else 0
+    feas = (feasibility(card, base, planned, supervised, period_s, cfg.resets.auto_reset_s)
+            if base and cfg is not None else None)
+    costs = block_costs(summary.get("human_time_s", {}), supervised, train["env_steps"], period_s,
+                        resets["reset_minutes"], train["force_impulse_ns"], resets["replaced_parts"])
+    ledger = delta_v(card, base, cand, costs) if base and cand else None
+    stages = _stages(run_dir, card, period_s) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
+    tampered = changed_evidence(run_dir)
+    evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered,
+                        _gates(card, base, cand, stages) if base and cand else {})
+    verdict, reasons, changes = decide(card, evidence)
+    report = {
+        "card": {"id": card.id, "version": card.version, "hash": card_hash(card), "frozen_hash": frozen_card_hash,
+                 "hypothesis": card.hypothesis, "failure_slice": card.failure_slice,
+                 "owners": {k: getattr(card.owners, k) for k in ("task", "safety", "learning", "reset", "stop")}},
+        "verdict": verdict, "reasons": reasons, "revise": changes,
+        "reward_version": summary.get("reward", {}).get("version", ""), "halt_reason": halt_reason,
+        "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
+        "candidate_checkpoint": summary.get("checkpoints", {}).get("candidate", ""),
+        "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
+        "meters": meters, "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
+        "human_budget_by_role": human_budget, "interventions": iv, "reset_ledger": resets,
+        "feasibility": feas, "delta_v": ledger, "deadline_misses": deadline_misses, "stages": stages,
+        "gates": evidence.gates, "tampered": list(tampered), "wall_clock_s": summary.get("wall_clock_s"),
+        "keeper": _keeper_status(run_dir), "cell_time_s": train["env_steps"] * period_s,
+        "versions": versions(), "config_hash": config_hash(cfg) if cfg is not None else "",
+        "rollback": rollback_of(card, config_hash(cfg) if cfg is not None else ""),
+        "evidence": "simulation",
+    }
+    report["checklist"] = computed_checklist(report)
+    return report
+
+
+def seal_evidence(run_dir: Path) -> Path:
+    """At the block's end: the SHA-256 of every record the verdict rests on (once; never rewritten)."""
+    path = Path(run_dir) / MANIFEST
+    if not path.exists():
+        path.write_text(json.dumps(evidence_manifest(run_dir), indent=1))
+    return path
 
 
 def write_report(run_dir: Path, report: dict) -> Path:
+    """report.json, report.md and the plots; on PROMOTE, the unsigned bounded-trial card."""
+    from hil.budgets.card import load_card
+    from hil.budgets.plots import write_plots
+    from hil.budgets.report_md import report_markdown
+
     out = Path(run_dir) / "report"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    s = report["success"][report["card"]["failure_slice"]]
-    lines = [f"# Block report — {report['card']['id']} v{report['card']['version']}", "",
-             f"**Verdict: {report['verdict']}**", ""] + [f"- {x}" for x in report["reasons"]] + [
-        "", f"Halt reason: {report['halt_reason']}. Reward version: {report['reward_version'] or '—'}.", "",
-        f"## Success on {report['card']['failure_slice']} (evaluator, blinded)", "",
-        f"- baseline: {_fmt_arm(s['baseline'])}",
-        f"- candidate: {_fmt_arm(s['candidate'])} — {Path(report['candidate_checkpoint']).name or '—'}, chosen "
-        f"among {len(report['checkpoint_selection']) or 1} checkpoints on validation seeds disjoint from these", "",
-        "## Budget", "", "| meter | used | limit | unit |", "|---|---|---|---|"]
-    lines += [f"| {m['meter']} | {m['used']:.1f} | {m['limit']} | {m['unit']} |" for m in report["meters"]]
-    if report["delta_v"]:
-        lines += ["", "## ΔV ledger", "", "| term | value |", "|---|---|"]
-        lines += [f"| {k} | {v:+.2f} |" for k, v in report["delta_v"]["terms"].items()]
-        lines += [f"| **total** | **{report['delta_v']['total']:+.2f}** |", "",
-                  f"Signed by: {', '.join(report['delta_v']['signed_by']) or '—'}"]
-    lines += ["", "## Resets", ""] + [f"- {k}: {v['count']} ({v['duration_s'] / 60:.1f} min)"
-                                     for k, v in report["reset_ledger"]["by_state"].items() if v["count"]]
-    iv = report["interventions"]
-    if iv.get("takeovers"):
-        lines += ["", "## Interventions", "",
-                  f"{iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps (rate {iv['rate']:.3f}); "
-                  f"the learner replays them from {intervention_routing(iv)} (`learner.interventions_to_demo`).", "",
-                  "| steps up to | episodes | takeovers / episode | intervention rate | success (supervised) |",
-                  "|---|---|---|---|---|"]
-        lines += [f"| {r['steps_upto']} | {r['episodes']} | {r['takeovers_per_episode']:.2f} | {r['rate']:.3f} | "
-                  f"{r['success']:.2f} |" for r in iv.get("by_steps", [])]
-    lines += ["", "## Promotion checklist", ""] + [f"- [{'x' if c['status'] == 'pass' else ' '}] {c['item']} — "
-                                                   f"{c['this_block']}" for c in report["checklist"]]
-    from hil.budgets.plots import write_plots
-
     card = load_card(Path(run_dir) / "card.toml")
+    if report["verdict"] == "PROMOTE":
+        cfg = load_config(Path(run_dir) / "config.toml")
+        manifest = Path(run_dir) / MANIFEST
+        sha = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else ""
+        report["trial_card"] = str(write_trial_card(run_dir, card, (cfg.cell.safety.workspace_lo,
+                                                                    cfg.cell.safety.workspace_hi),
+                                                    report["candidate_checkpoint"], report["rollback"], sha))
+    (out / "report.json").write_text(json.dumps(report, indent=2))
     pngs = write_plots(run_dir, card, report)
-    lines += ["", "## Plots", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    (out / "report.md").write_text(report_markdown(report, [p.name for p in pngs]))
     return out / "report.md"

@@ -12,9 +12,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PHASES", "alpha_at", "phase_one_hot", "residual_features", "compose_residual", "residual_equivalent"]
+__all__ = ["PHASES", "phase_index", "alpha_at", "phase_one_hot", "residual_features", "compose_residual", "residual_equivalent"]
 
 PHASES = ("approach", "align", "descend", "insert")  # the nominal skill's phases, in order
+
+
+def phase_index(name: str) -> int:
+    """The phase index of a recorded phase name; the skill's spiral "search" is part of insert."""
+    if name == "search":
+        return PHASES.index("insert")
+    return PHASES.index(name) if name in PHASES else -1
 
 
 def alpha_at(alpha: tuple[float, ...], phase_index: int) -> float:

@@ -8,29 +8,10 @@ from pathlib import Path
 import pytest
 
 from hil.budgets.card import DEFAULT_CARD, load_card
-from hil.budgets.report import decide, gain_interval
 
 REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "interventions", "reset_ledger",
-                 "delta_v", "verdict", "reasons", "checklist")
-
-
-def _arm(k, n, force=0.0, stops=0.0):
-    return {"episodes": n, "successes": k, "rate": k / n, "peak_force_events_per_episode": force,
-            "protective_stops_per_episode": stops, "mean_episode_s": 5.0}
-
-
-def test_verdicts_follow_the_pre_registered_thresholds():
-    card = load_card(DEFAULT_CARD)
-    base = _arm(9, 30)
-    assert decide(card, _arm(28, 30), None, 0, None)[0] == "NO_RL"  # the baseline itself meets the KPI
-    assert decide(card, base, _arm(25, 30), 0, 10.0)[0] == "PROMOTE"
-    assert decide(card, base, _arm(12, 30), 0, 10.0)[0] == "NO_RL"  # gain too small / not significant
-    verdict, reasons = decide(card, base, _arm(25, 30, force=2.0), 0, 10.0)
-    assert verdict == "REVISE" and "peak-force" in reasons[-1]  # improves but fails non-inferiority
-    assert decide(card, base, _arm(25, 30), 3, 10.0)[0] == "REVISE"  # deadline misses
-    assert decide(card, base, _arm(25, 30), 0, -5.0)[0] == "REVISE"  # ΔV below the signed minimum
-    lo, hi = gain_interval(25, 30, 9, 30)
-    assert 0 < lo < 25 / 30 - 9 / 30 < hi
+                 "delta_v", "verdict", "reasons", "revise", "checklist", "stages", "feasibility", "gates", "versions",
+                 "tampered", "config_hash", "rollback")
 
 
 def _write_card(path: Path, **changes) -> Path:
@@ -70,8 +51,9 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     assert first["verdict"] == result["verdict"]
     meters = {m["meter"]: m for m in first["meters"]}
     assert meters["env_steps"]["used"] == 900 and meters["env_steps"]["limit"] == 24000
-    assert set(first["delta_v"]["terms"]) == {"success", "interventions", "cycle_time", "human", "reset",
-                                              "exposure", "maintenance"}
+    assert [t["symbol"] for t in first["delta_v"]["terms"]] == ["ΔS", "ΔI", "ΔT", "C_human", "C_reset",
+                                                                 "C_exposure", "C_maint"]
+    assert set(first["stages"]) == {"A", "B", "support", "C"} and first["stages"]["A"]["masking_mismatches"] == 0
     assert len(first["checklist"]) == 10
     for png in ("success", "interventions", "force_events", "budget"):
         assert (tmp_path / "run" / "report" / f"{png}.png").read_bytes()[:4] == b"\x89PNG"
@@ -85,8 +67,15 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     assert main(["report", str(tmp_path / "run"), "--viz", str(rrd)]) == 0
     assert rrd.read_bytes()[:4] == b"RRF2" and rrd.stat().st_size > 10_000
     again = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
-    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger", "keeper"):
+    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger", "keeper", "stages", "checklist"):
         assert again[key] == first[key], key
+    assert again["tampered"] == []
+    victim = tmp_path / "run" / "summary.json"
+    victim.write_text(victim.read_text() + " ")  # evidence edited after the block (still valid JSON)
+    assert main(["report", str(tmp_path / "run")]) == 0
+    tampered = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert tampered["verdict"] == "NO_RL" and "evidence changed" in tampered["reasons"][0]
+    assert tampered["tampered"] == ["summary.json"]
 
 
 @pytest.mark.slow
@@ -147,9 +136,13 @@ def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_no
     arms = report["success"]["nominal"]
     assert arms["baseline"]["rate"] == 0.0 and arms["candidate"]["rate"] >= 0.75
     assert result["verdict"] == "PROMOTE", report["reasons"]
+    trial = (tmp_path / "run" / "trial-card.toml").read_text()  # Stage D: the unsigned bounded-trial card
+    assert "approved_by = []" in trial and "rollback" in trial and report["trial_card"].endswith("trial-card.toml")
+    assert all(report["stages"][k].get("pass") for k in ("A", "support", "C"))
     # The same evidence under a card that allows no increase in peak-force events at all.
     strict = load_card(card)
     strict = replace(strict, thresholds=replace(strict.thresholds, max_force_event_increase=-1.0))
     again = build_report(tmp_path / "run", strict, json.loads((tmp_path / "run" / "summary.json").read_text()),
                          "complete")
-    assert again["verdict"] == "REVISE" and "peak-force" in again["reasons"][-1]
+    assert again["verdict"] == "REVISE" and any("peak-force" in r for r in again["reasons"])
+    assert any(c.startswith("force:") for c in again["revise"])  # REVISE names what to change

@@ -20,12 +20,15 @@ __all__ = ["BlockError", "run_block", "STAGES"]
 STAGES = (
     stages.freeze_card,  # prepare
     stages.evaluate_baseline,  # the NO_RL exit when the baseline meets the KPI
+    stages.check_feasibility,  # the NO_RL exit when even a perfect candidate cannot pay
     stages.admit_classifier,
     stages.record_demos,
     stages.freeze_config,
     stages.train,  # processes, supervision, halt
     stages.select_candidate,  # evaluate
     stages.evaluate_candidate,
+    stages.regression,  # Stage B
+    stages.shadow,  # Stage C
     stages.summarise,  # report
     stages.check_card_unchanged,
     stages.report,

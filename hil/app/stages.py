@@ -1,10 +1,13 @@
 """The stages of a block (DESIGN §11), each a function `BlockState → BlockState`.
 
-    prepare   freeze_card, evaluate_baseline (the NO_RL exit), admit_classifier,
-              record_demos, freeze_config
+    prepare   freeze_card, evaluate_baseline (the NO_RL exit), check_feasibility (NO_RL when
+              even a perfect candidate cannot pay for the plan), admit_classifier (and the
+              card's reward version), record_demos, freeze_config
     train     train: the processes, supervision, the halt
-    evaluate  select_candidate (validation seeds), evaluate_candidate (evaluation seeds)
-    report    summarise, check_card_unchanged, report, visualise
+    evaluate  select_candidate (validation seeds), evaluate_candidate (evaluation seeds),
+              regression (Stage B: stress and every other slice), shadow (Stage C)
+    report    summarise, check_card_unchanged, report (Stage A, the support audit, the
+              ledger, the verdict; Stage D's trial card on PROMOTE), visualise
 
 A stage reads what earlier stages put in the state and adds its own typed result; a
 stage that ends the block early sets `finished`. `hil.app.block.STAGES` lists them in order.
@@ -22,9 +25,9 @@ from typing import Callable
 from hil.app.processes import BlockError, BlockProcesses
 from hil.config import ConfigError, HilConfig, config_hash, to_toml
 
-__all__ = ["BlockState", "freeze_card", "evaluate_baseline", "admit_classifier", "record_demos", "freeze_config",
-           "train", "select_candidate", "evaluate_candidate", "summarise", "check_card_unchanged", "report",
-           "visualise", "VALIDATION_SEED0"]
+__all__ = ["BlockState", "freeze_card", "evaluate_baseline", "check_feasibility", "admit_classifier",
+           "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate", "regression", "shadow",
+           "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0"]
 
 VALIDATION_SEED0 = 70_000  # selection seeds: disjoint from the evaluation seeds (50 000 + i)
 
@@ -91,7 +94,6 @@ def evaluate_baseline(s: BlockState) -> BlockState:
     """The baseline on the failure slice; if it already meets the KPI: NO_RL, no training budget spent."""
     from hil.actors.evaluate import evaluate
     from hil.budgets.card import card_hash
-    from hil.budgets.report import build_report, write_report
 
     card = s.card
     s.echo(f"card {card.id} v{card.version} ({card_hash(card)[:12]}): evaluating the baseline on "
@@ -104,11 +106,37 @@ def evaluate_baseline(s: BlockState) -> BlockState:
     if baseline.rate < card.thresholds.kpi_success:
         return s
     s.echo("the baseline meets the card's KPI: NO_RL, no interaction budget spent on training")
-    rep = build_report(s.out, card, None, "no_rl: the baseline meets the KPI before training",
-                       1.0 / s.cfg.cell.control_hz, card_hash(card))
+    return _early_report(s, "no_rl: the baseline meets the KPI before training")
+
+
+def _early_report(s: BlockState, why: str) -> BlockState:
+    """The report of a block that ends before training: its config is frozen as it would have run."""
+    from hil.budgets.card import card_hash
+    from hil.budgets.report import build_report, write_report
+
+    (s.out / "config.toml").write_text(to_toml(s.cfg))
+    rep = build_report(s.out, s.card, None, why, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
     path = write_report(s.out, rep)
-    s.echo(f"verdict {rep['verdict']}\nreport: {path}")
+    s.echo(f"verdict {rep['verdict']}: " + "; ".join(rep["reasons"]) + f"\nreport: {path}")
     return replace(s, report=rep, report_path=path, finished=True)
+
+
+def check_feasibility(s: BlockState) -> BlockState:
+    """The best ΔV the card allows (perfect candidate, least costs of the plan): NO_RL if it cannot clear the minimum."""
+    from hil.budgets.ledger import feasibility
+    from hil.budgets.report import arm_stats
+
+    cfg, card = s.cfg, s.card
+    period = 1.0 / cfg.cell.control_hz
+    base = arm_stats(sorted((s.out / "eval" / "baseline").glob("*.mcap")), card.thresholds.peak_force_n, period)
+    f = feasibility(card, base, cfg.block.total_env_steps, cfg.operator.mode != "none", period,
+                    cfg.resets.auto_reset_s)
+    s.echo(f"feasibility: best ΔV {f['best_delta_v']:+.1f} {card.delta_v.unit} against the minimum "
+           f"{f['min_delta_v']:+.1f} ({'feasible' if f['feasible'] else 'infeasible'})")
+    if f["feasible"]:
+        return s
+    s.echo("even a perfect candidate cannot pay for this block under the card's weights: NO_RL before training")
+    return _early_report(s, "no_rl: infeasible under the card's weights before training")
 
 
 def admit_classifier(s: BlockState) -> BlockState:
@@ -116,6 +144,7 @@ def admit_classifier(s: BlockState) -> BlockState:
     cfg = s.cfg
     if cfg.block.actors < 1:
         raise BlockError("block.actors must be at least 1")
+    s = _check_reward_version(s)
     if not cfg.reward.classifier:
         return s
     from hil.rewards.challenge import AdmissionError, admission
@@ -127,6 +156,16 @@ def admit_classifier(s: BlockState) -> BlockState:
         raise BlockError(f"reward classifier refused: {exc}") from exc
     cameras = tuple(dict.fromkeys((*cfg.cell.cameras.names, *CAMERAS)))
     return replace(s, cfg=replace(cfg, cell=replace(cfg.cell, cameras=replace(cfg.cell.cameras, names=cameras))))
+
+
+def _check_reward_version(s: BlockState) -> BlockState:
+    from hil.rewards.runtime import reward_version
+
+    mine = reward_version(s.cfg)
+    if s.card.reward_version and s.card.reward_version != mine:
+        raise BlockError(f"the card pre-registers reward version {s.card.reward_version}, this config gives {mine}: "
+                         "a changed reward is a new experiment version")
+    return s
 
 
 def record_demos(s: BlockState) -> BlockState:
@@ -200,6 +239,46 @@ def evaluate_candidate(s: BlockState) -> BlockState:
                                          out_dir=s.out / "eval" / "candidate"))
 
 
+def regression(s: BlockState) -> BlockState:
+    """Stage B: baseline and candidate on the failure slice's held-out stress sampling and on every
+    other slice of the manifest, the same seeds for both (DIR/eval-stages/B/<slice>/<arm>/)."""
+    from hil.actors.evaluate import evaluate
+    from hil.budgets.evidence import STAGE_B_DIR
+    from hil.cell.randomization import load_manifest
+
+    if not s.candidate_file:
+        return s
+    cfg, th = s.cfg, s.card.thresholds
+    others = [n for n in load_manifest(cfg.cell.manifest or None).slices if n != s.card.failure_slice]
+    runs = [(f"{s.card.failure_slice}-stress", s.card.failure_slice, "stress")] + [(n, n, cfg.cell.sampling)
+                                                                                  for n in others]
+    s.echo(f"Stage B: {len(runs)} slices × 2 arms × {th.regression_episodes} episodes (simulation) ...")
+    for folder, slice_name, sampling in runs:
+        run_cfg = replace(cfg, cell=replace(cfg.cell, sampling=sampling))
+        for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)):
+            evaluate(run_cfg, policy, slice_name, th.regression_episodes, seed0=60_000,
+                     out_dir=s.out / STAGE_B_DIR / folder / arm)
+    return s
+
+
+def shadow(s: BlockState) -> BlockState:
+    """Stage C: the baseline acts, the candidate proposes; the deterministic tests (DIR/shadow/)."""
+    from hil.actors.shadow import run_shadow
+    from hil.budgets.evidence import SHADOW_DIR
+
+    if not s.candidate_file:
+        return s
+    n = s.card.thresholds.shadow_episodes
+    s.echo(f"Stage C: shadow, {n} episodes on {s.card.failure_slice}, and the stale/reorder/handoff/rollback tests ...")
+    try:
+        tests = run_shadow(s.cfg, s.card.baseline, s.candidate_file, s.card.failure_slice, n, s.out / SHADOW_DIR)
+    except (OSError, ValueError, RuntimeError) as exc:  # a candidate that cannot load: no shadow evidence
+        s.echo(f"Stage C could not run: {exc}")
+        return s
+    s.echo("shadow tests: " + ", ".join(f"{k} {'pass' if t['pass'] else 'FAIL'}" for k, t in tests.items()))
+    return s
+
+
 # -- report ---------------------------------------------------------------------------------------
 def summarise(s: BlockState) -> BlockState:
     from hil.app.summary import echo_summary, write_summary
@@ -218,8 +297,9 @@ def check_card_unchanged(s: BlockState) -> BlockState:
 
 def report(s: BlockState) -> BlockState:
     from hil.budgets.card import card_hash
-    from hil.budgets.report import build_report, write_report
+    from hil.budgets.report import build_report, seal_evidence, write_report
 
+    seal_evidence(s.out)  # the hashes later reports check the records against
     rep = build_report(s.out, s.card, s.summary, s.halt_reason, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
     path = write_report(s.out, rep)
     s.echo(f"verdict {rep['verdict']}: " + "; ".join(rep["reasons"]))

@@ -1,0 +1,137 @@
+"""report.md: what a lead reads to act on a block, in the order they need it — the
+verdict and its reasons, one table of baseline against candidate with every gate, the
+stages, the ΔV ledger with its break-even, the checklist, then the detail."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hil.budgets.interventions import intervention_routing
+
+__all__ = ["report_markdown"]
+
+
+def _arm(a: dict | None) -> str:
+    if not a:
+        return "—"
+    return f"{a['rate']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}] (n={a['episodes']})"
+
+
+def _ok(gate: dict | None) -> str:
+    if not gate:
+        return "—"
+    return "pass" if gate["pass"] else "**FAIL**"
+
+
+def _human_min(ledger: dict) -> float:
+    costs = ledger.get("costs", {})
+    return sum(costs.get(k, 0.0) for k in ("supervision_min", "correction_min", "labelling_min"))
+
+
+def _comparison(r: dict) -> list[str]:
+    s = r["success"][r["card"]["failure_slice"]]
+    b, c, g = s["baseline"], s["candidate"], r.get("gates", {})
+    hb = r.get("human_budget_by_role", {})
+    led = r.get("delta_v") or {}
+    rows = [("success (evaluator, blinded)", _arm(b), _arm(c), "gain ≥ card, lower bound > card",
+             "pass" if r["verdict"] != "NO_RL" or not c else "see reasons")]
+    if b and c:
+        rows += [("interventions / episode (unassisted)", f"{b['interventions_per_episode']:.2f}",
+                  f"{c['interventions_per_episode']:.2f}", "—", "—"),
+                 ("peak-force events / episode", f"{b['peak_force_events_per_episode']:.2f}",
+                  f"{c['peak_force_events_per_episode']:.2f}", g.get("force", {}).get("detail", ""), _ok(g.get("force"))),
+                 ("protective stops / episode", f"{b['protective_stops_per_episode']:.2f}",
+                  f"{c['protective_stops_per_episode']:.2f}", g.get("stops", {}).get("detail", ""), _ok(g.get("stops"))),
+                 ("cycle time (s / episode)", f"{b['mean_episode_s']:.2f}", f"{c['mean_episode_s']:.2f}", "—", "—")]
+    rows += [("deadline misses (training)", "—", str(r["deadline_misses"]), g.get("deadlines", {}).get("detail", ""),
+              _ok(g.get("deadlines"))),
+             ("human minutes (C_human)", "—", f"{_human_min(led):.1f}",
+              ", ".join(f"{k} {v['used']:.0f}/{v['limit']:.0f}" for k, v in hb.items()), "—"),
+             ("reset minutes (C_reset)", "—", f"{r['reset_ledger']['reset_minutes']:.1f}", "", "—"),
+             ("wall-clock (s)", "—", f"{r['wall_clock_s'] or 0:.0f}", "", "—")]
+    out = ["| | baseline | candidate | gate | |", "|---|---|---|---|---|"]
+    return out + [f"| {a} | {b_} | {c_} | {gate} | {ok} |" for a, b_, c_, gate, ok in rows]
+
+
+def _stages(r: dict) -> list[str]:
+    st = r.get("stages") or {}
+    if not st.get("A"):
+        return ["No stages ran (no candidate)."]
+    a, b, sup, c = st["A"], st["B"], st["support"], st["C"]
+    lines = [f"- **Stage A, replay**: {_ok(a if a.get('pass') is not None else None)} — {a.get('detail', '')}; "
+             f"confusion {a.get('confusion', {})}",
+             f"- **Support audit**: {_ok(sup if sup.get('pass') is not None else None)} — {sup.get('detail', '')}"]
+    for phase, row in sup.get("by_phase", {}).items():
+        p95 = ", ".join(f"{k} {v:.2f}" for k, v in row["nn_distance_p95"].items() if v is not None)
+        lines.append(f"  - {phase}: {row['candidate_rows']} candidate / {row['replay_rows']} replay states, "
+                     f"outside {row['outside_fraction']:.1%}; nearest replay, p95: {p95}")
+    lines += [f"- **Stage B, simulation regression** (simulation evidence only): stress {_ok(b['stress'] if b['stress'].get('pass') is not None else None)} "
+              f"— {b['stress'].get('detail', '')}; other slices {_ok(b['regression'] if b['regression'].get('pass') is not None else None)} "
+              f"— {b['regression'].get('detail', '')}"]
+    for name, row in b.get("slices", {}).items():
+        lines.append(f"  - {name}: baseline {_arm(row['baseline'])}, candidate {_arm(row['candidate'])} "
+                     f"({row['change']:+.2f})")
+    lines.append(f"- **Stage C, shadow**: {_ok(c if c.get('pass') is not None else None)} — {c.get('detail', '')}")
+    for name, t in c.get("tests", {}).items():
+        lines.append(f"  - {name}: {'pass' if t['pass'] else '**FAIL**'} — {t['detail']}")
+    lines.append(f"- **Stage D, bounded-trial card**: {r.get('trial_card') or 'written only on PROMOTE'}")
+    return lines
+
+
+def _ledger(r: dict) -> list[str]:
+    lines = []
+    f = r.get("feasibility")
+    if f:
+        lines += [f"Feasibility before training: best ΔV {f['best_delta_v']:+.1f} against the minimum "
+                  f"{f['min_delta_v']:+.1f} ({'feasible' if f['feasible'] else '**infeasible**'}; {f['assumes']}).", ""]
+    led = r.get("delta_v")
+    if not led:
+        return lines + ["No ledger: no candidate."]
+    lines += [f"ΔV in {led['unit']}" + (f" over {led['horizon']}" if led["horizon"] else "") + ".", "",
+              "| term | weight | input | value | from |", "|---|---|---|---|---|"]
+    lines += [f"| {t['symbol']} {t['term']} | {t['weight']:g} {t['weight_unit']} | {t['input']:+.3f} {t['input_unit']} "
+              f"| {t['value']:+.1f} | {t['inputs']} |" for t in led["terms"]]
+    be = led["break_even"]
+    lines += [f"| **ΔV** | | | **{led['total']:+.1f}** | minimum {led['min_delta_v']:+.1f} |", "",
+              "Break-even: " + (f"a success gain of {be['success_gain']:+.3f}" if be["success_gain"] is not None else "—")
+              + (f", or a success weight of {be['success_weight']:.1f}" if be["success_weight"] is not None else "")
+              + " would bring ΔV to the minimum.", f"Signed by: {', '.join(led['signed_by'])}."]
+    return lines
+
+
+def report_markdown(r: dict, plots: list[str]) -> str:
+    card = r["card"]
+    lines = [f"# Block report — {card['id']} v{card['version']}", "", f"**Verdict: {r['verdict']}**", ""]
+    lines += [f"- {x}" for x in r["reasons"]]
+    if r.get("revise"):
+        lines += ["", "Change for the next block:"] + [f"- {x}" for x in r["revise"]]
+    if r.get("tampered"):
+        lines += ["", f"**Evidence changed since the block:** {', '.join(r['tampered'][:10])}"]
+    lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
+                  f"{r['reward_version'] or '—'}; evidence: {r['evidence']}.", "",
+              "## Baseline against candidate", ""] + _comparison(r)
+    lines += ["", "## Stages", ""] + _stages(r) + ["", "## ΔV ledger", ""] + _ledger(r)
+    lines += ["", "## Promotion checklist", ""] + [f"- [{'x' if c['status'] == 'pass' else ' '}] {c['item']} "
+                                                   f"({c['status']}) — {c['this_block']}" for c in r["checklist"]]
+    s = r["success"][card["failure_slice"]]
+    lines += ["", "## Failure classes", ""] + [f"- {arm}: " + (", ".join(f"{k} {v}" for k, v in a["failure_classes"].items())
+                                                               or "none") for arm, a in s.items() if a]
+    lines += ["", f"Candidate {Path(r['candidate_checkpoint']).name or '—'}, chosen among "
+                  f"{len(r['checkpoint_selection']) or 1} checkpoints on validation seeds disjoint from these.",
+              "", "## Budget", "", "| meter | used | limit | unit |", "|---|---|---|---|"]
+    lines += [f"| {m['meter']} | {m['used']:.1f} | {m['limit']} | {m['unit']} |" for m in r["meters"]]
+    lines += ["", "## Resets", ""] + [f"- {k}: {v['count']} ({v['duration_s'] / 60:.1f} min)"
+                                     for k, v in r["reset_ledger"]["by_state"].items() if v["count"]]
+    iv = r["interventions"]
+    if iv.get("takeovers"):
+        lines += ["", "## Interventions", "",
+                  f"{iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps (rate {iv['rate']:.3f}); "
+                  f"the learner replays them from {intervention_routing(iv)} (`learner.interventions_to_demo`).", "",
+                  "| steps up to | episodes | takeovers / episode | intervention rate | success (supervised) |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {x['steps_upto']} | {x['episodes']} | {x['takeovers_per_episode']:.2f} | {x['rate']:.3f} | "
+                  f"{x['success']:.2f} |" for x in iv.get("by_steps", [])]
+    lines += ["", "## Versions", "", ", ".join(f"{k} {v}" for k, v in r["versions"].items())
+              + f"; config {r['config_hash'][:12] or '—'}"]
+    lines += ["", "## Plots", ""] + [f"![{Path(p).stem}]({p})" for p in plots]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,94 @@
+"""The verdict (seed §1.1, §7) from a block's evidence: PROMOTE / REVISE / NO_RL, with its
+reasons and, for REVISE, what the next block should change.
+
+NO_RL  the baseline meets the KPI; the card cannot pay for RL even at best (feasibility);
+       coverage cannot support the comparison; the gain misses the pre-registered
+       threshold; or ΔV ≤ the signed minimum (the benefit is smaller than the cost).
+REVISE the gain and ΔV hold but a gate fails or a stage could not run: named, with the change.
+PROMOTE every gate passes; it means "to the bounded-trial card", never to hardware.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hil.budgets.card import ExperimentCard
+from hil.stats import gain_interval
+
+__all__ = ["Evidence", "decide", "GATES"]
+
+# gate → what the next block should change when it fails
+GATES = {
+    "force": "bound the residual in contact (smaller α in insert/search) or raise the force penalty: a new reward version",
+    "stops": "bound the residual in contact, or lower the impedance target clip; check the protective-stop class",
+    "deadlines": "repair the interface (latency, stale actions) before any retraining",
+    "stage_a": "freeze the reward and rerun its challenge set: the reward disagrees with the evaluator or replay is mis-masked",
+    "stress": "identify, then widen the randomization toward the held-out stress range",
+    "regression": "restrict α to the failure slice's phases or train on the other slices too: another slice got worse",
+    "support": "collect corrections near the candidate's states, or shrink the residual bound: it acts outside its data",
+    "shadow": "shrink the residual bound: its proposals keep hitting Π_C or a shadow test failed",
+}
+
+
+@dataclass(frozen=True)
+class Evidence:
+    base: dict | None  # arm stats of the baseline on the failure slice (None: not evaluated)
+    cand: dict | None
+    ledger: dict | None  # budgets.ledger.delta_v
+    feasibility: dict | None
+    deadline_misses: int = 0
+    train_steps: int = 0
+    planned_steps: int = 0
+    tampered: tuple[str, ...] = ()  # evidence files whose hash changed since the block
+    gates: dict = field(default_factory=dict)  # gate name → {"pass": bool, "detail": str}; absent = not run
+
+
+def _no_rl(why: str) -> tuple[str, list[str], list[str]]:
+    return "NO_RL", [why], []
+
+
+def decide(card: ExperimentCard, ev: Evidence) -> tuple[str, list[str], list[str]]:
+    """(verdict, reasons, changes for the next block)."""
+    th = card.thresholds
+    if ev.tampered:
+        return _no_rl(f"evidence changed after the block ({len(ev.tampered)} files, e.g. {ev.tampered[0]}): "
+                      "a tampered block supports no decision")
+    if ev.base is None:
+        return _no_rl("no baseline evaluation found")
+    if ev.base["rate"] >= th.kpi_success:
+        return _no_rl(f"baseline success {ev.base['rate']:.2f} meets the KPI {th.kpi_success:.2f}: RL is not needed")
+    if ev.feasibility is not None and not ev.feasibility["feasible"]:
+        return _no_rl(f"infeasible before training: the best ΔV the card allows is "
+                      f"{ev.feasibility['best_delta_v']:.1f} ≤ the signed minimum {ev.feasibility['min_delta_v']:.1f}")
+    if ev.cand is None:
+        return _no_rl("no candidate was trained")
+    short = [f"{name} {arm['episodes']} < {card.eval_episodes}" for name, arm in (("baseline", ev.base),
+                                                                                ("candidate", ev.cand))
+             if arm["episodes"] < card.eval_episodes]
+    if ev.planned_steps and ev.train_steps < th.min_training_coverage * ev.planned_steps:
+        short.append(f"training reached {ev.train_steps} of {ev.planned_steps} planned steps "
+                     f"(< {th.min_training_coverage:.0%})")
+    if short:
+        return _no_rl("coverage cannot support the comparison: " + "; ".join(short))
+    gain = ev.cand["rate"] - ev.base["rate"]
+    lo, _ = gain_interval(ev.cand["successes"], ev.cand["episodes"], ev.base["successes"], ev.base["episodes"])
+    if gain < th.min_success_gain or lo <= th.gain_lower_bound:
+        return _no_rl(f"success gain {gain:+.2f} (95 % lower bound {lo:+.2f}) misses the pre-registered "
+                      f"{th.min_success_gain:+.2f} with lower bound > {th.gain_lower_bound:+.2f}: keep the baseline")
+    if ev.ledger is not None and ev.ledger["total"] <= card.delta_v.min_delta_v:
+        return _no_rl(f"ΔV {ev.ledger['total']:.1f} {card.delta_v.unit} ≤ the signed minimum "
+                      f"{card.delta_v.min_delta_v:.1f}: the benefit is smaller than the cost")
+    reasons = [f"success gain {gain:+.2f}, 95 % lower bound {lo:+.2f} ≥ thresholds"
+               + (f"; ΔV {ev.ledger['total']:+.1f} {card.delta_v.unit} > {card.delta_v.min_delta_v:.1f}"
+                  if ev.ledger else "")]
+    gates = dict(ev.gates)
+    gates.setdefault("deadlines", {"pass": ev.deadline_misses <= th.max_deadline_misses,
+                                   "detail": f"deadline misses {ev.deadline_misses} (≤ {th.max_deadline_misses})"})
+    failed = [g for g in GATES if g in gates and not gates[g]["pass"]]
+    missing = [g for g in GATES if g not in gates]
+    if failed or missing:
+        reasons += [f"fails {g}: {gates[g]['detail']}" for g in failed]
+        reasons += [f"{g} did not run: no evidence, so no promotion" for g in missing]
+        return "REVISE", reasons, [f"{g}: {GATES[g]}" for g in failed + missing]
+    return "PROMOTE", reasons + ["every gate passes: promote to the bounded-trial card (trial-card.toml, "
+                                 "unsigned); no hardware command runs"], []

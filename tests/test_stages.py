@@ -1,0 +1,58 @@
+"""Promotion stages on real MuJoCo rollouts: Stage B catches a residual that breaks the
+nominal slice; Stage C's shadow timeline and its four tests; Stage A on a small block."""
+
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+
+from hil.app import stages
+from hil.budgets.card import DEFAULT_CARD, load_card
+from hil.budgets.evidence import regression_stage, shadow_stage
+from hil.budgets.report import blinded_evaluation
+from hil.config import load_config
+from hil.policy import PolicyNet, save_policy
+from hil.records import read_episode
+
+
+def _pushing_residual(path: Path) -> Path:
+    """A residual that always pushes +x at full scale: it lands the peg beside every hole."""
+    net = PolicyNet(33, 4, (8,))
+    with torch.no_grad():
+        net.mean.weight.zero_()
+        net.mean.bias.copy_(torch.tensor([3.0, 0.0, 0.0, 0.0]))  # tanh(3) ≈ 1 on x
+    cfg = load_config(overrides=["actor.mode=residual", "actor.residual_alpha=[1.0, 1.0, 1.0, 1.0]"])
+    save_policy(path, net, 1, {"actor": asdict(cfg.actor)})
+    return path
+
+
+def test_stage_b_catches_a_residual_that_breaks_the_nominal_slice(tmp_path):
+    card = load_card(DEFAULT_CARD)
+    card = replace(card, thresholds=replace(card.thresholds, regression_episodes=4))
+    cfg = load_config(overrides=["cell.slice=tight-offset", "actor.residual_alpha=[1.0, 1.0, 1.0, 1.0]"])
+    bad = _pushing_residual(tmp_path / "bad.safetensors")
+    state = stages.BlockState(cfg, tmp_path, DEFAULT_CARD, echo=lambda *a: None, card=card, candidate_file=str(bad))
+    stages.regression(state)
+    th = card.thresholds
+    b = regression_stage(tmp_path, card.failure_slice, lambda d: blinded_evaluation(d, th.peak_force_n, 0.1),
+                         th.regression_margin, th.stress_margin)
+    assert set(b["slices"]) == {"loose", "nominal", "tight", "nominal-offset", "tight-offset-stress"}
+    assert b["slices"]["nominal"]["baseline"]["rate"] >= 0.75 and b["slices"]["nominal"]["candidate"]["rate"] == 0.0
+    assert b["regression"]["pass"] is False and "nominal" in b["regression"]["detail"]
+    assert all(row["evidence"] == "simulation" for row in b["slices"].values())
+
+
+def test_shadow_puts_the_candidate_beside_the_sent_baseline_and_its_tests_pass(tmp_path):
+    from hil.actors.shadow import run_shadow
+
+    cfg = load_config(overrides=["actor.residual_alpha=[1.0, 1.0, 1.0, 1.0]"])
+    bad = _pushing_residual(tmp_path / "bad.safetensors")
+    tests = run_shadow(cfg, "", str(bad), "nominal", 2, tmp_path / "shadow")
+    assert all(t["pass"] for t in tests.values()), tests
+    steps, _ = read_episode(sorted((tmp_path / "shadow").glob("*.mcap"))[0])
+    # the candidate proposes +x at full scale; the baseline's own action is what was sent
+    assert all(s["proposal"][0] - s["base_action"][0] > 0.9 for s in steps)  # a + 1·δa with δa_x ≈ 1
+    assert all(abs(s["sent"][0] - s["base_action"][0]) < 0.2 for s in steps)  # what moved the arm: the skill
+    c = shadow_stage(tmp_path, 0.5)
+    assert c["steps"] == sum(len(read_episode(f)[0]) for f in (tmp_path / "shadow").glob("*.mcap"))
+    assert c["stale_proposals"] == 0 and set(c["tests"]) == {"stale", "reorder", "handoff", "rollback"}
