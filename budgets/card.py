@@ -46,7 +46,9 @@ class Thresholds:
     support_radius_rad: float = 0.05  # ... this yaw distance ...
     support_radius_n: float = 5.0  # ... and this force distance of a replay state of the same phase
     shadow_episodes: int = 20  # Stage C: shadow episodes (baseline acts, candidate proposes)
-    shadow_max_limited: float = 0.5  # Stage C: largest fraction of candidate proposals Π_C had to change
+    # Stage C: the candidate's rate of limit hits (workspace, joint margin or speed, force stop,
+    # rejection) in shadow may exceed the baseline's own rate by at most this much.
+    shadow_max_limit_increase: float = 0.10
 
 
 @dataclass(frozen=True)
@@ -178,7 +180,7 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
         refuse(f"unknown bin(s) {unknown} (the manifest has {', '.join(manifest.clearance_bins)})")
     rates = {"kpi_success": th.kpi_success, "min_success_gain": th.min_success_gain,
              "min_training_coverage": th.min_training_coverage, "support_max_outside": th.support_max_outside,
-             "shadow_max_limited": th.shadow_max_limited, "regression_margin": th.regression_margin,
+             "shadow_max_limit_increase": th.shadow_max_limit_increase, "regression_margin": th.regression_margin,
              "stress_margin": th.stress_margin}
     bad = [f"thresholds.{k} = {v}" for k, v in rates.items() if not 0.0 <= v <= 1.0]
     if not -1.0 <= th.gain_lower_bound < 1.0:

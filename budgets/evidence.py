@@ -128,24 +128,40 @@ def regression_stage(run_dir: Path, failure_slice: str, score, margin: float, st
     return {"stress": stress_gate, "regression": regression_gate, "slices": rows}
 
 
-def shadow_stage(run_dir: Path, max_limited: float) -> dict:
+# Π_C flags that mean a limit was hit (not the routine box clip and rate limit of every motion)
+LIMIT_FLAGS = frozenset({"workspace", "joint_margin", "joint_speed", "protective_stop", "rejected_shape",
+                         "rejected_nonfinite", "rejected_stale"})
+
+
+def _limit_rate(files: list[Path]) -> tuple[int, int, int]:
+    """(steps, steps with a limit hit, stale rejections) over MCAP episodes."""
+    steps = limited = stale = 0
+    for f in files:
+        for s in read_topics(f).get(STEP_TOPIC, []):
+            steps += 1
+            limited += bool(LIMIT_FLAGS & set(s["projection_flags"]))
+            stale += "rejected_stale" in s["projection_flags"]
+    return steps, limited, stale
+
+
+def shadow_stage(run_dir: Path, max_increase: float) -> dict:
+    """Stage C's gate: the candidate's limit hits in shadow against the baseline's own (its
+    evaluation episodes), no stale proposal, and the four deterministic tests."""
     root = Path(run_dir) / SHADOW_DIR
     tests_file = root / "tests.json"
     if not tests_file.is_file():
         return {"pass": None, "detail": "Stage C did not run"}
     tests = json.loads(tests_file.read_text())
-    steps = limited = stale = 0
-    for f in sorted(root.glob("*.mcap")):
-        for s in read_topics(f).get(STEP_TOPIC, []):
-            steps += 1
-            limited += bool(s["projection_flags"])
-            stale += "rejected_stale" in s["projection_flags"]
-    frac = limited / max(1, steps)
+    steps, limited, stale = _limit_rate(sorted(root.glob("*.mcap")))
+    b_steps, b_limited, _ = _limit_rate(sorted((Path(run_dir) / "eval" / "baseline").glob("*.mcap")))
+    frac, base_frac = limited / max(1, steps), b_limited / max(1, b_steps)
     failed = [name for name, t in tests.items() if not t["pass"]]
-    ok = steps > 0 and frac <= max_limited and stale == 0 and not failed
-    return {"pass": ok, "steps": steps, "limited_fraction": frac, "stale_proposals": stale, "tests": tests,
-            "detail": f"{frac:.1%} of {steps} shadow proposals changed by Π_C (≤ {max_limited:.0%}), "
-                      f"{stale} stale; tests " + (("failed: " + ", ".join(failed)) if failed else "all pass")}
+    ok = steps > 0 and frac <= base_frac + max_increase and stale == 0 and not failed
+    return {"pass": ok, "steps": steps, "limit_fraction": frac, "baseline_limit_fraction": base_frac,
+            "stale_proposals": stale, "tests": tests,
+            "detail": f"limits hit by {frac:.1%} of {steps} shadow proposals against the baseline's own {base_frac:.1%} "
+                      f"(≤ +{max_increase:.0%}), {stale} stale; tests "
+                      + (("failed: " + ", ".join(failed)) if failed else "all pass")}
 
 
 # -- the evidence manifest --------------------------------------------------------------------------

@@ -141,7 +141,7 @@ def _stages(run_dir: Path, card: ExperimentCard, period_s: float) -> dict:
             "B": regression_stage(run_dir, card.failure_slice, score, th.regression_margin, th.stress_margin),
             "support": support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
                                      th.support_max_outside),
-            "C": shadow_stage(run_dir, th.shadow_max_limited)}
+            "C": shadow_stage(run_dir, th.shadow_max_limit_increase)}
 
 
 def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,

@@ -34,7 +34,9 @@ def test_block_run_two_actors_and_learner(tmp_path):
 
     out = tmp_path / "block"
     card = tmp_path / "card.toml"  # the card rules the slice and the evaluation size
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3"))
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
+                    .replace("regression_episodes = 60", "regression_episodes = 2")
+                    .replace("shadow_episodes = 20", "shadow_episodes = 2"))
     sets = [x for s in SMALL + ["block.total_env_steps=1200"] for x in ("--set", s)]
     r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

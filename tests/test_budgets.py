@@ -15,6 +15,8 @@ REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "
 
 
 def _write_card(path: Path, **changes) -> Path:
+    """The default card with `changes`; Stage B and C sized for a test unless asked otherwise."""
+    changes = {"regression_episodes": 3, "shadow_episodes": 2, **changes}
     text = DEFAULT_CARD.read_text()
     for key, value in changes.items():
         text = "\n".join(f"{key} = {value}" if line.startswith(f"{key} =") else line for line in text.splitlines())
@@ -34,6 +36,18 @@ def test_no_rl_early_when_the_baseline_meets_its_kpis(tmp_path: Path):
     assert all(k in report for k in REPORT_FIELDS)
     assert report["success"]["nominal"]["baseline"]["rate"] >= 0.9 and "KPI" in report["reasons"][0]
     assert (tmp_path / "run" / "report" / "report.md").read_text().startswith("# Block report")
+
+
+@pytest.mark.slow
+def test_no_rl_before_training_when_the_card_cannot_pay_for_the_block(tmp_path: Path):
+    from hil.app.block import run_block
+
+    card = _write_card(tmp_path / "card.toml", eval_episodes=10, success="50.0", interventions="10.0")
+    result = run_block(None, tmp_path / "run", ["operator.mode=scripted"], echo=lambda *a: None, card_path=card)
+    report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert result["verdict"] == "NO_RL" and "infeasible" in report["reasons"][0]
+    assert not report["feasibility"]["feasible"] and report["feasibility"]["best_delta_v"] <= 0
+    assert not (tmp_path / "run" / "actors").exists()  # no training step was spent
 
 
 @pytest.mark.slow

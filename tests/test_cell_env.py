@@ -94,10 +94,11 @@ def test_protective_stop_latches_and_holds(make_env):
     env = make_env()
     env.reset(seed=0)
     env.protective_stop("test")
-    before = env.data.site_xpos[env._tcp].copy()
+    before = env.safety_context().tcp_pos
     _, _, term, _, info = env.step(np.ones(4, np.float32))
     assert term and info["record"].protective_stop and info["record"].stop_reason == "test"
-    assert np.linalg.norm(env.data.site_xpos[env._tcp] - before) < 2e-3
+    assert env.stopped and env.stop_reason == "test"  # the Cell protocol reports the latch
+    assert np.linalg.norm(env.safety_context().tcp_pos - before) < 2e-3
     assert not info["is_success"] and info["record"].verdict.reason == "protective stop"
     assert info["record"].reward_terms.protective_stop == 1.0
 

@@ -53,6 +53,6 @@ def test_shadow_puts_the_candidate_beside_the_sent_baseline_and_its_tests_pass(t
     # the candidate proposes +x at full scale; the baseline's own action is what was sent
     assert all(s["proposal"][0] - s["base_action"][0] > 0.9 for s in steps)  # a + 1·δa with δa_x ≈ 1
     assert all(abs(s["sent"][0] - s["base_action"][0]) < 0.2 for s in steps)  # what moved the arm: the skill
-    c = shadow_stage(tmp_path, 0.5)
+    c = shadow_stage(tmp_path, 0.10)
     assert c["steps"] == sum(len(read_episode(f)[0]) for f in (tmp_path / "shadow").glob("*.mcap"))
     assert c["stale_proposals"] == 0 and set(c["tests"]) == {"stale", "reorder", "handoff", "rollback"}
