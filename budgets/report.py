@@ -34,7 +34,7 @@ from hil.budgets.verdict import Evidence, decide
 from hil.config import config_hash, load_config
 from hil.records import EPISODE_TOPIC, STEP_TOPIC, read_topics
 from hil.resets.ledger import reset_ledger
-from hil.stats import wilson_interval
+from hil.stats import gain_interval, wilson_interval
 
 __all__ = ["arm_stats", "blinded_evaluation", "build_report", "write_report", "seal_evidence", "versions"]
 
@@ -172,6 +172,13 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered,
                         _gates(card, base, cand, stages) if base and cand else {})
     verdict, reasons, changes = decide(card, evidence)
+    gain = None
+    if base and cand:
+        lo, hi = gain_interval(cand["successes"], cand["episodes"], base["successes"], base["episodes"])
+        th = card.thresholds
+        gain = {"gain": cand["rate"] - base["rate"], "ci95": [lo, hi], "min_gain": th.min_success_gain,
+                "lower_bound_above": th.gain_lower_bound,
+                "pass": cand["rate"] - base["rate"] >= th.min_success_gain and lo > th.gain_lower_bound}
     report = {
         "card": {"id": card.id, "version": card.version, "hash": card_hash(card), "frozen_hash": frozen_card_hash,
                  "hypothesis": card.hypothesis, "failure_slice": card.failure_slice,
@@ -183,7 +190,7 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
         "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
         "meters": meters, "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
         "human_budget_by_role": human_budget, "interventions": iv, "reset_ledger": resets,
-        "feasibility": feas, "delta_v": ledger, "deadline_misses": deadline_misses, "stages": stages,
+        "gain": gain, "feasibility": feas, "delta_v": ledger, "deadline_misses": deadline_misses, "stages": stages,
         "gates": evidence.gates, "tampered": list(tampered), "wall_clock_s": summary.get("wall_clock_s"),
         "keeper": _keeper_status(run_dir), "cell_time_s": train["env_steps"] * period_s,
         "versions": versions(), "config_hash": config_hash(cfg) if cfg is not None else "",

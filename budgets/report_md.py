@@ -33,8 +33,11 @@ def _comparison(r: dict) -> list[str]:
     b, c, g = s["baseline"], s["candidate"], r.get("gates", {})
     hb = r.get("human_budget_by_role", {})
     led = r.get("delta_v") or {}
-    rows = [("success (evaluator, blinded)", _arm(b), _arm(c), "gain ≥ card, lower bound > card",
-             "pass" if r["verdict"] != "NO_RL" or not c else "see reasons")]
+    gain = r.get("gain")
+    rows = [("success (evaluator, blinded)", _arm(b), _arm(c),
+             f"gain {gain['gain']:+.2f} [{gain['ci95'][0]:+.2f}, {gain['ci95'][1]:+.2f}]: ≥ {gain['min_gain']:+.2f}, "
+             f"lower bound > {gain['lower_bound_above']:+.2f}" if gain else "—",
+             ("pass" if gain["pass"] else "**FAIL**") if gain else "—")]
     if b and c:
         rows += [("interventions / episode (unassisted)", f"{b['interventions_per_episode']:.2f}",
                   f"{c['interventions_per_episode']:.2f}", "—", "—"),

@@ -42,8 +42,9 @@ def test_no_rl_early_when_the_baseline_meets_its_kpis(tmp_path: Path):
 def test_no_rl_before_training_when_the_card_cannot_pay_for_the_block(tmp_path: Path):
     from hil.app.block import run_block
 
-    card = _write_card(tmp_path / "card.toml", eval_episodes=10, success="50.0", interventions="10.0")
-    result = run_block(None, tmp_path / "run", ["operator.mode=scripted"], echo=lambda *a: None, card_path=card)
+    card = _write_card(tmp_path / "card.toml", eval_episodes=10, success="20.0", interventions="5.0")
+    result = run_block(None, tmp_path / "run", ["operator.mode=scripted", "block.total_env_steps=20000"],
+                       echo=lambda *a: None, card_path=card)
     report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
     assert result["verdict"] == "NO_RL" and "infeasible" in report["reasons"][0]
     assert not report["feasibility"]["feasible"] and report["feasibility"]["best_delta_v"] <= 0

@@ -8,6 +8,8 @@ DIR/eval/candidate/, DIR/summary.json, DIR/report/.
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 
 from hil.app import stages
@@ -43,8 +45,13 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
 
     state = stages.BlockState(load_config(config, overrides or []), Path(out), Path(card_path or DEFAULT_CARD),
                               echo, viz)
+    timings = {}
     for stage in STAGES:
+        t0 = time.monotonic()
         state = stage(state)
+        timings[stage.__name__] = round(time.monotonic() - t0, 1)
         if state.finished:
             break
+    (state.out / "stage_timings.json").write_text(json.dumps(timings, indent=1))
+    echo("stages (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v >= 1.0))
     return state.result()

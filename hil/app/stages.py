@@ -144,9 +144,8 @@ def admit_classifier(s: BlockState) -> BlockState:
     cfg = s.cfg
     if cfg.block.actors < 1:
         raise BlockError("block.actors must be at least 1")
-    s = _check_reward_version(s)
     if not cfg.reward.classifier:
-        return s
+        return _check_reward_version(s)
     from hil.rewards.challenge import AdmissionError, admission
     from hil.rewards.frames import CAMERAS
 
@@ -155,7 +154,8 @@ def admit_classifier(s: BlockState) -> BlockState:
     except AdmissionError as exc:
         raise BlockError(f"reward classifier refused: {exc}") from exc
     cameras = tuple(dict.fromkeys((*cfg.cell.cameras.names, *CAMERAS)))
-    return replace(s, cfg=replace(cfg, cell=replace(cfg.cell, cameras=replace(cfg.cell.cameras, names=cameras))))
+    s = replace(s, cfg=replace(cfg, cell=replace(cfg.cell, cameras=replace(cfg.cell.cameras, names=cameras))))
+    return _check_reward_version(s)  # the classifier is part of the reward version
 
 
 def _check_reward_version(s: BlockState) -> BlockState:
