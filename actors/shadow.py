@@ -76,7 +76,9 @@ class ShadowProposer(ActorHook):
                        sent=step.projection.sent)
 
     def reset(self) -> None:
+        """Between episodes, as the actor's own Π_C: a latched stop ends with its episode."""
         self.safety.reset()
+        self.safety.clear_stop()
         self.cfg, self.policy = self.candidate
 
 

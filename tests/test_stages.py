@@ -56,3 +56,20 @@ def test_shadow_puts_the_candidate_beside_the_sent_baseline_and_its_tests_pass(t
     c = shadow_stage(tmp_path, 0.10)
     assert c["steps"] == sum(len(read_episode(f)[0]) for f in (tmp_path / "shadow").glob("*.mcap"))
     assert c["stale_proposals"] == 0 and set(c["tests"]) == {"stale", "reorder", "handoff", "rollback"}
+
+
+def test_a_protective_stop_in_one_shadow_episode_does_not_flag_the_next():
+    import numpy as np
+
+    from hil.actors.shadow import ShadowProposer
+    from hil.cell.protocol import SafetyContext
+    from hil.safety import PANDA_Q_MAX, PANDA_Q_MIN
+
+    cfg = load_config()
+    proposer = ShadowProposer(cfg, None, cell=None)
+    q = (PANDA_Q_MIN + PANDA_Q_MAX) / 2
+    hot = SafetyContext(np.array([0.5, 0.0, 0.1]), q, np.eye(6, 7), 500.0, 0.01, 0.05, 0.1)
+    assert proposer.safety.project(np.zeros(4, np.float32), hot).flags.protective_stop
+    proposer.reset()
+    calm = replace(hot, wrist_force_n=0.0)
+    assert not proposer.safety.project(np.zeros(4, np.float32), calm).flags.protective_stop
