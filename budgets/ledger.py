@@ -95,13 +95,14 @@ def delta_v(card: ExperimentCard, base: dict, cand: dict, costs: Costs) -> dict:
 
 
 def break_even(card: ExperimentCard, terms: list[dict], ds: float) -> dict:
-    """The success gain, and the success weight, at which ΔV would equal the signed minimum."""
+    """The success gain, and the success weight, at which ΔV would equal the signed minimum.
+    When the other terms alone clear it (`need` ≤ 0) no success weight is needed: None."""
     w = card.delta_v
     rest = sum(t["value"] for t in terms if t["symbol"] != "ΔS")
     need = w.min_delta_v - rest  # what the success term must bring
     return {"success_gain": need / w.success if w.success > 0 else None,
-            "success_weight": need / ds if ds > 0 else None,
-            "other_terms": rest}
+            "success_weight": need / ds if ds > 0 and need > 0 else None,
+            "other_terms": rest, "needed_from_success": need}
 
 
 def feasibility(card: ExperimentCard, base: dict, planned_steps: int, supervised: bool, period_s: float,

@@ -95,10 +95,16 @@ def _ledger(r: dict) -> list[str]:
     lines += [f"| {t['symbol']} {t['term']} | {t['weight']:g} {t['weight_unit']} | {t['input']:+.3f} {t['input_unit']} "
               f"| {t['value']:+.1f} | {t['inputs']} |" for t in led["terms"]]
     be = led["break_even"]
-    lines += [f"| **ΔV** | | | **{led['total']:+.1f}** | minimum {led['min_delta_v']:+.1f} |", "",
-              "Break-even: " + (f"a success gain of {be['success_gain']:+.3f}" if be["success_gain"] is not None else "—")
-              + (f", or a success weight of {be['success_weight']:.1f}" if be["success_weight"] is not None else "")
-              + " would bring ΔV to the minimum.", f"Signed by: {', '.join(led['signed_by'])}."]
+    if be.get("needed_from_success", 1.0) <= 0:
+        even = (f"Break-even: the other terms alone ({be['other_terms']:+.1f}) clear the minimum; ΔV stays above it "
+                f"down to a success change of {be['success_gain']:+.3f}.")
+    else:
+        even = ("Break-even: " + (f"a success gain of {be['success_gain']:+.3f}" if be["success_gain"] is not None
+                                  else "—")
+                + (f", or a success weight of {be['success_weight']:.1f} at this gain" if be["success_weight"] else "")
+                + " would bring ΔV to the minimum.")
+    lines += [f"| **ΔV** | | | **{led['total']:+.1f}** | minimum {led['min_delta_v']:+.1f} |", "", even,
+              f"Signed by: {', '.join(led['signed_by'])}."]
     return lines
 
 

@@ -72,6 +72,10 @@ def test_the_ledger_matches_a_hand_computed_block():
     assert led["total"] == pytest.approx(sum(by.values()))
     be = led["break_even"]
     assert w.success * be["success_gain"] + be["other_terms"] == pytest.approx(w.min_delta_v)
+    assert be["other_terms"] > 0 and be["success_weight"] is None  # fewer unsafe events alone pay for the block
+    costly = delta_v(CARD, base, cand, replace(costs, replaced_parts=100))  # 3 000 min of maintenance
+    be = costly["break_even"]
+    assert be["needed_from_success"] > 0
     assert be["success_weight"] * (0.865 - 0.71) + be["other_terms"] == pytest.approx(w.min_delta_v)
 
 
