@@ -17,13 +17,12 @@ from hil.safety import SafetyLayer
 
 __all__ = ["make_env", "make_components", "dims"]
 
-CELL_ID = ENV_ID  # kept for callers of this module
 
 
 def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
-    if cfg.actor.env_id == CELL_ID:
+    if cfg.actor.env_id == ENV_ID:
         cell = cfg.cell if slice_name is None else replace(cfg.cell, slice=slice_name)
-        return gym.make(CELL_ID, config=cell, disable_env_checker=True)
+        return gym.make(ENV_ID, config=cell, disable_env_checker=True)
     if cfg.actor.mode != "policy":
         raise ValueError(f"env {cfg.actor.env_id!r}: residual and nominal modes need the insertion cell's skill")
     return GenericEnvAdapter(gym.make(cfg.actor.env_id))

@@ -13,14 +13,13 @@ import math
 import time
 from collections.abc import Callable
 
-from hil.cell.env import state_slice
+from hil.cell.layout import TCP_IN_FIXTURE
 from hil.cell.skill import NominalSkill
 from hil.config import ActionConfig, SkillConfig, SupervisorConfig
 from hil.messages import ActorState, OperatorMessage
 
 __all__ = ["ScriptedSupervisor"]
 
-_REL = state_slice("tcp_in_fixture")
 
 
 class ScriptedSupervisor:
@@ -54,7 +53,7 @@ class ScriptedSupervisor:
             return [self._msg("watch", st.step)]
         if self.holding and st.authority != "operator" and st.step > self._start_step:
             self.holding = False  # the actor ended the takeover (episode end, E-stop)
-        dx, dy, dz, _ = (float(v) for v in st.true_state[_REL])
+        dx, dy, dz, _ = (float(v) for v in st.true_state[TCP_IN_FIXTURE])
         lateral = math.hypot(dx, dy)
         if dz < self._best_dz - c.stall_progress_m:
             self._best_dz, self._best_at = dz, st.step
