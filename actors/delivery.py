@@ -30,7 +30,7 @@ class LearnerLink(ActorHook):
 
     def __init__(self, actor_id: str, transport, keys: Keys, batch_transitions: int, resend_after_s: float,
                  max_lead_steps: float, rejections: Rejections, counters: Callable[[], dict],
-                 hold_episodes: bool = False, flow_control: bool = True,
+                 hold_episodes: bool = False, flow_control: bool = True, reward_version: str = "",
                  halted: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.monotonic) -> None:
         self.id, self.transport, self.keys, self.clock = actor_id, transport, keys, clock
         self.batch_transitions, self.max_lead_steps, self.flow_control = batch_transitions, max_lead_steps, flow_control
@@ -41,7 +41,7 @@ class LearnerLink(ActorHook):
         self.acks: Inbox[Ack] = Inbox(Ack.from_bytes, rejections).subscribe(transport, keys.acks)
         self.buffer: list[tuple] = []
         self.version = 0
-        self.reward_version = ""
+        self.reward_version = reward_version  # every batch carries it; the learner refuses any other
         self.quarantined_steps = 0
         self._last_beat = 0.0
 

@@ -53,8 +53,7 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
     link = LearnerLink(actor_id, transport, keys, cfg.actor.batch_transitions, cfg.actor.resend_after_s,
                        cfg.actor.max_lead_steps, slot.rejections, lambda: status(loop),
                        hold_episodes=cell is not None, flow_control=cfg.actor.mode != "nominal",
-                       halted=loop.halt_requested)
-    link.reward_version = loop.reward_version
+                       reward_version=loop.reward_version, halted=loop.halt_requested)
     transport.subscribe(keys.checkpoints, slot.inbox)
     hooks = [NextFeatures(loop), link,
              Recorder(actor_id, out / "episodes", events, cfg.actor.record_frames_every, loop.reward_version)]

@@ -21,7 +21,7 @@ from pathlib import Path
 from hil.config import ConfigError, from_dict, read_toml, to_dict
 
 __all__ = ["Thresholds", "DeltaVWeights", "Budget", "HumanBudget", "Owners", "TrialEnvelope", "METER_UNITS",
-           "HUMAN_ROLE_OF", "ExperimentCard", "load_card", "validate_card", "card_hash", "DEFAULT_CARD"]
+           "HUMAN_ROLE_OF", "minutes_by_budget_role", "ExperimentCard", "load_card", "validate_card", "card_hash", "DEFAULT_CARD"]
 
 DEFAULT_CARD = Path(__file__).parent / "cards" / "default.toml"
 
@@ -103,6 +103,14 @@ class HumanBudget:
 HUMAN_ROLE_OF = {"supervision": "supervision", "supervisor": "correction", "intervention_actor": "correction",
                  "dataset_source": "correction", "safety_operator": "correction", "reset": "reset",
                  "labeling": "labeling", "reward_labeler": "labeling"}
+
+
+def minutes_by_budget_role(seconds_by_role: dict[str, float]) -> dict[str, float]:
+    """Human seconds by charged role → minutes per budgeted role (supervision, correction, reset, labeling)."""
+    out = {r: 0.0 for r in ("supervision", "correction", "reset", "labeling")}
+    for role, seconds in seconds_by_role.items():
+        out[HUMAN_ROLE_OF.get(role, "correction")] += seconds / 60.0
+    return out
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,9 @@ from pathlib import Path
 import safetensors.numpy as stnp
 
 from hil.codec import safetensors_metadata
-from hil.config import load_config
-from hil.records import EPISODE_TOPIC, STEP_TOPIC, read_topics
+from hil.config import RewardWeights
+from hil.budgets.timeline import episode_topics
+from hil.records import EPISODE_TOPIC, STEP_TOPIC
 
 __all__ = ["replay_stage", "regression_stage", "shadow_stage", "evidence_manifest", "changed_evidence",
            "STAGE_B_DIR", "SHADOW_DIR", "MANIFEST"]
@@ -38,11 +39,6 @@ _EVIDENCE = ("eval/**/*.mcap", "eval-stages/**/*.mcap", "shadow/*", "actors/*/ep
 
 
 # -- Stage A ----------------------------------------------------------------------------------------
-def _weights(run_dir: Path):
-    cfg = load_config(run_dir / "config.toml") if (run_dir / "config.toml").is_file() else load_config()
-    return cfg.cell.reward, cfg
-
-
 def _replay_flags(run_dir: Path) -> dict[tuple[str, int, int], tuple[bool, bool, float]]:
     """(actor, episode, step) → (terminated, intervened, reward) of every persisted transition.
     (Truncation is not stored: the learner bootstraps through it, as it should.)"""
@@ -57,16 +53,16 @@ def _replay_flags(run_dir: Path) -> dict[tuple[str, int, int], tuple[bool, bool,
     return out
 
 
-def replay_stage(run_dir: Path) -> dict:
-    """Stage A over the training records; `pass` when recomputation and masking agree exactly."""
+def replay_stage(run_dir: Path, w: RewardWeights) -> dict:
+    """Stage A over the training records under the block's reward weights `w` (its frozen
+    config's `cell.reward`); `pass` when recomputation and masking agree exactly."""
     run_dir = Path(run_dir)
-    w, _ = _weights(run_dir)
     replay = _replay_flags(run_dir)
     confusion = Counter()
     by_phase: dict[str, Counter] = {}
     reward_mismatch = mask_mismatch = recorded = estop_in_replay = quarantined_in_replay = 0
     for f in sorted(run_dir.glob("actors/*/episodes/*.mcap")):
-        t = read_topics(f)
+        t = episode_topics(f)
         ep = (t.get(EPISODE_TOPIC) or [{}])[-1]
         for s in t.get(STEP_TOPIC, []):
             recorded += 1
@@ -137,7 +133,7 @@ def _limit_rate(files: list[Path]) -> tuple[int, int, int]:
     """(steps, steps with a limit hit, stale rejections) over MCAP episodes."""
     steps = limited = stale = 0
     for f in files:
-        for s in read_topics(f).get(STEP_TOPIC, []):
+        for s in episode_topics(f).get(STEP_TOPIC, []):
             steps += 1
             limited += bool(LIMIT_FLAGS & set(s["projection_flags"]))
             stale += "rejected_stale" in s["projection_flags"]

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from hil.budgets.card import HUMAN_ROLE_OF, METER_UNITS, Budget, ExperimentCard, load_card
+from hil.budgets.card import METER_UNITS, Budget, ExperimentCard, load_card, minutes_by_budget_role
 from hil.codec import Rejections
 from hil.config import ConfigError, HilConfig
 from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
@@ -79,19 +79,12 @@ class BudgetKeeper:
                     return self.halt
         return None
 
-    def by_budget_role(self) -> dict[str, float]:
-        """Human minutes per budgeted role (supervision, correction, reset, labeling)."""
-        out = {r: 0.0 for r in ("supervision", "correction", "reset", "labeling")}
-        for role, seconds in self.human_by_role.items():
-            out[HUMAN_ROLE_OF.get(role, "correction")] += seconds / 60.0
-        return out
-
     def _limits(self):
         """(meter, used, limit, unit) for every meter and every human role's budget."""
         for meter, unit in METER_UNITS.items():
             yield meter, self.used[meter], getattr(self.budget, meter), unit
         roles = self.budget.human_by_role
-        for role, minutes in self.by_budget_role().items():
+        for role, minutes in minutes_by_budget_role(self.human_by_role).items():
             yield f"human_minutes.{role}", minutes, getattr(roles, role), "min"
 
     def _human(self, role: str, seconds: float) -> None:

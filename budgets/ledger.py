@@ -17,13 +17,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from hil.budgets.card import ExperimentCard
+from hil.budgets.card import ExperimentCard, minutes_by_budget_role
 
 __all__ = ["Costs", "arm_events", "delta_v", "feasibility", "break_even", "block_costs"]
-
-CORRECTION_ROLES = ("supervisor", "intervention_actor", "dataset_source", "safety_operator")
-LABELLING_ROLES = ("labeling", "reward_labeler")
-
 
 @dataclass(frozen=True)
 class Costs:
@@ -45,11 +41,11 @@ def block_costs(human_s_by_role: dict[str, float], supervised: bool, train_steps
                 reset_minutes: float, impulse_ns: float, replaced_parts: int) -> Costs:
     """Costs from the block's records: human seconds by role, the training steps (cell time)."""
     shift_min = train_steps * period_s / 60.0 if supervised else 0.0
-    correction_min = sum(human_s_by_role.get(r, 0.0) for r in CORRECTION_ROLES) / 60.0
+    by_role = minutes_by_budget_role(human_s_by_role)  # the reset role is C_reset's, not counted here
+    correction_min = by_role["correction"]
     if supervised:  # corrections happen inside the shift the supervisor is already paid for
         correction_min = max(0.0, correction_min - shift_min)
-    labelling_min = sum(human_s_by_role.get(r, 0.0) for r in LABELLING_ROLES) / 60.0
-    return Costs(shift_min, correction_min, labelling_min, reset_minutes, impulse_ns, replaced_parts)
+    return Costs(shift_min, correction_min, by_role["labeling"], reset_minutes, impulse_ns, replaced_parts)
 
 
 def arm_events(arm: dict) -> float:

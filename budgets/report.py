@@ -22,17 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash
+from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
 from hil.budgets.checklist import computed_checklist
 from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, regression_stage, replay_stage,
                                   shadow_stage)
 from hil.budgets.ledger import block_costs, delta_v, feasibility
 from hil.budgets.support import support_audit
-from hil.budgets.timeline import training_timeline
+from hil.budgets.timeline import episode_topics, forget_topics, training_timeline
 from hil.budgets.trial import rollback_of, write_trial_card
 from hil.budgets.verdict import Evidence, decide
 from hil.config import config_hash, load_config
-from hil.records import EPISODE_TOPIC, STEP_TOPIC, read_topics
+from hil.records import EPISODE_TOPIC, STEP_TOPIC
 from hil.resets.ledger import reset_ledger
 from hil.stats import gain_interval, wilson_interval
 
@@ -45,7 +45,7 @@ def arm_stats(files: list[Path], peak_force_n: float, period_s: float) -> dict:
     steps = 0
     failures: dict[str, int] = {}
     for f in files:
-        topics = read_topics(f)
+        topics = episode_topics(f)
         ep = (topics.get(EPISODE_TOPIC) or [None])[-1]
         st = topics.get(STEP_TOPIC, [])
         if ep is None:
@@ -106,14 +106,10 @@ def versions() -> dict[str, str]:
 
 def _human(summary: dict, card: ExperimentCard, supervised: bool, train_steps: int, period_s: float) -> tuple:
     """Human seconds by charged role (supervision as the whole shift), and used/limit per budgeted role."""
-    from hil.budgets.card import HUMAN_ROLE_OF
-
     human = dict(summary.get("human_time_s", {}))
     if supervised:
         human["supervision"] = train_steps * period_s  # a person watches the whole shift
-    used = {r: 0.0 for r in ("supervision", "correction", "reset", "labeling")}
-    for role, seconds in human.items():
-        used[HUMAN_ROLE_OF.get(role, "correction")] += seconds / 60.0
+    used = minutes_by_budget_role(human)
     budget = {r: {"used": used[r], "limit": getattr(card.budget.human_by_role, r)} for r in used}
     return human, budget
 
@@ -134,10 +130,10 @@ def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict) -> dict:
     return gates
 
 
-def _stages(run_dir: Path, card: ExperimentCard, period_s: float) -> dict:
+def _stages(run_dir: Path, card: ExperimentCard, period_s: float, weights) -> dict:
     th = card.thresholds
     score = lambda d: blinded_evaluation(d, th.peak_force_n, period_s)  # noqa: E731
-    return {"A": replay_stage(run_dir),
+    return {"A": replay_stage(run_dir, weights),
             "B": regression_stage(run_dir, card.failure_slice, score, th.regression_margin, th.stress_margin),
             "support": support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
                                      th.support_max_outside),
@@ -146,7 +142,15 @@ def _stages(run_dir: Path, card: ExperimentCard, period_s: float) -> dict:
 
 def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,
                  period_s: float = 0.1, frozen_card_hash: str = "") -> dict:
-    run_dir, summary = Path(run_dir), summary or {}
+    """The report's dict, from the run's records (parsed once, dropped when it is built)."""
+    try:
+        return _build_report(Path(run_dir), card, summary or {}, halt_reason, period_s, frozen_card_hash)
+    finally:
+        forget_topics()
+
+
+def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reason: str, period_s: float,
+                  frozen_card_hash: str) -> dict:
     cfg = load_config(run_dir / "config.toml") if (run_dir / "config.toml").is_file() else None
     supervised = cfg is not None and cfg.operator.mode != "none"
     arms = blinded_evaluation(run_dir / "eval", card.thresholds.peak_force_n, period_s)
@@ -167,7 +171,8 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
     costs = block_costs(summary.get("human_time_s", {}), supervised, train["env_steps"], period_s,
                         resets["reset_minutes"], train["force_impulse_ns"], resets["replaced_parts"])
     ledger = delta_v(card, base, cand, costs) if base and cand else None
-    stages = _stages(run_dir, card, period_s) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
+    weights = (cfg or load_config()).cell.reward
+    stages = _stages(run_dir, card, period_s, weights) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
     tampered = changed_evidence(run_dir)
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered,
                         _gates(card, base, cand, stages) if base and cand else {})

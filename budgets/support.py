@@ -21,7 +21,8 @@ import safetensors.numpy as stnp
 
 from hil.cell.layout import FORCE, STATE_DIM, TCP_IN_FIXTURE
 from hil.codec import safetensors_metadata
-from hil.records import EPISODE_TOPIC, STEP_TOPIC, read_topics
+from hil.budgets.timeline import episode_topics
+from hil.records import EPISODE_TOPIC, STEP_TOPIC
 from hil.residual import PHASES, phase_index
 
 __all__ = ["support_audit", "physical_features"]
@@ -61,7 +62,7 @@ def _phase_of(obs: np.ndarray) -> np.ndarray:
 def _candidate(run_dir: Path) -> dict:
     rows = {"state": [], "phase": [], "action": [], "flags": Counter(), "precursor": [], "bin": [], "calib_mm": []}
     for f in sorted((Path(run_dir) / "eval" / "candidate").glob("*.mcap")):
-        t = read_topics(f)
+        t = episode_topics(f)
         steps, ep = t.get(STEP_TOPIC, []), (t.get(EPISODE_TOPIC) or [None])[-1]
         if ep is None:
             continue

@@ -2,23 +2,42 @@
 
 Both the report's meters and its plots are sums over these rows, so the files are read
 once per block end (`training_timeline` keeps the last run's rows, keyed by every file's
-size and modification time, so a changed file is read again).
+size and modification time, so a changed file is read again). `episode_topics` is the
+one reader the report's parts share (meters, arms, Stage A, the support audit, Stage C):
+each file is parsed once per report, and `forget_topics` drops them when it is written.
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 from hil.records import CHARGE_TOPIC, EPISODE_TOPIC, RESET_TOPIC, STEP_TOPIC, read_topics
 
-__all__ = ["training_timeline", "CONTACT_N"]
+__all__ = ["training_timeline", "CONTACT_N", "episode_topics", "forget_topics"]
 
 CONTACT_N = 2.0  # wrist force above which the peg counts as touching (one contact cycle per rising edge)
 _cache: dict[tuple, list[list[dict]]] = {}
 
 
+@lru_cache(maxsize=None)
+def _topics_at(path: str, mtime_ns: int, size: int) -> dict:
+    return read_topics(Path(path))
+
+
+def episode_topics(path: Path) -> dict:
+    """`hil.records.read_topics`, parsed once per file version (size and mtime) until `forget_topics`.
+    Callers must not modify what it returns."""
+    st = Path(path).stat()
+    return _topics_at(str(path), st.st_mtime_ns, st.st_size)
+
+
+def forget_topics() -> None:
+    _topics_at.cache_clear()
+
+
 def _episode_row(f: Path, peak_force_n: float, period_s: float) -> dict:
-    t = read_topics(f)
+    t = episode_topics(f)
     st = t.get(STEP_TOPIC, [])
     ep = (t.get(EPISODE_TOPIC) or [{}])[-1]
     forces = [s["force_n"] for s in st]

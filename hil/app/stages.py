@@ -208,8 +208,8 @@ def select_candidate(s: BlockState) -> BlockState:
     from hil.actors.evaluate import evaluate
 
     cfg = s.cfg
-    s.echo(f"evaluating the final checkpoint and the baseline on {cfg.cell.slice} "
-           f"({cfg.block.eval_episodes} episodes each) ...")
+    s.echo(f"choosing the candidate among the streamed checkpoints, then evaluating it on {cfg.cell.slice} "
+           f"({cfg.block.eval_episodes} episodes, the baseline's seeds) ...")
     policies = sorted((s.out / "learner" / "checkpoints").glob("policy-*.safetensors"))
     k = cfg.block.select_checkpoints
     if not policies:
