@@ -16,7 +16,7 @@ from hil.config import HilConfig
 from hil.policy import load_policy
 from hil.stats import SuccessRow, wilson_interval
 
-__all__ = ["evaluate", "config_for_policy", "record_demos", "recording_loop"]
+__all__ = ["evaluate", "run_episodes", "config_for_policy", "record_demos", "recording_loop"]
 
 
 def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
@@ -38,23 +38,35 @@ def recording_loop(name: str, env, cfg: HilConfig, safety, base, slot, out_dir: 
     return loop
 
 
-def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = 50_000,
-             out_dir: Path | None = None, progress=None) -> SuccessRow:
-    run_cfg = config_for_policy(cfg, policy_file)
+def run_episodes(run_cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int,
+                 out_dir: Path | None = None, hooks=None, progress=None, name: str = "eval") -> tuple[list, ActorLoop]:
+    """Episodes i = 0..n-1 on seeds seed0 + i, in `run_cfg`'s actor mode as given. `hooks(env, loop)`
+    returns extra ActorHooks (a calibration probe, a gain schedule, a meter) beside the recorder."""
     env, safety, base, slot = make_components(run_cfg, slice_name, policy_file)
-    loop = recording_loop("eval", env, run_cfg, safety, base, slot, out_dir, seed0)
-    reasons: dict[str, int] = {}
-    steps = 0
+    loop = recording_loop(name, env, run_cfg, safety, base, slot, out_dir, seed0)
+    if hooks is not None:
+        loop.attach([*loop.hooks.hooks, *hooks(env, loop)])
+    records = []
     try:
         for i in range(episodes):
-            ep = loop.run_episode(i + 1, seed0 + i)
-            reasons[ep.verdict_reason] = reasons.get(ep.verdict_reason, 0) + 1
-            steps += ep.steps
+            records.append(loop.run_episode(i + 1, seed0 + i))
             if progress:
                 progress(i + 1, episodes, loop.stats.successes)
     finally:
         env.close()
+    return records, loop
+
+
+def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = 50_000,
+             out_dir: Path | None = None, progress=None, hooks=None, run_cfg: HilConfig | None = None) -> SuccessRow:
+    """Success with its Wilson interval; the actor mode comes from the policy file unless `run_cfg` is given."""
+    records, loop = run_episodes(run_cfg or config_for_policy(cfg, policy_file), policy_file, slice_name, episodes,
+                                 seed0, out_dir, hooks, progress)
+    reasons: dict[str, int] = {}
+    for ep in records:
+        reasons[ep.verdict_reason] = reasons.get(ep.verdict_reason, 0) + 1
     k = loop.stats.successes
+    steps = sum(ep.steps for ep in records)
     return SuccessRow(slice_name, policy_file or "nominal skill", episodes, k, wilson_interval(k, episodes),
                       steps / max(1, episodes), reasons)
 

@@ -4,7 +4,8 @@ thresholds and gates, ΔV weights with their meaning and signers, the budget (wi
 budget per human role), and the bounded-trial envelope a PROMOTE would propose.
 
 `load_card` refuses, with one line, a card that could not support a decision: unsigned
-weights, a missing owner, an unknown slice or bin, thresholds out of range.
+weights, a missing owner, an unknown slice or bin, thresholds out of range, an arm plan that
+cannot run (`hil.budgets.arms_card`).
 
 Written in TOML before a block (`budgets/cards/*.toml`), frozen and hashed when the
 block starts (DIR/card.toml, DIR/card.sha256); a block refuses a card whose file
@@ -18,6 +19,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hil.budgets.arms_card import ArmsPlan, validate_arms
 from hil.config import ConfigError, from_dict, read_toml, to_dict
 
 __all__ = ["Thresholds", "DeltaVWeights", "Budget", "HumanBudget", "Owners", "TrialEnvelope", "METER_UNITS",
@@ -69,6 +71,7 @@ class DeltaVWeights:
     reset: float = 0.5  # per minute of reset labour (cell time)
     exposure: float = 0.01  # per N·s of force impulse
     maintenance: float = 1.0  # per maintenance unit (replaced parts)
+    compute: float = 0.0  # per minute of compute wall-clock (training, search, evaluation of an arm)
     min_delta_v: float = 0.0  # PROMOTE needs ΔV above this
     signed_by: tuple[str, ...] = ()  # task, safety and learning owners
 
@@ -158,6 +161,7 @@ class ExperimentCard:
     thresholds: Thresholds = field(default_factory=Thresholds)
     delta_v: DeltaVWeights = field(default_factory=DeltaVWeights)
     budget: Budget = field(default_factory=Budget)
+    arms: ArmsPlan = field(default_factory=ArmsPlan)  # the cheaper routes run beside the RL candidate
 
 
 def load_card(path: str | Path, manifest=None) -> ExperimentCard:
@@ -202,6 +206,9 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
     bad += [f"delta_v.{k} = {v}" for k, v in weights.items() if v < 0]
     if bad:
         refuse("out of range: " + ", ".join(bad))
+    arms = validate_arms(card.arms)
+    if arms:
+        refuse("; ".join(arms))
 
 
 def card_hash(card: ExperimentCard) -> str:

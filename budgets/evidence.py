@@ -34,7 +34,8 @@ __all__ = ["replay_stage", "regression_stage", "shadow_stage", "evidence_manifes
 STAGE_B_DIR = Path("eval-stages") / "B"
 SHADOW_DIR = Path("shadow")
 MANIFEST = "evidence.sha256.json"
-_EVIDENCE = ("eval/**/*.mcap", "eval-stages/**/*.mcap", "shadow/*", "actors/*/episodes/*.mcap",
+_EVIDENCE = ("eval/**/*.mcap", "eval-stages/**/*.mcap", "shadow/*", "actors/*/episodes/*.mcap", "arms/*/arm.json",
+             "arms/*/*.safetensors",
              "learner/replay/*.safetensors", "card.toml", "config.toml", "summary.json", "keeper/status.json")
 
 

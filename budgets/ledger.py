@@ -1,7 +1,7 @@
 """The ΔV ledger (seed §1), term by term with its inputs and units, the feasibility check
 before any training, and the break-even of a finished block.
 
-    ΔV = w_s ΔS − w_i ΔI − w_t ΔT − w_h C_human − w_r C_reset − w_x C_exposure − w_m C_maint
+    ΔV = w_s ΔS − w_i ΔI − w_t ΔT − w_h C_human − w_r C_reset − w_x C_exposure − w_m C_maint − w_c C_compute
 
 ΔS, ΔI and ΔT are baseline → candidate changes at evaluation (unassisted, the same seeds):
 ΔS in success rate, ΔI in interventions + peak-force events + protective stops per
@@ -10,7 +10,8 @@ spent: C_human is skilled human time without overlap — the supervision shift (
 training cell time when a supervisor watches), corrections only where they fall outside
 that shift, and labelling; C_reset is the reset ledger's minutes, counted once (the reset
 role's minutes are not in C_human); C_exposure the training force impulse; C_maint the
-parts replaced.
+parts replaced; C_compute the route's compute wall-clock. Every arm of the attribution
+table (`hil.budgets.attribution`) gets the same ledger against the same baseline.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ class Costs:
     reset_min: float  # the reset ledger's minutes (cell time), once
     impulse_ns: float  # training force impulse, N·s
     replaced_parts: int
+    probe_min: float = 0.0  # cell time outside training (calibration probes), charged at the reset weight
+    compute_min: float = 0.0  # compute wall-clock of the route (training, search, offline fitting)
 
     @property
     def human_min(self) -> float:
@@ -38,14 +41,15 @@ class Costs:
 
 
 def block_costs(human_s_by_role: dict[str, float], supervised: bool, train_steps: int, period_s: float,
-                reset_minutes: float, impulse_ns: float, replaced_parts: int) -> Costs:
+                reset_minutes: float, impulse_ns: float, replaced_parts: int, compute_min: float = 0.0) -> Costs:
     """Costs from the block's records: human seconds by role, the training steps (cell time)."""
     shift_min = train_steps * period_s / 60.0 if supervised else 0.0
     by_role = minutes_by_budget_role(human_s_by_role)  # the reset role is C_reset's, not counted here
     correction_min = by_role["correction"]
     if supervised:  # corrections happen inside the shift the supervisor is already paid for
         correction_min = max(0.0, correction_min - shift_min)
-    return Costs(shift_min, correction_min, by_role["labeling"], reset_minutes, impulse_ns, replaced_parts)
+    return Costs(shift_min, correction_min, by_role["labeling"], reset_minutes, impulse_ns, replaced_parts,
+                 compute_min=compute_min)
 
 
 def arm_events(arm: dict) -> float:
@@ -78,12 +82,15 @@ def delta_v(card: ExperimentCard, base: dict, cand: dict, costs: Costs) -> dict:
         _term("human time", "C_human", w.human, f"{u} per min", costs.human_min, "min", -1,
               f"supervision {costs.supervision_min:.1f} + corrections outside it {costs.correction_min:.1f} "
               f"+ labelling {costs.labelling_min:.1f}"),
-        _term("reset labour", "C_reset", w.reset, f"{u} per min", costs.reset_min, "min (cell time)", -1,
-              "the reset ledger's minutes, once"),
+        _term("reset labour", "C_reset", w.reset, f"{u} per min", costs.reset_min + costs.probe_min, "min (cell time)",
+              -1, "the reset ledger's minutes, once" + (f", + probe cell time {costs.probe_min:.1f}"
+                                                       if costs.probe_min else "")),
         _term("hardware exposure", "C_exposure", w.exposure, f"{u} per N·s", costs.impulse_ns, "N·s", -1,
               "training force impulse"),
         _term("maintenance", "C_maint", w.maintenance, f"{u} per part", costs.replaced_parts, "parts", -1,
               "parts replaced in resets"),
+        _term("compute", "C_compute", w.compute, f"{u} per min", costs.compute_min, "min (wall-clock)", -1,
+              "training, search or fitting wall-clock"),
     ]
     total = sum(t["value"] for t in terms)
     return {"terms": terms, "total": total, "min_delta_v": w.min_delta_v, "unit": u, "horizon": w.horizon,

@@ -5,6 +5,7 @@
     interventions.png intervention rate (operator steps / steps) against env steps
     force_events.png  peak-force events per episode against env steps
     budget.png        burn-down: fraction of each meter's limit used against env steps
+    attribution.png   every arm's success (95 %) against its cost in ΔV units (the best marked)
 """
 
 from __future__ import annotations
@@ -88,4 +89,23 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
     if len(rows):
         ax.legend(fontsize=6, ncol=2)
     save(fig, "budget.png")
+
+    table = report.get("attribution")
+    ok = [r for r in (table or {}).get("rows", []) if r["status"] == "ok"]
+    if ok:
+        fig, ax = plt.subplots(figsize=(6, 3.8))
+        for r in ok:
+            cost = max(r["cost"], 0.1)  # log axis: a free route sits at 0.1
+            ax.errorbar([cost], [r["rate"]], yerr=[[r["rate"] - r["ci95"][0]], [r["ci95"][1] - r["rate"]]],
+                        fmt="*" if r.get("best") else "o", ms=12 if r.get("best") else 6, capsize=3,
+                        color="tab:red" if r["route"] == "online" else None)
+            ax.annotate(r["arm"], (cost, r["rate"]), textcoords="offset points", xytext=(5, 4), fontsize=7)
+        base = arms.get("baseline")
+        if base:
+            ax.axhline(base["rate"], color="tab:blue", lw=0.8, ls=":", label="baseline")
+        ax.axhline(card.thresholds.kpi_success, color="k", lw=0.8, ls="--", label="KPI")
+        ax.set(xscale="log", xlabel=f"cost ({card.delta_v.unit}; log)", ylabel="evaluator success",
+               ylim=(-0.02, 1.02), title="attribution: success against cost")
+        ax.legend(fontsize=7)
+        save(fig, "attribution.png")
     return paths

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.budgets.attribution import attribution
 from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
 from hil.budgets.checklist import computed_checklist
 from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, regression_stage, replay_stage,
@@ -114,7 +115,23 @@ def _human(summary: dict, card: ExperimentCard, supervised: bool, train_steps: i
     return human, budget
 
 
-def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict) -> dict:
+def _arms_gate(card: ExperimentCard, table: dict | None) -> dict | None:
+    """Every pre-registered arm ran and residual zero reproduced the baseline."""
+    if not card.arms.run:
+        return {"pass": True, "detail": "the card pre-registers no cheaper arm: RL is compared with the baseline only"}
+    if table is None:
+        return None
+    rows = table["rows"]
+    bad = [f"{r['arm']} {r['status']} ({r['reason']})" for r in rows if r["status"] != "ok"]
+    zero = next((r for r in rows if r["route"] == "residual-zero" and r["status"] == "ok"), None)
+    if zero is not None and not zero["details"].get("identical_to_baseline"):
+        bad.append(f"residual zero differs from the baseline in {zero['details'].get('differing_episodes')}")
+    detail = "; ".join(bad) if bad else (f"{len(rows) - 1} cheaper arm rows ran on the evaluation seeds"
+                                          + ("; residual zero reproduces the baseline bit for bit" if zero else ""))
+    return {"pass": not bad, "detail": detail}
+
+
+def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict, table: dict | None = None) -> dict:
     th = card.thresholds
     d_force = cand["peak_force_events_per_episode"] - base["peak_force_events_per_episode"]
     d_stop = cand["protective_stops_per_episode"] - base["protective_stops_per_episode"]
@@ -127,6 +144,9 @@ def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict) -> dict:
                         ("shadow", stages["C"])):
         if stage.get("pass") is not None:  # a stage that did not run gives no gate: the verdict says so
             gates[name] = {"pass": bool(stage["pass"]), "detail": stage["detail"]}
+    arms = _arms_gate(card, table)
+    if arms is not None:
+        gates["arms"] = arms
     return gates
 
 
@@ -169,13 +189,17 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     feas = (feasibility(card, base, planned, supervised, period_s, cfg.resets.auto_reset_s)
             if base and cfg is not None else None)
     costs = block_costs(summary.get("human_time_s", {}), supervised, train["env_steps"], period_s,
-                        resets["reset_minutes"], train["force_impulse_ns"], resets["replaced_parts"])
+                        resets["reset_minutes"], train["force_impulse_ns"], resets["replaced_parts"],
+                        compute_min=float(summary.get("wall_clock_s") or 0.0) / 60.0)
     ledger = delta_v(card, base, cand, costs) if base and cand else None
+    table = attribution(card, run_dir, arms, base, costs if cand else None,
+                        {"env_steps": train["env_steps"], "interventions_used": iv["intervention_steps"],
+                         "wall_s": summary.get("wall_clock_s")} if cand else None)
     weights = (cfg or load_config()).cell.reward
     stages = _stages(run_dir, card, period_s, weights) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
     tampered = changed_evidence(run_dir)
-    evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered,
-                        _gates(card, base, cand, stages) if base and cand else {})
+    gates = _gates(card, base, cand, stages, table) if base and cand else {}
+    evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
     verdict, reasons, changes = decide(card, evidence)
     gain = None
     if base and cand:
@@ -195,7 +219,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
         "meters": meters, "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
         "human_budget_by_role": human_budget, "interventions": iv, "reset_ledger": resets,
-        "gain": gain, "feasibility": feas, "delta_v": ledger, "deadline_misses": deadline_misses, "stages": stages,
+        "gain": gain, "feasibility": feas, "delta_v": ledger, "attribution": table, "deadline_misses": deadline_misses, "stages": stages,
         "gates": evidence.gates, "tampered": list(tampered), "wall_clock_s": summary.get("wall_clock_s"),
         "keeper": _keeper_status(run_dir), "cell_time_s": train["env_steps"] * period_s,
         "versions": versions(), "config_hash": config_hash(cfg) if cfg is not None else "",

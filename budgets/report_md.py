@@ -1,6 +1,7 @@
 """report.md: what a lead reads to act on a block, in the order they need it — the
 verdict and its reasons, one table of baseline against candidate with every gate, the
-stages, the ΔV ledger with its break-even, the checklist, then the detail."""
+attribution table (every cheaper arm beside the RL candidate), the stages, the ΔV ledger
+with its break-even, the checklist, then the detail."""
 
 from __future__ import annotations
 
@@ -54,6 +55,49 @@ def _comparison(r: dict) -> list[str]:
              ("wall-clock (s)", "—", f"{r['wall_clock_s'] or 0:.0f}", "", "—")]
     out = ["| | baseline | candidate | gate | |", "|---|---|---|---|---|"]
     return out + [f"| {a} | {b_} | {c_} | {gate} | {ok} |" for a, b_, c_, gate, ok in rows]
+
+
+def _arm_note(row: dict) -> str:
+    d = row.get("details", {})
+    if row["status"] != "ok":
+        return f"**{row['status']}**: {row['reason']}"
+    if row["route"] == "calibration":
+        return (f"estimate error {d['error_before_mm']:.2f} → {d['error_after_mm']:.2f} mm; probe {d['probe_cell_s']:.0f} s "
+                f"({d['probe_contacts']:.0f} contacts) per calibration epoch of {d['calibration_epoch_episodes']} episodes")
+    if row["route"] == "tuning":
+        return (f"{d['candidates']} candidates, {d['unstable_candidates']} refused as unstable, "
+                f"{d['evaluation_gain_fallbacks']} fallbacks at evaluation; " + ", ".join(
+                    f"{k.split('.', 1)[1]} {v:.4g}" for k, v in d["tuned"].items()))
+    if row["route"] == "dataset":
+        return f"{d['demo_transitions']} demo + {d['correction_transitions']} correction transitions"
+    if row["route"] == "offline":
+        return f"{d['steps']} steps on {d['transitions']} fixed transitions; {d['charged']}"
+    if row["route"] == "residual-zero":
+        return ("reproduces the baseline bit for bit" if d.get("identical_to_baseline")
+                else f"**differs from the baseline** in {d.get('differing_episodes')}") + f" ({d.get('episodes_compared')} episodes)"
+    return f"{row['env_steps']} training steps, {row['interventions_used']} operator steps"
+
+
+def _attribution(r: dict) -> list[str]:
+    t = r.get("attribution")
+    if not t:
+        return ["No attribution table: no baseline."]
+    terms = ("C_human", "C_reset", "C_exposure", "C_maint", "C_compute")
+    out = [f"Every route on the baseline's evaluation seeds, scored blinded; ΔV against the baseline; "
+           f"{t['cost_note']}. ★ = the highest ΔV. Non-inferiority margin {t['non_inferiority_margin']:.2f}.", "",
+           "| arm | route (defect class) | success [95 %] | force ev. / ep. | stops / ep. | cycle s | "
+           + " | ".join(terms) + " | cost | ΔV | notes |", "|---" * (10 + len(terms)) + "|"]
+    for row in t["rows"]:
+        name = f"{'★ ' if row.get('best') else ''}{row['arm']}"
+        head = f"| {name} | {row['route']} ({row['defect_class']}) |"
+        if row["status"] != "ok":
+            out.append(head + " — |" * (5 + len(terms)) + f" {_arm_note(row)} |")
+            continue
+        out.append(head + f" {_arm(row)} | {row['peak_force_events_per_episode']:.2f} | "
+                   f"{row['protective_stops_per_episode']:.2f} | {row['cycle_s']:.2f} | "
+                   + " | ".join(f"{row['cost_terms'].get(k, 0.0):.1f}" for k in terms)
+                   + f" | {row['cost']:.1f} | {row['delta_v']:+.0f} | {_arm_note(row)} |")
+    return out
 
 
 def _stages(r: dict) -> list[str]:
@@ -119,6 +163,7 @@ def report_markdown(r: dict, plots: list[str]) -> str:
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
                   f"{r['reward_version'] or '—'}; evidence: {r['evidence']}.", "",
               "## Baseline against candidate", ""] + _comparison(r)
+    lines += ["", "## Attribution: every route on the same seeds", ""] + _attribution(r)
     lines += ["", "## Stages", ""] + _stages(r) + ["", "## ΔV ledger", ""] + _ledger(r)
     lines += ["", "## Promotion checklist", ""] + [f"- [{'x' if c['status'] == 'pass' else ' '}] {c['item']} "
                                                    f"({c['status']}) — {c['this_block']}" for c in r["checklist"]]

@@ -2,8 +2,12 @@
 reasons and, for REVISE, what the next block should change.
 
 NO_RL  the baseline meets the KPI; the card cannot pay for RL even at best (feasibility);
-       coverage cannot support the comparison; the gain misses the pre-registered
-       threshold; or ΔV ≤ the signed minimum (the benefit is smaller than the cost).
+       a cheaper arm (calibration, tuning, dataset correction, offline refinement) meets
+       the KPI, or comes within the non-inferiority margin of the RL candidate at a lower
+       cost — the reason names the arm and the defect class it points to; coverage cannot
+       support the comparison; the gain over the baseline, or over the best cheaper arm,
+       misses the pre-registered threshold; or ΔV ≤ the signed minimum, over the baseline
+       or over the best cheaper arm's ΔV (the benefit is smaller than the cost).
 REVISE the gain and ΔV hold but a gate fails or a stage could not run: named, with the change.
 PROMOTE every gate passes; it means "to the bounded-trial card", never to hardware.
 """
@@ -27,6 +31,8 @@ GATES = {
     "regression": "restrict α to the failure slice's phases or train on the other slices too: another slice got worse",
     "support": "collect corrections near the candidate's states, or shrink the residual bound: it acts outside its data",
     "shadow": "shrink the residual bound: its proposals keep hitting Π_C or a shadow test failed",
+    "arms": "rerun the cheaper arms that failed or did not run (named): RL is credited only beside them; "
+            "a residual-zero mismatch means the rollback path is broken",
 }
 
 
@@ -41,6 +47,18 @@ class Evidence:
     planned_steps: int = 0
     tampered: tuple[str, ...] = ()  # evidence files whose hash changed since the block
     gates: dict = field(default_factory=dict)  # gate name → {"pass": bool, "detail": str}; absent = not run
+    arms: dict | None = None  # budgets.attribution.attribution (the cheaper arms beside the RL candidate)
+
+
+def _cheaper(card: ExperimentCard, arms: dict | None) -> list[dict]:
+    """Cheaper arms that ran and were evaluated on the full evaluation set."""
+    rows = (arms or {}).get("rows", [])
+    return [r for r in rows if r["status"] == "ok" and r["route"] not in ("online", "residual-zero")
+            and r["episodes"] >= card.eval_episodes]
+
+
+def _names(r: dict) -> str:
+    return f"the cheaper arm {r['arm']} ({r['route']}; points to a {r['defect_class']} defect)"
 
 
 def _no_rl(why: str) -> tuple[str, list[str], list[str]]:
@@ -60,6 +78,12 @@ def decide(card: ExperimentCard, ev: Evidence) -> tuple[str, list[str], list[str
     if ev.feasibility is not None and not ev.feasibility["feasible"]:
         return _no_rl(f"infeasible before training: the best ΔV the card allows is "
                       f"{ev.feasibility['best_delta_v']:.1f} ≤ the signed minimum {ev.feasibility['min_delta_v']:.1f}")
+    cheaper = _cheaper(card, ev.arms)
+    meeting = sorted((r for r in cheaper if r["rate"] >= th.kpi_success), key=lambda r: (r["cost"], -r["rate"]))
+    if meeting:
+        r = meeting[0]
+        return _no_rl(f"{_names(r)} meets the KPI: success {r['rate']:.2f} ≥ {th.kpi_success:.2f} at a cost of "
+                      f"{r['cost']:.1f} {card.delta_v.unit}: fix that, RL is not needed")
     if ev.cand is None:
         return _no_rl("no candidate was trained")
     short = [f"{name} {arm['episodes']} < {card.eval_episodes}" for name, arm in (("baseline", ev.base),
@@ -70,14 +94,34 @@ def decide(card: ExperimentCard, ev: Evidence) -> tuple[str, list[str], list[str
                      f"(< {th.min_training_coverage:.0%})")
     if short:
         return _no_rl("coverage cannot support the comparison: " + "; ".join(short))
+    rl = next((r for r in (ev.arms or {}).get("rows", []) if r["route"] == "online" and r["status"] == "ok"), None)
+    margin = card.arms.non_inferiority_margin
+    for r in sorted(cheaper, key=lambda r: r["cost"]):
+        if rl is not None and r["rate"] >= ev.cand["rate"] - margin and r["cost"] < rl["cost"]:
+            return _no_rl(f"{_names(r)} matches the RL candidate within the margin {margin:.2f}: success "
+                          f"{r['rate']:.2f} against {ev.cand['rate']:.2f}, at a cost of {r['cost']:.1f} against "
+                          f"{rl['cost']:.1f} {card.delta_v.unit}")
     gain = ev.cand["rate"] - ev.base["rate"]
     lo, _ = gain_interval(ev.cand["successes"], ev.cand["episodes"], ev.base["successes"], ev.base["episodes"])
     if gain < th.min_success_gain or lo <= th.gain_lower_bound:
         return _no_rl(f"success gain {gain:+.2f} (95 % lower bound {lo:+.2f}) misses the pre-registered "
                       f"{th.min_success_gain:+.2f} with lower bound > {th.gain_lower_bound:+.2f}: keep the baseline")
+    if cheaper:
+        best = max(cheaper, key=lambda r: (r["rate"], -r["cost"]))
+        g = ev.cand["rate"] - best["rate"]
+        lo_b, _ = gain_interval(ev.cand["successes"], ev.cand["episodes"], best["successes"], best["episodes"])
+        if g < th.min_success_gain or lo_b <= th.gain_lower_bound:
+            return _no_rl(f"the RL candidate does not beat {_names(best)}: gain {g:+.2f} (95 % lower bound "
+                          f"{lo_b:+.2f}) misses {th.min_success_gain:+.2f} with lower bound > {th.gain_lower_bound:+.2f}")
     if ev.ledger is not None and ev.ledger["total"] <= card.delta_v.min_delta_v:
         return _no_rl(f"ΔV {ev.ledger['total']:.1f} {card.delta_v.unit} ≤ the signed minimum "
                       f"{card.delta_v.min_delta_v:.1f}: the benefit is smaller than the cost")
+    if ev.ledger is not None and cheaper:
+        best_v = max(cheaper, key=lambda r: r["delta_v"])
+        inc = ev.ledger["total"] - best_v["delta_v"]
+        if inc <= card.delta_v.min_delta_v:
+            return _no_rl(f"ΔV over {_names(best_v)} is {inc:+.1f} {card.delta_v.unit} ≤ the signed minimum "
+                          f"{card.delta_v.min_delta_v:.1f}: RL adds less than it costs beside that arm")
     reasons = [f"success gain {gain:+.2f}, 95 % lower bound {lo:+.2f} ≥ thresholds"
                + (f"; ΔV {ev.ledger['total']:+.1f} {card.delta_v.unit} > {card.delta_v.min_delta_v:.1f}"
                   if ev.ledger else "")]

@@ -164,6 +164,9 @@ class CellConfig:
     manifest: str = ""  # path to a randomization manifest; "" = the packaged default
     calibration_epoch_episodes: int = 10
     hardware_force_limit_n: float = 150.0  # the arm's own reflex, beyond Π_C
+    # Instability fallback: gains other than `controller` (a tuned schedule) fall back to it at
+    # once when the wrist force swings by more than this with alternating sign (0 = off).
+    gain_guard_swing_n: float = 25.0
     # Initial-state bin: TCP start relative to the true hole mouth (m, rad).
     start_offset_xy: float = 0.03  # uniform half-range in x and y
     start_height: tuple[float, float] = (0.05, 0.08)  # above the fixture top

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 from hil.codec import MessageSpec, decode, encode
 
-__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "StepCharge", "Event",
+__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "StepCharge", "ControlEvent", "Event",
            "encode_event", "decode_event"]
 
 # One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
@@ -96,6 +96,19 @@ class ResetRecord:
 
 
 @dataclass(frozen=True)
+class ControlEvent:
+    """A change to the controller or the calibration outside the policy: a gain-schedule
+    switch, an instability fallback to the approved gains, a calibration probe's result."""
+
+    actor: str
+    episode: int
+    step: int
+    kind: str  # "gain_fallback" | "gain_schedule" | "calibration_probe"
+    detail: str
+    cell_time_s: float
+
+
+@dataclass(frozen=True)
 class StepCharge:
     """What one control step costs, for the budget keeper's meters (one per step, in order)."""
 
@@ -112,8 +125,8 @@ class StepCharge:
 
 _EVENT = MessageSpec("event", {}, ("type", "record"))
 _TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge, "RewardEvent": RewardEvent,
-          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord, "StepCharge": StepCharge}
-Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord | StepCharge
+          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord, "StepCharge": StepCharge, "ControlEvent": ControlEvent}
+Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord | StepCharge | ControlEvent
 
 
 def encode_event(record: "Event") -> bytes:

@@ -19,11 +19,11 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from hil.events import AuthorityEvent, HumanCharge, ResetEvent, ResetRecord, RewardEvent
+from hil.events import AuthorityEvent, ControlEvent, HumanCharge, ResetEvent, ResetRecord, RewardEvent
 
 __all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "count_mcap_steps", "STEP_TOPIC",
            "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC",
-           "RESET_EVENT_TOPIC", "RESET_TOPIC", "CAMERA_TOPIC"]
+           "RESET_EVENT_TOPIC", "RESET_TOPIC", "CONTROL_TOPIC", "CAMERA_TOPIC"]
 
 STEP_TOPIC = "/hil/step"
 EPISODE_TOPIC = "/hil/episode"
@@ -32,6 +32,7 @@ CHARGE_TOPIC = "/hil/charge"  # hil.events.HumanCharge
 REWARD_EVENT_TOPIC = "/hil/reward_event"  # hil.events.RewardEvent
 RESET_EVENT_TOPIC = "/hil/reset_event"  # hil.events.ResetEvent: every transition of the reset FSM
 RESET_TOPIC = "/hil/reset"  # hil.events.ResetRecord: one per reset (the ledger's rows)
+CONTROL_TOPIC = "/hil/control_event"  # hil.events.ControlEvent: gain fallbacks, schedule switches, probes
 CAMERA_TOPIC = "/hil/camera"  # foxglove.RawImage JSON: the cameras' frames, when the cell has cameras
 
 
@@ -110,7 +111,7 @@ class EpisodeWriter:
                                                                                   _schema(cls)))
             for cls, topic in ((AuthorityEvent, AUTHORITY_TOPIC), (HumanCharge, CHARGE_TOPIC),
                                (RewardEvent, REWARD_EVENT_TOPIC), (ResetEvent, RESET_EVENT_TOPIC),
-                               (ResetRecord, RESET_TOPIC))
+                               (ResetRecord, RESET_TOPIC), (ControlEvent, CONTROL_TOPIC))
         }
         self._seq = 0
         self._camera_ch: int | None = None

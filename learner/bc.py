@@ -16,7 +16,7 @@ import torch
 from hil.policy import PolicyNet, save_policy
 from hil.learner.demos import data_hash, demo_files, load_demo_transitions
 
-__all__ = ["BCConfig", "train_bc"]
+__all__ = ["BCConfig", "fit_bc", "train_bc"]
 
 
 @dataclass(frozen=True)
@@ -29,13 +29,12 @@ class BCConfig:
     seed: int = 0
 
 
-def train_bc(demos: str | Path, out: str | Path, cfg: BCConfig = BCConfig(), progress=None) -> dict:
-    files = demo_files(demos)
-    data = load_demo_transitions(files, mode="policy")
-    obs, act = data["obs"], np.clip(data["action"], -0.999, 0.999)
+def fit_bc(obs: np.ndarray, act: np.ndarray, cfg: BCConfig = BCConfig(), progress=None) -> tuple[PolicyNet, dict]:
+    """Fit a policy's mean to (N, D) observations and (N, A) actions in [-1, 1] (MSE through tanh)."""
+    act = np.clip(act, -0.999, 0.999)
     n = len(obs)
     if n < 10:
-        raise ValueError(f"only {n} demo transitions in {demos}: record more demos")
+        raise ValueError(f"only {n} transitions to clone: record more demos")
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
     idx = rng.permutation(n)
@@ -44,7 +43,7 @@ def train_bc(demos: str | Path, out: str | Path, cfg: BCConfig = BCConfig(), pro
     net = PolicyNet(obs.shape[1], act.shape[1], cfg.hidden)
     net.set_normalization(obs[train].mean(0), obs[train].std(0) + 1e-3)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    o, a = torch.from_numpy(obs), torch.from_numpy(act)
+    o, a = torch.from_numpy(np.asarray(obs, np.float32)), torch.from_numpy(np.asarray(act, np.float32))
     t0 = time.perf_counter()
 
     def loss_on(rows: np.ndarray) -> torch.Tensor:
@@ -65,7 +64,15 @@ def train_bc(demos: str | Path, out: str | Path, cfg: BCConfig = BCConfig(), pro
     net.eval()
     with torch.no_grad():
         metrics = {"train_mse": float(loss_on(train)), "val_mse": float(loss_on(val)), "transitions": n,
-                   "episodes": len(files), "train_seconds": time.perf_counter() - t0}
+                   "train_seconds": time.perf_counter() - t0}
+    return net, metrics
+
+
+def train_bc(demos: str | Path, out: str | Path, cfg: BCConfig = BCConfig(), progress=None) -> dict:
+    files = demo_files(demos)
+    data = load_demo_transitions(files, mode="policy")
+    net, metrics = fit_bc(data["obs"], data["action"], cfg, progress)
+    metrics["episodes"] = len(files)
     manifest = {"kind": "bc", "mode": "policy", "data_hash": data_hash(files), "demos": str(demos),
                 "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
                 "metrics": metrics}

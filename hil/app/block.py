@@ -3,7 +3,8 @@
 Output: DIR/card.toml + card.sha256 (frozen), DIR/eval/baseline/, DIR/config.toml (frozen)
 and config.sha256, DIR/demos/ (when the block records its own), DIR/logs/,
 DIR/actors/<id>/episodes/*.mcap + status.json, DIR/learner/, DIR/keeper/,
-DIR/eval/candidate/, DIR/summary.json, DIR/report/.
+DIR/eval/candidate/, DIR/eval-stages/, DIR/shadow/, DIR/arms/<arm>/ + DIR/eval/<arm>/ (the
+card's cheaper arms), DIR/summary.json, DIR/report/.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import json
 import time
 from pathlib import Path
 
-from hil.app import stages
+from hil.app import arms, stages
 from hil.app.processes import BlockError
 from hil.config import load_config
 
@@ -31,6 +32,7 @@ STAGES = (
     stages.evaluate_candidate,
     stages.regression,  # Stage B
     stages.shadow,  # Stage C
+    arms.run_arms,  # the card's cheaper arms on the block's data (the attribution table)
     stages.summarise,  # report
     stages.check_card_unchanged,
     stages.report,

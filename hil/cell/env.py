@@ -55,6 +55,7 @@ class CellStepInfo:
     protective_stop: bool
     stop_reason: str
     params: CellParams
+    gain_fallback: str = ""  # set on the step whose instability restored the approved gains
 
 
 class InsertionCellEnv(CellPerturbations, gym.Env):
@@ -116,6 +117,10 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._state = np.zeros(STATE_DIM, dtype=np.float64)
         self._pstop, self._stop_reason = False, ""
         self._estimate = (0.0, 0.0, 1.0, 0.0, 0.0)  # x, y, cos yaw, sin yaw, yaw: set by every reset
+        self._correction = (0.0, 0.0, 0.0)  # a measured calibration error, subtracted from every estimate
+        self._gains = cfg.controller  # what the impedance law runs now (the approved gains at reset)
+        self._gain_fallback = ""
+        self._force_hist = (0.0, 0.0)  # |F| one and two steps ago: the instability guard's input
 
     # -- reset ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -136,6 +141,9 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._steps = 0
         self._pstop = False
         self._stop_reason = ""
+        self._restore_gains("")
+        self._gain_fallback = ""
+        self._force_hist = (0.0, 0.0)
         self._actions = (np.zeros(4), np.zeros(4), np.zeros(4))
         self._frames: dict[str, np.ndarray] = {}
         obs = self._observe(capture=True)
@@ -168,7 +176,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         cams = bool(self.cfg.cameras.names)
         self._marks = sorted({self._delay_sub, self._capture_sub if cams else 0, self.n_substeps})
         # Constant within an episode: what the state shows of the fixture, and where the hole is.
-        ex, ey, eyaw = p.fixture_estimate
+        ex, ey, eyaw = (e - c for e, c in zip(p.fixture_estimate, self._correction))
         self._state[FIXTURE_ESTIMATE] = (ex, ey, eyaw)
         self._estimate = (ex, ey, math.cos(eyaw), math.sin(eyaw), eyaw)
         self._hole_mouth = (p.fixture_pose[0], p.fixture_pose[1], self.geometry.hole_depth)
@@ -230,13 +238,15 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         force = math.sqrt(fx * fx + fy * fy + fz * fz)
         if force > cfg.hardware_force_limit_n and not self._pstop:
             self.protective_stop(f"arm reflex: wrist force {force:.0f} N > {cfg.hardware_force_limit_n:.0f} N")
+        fallback = self._guard_gains(force)
         reward_in = self._reward_input(force)
         terms = compute_reward_terms(self._reward_in, reward_in, cfg.reward)
         self._reward_in = reward_in
         verdict = self._judge()
         terminated = verdict.success or self._pstop
         truncated = not terminated and self._steps >= cfg.max_episode_steps
-        record = CellStepInfo(self._steps, terms, verdict, force, self._pstop, self._stop_reason, self.params)  # type: ignore[arg-type]
+        record = CellStepInfo(self._steps, terms, verdict, force, self._pstop, self._stop_reason, self.params,  # type: ignore[arg-type]
+                              fallback)
         return obs, terms.total, terminated, truncated, {"is_success": verdict.success, "record": record}
 
     def _run_physics(self, target_rot: np.ndarray) -> None:
@@ -257,6 +267,29 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
                 commanded = True
             if self.cfg.cameras.names and done == self._capture_sub:
                 self._capture()
+
+    def _guard_gains(self, force: float) -> str:
+        """The instability fallback: with gains other than the approved ones, a wrist force that
+        swings by more than `gain_guard_swing_n` with alternating sign on consecutive steps (contact
+        oscillation) restores the approved gains now, before the next step's physics."""
+        f1, f2 = self._force_hist
+        self._force_hist = (force, f1)
+        limit = self.cfg.gain_guard_swing_n
+        if limit <= 0 or self._gains == self.cfg.controller or self._gain_fallback:
+            return ""
+        d_now, d_before = force - f1, f1 - f2
+        if d_now * d_before < 0 and min(abs(d_now), abs(d_before)) > limit:
+            why = f"step {self._steps}: wrist force swung {d_before:+.0f} then {d_now:+.0f} N (> {limit:.0f} N)"
+            self._restore_gains(why)
+            return why
+        return ""
+
+    def _restore_gains(self, why: str) -> None:
+        if self._gains != self.cfg.controller:
+            self._gains = self.cfg.controller
+            self.controller.set_gains(self._gains, PANDA_Q_HOME)
+        if why:
+            self._gain_fallback = why
 
     def protective_stop(self, reason: str) -> None:
         """Latch a protective stop (called by Π_C or the arm reflex); ends the episode."""
@@ -358,7 +391,33 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
 
     @property
     def calibrated_estimate(self) -> tuple[float, float, float]:
-        return tuple(self.params.fixture_estimate) if self.params is not None else self.estimate  # type: ignore
+        if self.params is None:
+            return self.estimate
+        return tuple(e - c for e, c in zip(self.params.fixture_estimate, self._correction))  # type: ignore
+
+    # -- the AdaptableCell protocol: calibration and gains (the cheaper arms) ---------------------
+    def recalibrate(self, correction: tuple[float, float, float]) -> None:
+        self._correction = tuple(float(c) for c in correction)  # type: ignore[assignment]
+
+    def set_gains(self, gains) -> bool:
+        if self._gain_fallback:
+            return False
+        if gains != self._gains:
+            self._gains = gains
+            self.controller.set_gains(gains, PANDA_Q_HOME)
+        return True
+
+    @property
+    def gains(self):
+        return self._gains
+
+    @property
+    def approved_gains(self):
+        return self.cfg.controller
+
+    @property
+    def gain_fallback(self) -> str:
+        return self._gain_fallback
 
     # -- for Π_C, rendering, cleanup ------------------------------------------------------------
     def safety_context(self) -> SafetyContext:

@@ -9,6 +9,9 @@ actor and the supervisor use only these methods, never a private attribute.
     Cell         the insertion cell: truth for supervisors and scoring, named state fields
                  (`hil.cell.layout`), and the perturbations faults and challenges apply
 
+    AdaptableCell the cell's calibration and controller, for the cheaper arms: a measured
+                 calibration correction, and controller gains with the instability fallback
+
 `cell_of(env)` finds the protocol behind Gymnasium wrappers, or returns None.
 """
 
@@ -19,7 +22,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["SafetyContext", "SafetyCell", "Cell", "cell_of", "safety_cell_of"]
+__all__ = ["SafetyContext", "SafetyCell", "Cell", "AdaptableCell", "cell_of", "adaptable_cell_of", "safety_cell_of"]
 
 
 @dataclass(frozen=True)
@@ -99,10 +102,41 @@ class Cell(SafetyCell, Protocol):
         """Render the configured cameras now: camera → (H, W, 3) uint8 (copies)."""
 
 
+@runtime_checkable
+class AdaptableCell(Cell, Protocol):
+    """A cell whose calibration and gains an engineering owner may change (never the policy)."""
+
+    def recalibrate(self, correction: tuple[float, float, float]) -> None:
+        """From the next reset on, subtract this measured calibration error (x m, y m, yaw rad)
+        from the fixture estimate the policy sees; (0, 0, 0) restores the original calibration."""
+
+    def set_gains(self, gains) -> bool:
+        """Apply controller gains (a ControllerConfig) from the next control step; False, and
+        nothing changes, while the instability fallback holds the approved gains."""
+
+    @property
+    def gains(self): ...
+
+    @property
+    def approved_gains(self):
+        """The gains the cell was approved with: what the instability fallback restores."""
+
+    @property
+    def gain_fallback(self) -> str:
+        """Why the fallback restored the approved gains this episode ("" when it did not)."""
+
+
 def cell_of(env) -> Cell | None:
     """The Cell behind an env and its wrappers, or None for an env without one."""
     for candidate in (env, getattr(env, "unwrapped", None)):
         if candidate is not None and isinstance(candidate, Cell):
+            return candidate
+    return None
+
+
+def adaptable_cell_of(env) -> AdaptableCell | None:
+    for candidate in (env, getattr(env, "unwrapped", None)):
+        if candidate is not None and isinstance(candidate, AdaptableCell):
             return candidate
     return None
 

@@ -1,0 +1,213 @@
+"""The cheaper arms (issue 18) on the real cell: residual zero, the touch probe, the tuning
+search's admissible set, the instability fallback, offline refinement against BC, the
+card's refusals, a failing arm beside the others, and the verdict's NO_RL route."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import hil
+from hil.budgets.arms_card import ArmsPlan, TunableParam, TuningPlan, validate_arms
+from hil.budgets.card import DEFAULT_CARD, load_card
+from hil.cell.protocol import adaptable_cell_of
+from hil.config import CellConfig, ConfigError, ControllerConfig, load_config
+from hil.learner.tuning import Admissible, tune
+from hil.safety import SafetyLayer
+
+PARAMS = load_card(DEFAULT_CARD).arms.tuning.params
+
+
+def _ctx(tmp_path, episodes=4, **arms):
+    from hil.app.arms import ArmContext
+
+    card = load_card(DEFAULT_CARD)
+    card = replace(card, eval_episodes=episodes, arms=replace(card.arms, **arms))
+    cfg = replace(load_config(), cell=replace(load_config().cell, slice=card.failure_slice))
+    return ArmContext(tmp_path, tmp_path, cfg, card, lambda line: None)
+
+
+def test_residual_zero_reproduces_the_baseline_bit_for_bit(tmp_path):
+    from hil.actors.evaluate import evaluate
+    from hil.app.arms import EVAL_SEED0, arm_residual_zero
+
+    ctx = _ctx(tmp_path, episodes=4)
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, EVAL_SEED0, tmp_path / "eval" / "baseline")
+    [rec] = arm_residual_zero(ctx)
+    d = rec["details"]
+    assert d["episodes_compared"] == 4 and d["identical_to_baseline"], d
+    from hil.records import STEP_TOPIC, read_topics
+
+    zero = read_topics(tmp_path / "eval" / "residual-zero" / "ep-000001.mcap")[STEP_TOPIC]
+    assert zero and all(s["policy_action"] == [0.0, 0.0, 0.0, 0.0] for s in zero)  # it did run as a residual
+    # the comparison can fail: a baseline recorded on other seeds is told apart
+    other = tmp_path / "other"
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, EVAL_SEED0 + 1, other / "eval" / "baseline")
+    [rec] = arm_residual_zero(replace(ctx, run_dir=other))
+    assert not rec["details"]["identical_to_baseline"] and rec["details"]["differing_episodes"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=len(PARAMS), max_size=len(PARAMS)))
+def test_no_unit_point_maps_outside_the_admissible_set(xs):
+    values, clipped = Admissible(PARAMS).from_unit(np.array(xs))
+    for p in PARAMS:
+        assert p.low <= values[p.name] <= p.high
+    outside = [p.name for p, x in zip(PARAMS, xs) if not (np.isfinite(x) and 0.0 <= x <= 1.0)]
+    assert clipped == outside
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 10_000))
+def test_the_cma_es_search_never_asks_outside_the_admissible_set(seed):
+    seen = []
+
+    def objective(values):
+        seen.append(values)
+        return float(np.random.default_rng(len(seen)).normal()), "random"
+
+    plan = TuningPlan(params=PARAMS, population=4, generations=3, seed=seed)
+    result = tune(load_config(), plan, "tight-offset", (), objective=objective)
+    assert len(seen) == 1 + 4 * 3
+    for values in seen + [result.best]:
+        assert all(p.low <= values[p.name] <= p.high for p in PARAMS)
+
+
+def test_the_instability_fallback_restores_approved_gains_in_the_same_step():
+    env = gym.make(hil.ENV_ID, config=CellConfig(slice="nominal", gain_guard_swing_n=5.0), disable_env_checker=True)
+    cell = adaptable_cell_of(env)
+    env.reset(seed=3)
+    approved = cell.approved_gains
+    assert cell.set_gains(replace(ControllerConfig(), stiffness_pos=3000.0, damping_pos=-60.0))  # a destabilizing gain
+    model, acts = env.unwrapped.model, env.unwrapped.controller._acts
+    for _ in range(80):
+        *_, term, _, info = env.step(np.array([0.0, 0.0, 0.0, 0.0], np.float32))
+        if info["record"].gain_fallback:
+            break
+    assert info["record"].gain_fallback and "swung" in info["record"].gain_fallback
+    assert cell.gains == approved  # restored on the step that saw the oscillation ...
+    assert np.all(model.actuator_biasprm[acts, 2][:3] == -approved.damping_pos)  # ... in the model itself
+    assert not cell.set_gains(replace(approved, stiffness_pos=4000.0))  # held for the rest of the episode
+    env.reset(seed=4)
+    assert cell.gain_fallback == "" and cell.set_gains(replace(approved, stiffness_pos=4000.0))
+    env.close()
+
+
+def test_the_touch_probe_recovers_a_known_calibration_offset():
+    from hil.resets.probe import touch_probe
+
+    env = gym.make(hil.ENV_ID, config=CellConfig(slice="tight-offset"), disable_env_checker=True)
+    cell = adaptable_cell_of(env)
+    known = (0.0025, -0.0015, 0.015)  # m, m, rad: a bumped camera
+    cell.recalibrate((-known[0], -known[1], -known[2]))  # the estimate is now off by the drift plus the epoch's error
+    obs, _ = env.reset(seed=7)
+    result = touch_probe(env, cell, SafetyLayer(CellConfig().safety, act_dim=4), obs)
+    assert result.ok and result.contacts == 6 and result.peak_force_n < 15.0
+    assert result.error_before_mm > 2.5 and result.error_after_mm < 0.3
+    assert abs(result.yaw_error_after_rad) < 0.005
+    cell.recalibrate(tuple(c - k for c, k in zip(result.correction, known)))
+    env.reset(seed=7)
+    truth, est = cell.params.fixture_pose, cell.estimate
+    assert np.hypot(est[0] - truth[0], est[1] - truth[1]) < 0.0003  # the policy now sees the fixture where it is
+    env.close()
+
+
+def _bandit(n=4000, seed=0):
+    """One-step episodes: half the actions +0.8 (reward 1), half −0.8 (reward 0). The answer is +0.8."""
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(-1, 1, (n, 6)).astype(np.float32)
+    good = rng.random(n) < 0.5
+    action = np.where(good[:, None], 0.8, -0.8) * np.ones((n, 2), np.float32)
+    return {"obs": obs, "action": action.astype(np.float32), "reward": good.astype(np.float32),
+            "next_obs": obs.copy(), "terminated": np.ones(n, np.float32)}
+
+
+@pytest.mark.parametrize("method", ["iql", "cql"])
+def test_offline_refinement_beats_bc_on_a_dataset_with_a_known_answer(method):
+    import torch
+
+    from hil.learner.bc import BCConfig, fit_bc
+    from hil.learner.offline import train_offline
+
+    data = _bandit()
+    probe = torch.from_numpy(_bandit(200, seed=1)["obs"])
+    bc, _ = fit_bc(data["obs"], data["action"], BCConfig(hidden=(64, 64), epochs=10))
+    off = train_offline(method, data, 600, 256, (64, 64), gamma=0.99)
+    with torch.no_grad():
+        a_bc = torch.tanh(bc(probe)[0]).mean().item()
+        a_off = torch.tanh(off.net(probe)[0]).mean().item()
+    assert abs(a_bc) < 0.3  # BC averages the two modes
+    assert a_off > 0.5, f"{method} picked {a_off:+.2f}, BC {a_bc:+.2f}"  # offline RL picks the rewarded one
+
+
+def test_the_card_refuses_an_arm_plan_that_cannot_run(tmp_path):
+    text = DEFAULT_CARD.read_text()
+    inverted = text.replace('name = "controller.stiffness_pos"\nlow = 1500.0\nhigh = 4500.0',
+                            'name = "controller.stiffness_pos"\nlow = 4500.0\nhigh = 1500.0')
+    missing = text.replace('name = "skill.push_force_n"\nlow = 8.0\n', 'name = "skill.push_force_n"\n')
+    wrong_phase = text.replace('name = "skill.hover_m"\nlow = 0.008\nhigh = 0.025\nphases = ["approach", "align"]',
+                               'name = "skill.hover_m"\nlow = 0.008\nhigh = 0.025\nphases = ["insert"]')
+    unknown = text.replace('run = ["residual-zero",', 'run = ["magic", "residual-zero",')
+    for bad, why in ((inverted, "inverted"), (missing, "both required"), (wrong_phase, "reads it in"),
+                     (unknown, "unknown arm")):
+        assert bad != text
+        f = tmp_path / "card.toml"
+        f.write_text(bad)
+        with pytest.raises(ConfigError, match=why):
+            load_card(f)
+    fine = TunableParam("skill.push_force_n", 5.0, 25.0, phases=("insert",))
+    assert validate_arms(ArmsPlan(run=("tuning",), tuning=TuningPlan(params=(fine,)))) == []
+
+
+def test_a_failing_arm_is_recorded_and_the_others_still_run(tmp_path):
+    import json
+
+    from hil.actors.evaluate import evaluate
+    from hil.app.arms import EVAL_SEED0, run_arm
+
+    ctx = _ctx(tmp_path, episodes=2)
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, EVAL_SEED0, tmp_path / "eval" / "baseline")
+    [offline] = run_arm(ctx, "offline")  # the folder holds no demos and no replay
+    assert offline["status"] == "failed" and "no demos and no persisted replay" in offline["reason"]
+    [zero] = run_arm(ctx, "residual-zero")
+    assert zero["status"] == "ok"
+    assert json.loads((tmp_path / "arms" / "offline" / "arm.json").read_text())["status"] == "failed"
+
+
+def _row(arm, route, rate, cost, n=200, dv=0.0):
+    return {"arm": arm, "route": route, "status": "ok", "rate": rate, "successes": round(rate * n), "episodes": n,
+            "cost": cost, "delta_v": dv, "defect_class": {"calibration": "calibration", "tuning": "controller",
+                                                          "online": "—"}.get(route, "data")}
+
+
+def _evidence(cand_rate, rows, base_rate=0.7):
+    from hil.budgets.verdict import Evidence
+
+    def arm(rate):
+        return {"rate": rate, "successes": round(rate * 200), "episodes": 200}
+
+    ledger = {"total": 500.0}
+    gates = {g: {"pass": True, "detail": ""} for g in ("force", "stops", "stage_a", "stress", "regression", "support",
+                                                          "shadow", "arms")}
+    return Evidence(arm(base_rate), arm(cand_rate), ledger, None, gates=gates, arms={"rows": rows})
+
+
+def test_a_cheaper_arm_that_meets_the_kpi_turns_the_verdict_to_no_rl():
+    from hil.budgets.verdict import decide
+
+    card = load_card(DEFAULT_CARD)
+    rl = _row("online-rl", "online", 0.93, 200.0)
+    verdict, reasons, _ = decide(card, _evidence(0.93, [rl, _row("calibration", "calibration", 0.95, 5.0)]))
+    assert verdict == "NO_RL" and "calibration" in reasons[0] and "calibration defect" in reasons[0]
+    # within the margin at a lower cost: NO_RL, naming the arm
+    verdict, reasons, _ = decide(card, _evidence(0.88, [rl, _row("tuning", "tuning", 0.85, 50.0)]))
+    assert verdict == "NO_RL" and "tuning" in reasons[0] and "controller" in reasons[0]
+    # RL must beat the best cheaper arm by the card's gain, not only the baseline
+    verdict, reasons, _ = decide(card, _evidence(0.88, [rl, _row("dataset", "dataset", 0.80, 500.0)]))
+    assert verdict == "NO_RL" and "does not beat" in reasons[0] and "dataset" in reasons[0]
+    # beating every cheaper arm clearly, with ΔV above theirs: PROMOTE
+    verdict, _, _ = decide(card, _evidence(0.97, [rl, _row("dataset", "dataset", 0.75, 500.0, dv=-100.0)]))
+    assert verdict == "PROMOTE"
