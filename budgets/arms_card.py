@@ -54,7 +54,7 @@ class TuningPlan:
     params: tuple[TunableParam, ...] = ()
     population: int = 6  # CMA-ES population per generation
     generations: int = 5
-    episodes: int = 12  # rollouts per candidate on the training slice (seeds disjoint from evaluation)
+    rollout_episodes: int = 16  # per candidate on the training slice (seeds disjoint from evaluation)
     stability_episodes: int = 6  # per nominal bin, before a candidate is scored
     max_force_swing_n: float = 25.0  # contact-force oscillation bound: |ΔF| with alternating sign, N per step
     reward_weight: float = 0.01  # score = success rate + reward_weight × mean return
@@ -140,7 +140,7 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
     if len(set(names)) != len(names):
         bad.append("arms.tuning.params lists a parameter twice")
     bad += [f"arms.tuning.params: {why}" for why in map(_check_param, t.params) if why]
-    counts = {"tuning.population": t.population, "tuning.generations": t.generations, "tuning.episodes": t.episodes,
+    counts = {"tuning.population": t.population, "tuning.generations": t.generations, "tuning.rollout_episodes": t.rollout_episodes,
               "tuning.stability_episodes": t.stability_episodes, "dataset.epochs": plan.dataset.epochs,
               "offline.steps": plan.offline.steps, "offline.batch_size": plan.offline.batch_size,
               "calibration.validation_probes": plan.calibration.validation_probes}

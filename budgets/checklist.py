@@ -23,6 +23,20 @@ def _item(ok: bool | None, shown: str) -> tuple[str, str]:
     return ("pass" if ok else "open" if ok is None else "fail"), shown
 
 
+def _zero_ok(r: dict) -> bool | None:
+    rows = (r.get("attribution") or {}).get("rows", [])
+    zero = next((x for x in rows if x["route"] == "residual-zero" and x["status"] == "ok"), None)
+    return None if zero is None else bool(zero["details"].get("identical_to_baseline"))
+
+
+def _arms_shown(r: dict) -> str:
+    t = r.get("attribution") or {}
+    ran = [x["arm"] for x in t.get("rows", []) if x["status"] == "ok" and x["route"] != "online"]
+    zero = {None: "residual zero not run", True: "residual zero reproduces the baseline",
+            False: "residual zero DIFFERS from the baseline"}[_zero_ok(r)]
+    return (f"cheaper arms beside RL (BC-sufficient exit among them): {', '.join(ran) or 'none'}; {zero}")
+
+
 def computed_checklist(r: dict) -> list[dict]:
     """`r` is the report being built (card, arms, stages, ledger, meters, resets)."""
     card, stages, led = r["card"], r["stages"], r["reset_ledger"]
@@ -36,9 +50,9 @@ def computed_checklist(r: dict) -> list[dict]:
               f"card {card['id']} v{card['version']} frozen (sha256 {card['hash'][:12]}) with KPI, gain "
               f"threshold and ΔV minimum before the block; baseline {base['rate']:.2f} on {card['failure_slice']}"
               if base else "no baseline evaluation"),
-        _item(bool(r.get("rollback", {}).get("sha256")),
+        _item(bool(r.get("rollback", {}).get("sha256")) and _zero_ok(r) is not False,
               f"NO_RL is a verdict of this report; rollback {r.get('rollback', {}).get('checkpoint', '—')} "
-              f"(sha256 {r.get('rollback', {}).get('sha256', '')[:12]})"),
+              f"(sha256 {r.get('rollback', {}).get('sha256', '')[:12]}); {_arms_shown(r)}"),
         _item(a.get("pass"), f"Stage A: {a.get('detail', 'did not run')}"),
         _item(led["resets"] > 0 and bool(card.get("owners", {}).get("reset")),
               f"{led['resets']} resets by state and owner (card reset owner: {card.get('owners', {}).get('reset', '—')}),"

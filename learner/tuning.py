@@ -167,7 +167,7 @@ def tune(cfg: HilConfig, plan: TuningPlan, slice_name: str, nominal_bins: tuple[
             if r.fallbacks or r.stops > ref.stops or r.oscillations > ref.oscillations:
                 return None, (f"unstable on {b}: {r.fallbacks} fallbacks, stops {r.stops} (approved {ref.stops}), "
                               f"oscillations {r.oscillations} (approved {ref.oscillations})")
-        r = run(values, slice_name, plan.episodes, TRAIN_SEED0)
+        r = run(values, slice_name, plan.rollout_episodes, TRAIN_SEED0)
         return r.success + plan.reward_weight * r.mean_return, f"success {r.success:.2f}"
 
     objective = objective or default_objective

@@ -3,7 +3,6 @@ search's admissible set, the instability fallback, offline refinement against BC
 card's refusals, a failing arm beside the others, and the verdict's NO_RL route."""
 
 from dataclasses import replace
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -211,3 +210,25 @@ def test_a_cheaper_arm_that_meets_the_kpi_turns_the_verdict_to_no_rl():
     # beating every cheaper arm clearly, with ΔV above theirs: PROMOTE
     verdict, _, _ = decide(card, _evidence(0.97, [rl, _row("dataset", "dataset", 0.75, 500.0, dv=-100.0)]))
     assert verdict == "PROMOTE"
+
+
+def test_hil_arm_run_refuses_a_folder_that_is_not_a_block_and_never_writes_into_a_sealed_one(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from hil.config import to_toml
+
+    def hil_arm(*args):
+        return subprocess.run([sys.executable, "-m", "hil.app.cli", "arm", "run", *args], capture_output=True,
+                              text=True, env={**os.environ, "PYTHONSAFEPATH": "1"}, timeout=120)
+
+    r = hil_arm("calibration", "--run", str(tmp_path))
+    assert r.returncode == 2 and "not a block folder" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "config.toml").write_text(to_toml(load_config()))
+    (tmp_path / "card.toml").write_text(DEFAULT_CARD.read_text())
+    (tmp_path / "evidence.sha256.json").write_text("{}")
+    r = hil_arm("calibration", "--run", str(tmp_path))
+    assert r.returncode == 2 and "sealed" in r.stderr and not (tmp_path / "arms").exists()
+    r = hil_arm("magic", "--run", str(tmp_path))
+    assert r.returncode == 2 and "invalid choice" in r.stderr

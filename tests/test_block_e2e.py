@@ -36,7 +36,12 @@ def test_block_run_two_actors_and_learner(tmp_path):
     card = tmp_path / "card.toml"  # the card rules the slice and the evaluation size
     card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
                     .replace("regression_episodes = 60", "regression_episodes = 2")
-                    .replace("shadow_episodes = 20", "shadow_episodes = 2"))
+                    .replace("shadow_episodes = 20", "shadow_episodes = 2")
+                    .replace("generations = 4", "generations = 1").replace("population = 6", "population = 2")
+                    .replace("rollout_episodes = 16", "rollout_episodes = 2")
+                    .replace("stability_episodes = 6", "stability_episodes = 1")
+                    .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 3000", "steps = 30")
+                    .replace("min_transitions = 1000", "min_transitions = 100"))
     sets = [x for s in SMALL + ["block.total_env_steps=1200"] for x in ("--set", s)]
     r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -57,6 +62,12 @@ def test_block_run_two_actors_and_learner(tmp_path):
     assert any(a["swapped_versions"] for a in summary["actors"].values())
     assert summary["checkpoints"]["versions"] and summary["evaluation"]["baseline"]["episodes"] == 3
     assert "summary:" in r.stdout
+    report = json.loads((out / "report" / "report.json").read_text())  # every pre-registered arm beside RL
+    rows = {row["arm"]: row for row in report["attribution"]["rows"]}
+    assert {"online-rl", "residual-zero", "calibration", "tuning", "dataset", "offline-iql", "offline-cql"} <= set(rows)
+    assert rows["residual-zero"]["details"]["identical_to_baseline"]
+    assert rows["calibration"]["details"]["error_after_mm"] < rows["calibration"]["details"]["error_before_mm"]
+    assert "## Attribution" in (out / "report" / "report.md").read_text() and (out / "report" / "attribution.png").exists()
     again = _hil("block", "run", "--out", str(out), *sets)  # never overwrites a finished run
     assert again.returncode == 1 and "already holds" in again.stderr
 

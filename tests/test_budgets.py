@@ -14,9 +14,14 @@ REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "
                  "tampered", "config_hash", "rollback")
 
 
+# The card's arms at test size: one CMA-ES generation of two, a one-probe validation, short fits.
+_SMALL_ARMS = {"population": 2, "generations": 1, "rollout_episodes": 2, "stability_episodes": 1,
+               "validation_probes": 1, "epochs": 2, "steps": 30, "min_transitions": 100}
+
+
 def _write_card(path: Path, **changes) -> Path:
     """The default card with `changes`; Stage B and C sized for a test unless asked otherwise."""
-    changes = {"regression_episodes": 3, "shadow_episodes": 2, **changes}
+    changes = {"regression_episodes": 3, "shadow_episodes": 2, **_SMALL_ARMS, **changes}
     text = DEFAULT_CARD.read_text()
     for key, value in changes.items():
         text = "\n".join(f"{key} = {value}" if line.startswith(f"{key} =") else line for line in text.splitlines())

@@ -19,7 +19,7 @@ SUBCOMMANDS = {
     ("eval",): ("--slices", "--episodes", "--json"), ("cell", "check"): ("--episodes", "--json", "--slices", "--set"),
     ("cell", "slices"): ("--config",), ("reward", "collect"): ("--out", "--slices"),
     ("reward", "train"): ("--data", "--out", "--exclude"), ("reward", "challenge"): ("--episodes", "--set-file"),
-    ("actor",): ("--id", "--steps", "--seed"), ("learner",): ("--out",), ("operator",): ("--mode", "--actor", "--script"),
+    ("arm", "run"): ("--run", "--out", "--card", "--seed", "--set"), ("actor",): ("--id", "--steps", "--seed"), ("learner",): ("--out",), ("operator",): ("--mode", "--actor", "--script"),
 }
 
 
