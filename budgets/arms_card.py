@@ -145,8 +145,8 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
               "offline.steps": plan.offline.steps, "offline.batch_size": plan.offline.batch_size,
               "calibration.validation_probes": plan.calibration.validation_probes}
     bad += [f"arms.{k} = {v} (< 1)" for k, v in counts.items() if v < 1]
-    if t.population < 2:
-        bad.append("arms.tuning.population must be at least 2 (CMA-ES)")
+    if t.population < 4:  # below 4 CMA-ES's rank-μ weights degenerate (a division by zero in `cmaes`)
+        bad.append(f"arms.tuning.population = {t.population}: CMA-ES needs at least 4")
     bad += [f"arms.offline.methods: unknown {m!r} (iql, cql)" for m in plan.offline.methods if m not in ("iql", "cql")]
     c = plan.calibration
     if not 0.5 <= c.max_force_n <= 20.0 or not 0.001 <= c.max_speed_m_s <= 0.05:

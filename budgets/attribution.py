@@ -5,7 +5,9 @@ same evaluation seeds, scored blinded (`hil.budgets.report.blinded_evaluation`).
 
 Each cheaper arm leaves DIR/arms/<name>/arm.json (`hil.app.arms`): its route, status, its
 cost ledger and, for calibration, the probe's cycle time per episode amortized over the
-calibration epoch. Its evaluation is DIR/eval/<name>/. A row's cost is what the route
+calibration epoch. Its evaluation is DIR/eval/<name>/. An offline arm is also put through
+the support audit (its states against the replay it learned from): one that fails it is
+shown but never credited by the verdict. A row's cost is what the route
 spends once (the C terms) plus any recurring cycle-time cost (a positive w_t·ΔT).
 """
 
@@ -18,6 +20,7 @@ from pathlib import Path
 from hil.budgets.arms_card import DEFECT_CLASS
 from hil.budgets.card import ExperimentCard
 from hil.budgets.ledger import Costs, arm_events, delta_v
+from hil.budgets.support import support_audit
 
 __all__ = ["ARMS_DIR", "RL_ARM", "arm_records", "attribution", "route_cost"]
 
@@ -75,9 +78,17 @@ def attribution(card: ExperimentCard, run_dir: Path, scored: dict, base: dict | 
     if RL_ARM in scored or rl_record is not None:
         rl = {"status": "ok", **(rl_record or {})}
         rows.append(_row(card, "online-rl", "online", base, scored.get(RL_ARM), rl_costs, rl))
+    th = card.thresholds
     for name, rec in records.items():
+        if rec.get("route", name) not in card.arms.run:
+            continue  # only what the card pre-registered is compared
         costs = Costs(**rec["costs"]) if isinstance(rec.get("costs"), dict) else None
-        rows.append(_row(card, name, rec.get("route", name), base, scored.get(name), costs, rec))
+        row = _row(card, name, rec.get("route", name), base, scored.get(name), costs, rec)
+        if row["route"] == "offline" and row["status"] == "ok":  # seed §3: no credit outside its data's support
+            audit = support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
+                                  th.support_max_outside, arm=name)
+            row["support"] = {"pass": audit["pass"], "detail": audit["detail"]}
+        rows.append(row)
     ran = {r["route"] for r in rows}
     missing = [a for a in card.arms.run if a not in ran]
     for a in missing:

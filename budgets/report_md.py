@@ -71,7 +71,9 @@ def _arm_note(row: dict) -> str:
     if row["route"] == "dataset":
         return f"{d['demo_transitions']} demo + {d['correction_transitions']} correction transitions"
     if row["route"] == "offline":
-        return f"{d['steps']} steps on {d['transitions']} fixed transitions; {d['charged']}"
+        sup = row.get("support") or {}
+        gate = {True: "support pass", False: "**support FAIL: not credited**", None: "support not audited"}[sup.get("pass")]
+        return f"{d['steps']} steps on {d['transitions']} fixed transitions; {d['charged']}; {gate} ({sup.get('detail', '')})"
     if row["route"] == "residual-zero":
         return ("reproduces the baseline bit for bit" if d.get("identical_to_baseline")
                 else f"**differs from the baseline** in {d.get('differing_episodes')}") + f" ({d.get('episodes_compared')} episodes)"

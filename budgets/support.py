@@ -59,9 +59,9 @@ def _phase_of(obs: np.ndarray) -> np.ndarray:
     return np.where(one_hot.max(1) > 0.5, one_hot.argmax(1), -1)
 
 
-def _candidate(run_dir: Path) -> dict:
+def _candidate(run_dir: Path, arm: str) -> dict:
     rows = {"state": [], "phase": [], "action": [], "flags": Counter(), "precursor": [], "bin": [], "calib_mm": []}
-    for f in sorted((Path(run_dir) / "eval" / "candidate").glob("*.mcap")):
+    for f in sorted((Path(run_dir) / "eval" / arm).glob("*.mcap")):
         t = episode_topics(f)
         steps, ep = t.get(STEP_TOPIC, []), (t.get(EPISODE_TOPIC) or [None])[-1]
         if ep is None:
@@ -94,9 +94,11 @@ def _nearest(cand: np.ndarray, replay: np.ndarray, radius: np.ndarray) -> np.nda
     return out
 
 
-def support_audit(run_dir: Path, radius_mm: float, radius_rad: float, radius_n: float, max_outside: float) -> dict:
-    """The audit table and its gate; `pass` is None when there is no replay or no candidate."""
-    replay, cand = _replay(run_dir), _candidate(run_dir)
+def support_audit(run_dir: Path, radius_mm: float, radius_rad: float, radius_n: float, max_outside: float,
+                  arm: str = "candidate") -> dict:
+    """The audit table and its gate for an evaluated arm (DIR/eval/<arm>/, the RL candidate by
+    default; the offline arms too); `pass` is None when there is no replay or no evaluation."""
+    replay, cand = _replay(run_dir), _candidate(run_dir, arm)
     if not replay or not cand["state"]:
         return {"pass": None, "detail": "no replay segments or no candidate evaluation to audit"}
     radius = np.array([radius_mm, radius_mm, radius_mm, radius_rad, radius_n])

@@ -51,10 +51,11 @@ class Evidence:
 
 
 def _cheaper(card: ExperimentCard, arms: dict | None) -> list[dict]:
-    """Cheaper arms that ran and were evaluated on the full evaluation set."""
+    """Cheaper arms that ran, were evaluated on the full evaluation set and, for offline
+    refinement, stay inside their data's support (seed §3)."""
     rows = (arms or {}).get("rows", [])
     return [r for r in rows if r["status"] == "ok" and r["route"] not in ("online", "residual-zero")
-            and r["episodes"] >= card.eval_episodes]
+            and r["episodes"] >= card.eval_episodes and (r.get("support") or {}).get("pass") is not False]
 
 
 def _names(r: dict) -> str:

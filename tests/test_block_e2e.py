@@ -37,7 +37,7 @@ def test_block_run_two_actors_and_learner(tmp_path):
     card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
                     .replace("regression_episodes = 60", "regression_episodes = 2")
                     .replace("shadow_episodes = 20", "shadow_episodes = 2")
-                    .replace("generations = 4", "generations = 1").replace("population = 6", "population = 2")
+                    .replace("generations = 4", "generations = 1").replace("population = 6", "population = 4")
                     .replace("rollout_episodes = 16", "rollout_episodes = 2")
                     .replace("stability_episodes = 6", "stability_episodes = 1")
                     .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 3000", "steps = 30")

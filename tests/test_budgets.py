@@ -11,11 +11,11 @@ from hil.budgets.card import DEFAULT_CARD, load_card
 
 REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "interventions", "reset_ledger",
                  "delta_v", "verdict", "reasons", "revise", "checklist", "stages", "feasibility", "gates", "versions",
-                 "tampered", "config_hash", "rollback")
+                 "tampered", "config_hash", "rollback", "attribution")
 
 
 # The card's arms at test size: one CMA-ES generation of two, a one-probe validation, short fits.
-_SMALL_ARMS = {"population": 2, "generations": 1, "rollout_episodes": 2, "stability_episodes": 1,
+_SMALL_ARMS = {"population": 4, "generations": 1, "rollout_episodes": 2, "stability_episodes": 1,
                "validation_probes": 1, "epochs": 2, "steps": 30, "min_transitions": 100}
 
 
@@ -72,7 +72,12 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     meters = {m["meter"]: m for m in first["meters"]}
     assert meters["env_steps"]["used"] == 900 and meters["env_steps"]["limit"] == 24000
     assert [t["symbol"] for t in first["delta_v"]["terms"]] == ["ΔS", "ΔI", "ΔT", "C_human", "C_reset",
-                                                                 "C_exposure", "C_maint"]
+                                                                 "C_exposure", "C_maint", "C_compute"]
+    rows = {row["arm"]: row for row in first["attribution"]["rows"]}  # the card's arms beside the RL candidate
+    assert rows["dataset"]["status"] == "ok" and rows["dataset"]["details"]["correction_transitions"] > 0
+    assert rows["dataset"]["cost_terms"]["C_human"] > 0  # charged in the correction minutes it used
+    assert rows["offline-iql"]["cost_terms"]["C_human"] == 0 == rows["offline-iql"]["cost_terms"]["C_exposure"]
+    assert sum(row["best"] for row in rows.values()) == 1 and "arms" in first["gates"]
     assert set(first["stages"]) == {"A", "B", "support", "C"} and first["stages"]["A"]["masking_mismatches"] == 0
     assert len(first["checklist"]) == 10
     for png in ("success", "interventions", "force_events", "budget"):
@@ -87,7 +92,8 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     assert main(["report", str(tmp_path / "run"), "--viz", str(rrd)]) == 0
     assert rrd.read_bytes()[:4] == b"RRF2" and rrd.stat().st_size > 10_000
     again = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
-    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger", "keeper", "stages", "checklist"):
+    for key in ("success", "meters", "delta_v", "verdict", "reset_ledger", "keeper", "stages", "checklist",
+                "attribution"):
         assert again[key] == first[key], key
     assert again["tampered"] == []
     victim = tmp_path / "run" / "summary.json"
@@ -140,14 +146,15 @@ def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_no
     from dataclasses import replace
 
     from hil.app.block import run_block
-    from hil.budgets.report import build_report
+    from hil.budgets.report import build_report, write_report
     from hil.policy import PolicyNet, save_policy
 
     # The approved baseline of this small card is a policy that holds still (it never inserts);
     # the candidate is a residual on the nominal skill, which inserts on the nominal slice.
     weak = tmp_path / "hold-still.safetensors"
     save_policy(weak, PolicyNet(25, 4), 1, {"actor": {"mode": "policy"}})
-    card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', baseline=f'"{weak}"', eval_episodes=8)
+    card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', baseline=f'"{weak}"', eval_episodes=8,
+                       run='["residual-zero", "calibration"]')
     # warm-up beyond the block: the candidate is the fresh residual (≈ 0), i.e. the skill itself
     overrides = ["block.total_env_steps=300", "block.actors=1", "actor.mode=residual", "learner.warmup_transitions=1000",
                  "learner.hidden=[32, 32]", "learner.batch_size=32"]
@@ -155,13 +162,21 @@ def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_no
     report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
     arms = report["success"]["nominal"]
     assert arms["baseline"]["rate"] == 0.0 and arms["candidate"]["rate"] >= 0.75
-    assert result["verdict"] == "PROMOTE", report["reasons"]
+    # The skill with the calibration probe, a cheaper route, meets the KPI on its own: NO_RL, naming it.
+    assert result["verdict"] == "NO_RL" and "calibration" in report["reasons"][0], report["reasons"]
+    assert "calibration defect" in report["reasons"][0] and not (tmp_path / "run" / "trial-card.toml").exists()
+    # The same evidence under a card that pre-registers no cheaper arm: RL is compared with the baseline only.
+    card = replace(load_card(card), arms=replace(load_card(card).arms, run=()))
+    report = build_report(tmp_path / "run", card, json.loads((tmp_path / "run" / "summary.json").read_text()),
+                          "complete")
+    assert report["verdict"] == "PROMOTE", report["reasons"]
+    assert [r["arm"] for r in report["attribution"]["rows"]] == ["online-rl"]
+    write_report(tmp_path / "run", report)
     trial = (tmp_path / "run" / "trial-card.toml").read_text()  # Stage D: the unsigned bounded-trial card
     assert "approved_by = []" in trial and "rollback" in trial and report["trial_card"].endswith("trial-card.toml")
     assert all(report["stages"][k].get("pass") for k in ("A", "support", "C"))
     # The same evidence under a card that allows no increase in peak-force events at all.
-    strict = load_card(card)
-    strict = replace(strict, thresholds=replace(strict.thresholds, max_force_event_increase=-1.0))
+    strict = replace(card, thresholds=replace(card.thresholds, max_force_event_increase=-1.0))
     again = build_report(tmp_path / "run", strict, json.loads((tmp_path / "run" / "summary.json").read_text()),
                          "complete")
     assert again["verdict"] == "REVISE" and any("peak-force" in r for r in again["reasons"])
