@@ -5,7 +5,8 @@
               card's reward version), record_demos, freeze_config
     train     train: the processes, supervision, the halt
     evaluate  select_candidate (validation seeds), evaluate_candidate (evaluation seeds),
-              regression (Stage B: stress and every other slice), shadow (Stage C)
+              regression (Stage B: stress and every other slice), shadow (Stage C), then the
+              card's cheaper arms (`hil.app.arms.run_arms`)
     report    summarise, check_card_unchanged, report (Stage A, the support audit, the
               ledger, the verdict; Stage D's trial card on PROMOTE), visualise
 
@@ -302,6 +303,10 @@ def report(s: BlockState) -> BlockState:
     seal_evidence(s.out)  # the hashes later reports check the records against
     rep = build_report(s.out, s.card, s.summary, s.halt_reason, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
     path = write_report(s.out, rep)
+    for row in (rep.get("attribution") or {}).get("rows", []):
+        s.echo(f"  {'★' if row.get('best') else ' '} {row['arm']:<14} " + (
+            f"success {row['rate']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  cost {row['cost']:8.1f}  "
+            f"ΔV {row['delta_v']:+7.0f}" if row["status"] == "ok" else f"{row['status']}: {row['reason']}"))
     s.echo(f"verdict {rep['verdict']}: " + "; ".join(rep["reasons"]))
     return replace(s, report=rep, report_path=path)
 
