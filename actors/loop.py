@@ -84,6 +84,11 @@ class ActorLoop:
         if cfg.episode_clock and self._horizon <= 0:
             raise ValueError("actor.episode_clock needs the insertion cell (its max_episode_steps)")
 
+    @property
+    def period_s(self) -> float:
+        """The control period (s): one step's cell time."""
+        return self._control_period
+
     def attach(self, hooks: Sequence[ActorHook]) -> None:
         """The actor's collaborators, with the loop's own `NextFeatures` among them where given."""
         self.hooks = Hooks(hooks)

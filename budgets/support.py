@@ -17,11 +17,10 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import safetensors.numpy as stnp
 
 from hil.cell.layout import FORCE, STATE_DIM, TCP_IN_FIXTURE
-from hil.codec import safetensors_metadata
 from hil.budgets.timeline import episode_topics
+from hil.learner.dataset import replay_segments
 from hil.records import EPISODE_TOPIC, STEP_TOPIC
 from hil.residual import PHASES, phase_index
 
@@ -36,19 +35,6 @@ def physical_features(states: np.ndarray) -> np.ndarray:
     rel = states[:, TCP_IN_FIXTURE]
     force = np.linalg.norm(states[:, FORCE], axis=1)
     return np.column_stack([rel[:, :3] * 1000.0, rel[:, 3], force]).astype(np.float64)
-
-
-def _replay(run_dir: Path) -> dict[str, np.ndarray]:
-    parts: dict[str, list] = {"obs": [], "action": [], "intervened": []}
-    for seg in sorted((Path(run_dir) / "learner" / "replay").glob("seg-*.safetensors")):
-        data = seg.read_bytes()
-        safetensors_metadata(data)  # bounds-checked header before anything is used
-        t = stnp.load(data)
-        for k in parts:
-            parts[k].append(t[k])
-    if not parts["obs"]:
-        return {}
-    return {k: np.concatenate(v) for k, v in parts.items()}
 
 
 def _phase_of(obs: np.ndarray) -> np.ndarray:
@@ -98,7 +84,7 @@ def support_audit(run_dir: Path, radius_mm: float, radius_rad: float, radius_n: 
                   arm: str = "candidate") -> dict:
     """The audit table and its gate for an evaluated arm (DIR/eval/<arm>/, the RL candidate by
     default; the offline arms too); `pass` is None when there is no replay or no evaluation."""
-    replay, cand = _replay(run_dir), _candidate(run_dir, arm)
+    replay, cand = replay_segments(run_dir), _candidate(run_dir, arm)
     if not replay or not cand["state"]:
         return {"pass": None, "detail": "no replay segments or no candidate evaluation to audit"}
     radius = np.array([radius_mm, radius_mm, radius_mm, radius_rad, radius_n])

@@ -116,7 +116,7 @@ def rollout(cfg: HilConfig, plan: TuningPlan, values: dict[str, float], slice_na
     meters: list[_Meter] = []
 
     def hooks(env, loop):
-        meters.append(_Meter(plan.max_force_swing_n, loop._control_period))
+        meters.append(_Meter(plan.max_force_swing_n, loop.period_s))
         return [GainSchedule(loop.id, adaptable_cell_of(env), loop.events, values, plan.params), meters[-1]]
 
     records, loop = run_episodes(run_cfg, "", slice_name, episodes, seed0, out_dir, hooks, name=name)
