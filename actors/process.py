@@ -28,7 +28,7 @@ from hil.events import HumanCharge
 from hil.inbox import HaltListener
 from hil.keys import Keys
 from hil.proc import process_main
-from hil.transport import Bus, Transport, open_transport
+from hil.transport import Bus, Transport, bus_refusals, open_transport
 
 __all__ = ["run_actor", "build_actor", "main", "add_arguments"]
 
@@ -88,7 +88,7 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
               transport: Transport | None = None, drain_timeout_s: float = 60.0, stop=None) -> dict:
     """Run episodes until `steps` transitions were sent (or a halt), drain, write status.json."""
     torch.set_num_threads(cfg.actor.torch_threads)
-    transport = transport or open_transport(cfg.transport, bus)
+    transport = transport or open_transport(cfg.transport, bus, principal=f"actor:{actor_id}")
     loop = build_actor(cfg, actor_id, out, seed, transport)
     if stop is not None:  # a signal finishes the current step, closes the record, then leaves
         stop.on_stop = lambda: setattr(loop, "halted", True)
@@ -104,7 +104,8 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
                   "episode_success": loop.stats.episode_success, "interventions": loop.stats.interventions,
                   "human_charges": _charges_by_role(loop.events.log),
                   **(resets.status() if resets else {}),
-                  "swaps": [{"version": v, "latency_s": lat} for v, lat in loop.slot.swaps]}
+                  "swaps": [{"version": v, "latency_s": lat} for v, lat in loop.slot.swaps],
+                  "bus_refused": bus_refusals(transport)}
         out.mkdir(parents=True, exist_ok=True)
         (out / "status.json").write_text(json.dumps(result, indent=2))
         link.beat()  # one last heartbeat with the final counters

@@ -25,7 +25,7 @@ from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.proc import process_main
 from hil.messages import Halt, Heartbeat, KeeperAck
-from hil.transport import Bus, Transport, open_transport
+from hil.transport import Bus, Transport, bus_refusals, open_transport
 
 __all__ = ["BudgetKeeper", "run_keeper", "METER_UNITS", "main"]
 log = logging.getLogger("hil.keeper")
@@ -116,7 +116,7 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     after the halt went out) gets the halt again instead of waiting for an acknowledgement.
     With no launcher halt it leaves `linger_s` after the last such charge."""
     own = transport is None
-    transport = transport or open_transport(cfg.transport, bus)
+    transport = transport or open_transport(cfg.transport, bus, principal="keeper")
     keys = Keys(cfg.transport.block)
     keeper = BudgetKeeper(card.budget, card.thresholds.peak_force_n)
     rejections = Rejections("keeper")
@@ -155,7 +155,8 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
                 transport.publish(keys.health("keeper"), Heartbeat("keeper", "keeper", {
                     "budget_left": keeper.budget_left(), "halt": keeper.halt.reason if keeper.halt else ""}).to_bytes())
     finally:
-        status = {**keeper.status(), "wall_clock_s": time.monotonic() - t0, "rejected": dict(rejections.counts)}
+        status = {**keeper.status(), "wall_clock_s": time.monotonic() - t0, "rejected": dict(rejections.counts),
+                  "bus_refused": bus_refusals(transport)}
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             (out / "status.json").write_text(json.dumps(status, indent=2))

@@ -195,6 +195,9 @@ class TransportConfig:
     # zenoh's lowlatency unicast transport (no batching, no QoS): p99 ~4× lower in bench/transport.py,
     # but it does not fragment, so it needs shared memory (one host) for checkpoints over 64 KB.
     low_latency: bool = False
+    # The block's signing keys (hil.signing): the launcher generates DIR/keys and sets this;
+    # "" = unsigned (tests on an in-process bus, hand-started processes without a block).
+    keyring: str = ""
 
 
 @dataclass(frozen=True)
@@ -288,6 +291,9 @@ class OperatorConfig:
     """Who may take over an actor, and how the actor listens (DESIGN §6)."""
 
     mode: str = "none"  # "none" | "scripted" | "teleop" | "stub" (teleop driven by `script`)
+    # The person at this operator holds the safety operator's credential (hil.signing): only then
+    # are its E-stop clears accepted on a signed block. Anyone may press the E-stop.
+    safety_credential: bool = False
     script: str = ""  # JSON-lines event script for mode "stub"
     # lockstep: the actor waits for the operator's reply to each state (simulation speed);
     # otherwise the actor steps at the control rate on the wall clock (a person at a cell).

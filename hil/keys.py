@@ -10,6 +10,9 @@
     hil/<block>/keeper                keeper → actors     metered ticks per actor + the budget left
     hil/<block>/halt                  keeper → all        halt with reason
     hil/<block>/health/<proc>         all → launcher      heartbeat with progress counters
+
+`Keys.senders(key, payload)` says which principals (`hil.signing`) may send a message on a
+key: the authority a signed bus enforces on every receiver.
 """
 
 from __future__ import annotations
@@ -75,3 +78,38 @@ class Keys:
     @property
     def all_health(self) -> str:
         return f"hil/{self.block}/health/*"
+
+    def senders(self, key: str, payload: bytes = b"") -> tuple[str, ...]:
+        """Principal patterns allowed to send `payload` on `key` (() = nobody)."""
+        parts = key.split("/")
+        if len(parts) < 3 or parts[0] != "hil" or parts[1] != self.block:
+            return ()
+        kind, rest = parts[2], parts[3] if len(parts) == 4 else ""
+        fixed = {"acks": ("learner",), "checkpoints": ("learner",), "keeper": ("keeper",),
+                 "halt": ("keeper", "launcher"), "freeze": ("actor:*",)}
+        if kind in fixed and not rest:
+            return fixed[kind]
+        if not rest:
+            return ()
+        if kind in ("transitions", "state", "events"):
+            return (f"actor:{rest}",)
+        if kind == "operator":
+            return (f"safety:{rest}",) if _is_estop_clear(payload) else (f"operator:{rest}", f"safety:{rest}")
+        if kind == "health":
+            if rest in ("learner", "keeper"):
+                return (rest,)
+            if rest.startswith("op-"):
+                return (f"operator:{rest[3:]}", f"safety:{rest[3:]}")
+            return (f"actor:{rest}",)
+        return ()
+
+
+def _is_estop_clear(payload: bytes) -> bool:
+    """Only the safety operator's credential clears an E-stop (undecodable: the actor refuses it anyway)."""
+    from hil.codec import CodecError
+    from hil.messages import OperatorMessage
+
+    try:
+        return OperatorMessage.from_bytes(payload).kind == "estop_clear"
+    except (CodecError, ValueError, TypeError):
+        return False

@@ -17,7 +17,8 @@ from typing import Protocol
 
 from hil.config import TransportConfig
 
-__all__ = ["Transport", "Sample", "ZenohTransport", "InProcessTransport", "Bus", "open_transport", "key_matches",
+__all__ = ["Transport", "Sample", "ZenohTransport", "InProcessTransport", "Bus", "open_transport", "bus_refusals",
+           "key_matches",
            "free_ports", "loopback_endpoints"]
 
 Sample = tuple[str, bytes]  # (key, payload)
@@ -132,9 +133,27 @@ class InProcessTransport:
         self._mine.clear()
 
 
-def open_transport(cfg: TransportConfig, bus: Bus | None = None) -> Transport:
-    """In-process when a bus is given (tests), zenoh otherwise."""
-    return bus.transport() if bus is not None else ZenohTransport(cfg)
+def open_transport(cfg: TransportConfig, bus: Bus | None = None, principal: str = "") -> Transport:
+    """In-process when a bus is given (tests), zenoh otherwise; signed (`hil.signing`) when the
+    block has a keyring (`transport.keyring`, set by the launcher) and the caller names its principal."""
+    inner = bus.transport() if bus is not None else ZenohTransport(cfg)
+    if not cfg.keyring or not principal:
+        return inner
+    from hil.keys import Keys
+    from hil.signing import SignedTransport, load_signer, load_verifier
+
+    try:
+        return SignedTransport(inner, load_signer(cfg.keyring, principal), load_verifier(cfg.keyring),
+                               Keys(cfg.block).senders)
+    except BaseException:
+        inner.close()
+        raise
+
+
+def bus_refusals(transport) -> dict[str, int]:
+    """What a signed transport refused ("<key kind>:<reason>" → count); {} for an unsigned one."""
+    counts = getattr(transport, "counts", None)
+    return counts() if callable(counts) else {}
 
 
 def free_ports(n: int) -> list[int]:

@@ -13,7 +13,7 @@ from hil.learner.demos import demo_files, load_demo_transitions
 from hil.learner.service import LearnerService
 from hil.policy import policy_dims
 from hil.proc import process_main
-from hil.transport import Bus, Transport, open_transport
+from hil.transport import Bus, Transport, bus_refusals, open_transport
 
 __all__ = ["run_learner", "main"]
 
@@ -29,7 +29,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
         horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
         demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha,
                                       clock_horizon=horizon)
-    transport = transport or open_transport(cfg.transport, bus)
+    transport = transport or open_transport(cfg.transport, bus, principal="learner")
     try:
         service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos)
         halts = HaltListener(transport, Keys(cfg.transport.block), service.rejections)
@@ -43,7 +43,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
                     done = True
             return done or (stop is not None and stop())
 
-        counters = service.run(should_stop)
+        counters = {**service.run(should_stop), "bus_refused": bus_refusals(transport)}
         (Path(out) / "status.json").write_text(json.dumps(counters, indent=2))
         return counters
     finally:

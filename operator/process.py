@@ -23,7 +23,7 @@ from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.messages import ActorState, Heartbeat, KeeperAck
 from hil.proc import process_main
-from hil.transport import Bus, Transport, open_transport
+from hil.transport import Bus, Transport, bus_refusals, open_transport
 
 __all__ = ["run_operator", "main", "MODES"]
 log = logging.getLogger("hil.operator")
@@ -92,7 +92,8 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
         raise ValueError(f"operator mode must be one of {MODES}, got {mode!r}")
     oc = cfg.operator
     own_transport = transport is None
-    transport = transport or open_transport(cfg.transport, bus)
+    principal = f"{'safety' if oc.safety_credential else 'operator'}:{actor_id}"
+    transport = transport or open_transport(cfg.transport, bus, principal=principal)
     keys = Keys(cfg.transport.block)
     sender = f"op-{actor_id}"
     rejections = Rejections(f"operator {sender}")
@@ -139,7 +140,7 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
                 transport.publish(keys.health(sender), Heartbeat(sender, "operator", {"sent": sent}).to_bytes())
     finally:
         status = {"mode": mode, "actor": actor_id, "sent": sent, "replies": replies,
-                  "rejected_states": dict(rejections.counts), **sup.status()}
+                  "rejected_states": dict(rejections.counts), "bus_refused": bus_refusals(transport), **sup.status()}
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             (out / "status.json").write_text(json.dumps(status, indent=2))

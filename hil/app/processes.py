@@ -24,7 +24,7 @@ from hil.config import HilConfig
 from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
-from hil.transport import ZenohTransport, free_ports, loopback_endpoints
+from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses"]
 
@@ -62,6 +62,7 @@ class BlockProcesses:
         self.operators = [] if cfg.operator.mode == "none" else [f"op-{a}" for a in self.actors]
         names = ["learner", "launcher", "keeper", *self.actors, *self.operators]
         self.endpoints = dict(zip(names, loopback_endpoints(free_ports(len(names)))))
+        (self.out / "endpoints.json").write_text(json.dumps(self.endpoints, indent=1))  # who listens where
         self.keys = Keys(cfg.transport.block)
         self.procs: dict[str, _Proc] = {}
         self.beats: dict[str, dict] = {}
@@ -71,8 +72,9 @@ class BlockProcesses:
 
     def __enter__(self) -> "BlockProcesses":
         ep = self.endpoints
-        self.link = ZenohTransport(replace(self.cfg.transport, listen=(ep["launcher"],),
-                                           connect=tuple(v for k, v in ep.items() if k != "launcher")))
+        self.link = open_transport(replace(self.cfg.transport, listen=(ep["launcher"],),
+                                           connect=tuple(v for k, v in ep.items() if k != "launcher")),
+                                   principal="launcher")
         rejections = Rejections("launcher")
         self.health = Inbox(Heartbeat.from_bytes, rejections).subscribe(self.link, self.keys.all_health)
         self.halts = HaltListener(self.link, self.keys, rejections)
@@ -203,6 +205,7 @@ class BlockProcesses:
                 self.procs[name].popen.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.procs[name].popen.terminate()
+        (self.out / "launcher-status.json").write_text(json.dumps({"bus_refused": bus_refusals(self.link)}, indent=1))
         return time.monotonic() - self.t0
 
     def stop(self, sig=signal.SIGTERM, grace_s: float = 20.0) -> None:

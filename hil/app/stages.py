@@ -182,9 +182,15 @@ def record_demos(s: BlockState) -> BlockState:
 
 
 def freeze_config(s: BlockState) -> BlockState:
-    """A block id, the keeper on, and the config every process reads: DIR/config.toml + its hash."""
+    """A block id, its signing keys (DIR/keys, owner-only), the keeper on, and the config every
+    process reads: DIR/config.toml + its hash."""
+    from hil.signing import block_principals, generate_block_keys
+
     block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
-    cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id), block=replace(s.cfg.block, keeper=True))
+    actors = [f"a{i}" for i in range(s.cfg.block.actors)]
+    keyring = generate_block_keys(s.out / "keys", block_principals(actors, s.cfg.operator.mode != "none"))
+    cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id, keyring=str(keyring.resolve())),
+                  block=replace(s.cfg.block, keeper=True))
     frozen = s.out / "config.toml"
     frozen.write_text(to_toml(cfg))
     (s.out / "config.sha256").write_text(config_hash(cfg) + "\n")

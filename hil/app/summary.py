@@ -26,7 +26,7 @@ _ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "operator": ("operator", {
                    "reward_version": ("reward_version", ""), "reward_events": ("reward_events", {}),
                    "classifier_steps": ("classifier_steps", 0), "quarantined_steps": ("quarantined_steps", 0),
                    "faults_injected": ("faults_injected", {}), "reset_violations": ("reset_violations", 0),
-                   "classifier_disagreement": ("classifier_disagreement", 0)}
+                   "classifier_disagreement": ("classifier_disagreement", 0), "bus_refused": ("bus_refused", {})}
 
 
 def _actors(out: Path) -> tuple[dict, list, list]:
@@ -86,11 +86,23 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
                         "versions": [int(p.stem.split("-")[1]) for p in policies]},
         "actors": actors,
+        "bus_refused": _bus_refused(out, actors, learner),
         "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
                        "baseline": asdict(baseline) | {"rate": baseline.rate}},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _bus_refused(out: Path, actors: dict, learner: dict) -> dict:
+    """Per process, what its signed transport refused (forged, unsigned, not authorized), and the total."""
+    per = {a: row.get("bus_refused", {}) for a, row in actors.items()}
+    per["learner"] = learner.get("bus_refused", {})
+    for name, f in (("keeper", out / "keeper" / "status.json"), ("launcher", out / "launcher-status.json"),
+                    *((f"op-{d.name}", d / "status.json") for d in sorted((out / "operators").glob("*")))):
+        if f.is_file():
+            per[name] = json.loads(f.read_text()).get("bus_refused", {})
+    return {"by_process": per, "total": sum(sum(c.values()) for c in per.values())}
 
 
 def echo_summary(summary: dict, out: Path, echo=print) -> None:
@@ -116,4 +128,8 @@ def echo_summary(summary: dict, out: Path, echo=print) -> None:
     if c:
         echo(f"candidate {Path(summary['checkpoints']['candidate']).name}: success {c['rate']:.2f} "
              f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]; baseline {b['rate']:.2f} [{b['ci95'][0]:.2f}, {b['ci95'][1]:.2f}]")
+    refused = summary.get("bus_refused", {})
+    if refused.get("total"):
+        echo(f"bus: {refused['total']} messages refused (unsigned, forged or not authorized): " + ", ".join(
+            f"{p} {sum(c.values())}" for p, c in refused["by_process"].items() if c))
     echo(f"summary: {out / 'summary.json'}")

@@ -1,0 +1,146 @@
+"""A block's bus refuses what its own principals did not sign (issue 19): the signing layer on
+an in-process bus, then a real `hil block run` attacked over zenoh by a peer that is not part
+of the block, with the project's own encoders."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.config import TransportConfig, load_config
+from hil.events import AuthorityEvent, encode_event
+from hil.keys import Keys
+from hil.messages import CheckpointMessage, Halt, OperatorMessage, TransitionBatch
+from hil.policy import PolicyNet, policy_dims
+from hil.signing import block_principals, generate_block_keys, load_signer
+from hil.transport import Bus, ZenohTransport, open_transport
+
+ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
+
+
+def _drain(q):
+    out = []
+    while not q.empty():
+        out.append(q.get_nowait())
+    return out
+
+
+def test_signed_bus_delivers_only_what_the_key_allows_and_counts_the_rest(tmp_path):
+    import queue
+
+    keys = generate_block_keys(tmp_path / "keys", block_principals(["a0", "a1"]))
+    assert oct(os.stat(keys).st_mode & 0o777) == "0o700"
+    assert all(oct(os.stat(f).st_mode & 0o777) == "0o600" for f in keys.glob("*.key"))
+    cfg = TransportConfig(block="b1", keyring=str(keys))
+    bus = Bus()
+    learner = open_transport(cfg, bus, principal="learner")
+    actor0, actor1 = open_transport(cfg, bus, principal="actor:a0"), open_transport(cfg, bus, principal="actor:a1")
+    op, safety = open_transport(cfg, bus, principal="operator:a0"), open_transport(cfg, bus, principal="safety:a0")
+    raw = bus.transport()  # a peer with no key
+    k = Keys("b1")
+    got_t, got_c, got_o = queue.Queue(), queue.Queue(), queue.Queue()
+    learner.subscribe(k.all_transitions, got_t)
+    actor0.subscribe(k.checkpoints, got_c)
+    actor0.subscribe(k.operator("a0"), got_o)
+    actor0.publish(k.transitions("a0"), b"mine")
+    actor1.publish(k.transitions("a0"), b"a1 posing as a0")  # a real principal, the wrong key
+    raw.publish(k.transitions("a0"), b"unsigned")
+    learner.publish(k.checkpoints, b"v2")
+    actor1.publish(k.checkpoints, b"an actor's checkpoint")
+    clear = OperatorMessage("op-a0", 1, time.time(), "safety_operator", "estop_clear").to_bytes()
+    op.publish(k.operator("a0"), clear)  # the supervisor's credential cannot clear an E-stop
+    safety.publish(k.operator("a0"), clear)  # the safety operator's can
+    tampered = bytearray(actor0.signer.sign(k.transitions("a0"), b"mine"))
+    tampered[-1] ^= 1
+    raw.publish(k.transitions("a0"), bytes(tampered))
+    assert [p for _, p in _drain(got_t)] == [b"mine"]
+    assert [p for _, p in _drain(got_c)] == [b"v2"]
+    assert [p for _, p in _drain(got_o)] == [clear]
+    assert learner.counts() == {"transitions:not_authorized": 1, "transitions:unsigned": 1,
+                                "transitions:bad_signature": 1}
+    assert actor0.counts() == {"checkpoints:not_authorized": 1, "operator:not_authorized": 1}
+    with pytest.raises(FileExistsError):  # keys are never overwritten
+        generate_block_keys(tmp_path / "keys", ["learner"])
+    with pytest.raises(ValueError, match="no usable key"):
+        load_signer(keys, "mallory")
+
+
+def _forgeries(block: str, obs_dim: int, act_dim: int) -> list[tuple[str, bytes]]:
+    k = Keys(block)
+    net = PolicyNet(obs_dim, act_dim, (64, 64))
+    n = 100
+    batch = TransitionBatch("a0", 1, 0, np.zeros((n, obs_dim), np.float32), np.zeros((n, obs_dim), np.float32),
+                            np.zeros((n, act_dim), np.float32), np.full(n, 50.0, np.float32), np.zeros(n, np.uint8),
+                            np.zeros(n, np.uint8), np.ones(n, np.uint8), np.zeros(n, np.uint8),
+                            np.full(n, 999, np.int64), np.arange(n, dtype=np.int64))
+    now = time.time()
+    out = [(k.checkpoints, CheckpointMessage(1_000_000, net.architecture(), net.weights()).to_bytes()),
+           (k.operator("a0"), OperatorMessage("mallory", 1, now, "supervisor", "takeover").to_bytes()),
+           (k.operator("a0"), OperatorMessage("mallory2", 1, now, "safety_operator", "estop_clear").to_bytes()),
+           (k.transitions("a0"), batch.to_bytes()),
+           (k.halt, Halt("keeper", "mallory says stop").to_bytes()), (k.halt, b"garbage")]
+    out += [(k.events("a0"), encode_event(AuthorityEvent("a0", 1, i, "controller_acceptance", "supervisor", "mallory",
+                                                           i, now, now, 0.0))) for i in range(50)]
+    return out
+
+
+@pytest.mark.slow
+def test_a_peer_outside_the_block_cannot_steer_it(tmp_path: Path):
+    from hil.budgets.card import DEFAULT_CARD
+
+    out = tmp_path / "block"
+    card = tmp_path / "card.toml"
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 2")
+                    .replace("regression_episodes = 60", "regression_episodes = 1")
+                    .replace("shadow_episodes = 20", "shadow_episodes = 1").replace(
+                        'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+    sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
+            "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=2500", "operator.mode=scripted"]
+    block = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card", str(card),
+                              *[x for s in sets for x in ("--set", s)]], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, env=ENV)
+    try:
+        deadline = time.monotonic() + 120
+        while not ((out / "endpoints.json").is_file() and (out / "actors" / "a0" / "episodes").is_dir()):
+            assert time.monotonic() < deadline and block.poll() is None, "the block did not start"
+            time.sleep(0.2)
+        cfg = load_config(out / "config.toml")
+        endpoints = list(json.loads((out / "endpoints.json").read_text()).values())
+        mallory = ZenohTransport(TransportConfig(connect=tuple(endpoints)))
+        try:
+            time.sleep(1.5)  # the peer links come up
+            obs_dim, act_dim = policy_dims(cfg.actor.mode)
+            for key, payload in _forgeries(cfg.transport.block, obs_dim, act_dim):
+                mallory.publish(key, payload)
+            time.sleep(1.0)
+        finally:
+            mallory.close()
+        stdout, _ = block.communicate(timeout=600)
+    finally:
+        if block.poll() is None:
+            block.kill()
+    assert block.returncode == 0, stdout[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["transitions"]["match"] and summary["transitions"]["received_deduplicated"] == 2500
+    a0 = summary["actors"]["a0"]
+    assert max(a0["swapped_versions"]) <= summary["learner"]["final_version"] < 1_000_000  # no forged policy ran
+    from hil.records import AUTHORITY_TOPIC, read_topics
+
+    senders = {e["sender"] for f in (out / "actors" / "a0" / "episodes").glob("*.mcap")
+               for e in read_topics(f).get(AUTHORITY_TOPIC, [])}
+    assert "op-a0" in senders and not senders & {"mallory", "mallory2"}  # nobody else ever held authority
+    refused = summary["bus_refused"]["by_process"]
+    assert refused["learner"].get("transitions:unsigned", 0) >= 1 and refused["learner"].get("halt:unsigned", 0) == 2
+    assert refused["a0"].get("checkpoints:unsigned", 0) == 1 and refused["a0"].get("operator:unsigned", 0) == 2
+    assert refused["a0"].get("halt:unsigned", 0) == 2 and refused["keeper"].get("events:unsigned", 0) == 50
+    assert refused["launcher"].get("halt:unsigned", 0) == 2
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["halt_reason"].startswith("complete") and "mallory" not in json.dumps(report["halt_reason"])
+    keeper = json.loads((out / "keeper" / "status.json").read_text())
+    assert keeper["halt"] is None or "mallory" not in json.dumps(keeper["halt"])
+    assert f"bus: {summary['bus_refused']['total']} messages refused" in stdout
