@@ -6,6 +6,8 @@
    p50/p99. Each actor also writes its transitions to an MCAP file; received counts are
    checked against those files (loss must be zero).
 2. ingest: the same 4 processes flood 100-transition batches; transitions/s ingested.
+   Both also over the signed bus (`hil.signing`: Ed25519 per message, as a launcher's block
+   runs), interleaved in the same rounds: the cost of signing as a ratio.
 3. checkpoint swap: this process publishes policies of ~0.3 MB and ~3 MB; an actor-side
    process polls its PolicySlot (as at every step boundary) and reports publish→swap latency.
 
@@ -46,9 +48,21 @@ SHM = os.environ.get("HIL_BENCH_SHM", "1") == "1"
 LOW_LATENCY = os.environ.get("HIL_BENCH_LOWLATENCY", "0") == "1"
 
 
-def _transport(me: str, endpoints: dict[str, str]) -> ZenohTransport:
-    return ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM, low_latency=LOW_LATENCY,
-                                          connect=tuple(v for k, v in endpoints.items() if k != me)))
+def _transport(me: str, endpoints: dict[str, str], signed: bool = False):
+    tr = ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM, low_latency=LOW_LATENCY,
+                                        connect=tuple(v for k, v in endpoints.items() if k != me)))
+    if not signed:
+        return tr
+    from hil.signing import SignedTransport, load_signer, load_verifier
+
+    ring = os.environ["HIL_BENCH_KEYRING"]  # the block's signing keys, as a launcher makes them
+    principal = "learner" if me == "learner" else f"actor:{me}"
+    return SignedTransport(tr, load_signer(ring, principal), load_verifier(ring), Keys(BLOCK).senders)
+
+
+def _split(phase: str) -> tuple[str, bool]:
+    """"signed" is the latency phase over the signed bus, "signed-ingest" the ingest phase."""
+    return {"signed": ("latency", True), "signed-ingest": ("ingest", True)}.get(phase, (phase, False))
 
 
 def _batch(actor: str, seq: int, n: int, episode: int, first_step: int) -> TransitionBatch:
@@ -70,18 +84,20 @@ def _raw_sender(endpoint: str):
 
 def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float, out: Path) -> None:
     settle_gc()  # as the actor process does
+    tag = phase  # the MCAP file's name
+    phase, signed = _split(phase)
     if phase == "raw":
         sock, publish = _raw_sender(endpoints["raw"])
         tr = None
     else:
-        tr = _transport(name, endpoints)
+        tr = _transport(name, endpoints, signed)
         publish = tr.publish
     keys = Keys(BLOCK)
     time.sleep(1.5)  # let the mesh connect
     seq = 0
     try:
         if phase in ("latency", "raw"):
-            writer = EpisodeWriter(out / f"{name}-{phase}.mcap")
+            writer = EpisodeWriter(out / f"{name}-{tag}.mcap")
             step = 0
             t_end = time.monotonic() + seconds
             next_t = time.monotonic()
@@ -159,15 +175,17 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
     names = ["learner", *actors, "raw"]  # "raw": the raw-TCP receiver's port
     endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
     inbox: queue.Queue = queue.Queue()
+    tag = phase
+    base, signed = _split(phase)
     if phase == "raw":
         tr = _RawReceiver(endpoints["raw"], inbox)
     else:
         endpoints.pop("raw")  # zenoh peers connect to every endpoint they are given
-        tr = _transport("learner", endpoints)
+        tr = _transport("learner", endpoints, signed)
         tr.subscribe(Keys(BLOCK).all_transitions, inbox)
     settle_gc()  # as the learner process does
     store = ReplayStore(D, A, 2_000_000)
-    procs = [_spawn(n, endpoints, phase, seconds, out) for n in actors]
+    procs = [_spawn(n, endpoints, tag, seconds, out) for n in actors]
     latencies, first, last, sent_expected = [], None, None, 0
     deadline = time.monotonic() + seconds + 30
     try:
@@ -189,9 +207,10 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
             p.wait(timeout=60)
         tr.close()
     lat = np.array(latencies) * 1e3
-    result = {"phase": phase, "received": store.received, "duplicates": store.duplicates}
-    if phase in ("latency", "raw"):
-        mcap_steps = sum(len(read_episode(f)[0]) for f in out.glob(f"a*-{phase}.mcap"))
+    result = {"phase": tag, "received": store.received, "duplicates": store.duplicates,
+              "bus_refused": sum(tr.counts().values()) if signed else 0}
+    if base in ("latency", "raw"):
+        mcap_steps = sum(len(read_episode(f)[0]) for f in out.glob(f"a*-{tag}.mcap"))
         steady = lat[len(lat) // 10:]  # after the first 10 %: links and routes are up
         result |= {"steady_p50_ms": float(np.percentile(steady, 50)), "steady_p99_ms": float(np.percentile(steady, 99)),
                    "first_ms": [float(x) for x in lat[:5]]}
@@ -242,35 +261,47 @@ def main() -> None:
         actor_main(args.role, json.loads(args.endpoints), args.phase, args.seconds, Path(args.out))
         return
     out = Path(tempfile.mkdtemp(prefix="hil-bench-"))
+    from hil.signing import block_principals, generate_block_keys
+
+    os.environ["HIL_BENCH_KEYRING"] = str(generate_block_keys(out / "keys", block_principals([f"a{i}" for i in range(4)])))
     # Interleaved rounds, raw TCP then zenoh, so both see the same machine noise: the ratio
     # is the figure that means something on a shared VM; the raw p99 is this machine's floor.
-    rounds: dict[str, list[dict]] = {"raw": [], "latency": []}
+    rounds: dict[str, list[dict]] = {"raw": [], "latency": [], "signed": []}
     for k in range(args.rounds):
-        for phase in ("raw", "latency"):
+        for phase in ("raw", "latency", "signed"):
             (out / f"r{k}").mkdir(exist_ok=True)
             r = learner_side(phase, args.seconds, out / f"r{k}")
             rounds[phase].append(r)
-            print(f"round {k + 1} {'raw TCP' if phase == 'raw' else 'zenoh  '}: p50 {r['p50_ms']:.2f} ms, "
+            print(f"round {k + 1} {({'raw': 'raw TCP', 'latency': 'zenoh  '}).get(phase, 'signed ')}: p50 {r['p50_ms']:.2f} ms, "
                   f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.1f} ms; received {r['received']} vs MCAP steps "
                   f"{r['mcap_steps']} (lost {r['lost']})", flush=True)
     pooled = {ph: np.concatenate([r["latencies_ms"] for r in rs]) for ph, rs in rounds.items()}
     q = {ph: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for ph, v in pooled.items()}
     lat = {"zenoh_p50_ms": q["latency"][0], "zenoh_p99_ms": q["latency"][1], "raw_p50_ms": q["raw"][0],
            "raw_p99_ms": q["raw"][1], "p99_ratio": q["latency"][1] / q["raw"][1],
+           "signed_p50_ms": q["signed"][0], "signed_p99_ms": q["signed"][1],
+           "signed_over_zenoh_p99": q["signed"][1] / q["latency"][1],
            "lost": sum(r["lost"] for rs in rounds.values() for r in rs)}
     print(f"latency (4 actors x 40 batches/s x 25 transitions, {args.rounds} rounds pooled, sent→ingested): "
           f"zenoh p50 {lat['zenoh_p50_ms']:.2f} / p99 {lat['zenoh_p99_ms']:.2f} ms; raw TCP p50 {lat['raw_p50_ms']:.2f} / "
           f"p99 {lat['raw_p99_ms']:.2f} ms; p99 ratio zenoh/raw {lat['p99_ratio']:.2f}; lost {lat['lost']}")
+    print(f"signed bus (Ed25519 per message): p50 {lat['signed_p50_ms']:.2f} / p99 {lat['signed_p99_ms']:.2f} ms; "
+          f"p99 signed/unsigned {lat['signed_over_zenoh_p99']:.2f}")
     ing = learner_side("ingest", 2.0, out)
     print(f"ingest (4 actors flooding 100-transition batches): {ing['transitions_per_s']:.0f} transitions/s decoded, "
           f"de-duplicated and stored; received {ing['received']}/{ing['expected']} (lost {ing['lost']})")
+    signed_ing = learner_side("signed-ingest", 2.0, out)
+    print(f"ingest, signed bus: {signed_ing['transitions_per_s']:.0f} transitions/s "
+          f"({signed_ing['transitions_per_s'] / ing['transitions_per_s']:.2f} of unsigned); received "
+          f"{signed_ing['received']}/{signed_ing['expected']}, refused {signed_ing['bus_refused']}")
     swaps = [swap_side(h, args.seconds, out) for h in ([256, 256], [896, 896])]
     for s in swaps:
         print(f"checkpoint {s['megabytes']:.2f} MB: publish→swap p50 {s['p50_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms "
               f"({s['swapped']}/{s['published']} swapped)")
     if args.json:
         per_round = [{k: v for k, v in r.items() if k != "latencies_ms"} for rs in rounds.values() for r in rs]
-        Path(args.json).write_text(json.dumps({"latency": lat, "rounds": per_round, "ingest": ing, "swap": swaps},
+        Path(args.json).write_text(json.dumps({"latency": lat, "rounds": per_round, "ingest": ing,
+                                               "signed_ingest": signed_ing, "swap": swaps},
                                               indent=2))
 
 

@@ -197,7 +197,9 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
                          "wall_s": summary.get("wall_clock_s")} if cand else None)
     weights = (cfg or load_config()).cell.reward
     stages = _stages(run_dir, card, period_s, weights) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
-    tampered = changed_evidence(run_dir)
+    tampered = changed_evidence(run_dir) + tuple(
+        f"summary.json: actors ran checkpoint version {v}, which the learner never wrote"
+        for v in summary.get("checkpoints", {}).get("unknown_swapped", []))
     gates = _gates(card, base, cand, stages, table) if base and cand else {}
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
     verdict, reasons, changes = decide(card, evidence)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import asdict
@@ -170,6 +171,12 @@ def main(argv: list[str] | None = None) -> int:
         return handlers[(args.command, getattr(args, "cell_command", None))](args)
     except ConfigError as exc:
         print(f"hil: config error: {exc}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as exc:  # a path, a file or a value the user gave: one line, no traceback
+        if os.environ.get("HIL_DEBUG"):
+            raise
+        what = f"{exc.strerror}: {exc.filename}" if isinstance(exc, OSError) and exc.filename else str(exc)
+        print(f"hil: error: {what} (HIL_DEBUG=1 shows the traceback)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("hil: interrupted", file=sys.stderr)

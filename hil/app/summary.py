@@ -84,7 +84,10 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                     "utd_achieved": learner["updates"] / max(1, received - cfg.learner.warmup_transitions),
                     "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from")},
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
-                        "versions": [int(p.stem.split("-")[1]) for p in policies]},
+                        "versions": [int(p.stem.split("-")[1]) for p in policies],
+                        # a version an actor ran that the learner never wrote: a forged or foreign policy
+                        "unknown_swapped": sorted({v for a in actors.values() for v in a["swapped_versions"]}
+                                                  - {int(p.stem.split("-")[1]) for p in policies})},
         "actors": actors,
         "bus_refused": _bus_refused(out, actors, learner),
         "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
@@ -128,6 +131,9 @@ def echo_summary(summary: dict, out: Path, echo=print) -> None:
     if c:
         echo(f"candidate {Path(summary['checkpoints']['candidate']).name}: success {c['rate']:.2f} "
              f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]; baseline {b['rate']:.2f} [{b['ci95'][0]:.2f}, {b['ci95'][1]:.2f}]")
+    unknown = summary["checkpoints"].get("unknown_swapped")
+    if unknown:
+        echo(f"WARNING: actors ran checkpoint versions the learner never wrote: {unknown}")
     refused = summary.get("bus_refused", {})
     if refused.get("total"):
         echo(f"bus: {refused['total']} messages refused (unsigned, forged or not authorized): " + ", ".join(
