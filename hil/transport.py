@@ -13,6 +13,7 @@ import queue
 import re
 import socket
 import threading
+from pathlib import Path
 from typing import Protocol
 
 from hil.config import TransportConfig
@@ -41,11 +42,11 @@ def key_matches(expr: str, key: str) -> bool:
 class ZenohTransport:
     """A zenoh session from `TransportConfig` (peer on loopback by default, or client of a router)."""
 
-    def __init__(self, cfg: TransportConfig) -> None:
+    def __init__(self, cfg: TransportConfig, principal: str = "") -> None:
         import zenoh
 
-        if cfg.mode not in ("peer", "client"):
-            raise ValueError(f"transport mode must be 'peer' or 'client', got {cfg.mode!r}")
+        if cfg.mode not in ("peer", "client", "router"):
+            raise ValueError(f"transport mode must be 'peer', 'client' or 'router', got {cfg.mode!r}")
         if cfg.low_latency and not cfg.shared_memory:
             raise ValueError("transport.low_latency needs transport.shared_memory: the lowlatency transport does not "
                              "fragment, so checkpoints over 64 KB would be dropped on TCP (measured)")
@@ -61,6 +62,15 @@ class ZenohTransport:
         if cfg.low_latency:  # zenoh requires QoS off for the lowlatency transport
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
+        if cfg.keyring and principal:  # the block's zenoh users and ACL (hil.zenoh_auth)
+            from hil.zenoh_auth import USERS_FILE, session_settings
+
+            if (Path(cfg.keyring) / USERS_FILE).is_file():
+                # The router (the launcher's session) checks every client's user and applies the ACL;
+                # a client only presents its own user (zenoh knows a link's user on the accepting side).
+                for path, value in session_settings(Path(cfg.keyring), principal, cfg.block,
+                                                    accepting=cfg.mode == "router").items():
+                    conf.insert_json5(path, json.dumps(value))
         self._zenoh = zenoh
         self._session = zenoh.open(conf)
         self._publishers: dict[str, object] = {}
@@ -136,7 +146,7 @@ class InProcessTransport:
 def open_transport(cfg: TransportConfig, bus: Bus | None = None, principal: str = "") -> Transport:
     """In-process when a bus is given (tests), zenoh otherwise; signed (`hil.signing`) when the
     block has a keyring (`transport.keyring`, set by the launcher) and the caller names its principal."""
-    inner = bus.transport() if bus is not None else ZenohTransport(cfg)
+    inner = bus.transport() if bus is not None else ZenohTransport(cfg, principal)
     if not cfg.keyring or not principal:
         return inner
     from hil.keys import Keys

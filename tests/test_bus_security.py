@@ -1,12 +1,15 @@
 """A block's bus refuses what its own principals did not sign (issue 19): the signing layer on
-an in-process bus, then a real `hil block run` attacked over zenoh by a peer that is not part
-of the block, with the project's own encoders."""
+an in-process bus, then a real `hil block run` attacked over zenoh with the project's own
+encoders — by a client without credentials (refused by the launcher's router), and by one
+holding a stolen zenoh password but no signing key (the router's ACL drops what that user may
+not put, the signature check refuses and counts the rest)."""
 
 import json
 import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -110,10 +113,15 @@ def test_a_peer_outside_the_block_cannot_steer_it(tmp_path: Path):
             assert time.monotonic() < deadline and block.poll() is None, "the block did not start"
             time.sleep(0.2)
         cfg = load_config(out / "config.toml")
-        endpoints = list(json.loads((out / "endpoints.json").read_text()).values())
-        mallory = ZenohTransport(TransportConfig(connect=tuple(endpoints)))
+        router = json.loads((out / "endpoints.json").read_text())["router"]
+        anonymous = TransportConfig(mode="client", connect=(router,))
+        with pytest.raises(Exception, match="Unable to connect"):  # no credentials: refused at the transport
+            ZenohTransport(anonymous)
+        # A stolen password (actor a0's zenoh user) without a0's signing key:
+        stolen = replace(anonymous, block=cfg.transport.block, keyring=cfg.transport.keyring)
+        mallory = ZenohTransport(stolen, principal="actor:a0")
         try:
-            time.sleep(1.5)  # the peer links come up
+            time.sleep(1.0)
             obs_dim, act_dim = policy_dims(cfg.actor.mode)
             for key, payload in _forgeries(cfg.transport.block, obs_dim, act_dim):
                 mallory.publish(key, payload)
@@ -135,10 +143,10 @@ def test_a_peer_outside_the_block_cannot_steer_it(tmp_path: Path):
                for e in read_topics(f).get(AUTHORITY_TOPIC, [])}
     assert "op-a0" in senders and not senders & {"mallory", "mallory2"}  # nobody else ever held authority
     refused = summary["bus_refused"]["by_process"]
-    assert refused["learner"].get("transitions:unsigned", 0) >= 1 and refused["learner"].get("halt:unsigned", 0) == 2
-    assert refused["a0"].get("checkpoints:unsigned", 0) == 1 and refused["a0"].get("operator:unsigned", 0) == 2
-    assert refused["a0"].get("halt:unsigned", 0) == 2 and refused["keeper"].get("events:unsigned", 0) == 50
-    assert refused["launcher"].get("halt:unsigned", 0) == 2
+    # What a0's user may put passes the router's ACL and dies at the signature check, counted ...
+    assert refused["learner"].get("transitions:unsigned", 0) >= 1 and refused["keeper"].get("events:unsigned", 0) == 50
+    # ... what it may not (checkpoints, another's operator key, halts) never reaches anyone.
+    assert not any(k.split(":")[0] in ("checkpoints", "operator", "halt") for c in refused.values() for k in c)
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["halt_reason"].startswith("complete") and "mallory" not in json.dumps(report["halt_reason"])
     keeper = json.loads((out / "keeper" / "status.json").read_text())

@@ -61,7 +61,12 @@ class BlockProcesses:
         self.actors = [f"a{i}" for i in range(n)]
         self.operators = [] if cfg.operator.mode == "none" else [f"op-{a}" for a in self.actors]
         names = ["learner", "launcher", "keeper", *self.actors, *self.operators]
+        # A signed block is a star around the launcher's zenoh router (hil.zenoh_auth); an
+        # unsigned one (no keyring) is a full peer mesh on loopback.
+        self.star = bool(cfg.transport.keyring)
         self.endpoints = dict(zip(names, loopback_endpoints(free_ports(len(names)))))
+        if self.star:
+            self.endpoints = {"router": self.endpoints["launcher"]}
         (self.out / "endpoints.json").write_text(json.dumps(self.endpoints, indent=1))  # who listens where
         self.keys = Keys(cfg.transport.block)
         self.procs: dict[str, _Proc] = {}
@@ -72,9 +77,12 @@ class BlockProcesses:
 
     def __enter__(self) -> "BlockProcesses":
         ep = self.endpoints
-        self.link = open_transport(replace(self.cfg.transport, listen=(ep["launcher"],),
-                                           connect=tuple(v for k, v in ep.items() if k != "launcher")),
-                                   principal="launcher")
+        if self.star:
+            link_cfg = replace(self.cfg.transport, mode="router", listen=(ep["router"],), connect=())
+        else:
+            link_cfg = replace(self.cfg.transport, listen=(ep["launcher"],),
+                               connect=tuple(v for k, v in ep.items() if k != "launcher"))
+        self.link = open_transport(link_cfg, principal="launcher")
         rejections = Rejections("launcher")
         self.health = Inbox(Heartbeat.from_bytes, rejections).subscribe(self.link, self.keys.all_health)
         self.halts = HaltListener(self.link, self.keys, rejections)
@@ -94,6 +102,9 @@ class BlockProcesses:
     # -- start ----------------------------------------------------------------------------------
     def _transport_args(self, name: str) -> list[str]:
         ep = self.endpoints
+        if self.star:
+            return ["--set", 'transport.mode="client"', "--set", "transport.listen=[]",
+                    "--set", f"transport.connect={json.dumps([ep['router']])}"]
         others = [v for k, v in ep.items() if k != name]
         return ["--set", f"transport.listen={json.dumps([ep[name]])}", "--set", f"transport.connect={json.dumps(others)}"]
 

@@ -185,10 +185,13 @@ def freeze_config(s: BlockState) -> BlockState:
     """A block id, its signing keys (DIR/keys, owner-only), the keeper on, and the config every
     process reads: DIR/config.toml + its hash."""
     from hil.signing import block_principals, generate_block_keys
+    from hil.zenoh_auth import write_users
 
     block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
     actors = [f"a{i}" for i in range(s.cfg.block.actors)]
-    keyring = generate_block_keys(s.out / "keys", block_principals(actors, s.cfg.operator.mode != "none"))
+    principals = block_principals(actors, s.cfg.operator.mode != "none")
+    keyring = generate_block_keys(s.out / "keys", principals)
+    write_users(keyring, principals)  # zenoh's own authentication and ACL (hil.zenoh_auth)
     cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id, keyring=str(keyring.resolve())),
                   block=replace(s.cfg.block, keeper=True))
     frozen = s.out / "config.toml"
