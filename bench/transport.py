@@ -48,21 +48,27 @@ SHM = os.environ.get("HIL_BENCH_SHM", "1") == "1"
 LOW_LATENCY = os.environ.get("HIL_BENCH_LOWLATENCY", "0") == "1"
 
 
-def _transport(me: str, endpoints: dict[str, str], signed: bool = False):
-    tr = ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM, low_latency=LOW_LATENCY,
-                                        connect=tuple(v for k, v in endpoints.items() if k != me)))
+def _transport(me: str, endpoints: dict[str, str], signed: bool = False, star: bool = False):
+    ring = os.environ.get("HIL_BENCH_KEYRING", "")  # the block's keys and users, as a launcher makes them
+    principal = "learner" if me == "learner" else f"actor:{me}"
+    if star:  # a client of the block's router (its user and password; the router holds the ACL)
+        tr = ZenohTransport(TransportConfig(mode="client", connect=(endpoints["router"],), shared_memory=SHM,
+                                            block=BLOCK, keyring=ring), principal)
+    else:
+        tr = ZenohTransport(TransportConfig(listen=(endpoints[me],), shared_memory=SHM, low_latency=LOW_LATENCY,
+                                            connect=tuple(v for k, v in endpoints.items() if k != me)))
     if not signed:
         return tr
     from hil.signing import SignedTransport, load_signer, load_verifier
 
-    ring = os.environ["HIL_BENCH_KEYRING"]  # the block's signing keys, as a launcher makes them
-    principal = "learner" if me == "learner" else f"actor:{me}"
     return SignedTransport(tr, load_signer(ring, principal), load_verifier(ring), Keys(BLOCK).senders)
 
 
-def _split(phase: str) -> tuple[str, bool]:
-    """"signed" is the latency phase over the signed bus, "signed-ingest" the ingest phase."""
-    return {"signed": ("latency", True), "signed-ingest": ("ingest", True)}.get(phase, (phase, False))
+def _split(phase: str) -> tuple[str, bool, bool]:
+    """(base phase, signed, star): "signed"/"signed-ingest" over the signed peer mesh, "star"/
+    "star-ingest" as a launcher's block runs — signed, through its authenticating router."""
+    return {"signed": ("latency", True, False), "signed-ingest": ("ingest", True, False),
+            "star": ("latency", True, True), "star-ingest": ("ingest", True, True)}.get(phase, (phase, False, False))
 
 
 def _batch(actor: str, seq: int, n: int, episode: int, first_step: int) -> TransitionBatch:
@@ -85,12 +91,12 @@ def _raw_sender(endpoint: str):
 def actor_main(name: str, endpoints: dict[str, str], phase: str, seconds: float, out: Path) -> None:
     settle_gc()  # as the actor process does
     tag = phase  # the MCAP file's name
-    phase, signed = _split(phase)
+    phase, signed, star = _split(phase)
     if phase == "raw":
         sock, publish = _raw_sender(endpoints["raw"])
         tr = None
     else:
-        tr = _transport(name, endpoints, signed)
+        tr = _transport(name, endpoints, signed, star)
         publish = tr.publish
     keys = Keys(BLOCK)
     time.sleep(1.5)  # let the mesh connect
@@ -176,12 +182,17 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
     endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
     inbox: queue.Queue = queue.Queue()
     tag = phase
-    base, signed = _split(phase)
+    base, signed, star = _split(phase)
+    router = None
     if phase == "raw":
         tr = _RawReceiver(endpoints["raw"], inbox)
     else:
         endpoints.pop("raw")  # zenoh peers connect to every endpoint they are given
-        tr = _transport("learner", endpoints, signed)
+        if star:  # the launcher's router, in this process beside the learner (as in a block: one more hop)
+            endpoints = {"router": endpoints["learner"]}
+            router = ZenohTransport(TransportConfig(mode="router", listen=(endpoints["router"],), shared_memory=SHM,
+                                                    block=BLOCK, keyring=os.environ["HIL_BENCH_KEYRING"]), "launcher")
+        tr = _transport("learner", endpoints, signed, star)
         tr.subscribe(Keys(BLOCK).all_transitions, inbox)
     settle_gc()  # as the learner process does
     store = ReplayStore(D, A, 2_000_000)
@@ -206,6 +217,8 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
         for p in procs:
             p.wait(timeout=60)
         tr.close()
+        if router is not None:
+            router.close()
     lat = np.array(latencies) * 1e3
     result = {"phase": tag, "received": store.received, "duplicates": store.duplicates,
               "bus_refused": sum(tr.counts().values()) if signed else 0}
@@ -263,16 +276,20 @@ def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="hil-bench-"))
     from hil.signing import block_principals, generate_block_keys
 
-    os.environ["HIL_BENCH_KEYRING"] = str(generate_block_keys(out / "keys", block_principals([f"a{i}" for i in range(4)])))
+    from hil.zenoh_auth import write_users
+
+    principals = block_principals([f"a{i}" for i in range(4)])
+    os.environ["HIL_BENCH_KEYRING"] = str(generate_block_keys(out / "keys", principals))
+    write_users(out / "keys", principals)
     # Interleaved rounds, raw TCP then zenoh, so both see the same machine noise: the ratio
     # is the figure that means something on a shared VM; the raw p99 is this machine's floor.
-    rounds: dict[str, list[dict]] = {"raw": [], "latency": [], "signed": []}
+    rounds: dict[str, list[dict]] = {"raw": [], "latency": [], "signed": [], "star": []}
     for k in range(args.rounds):
-        for phase in ("raw", "latency", "signed"):
+        for phase in ("raw", "latency", "signed", "star"):
             (out / f"r{k}").mkdir(exist_ok=True)
             r = learner_side(phase, args.seconds, out / f"r{k}")
             rounds[phase].append(r)
-            print(f"round {k + 1} {({'raw': 'raw TCP', 'latency': 'zenoh  '}).get(phase, 'signed ')}: p50 {r['p50_ms']:.2f} ms, "
+            print(f"round {k + 1} {({'raw': 'raw TCP', 'latency': 'zenoh  ', 'star': 'star   '}).get(phase, 'signed ')}: p50 {r['p50_ms']:.2f} ms, "
                   f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.1f} ms; received {r['received']} vs MCAP steps "
                   f"{r['mcap_steps']} (lost {r['lost']})", flush=True)
     pooled = {ph: np.concatenate([r["latencies_ms"] for r in rs]) for ph, rs in rounds.items()}
@@ -281,12 +298,15 @@ def main() -> None:
            "raw_p99_ms": q["raw"][1], "p99_ratio": q["latency"][1] / q["raw"][1],
            "signed_p50_ms": q["signed"][0], "signed_p99_ms": q["signed"][1],
            "signed_over_zenoh_p99": q["signed"][1] / q["latency"][1],
+           "star_p50_ms": q["star"][0], "star_p99_ms": q["star"][1], "star_over_zenoh_p99": q["star"][1] / q["latency"][1],
            "lost": sum(r["lost"] for rs in rounds.values() for r in rs)}
     print(f"latency (4 actors x 40 batches/s x 25 transitions, {args.rounds} rounds pooled, sent→ingested): "
           f"zenoh p50 {lat['zenoh_p50_ms']:.2f} / p99 {lat['zenoh_p99_ms']:.2f} ms; raw TCP p50 {lat['raw_p50_ms']:.2f} / "
           f"p99 {lat['raw_p99_ms']:.2f} ms; p99 ratio zenoh/raw {lat['p99_ratio']:.2f}; lost {lat['lost']}")
     print(f"signed bus (Ed25519 per message): p50 {lat['signed_p50_ms']:.2f} / p99 {lat['signed_p99_ms']:.2f} ms; "
           f"p99 signed/unsigned {lat['signed_over_zenoh_p99']:.2f}")
+    print(f"a block's bus (signed, through the authenticating router): p50 {lat['star_p50_ms']:.2f} / p99 "
+          f"{lat['star_p99_ms']:.2f} ms; p99 star/unsigned mesh {lat['star_over_zenoh_p99']:.2f}")
     ing = learner_side("ingest", 2.0, out)
     print(f"ingest (4 actors flooding 100-transition batches): {ing['transitions_per_s']:.0f} transitions/s decoded, "
           f"de-duplicated and stored; received {ing['received']}/{ing['expected']} (lost {ing['lost']})")
@@ -294,6 +314,10 @@ def main() -> None:
     print(f"ingest, signed bus: {signed_ing['transitions_per_s']:.0f} transitions/s "
           f"({signed_ing['transitions_per_s'] / ing['transitions_per_s']:.2f} of unsigned); received "
           f"{signed_ing['received']}/{signed_ing['expected']}, refused {signed_ing['bus_refused']}")
+    star_ing = learner_side("star-ingest", 2.0, out)
+    print(f"ingest, a block's bus (signed, via the router): {star_ing['transitions_per_s']:.0f} transitions/s "
+          f"({star_ing['transitions_per_s'] / ing['transitions_per_s']:.2f} of the unsigned mesh); received "
+          f"{star_ing['received']}/{star_ing['expected']}, refused {star_ing['bus_refused']}")
     swaps = [swap_side(h, args.seconds, out) for h in ([256, 256], [896, 896])]
     for s in swaps:
         print(f"checkpoint {s['megabytes']:.2f} MB: publish→swap p50 {s['p50_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms "
@@ -301,7 +325,7 @@ def main() -> None:
     if args.json:
         per_round = [{k: v for k, v in r.items() if k != "latencies_ms"} for rs in rounds.values() for r in rs]
         Path(args.json).write_text(json.dumps({"latency": lat, "rounds": per_round, "ingest": ing,
-                                               "signed_ingest": signed_ing, "swap": swaps},
+                                               "signed_ingest": signed_ing, "star_ingest": star_ing, "swap": swaps},
                                               indent=2))
 
 
