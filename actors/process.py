@@ -93,10 +93,13 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     if stop is not None:  # a signal finishes the current step, closes the record, then leaves
         stop.on_stop = lambda: setattr(loop, "halted", True)
     try:
-        episode = 0
+        # A restarted actor goes on after its last record (records are never overwritten; the
+        # learner de-duplicates by (actor, episode, step), so new numbers are new data).
+        episode = max((int(f.stem.split("-")[1]) for f in (Path(out) / "episodes").glob("ep-*.mcap")), default=0)
+        first = episode + 1
         while loop.stats.steps < steps and not loop.halted and not (stop is not None and stop()):
             episode += 1
-            loop.run_episode(episode, seed if episode == 1 else None, max_steps=steps)
+            loop.run_episode(episode, seed + episode - 1 if episode == first else None, max_steps=steps)
         link = loop.hooks.find(LearnerLink)
         drained = link.drain(drain_timeout_s)
         resets = loop.hooks.find(ResetSide)

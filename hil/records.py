@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,12 +95,18 @@ def _schema(cls: type) -> bytes:
 
 
 class EpisodeWriter:
-    """Writes one episode's MCAP file; `close` appends the episode record and the index."""
+    """Writes one episode's MCAP file; `close` appends the episode record and the index.
 
-    def __init__(self, path: Path, chunk_size: int = 32 * 1024) -> None:
+    The file is created exclusively (a record is never overwritten: FileExistsError). What
+    was written reaches the disk at least every `flush_every_s` of wall-clock (the open chunk
+    is closed and the file flushed), so a SIGKILL loses at most about that much; `read_topics`
+    reads a cut file up to its last complete chunk."""
+
+    def __init__(self, path: Path, chunk_size: int = 32 * 1024, flush_every_s: float = 1.0) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")
+        self._f = open(self.path, "xb")
+        self._flush_every_s = flush_every_s
         self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="hil")
         step_schema = self._w.register_schema("hil.StepRecord", "jsonschema", _schema(StepRecord))
@@ -116,6 +123,8 @@ class EpisodeWriter:
         self._seq = 0
         self._camera_ch: int | None = None
         self.closed = False
+        self._f.flush()  # the header and schemas: a file killed at once is still an MCAP file
+        self._flushed_at = time.monotonic()
 
     def _add(self, channel: int, record: Any, t_ns: int) -> None:
         self._seq += 1
@@ -124,6 +133,16 @@ class EpisodeWriter:
 
     def write_step(self, record: StepRecord) -> None:
         self._add(self._step_ch, record, int(record.cell_time_s * 1e9))
+        if time.monotonic() - self._flushed_at >= self._flush_every_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk (mcap 1.6 has no public call for it) and flush the file."""
+        finalize = getattr(self._w, "_Writer__finalize_chunk", None)
+        if finalize is not None:
+            finalize()
+        self._f.flush()
+        self._flushed_at = time.monotonic()
 
     def write_frame(self, camera: str, image, t_ns: int) -> None:
         """One camera frame (H, W, 3) uint8 as a foxglove.RawImage (Foxglove and rerun show it)."""

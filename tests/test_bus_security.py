@@ -152,3 +152,50 @@ def test_a_peer_outside_the_block_cannot_steer_it(tmp_path: Path):
     keeper = json.loads((out / "keeper" / "status.json").read_text())
     assert keeper["halt"] is None or "mallory" not in json.dumps(keeper["halt"])
     assert f"bus: {summary['bus_refused']['total']} messages refused" in stdout
+
+
+def test_an_episode_file_survives_sigkill_up_to_its_last_second(tmp_path):
+    """A writer killed mid-episode: the file is readable and holds all but about the last second."""
+    script = f"""
+import sys, time
+from hil.records import EpisodeWriter, StepRecord
+w = EpisodeWriter(__import__("pathlib").Path({str(tmp_path / "ep-000001.mcap")!r}), flush_every_s=0.5)
+for i in range(100000):
+    w.write_step(StepRecord("a0", 1, i, i * 0.1, [0.0] * 25, [0.0] * 25, [], [], [], [], [], [], [], "insert", False,
+                            "policy", 0.0, {{}}, False, False, False, "", 0.0, 0))
+    print(i, flush=True)
+    time.sleep(0.002)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, env=ENV)
+    lines = []
+    deadline = time.monotonic() + 60
+    while len(lines) < 600 and time.monotonic() < deadline:
+        lines.append(proc.stdout.readline())
+    proc.kill()  # SIGKILL: no close, no index, no summary
+    proc.wait()
+    from hil.records import STEP_TOPIC, read_topics
+
+    written = int(lines[-1])
+    kept = read_topics(tmp_path / "ep-000001.mcap").get(STEP_TOPIC, [])
+    assert [s["step"] for s in kept] == list(range(len(kept)))  # a prefix, in order
+    assert written - len(kept) < 400 and len(kept) > 100  # at most ~0.5 s (+ the kill's lag) of steps lost
+    from hil.records import EpisodeWriter
+
+    with pytest.raises(FileExistsError):  # a record is never overwritten
+        EpisodeWriter(tmp_path / "ep-000001.mcap")
+
+
+def test_a_restarted_actor_goes_on_after_its_last_record_and_nothing_is_lost(tmp_path):
+    from inproc import run_in_process_block
+
+    cfg = load_config(overrides=["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50",
+                                 "learner.hidden=[32, 32]", "learner.batch_size=32", "learner.utd=1"])
+    out = tmp_path / "a0"
+    learner, statuses = run_in_process_block(cfg, tmp_path, [("a0", out, 150, 1), ("a0", out, 150, 2)])
+    files = sorted((out / "episodes").glob("ep-*.mcap"))
+    numbers = [int(f.stem.split("-")[1]) for f in files]
+    assert numbers == list(range(1, len(files) + 1))  # the second incarnation numbered on
+    from hil.records import count_mcap_steps
+
+    steps, episodes, closed = count_mcap_steps(out / "episodes")
+    assert steps == 300 and learner["received"] == 300 and learner["duplicates"] == 0
