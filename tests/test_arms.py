@@ -45,7 +45,7 @@ def test_residual_zero_reproduces_the_baseline_bit_for_bit(tmp_path):
     # the comparison can fail: a baseline recorded on other seeds is told apart
     other = tmp_path / "other"
     evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, EVAL_SEED0 + 1, other / "eval" / "baseline")
-    [rec] = arm_residual_zero(replace(ctx, run_dir=other))
+    [rec] = arm_residual_zero(replace(ctx, run_dir=other, out=other))
     assert not rec["details"]["identical_to_baseline"] and rec["details"]["differing_episodes"]
 
 
