@@ -5,7 +5,8 @@
    (this process: decode + de-duplicate + replay insert) records sent→ingested latency
    p50/p99. Each actor also writes its transitions to an MCAP file; received counts are
    checked against those files (loss must be zero).
-2. ingest: the same 4 processes flood 100-transition batches; transitions/s ingested.
+2. ingest: the same 4 processes flood 100-transition batches; transitions/s ingested; then a
+   block's bus with 1, 2, 4 and 8 flooding actors.
    Both also over the signed bus (`hil.signing`: Ed25519 per message, as a launcher's block
    runs), interleaved in the same rounds: the cost of signing as a ratio.
 3. checkpoint swap: this process publishes policies of ~0.3 MB and ~3 MB; an actor-side
@@ -174,10 +175,10 @@ def _spawn(name, endpoints, phase, seconds, out, extra=()):
                             stdout=subprocess.PIPE, text=True)
 
 
-def learner_side(phase: str, seconds: float, out: Path) -> dict:
+def learner_side(phase: str, seconds: float, out: Path, n_actors: int = 4) -> dict:
     from hil.learner.replay import ReplayStore
 
-    actors = [f"a{i}" for i in range(4)]
+    actors = [f"a{i}" for i in range(n_actors)]
     names = ["learner", *actors, "raw"]  # "raw": the raw-TCP receiver's port
     endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
     inbox: queue.Queue = queue.Queue()
@@ -230,7 +231,7 @@ def learner_side(phase: str, seconds: float, out: Path) -> dict:
         result |= {"latencies_ms": steady, "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
                    "max_ms": float(lat.max()), "mcap_steps": mcap_steps, "lost": mcap_steps - store.received}
     else:
-        sent_expected = 4 * int(seconds * 100) * 100
+        sent_expected = n_actors * int(seconds * 100) * 100
         result |= {"transitions_per_s": store.received / max(1e-9, last - first), "expected": sent_expected,
                    "lost": sent_expected - store.received}
     return result
@@ -278,7 +279,7 @@ def main() -> None:
 
     from hil.zenoh_auth import write_users
 
-    principals = block_principals([f"a{i}" for i in range(4)])
+    principals = block_principals([f"a{i}" for i in range(8)])
     os.environ["HIL_BENCH_KEYRING"] = str(generate_block_keys(out / "keys", principals))
     write_users(out / "keys", principals)
     # Interleaved rounds, raw TCP then zenoh, so both see the same machine noise: the ratio
@@ -318,6 +319,9 @@ def main() -> None:
     print(f"ingest, a block's bus (signed, via the router): {star_ing['transitions_per_s']:.0f} transitions/s "
           f"({star_ing['transitions_per_s'] / ing['transitions_per_s']:.2f} of the unsigned mesh); received "
           f"{star_ing['received']}/{star_ing['expected']}, refused {star_ing['bus_refused']}")
+    by_actors = {n: learner_side("star-ingest", 2.0, out, n) for n in (1, 2, 4, 8)}
+    print("learner ingest on a block's bus by actor count: " + ", ".join(
+        f"{n} → {r['transitions_per_s']:.0f}/s (lost {r['lost']})" for n, r in by_actors.items()))
     swaps = [swap_side(h, args.seconds, out) for h in ([256, 256], [896, 896])]
     for s in swaps:
         print(f"checkpoint {s['megabytes']:.2f} MB: publish→swap p50 {s['p50_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms "
@@ -325,7 +329,8 @@ def main() -> None:
     if args.json:
         per_round = [{k: v for k, v in r.items() if k != "latencies_ms"} for rs in rounds.values() for r in rs]
         Path(args.json).write_text(json.dumps({"latency": lat, "rounds": per_round, "ingest": ing,
-                                               "signed_ingest": signed_ing, "star_ingest": star_ing, "swap": swaps},
+                                               "signed_ingest": signed_ing, "star_ingest": star_ing,
+                                               "star_ingest_by_actors": by_actors, "swap": swaps},
                                               indent=2))
 
 
