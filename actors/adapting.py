@@ -57,7 +57,6 @@ class GainSchedule(ActorHook):
         self.params = {p.name.split(".", 1)[1]: p for p in params if p.name.startswith("controller.")}
         self.tuned = {k.split(".", 1)[1]: v for k, v in tuned.items() if k.startswith("controller.")}
         self.fallbacks = 0
-        self.switches = 0
 
     def before(self, step: StepStart) -> StepStart:
         if not self.tuned or self.cell.gain_fallback:
@@ -75,7 +74,7 @@ class GainSchedule(ActorHook):
             if delta:
                 changes[name] = current + delta
         if changes:
-            self.switches += self.cell.set_gains(replace(now, **changes))
+            self.cell.set_gains(replace(now, **changes))  # refused once the fallback holds the approved gains
         return step
 
     def after(self, step: StepDone) -> StepDone:

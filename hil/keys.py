@@ -17,9 +17,23 @@ key: the authority a signed bus enforces on every receiver.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 
-__all__ = ["Keys"]
+__all__ = ["Keys", "PUBLISHERS"]
+
+# Who may publish on each key under hil/<block>/ ("{a}": an actor id), in match order (the
+# named health keys before the actors'). The one table behind the signature check
+# (`Keys.senders`) and the router's ACL (`Keys.published_by`).
+PUBLISHERS = {
+    "acks": ("learner",), "checkpoints": ("learner",), "keeper": ("keeper",), "halt": ("keeper", "launcher"),
+    "freeze": ("actor:*",),
+    "transitions/{a}": ("actor:{a}",), "state/{a}": ("actor:{a}",), "events/{a}": ("actor:{a}",),
+    "operator/{a}": ("operator:{a}", "safety:{a}"),  # an E-stop clear: safety:{a} only
+    "health/learner": ("learner",), "health/keeper": ("keeper",),
+    "health/op-{a}": ("operator:{a}", "safety:{a}"), "health/{a}": ("actor:{a}",),
+}
 
 
 @dataclass(frozen=True)
@@ -80,28 +94,31 @@ class Keys:
         return f"hil/{self.block}/health/*"
 
     def senders(self, key: str, payload: bytes = b"") -> tuple[str, ...]:
-        """Principal patterns allowed to send `payload` on `key` (() = nobody)."""
-        parts = key.split("/")
-        if len(parts) < 3 or parts[0] != "hil" or parts[1] != self.block:
+        """Principal patterns allowed to send `payload` on `key` (() = nobody), from `PUBLISHERS`."""
+        prefix = f"hil/{self.block}/"
+        if not key.startswith(prefix):
             return ()
-        kind, rest = parts[2], parts[3] if len(parts) == 4 else ""
-        fixed = {"acks": ("learner",), "checkpoints": ("learner",), "keeper": ("keeper",),
-                 "halt": ("keeper", "launcher"), "freeze": ("actor:*",)}
-        if kind in fixed and not rest:
-            return fixed[kind]
-        if not rest:
-            return ()
-        if kind in ("transitions", "state", "events"):
-            return (f"actor:{rest}",)
-        if kind == "operator":
-            return (f"safety:{rest}",) if _is_estop_clear(payload) else (f"operator:{rest}", f"safety:{rest}")
-        if kind == "health":
-            if rest in ("learner", "keeper"):
-                return (rest,)
-            if rest.startswith("op-"):
-                return (f"operator:{rest[3:]}", f"safety:{rest[3:]}")
-            return (f"actor:{rest}",)
+        rest = key[len(prefix):]
+        for chunk, who in PUBLISHERS.items():
+            m = re.fullmatch(re.escape(chunk).replace(re.escape("{a}"), "([^/*$?#]+)"), rest)
+            if m is None:
+                continue
+            actor = m.group(1) if m.groups() else ""
+            if chunk == "operator/{a}" and _is_estop_clear(payload):
+                return (f"safety:{actor}",)  # only the safety operator's credential clears an E-stop
+            return tuple(w.format(a=actor) for w in who)
         return ()
+
+    def published_by(self, principal: str) -> list[str]:
+        """Every key `principal` may publish on (the router's ACL, `hil.zenoh_auth`)."""
+        ident = principal.partition(":")[2]
+        out = []
+        for chunk, who in PUBLISHERS.items():
+            if "{a}" in chunk and not ident:
+                continue
+            if any(fnmatchcase(principal, w.format(a=ident)) for w in who):
+                out.append(self._k(*chunk.format(a=ident).split("/")))
+        return out
 
 
 def _is_estop_clear(payload: bytes) -> bool:

@@ -6,7 +6,8 @@
                 present one is refused when its link is set up (`transport/auth/usrpwd`)
     ACL         the router's `access_control`: deny by default; declarations flow both
                 ways and the router may forward anything, but it accepts a `put` (ingress)
-                from user U only on the keys U's principal may publish (`Keys.senders`)
+                from user U only on the keys U's principal may publish (`Keys.published_by`, from
+                the same table as the signature check's `Keys.senders`)
 
 zenoh knows a link's user only on the side that accepted it, so a signed block is a star:
 the launcher's session is a zenoh router that accepts every process (as a client) and
@@ -22,14 +23,11 @@ import os
 import secrets
 from pathlib import Path
 
-__all__ = ["USERS_FILE", "user_of", "write_users", "read_password", "session_settings", "PUBLISHES"]
+from hil.keys import Keys
+
+__all__ = ["USERS_FILE", "user_of", "write_users", "read_password", "session_settings"]
 
 USERS_FILE = "users.txt"
-# Key chunks under hil/<block>/ each kind of principal may publish ("{id}": its actor).
-PUBLISHES = {"launcher": ("halt",), "learner": ("acks", "checkpoints", "health/learner"),
-             "keeper": ("keeper", "halt", "health/keeper"),
-             "actor": ("transitions/{id}", "state/{id}", "events/{id}", "freeze", "health/{id}"),
-             "operator": ("operator/{id}", "health/op-{id}"), "safety": ("operator/{id}", "health/op-{id}")}
 _DECLARE = ["declare_subscriber", "declare_queryable", "liveliness_token", "liveliness_query",
             "declare_liveliness_subscriber"]
 
@@ -56,11 +54,6 @@ def read_password(folder: Path, principal: str) -> str:
     raise ValueError(f"no zenoh user {user!r} in {Path(folder) / USERS_FILE}")
 
 
-def _published(block: str, principal: str) -> list[str]:
-    kind, _, ident = principal.partition(":")
-    return [f"hil/{block}/{chunk.format(id=ident)}" for chunk in PUBLISHES.get(kind, ())]
-
-
 def session_settings(folder: Path, principal: str, block: str, accepting: bool = True) -> dict:
     """zenoh config entries (path → value) for this principal's session of the block: its user,
     and on the accepting side (the block's router) the dictionary of users and the ACL."""
@@ -76,7 +69,7 @@ def session_settings(folder: Path, principal: str, block: str, accepting: bool =
     subjects, policies = [], []
     for user in users:  # one subject per user (a user in two subjects is not combined by zenoh)
         allowed = ["declarations", "send"]
-        keys = _published(block, user.replace("-", ":", 1))
+        keys = Keys(block).published_by(user.replace("-", ":", 1))
         if keys:
             rules.append({"id": f"put-{user}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
                           "key_exprs": keys})

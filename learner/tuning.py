@@ -163,7 +163,8 @@ def tune(cfg: HilConfig, plan: TuningPlan, slice_name: str, nominal_bins: tuple[
 
     def default_objective(values):
         for b in nominal_bins:
-            r, ref = run(values, b, plan.stability_episodes, STABILITY_SEED0), reference[b]
+            ref = reference[b]  # the approved values' own stability runs are the reference: not run again
+            r = ref if values == space.nominal() else run(values, b, plan.stability_episodes, STABILITY_SEED0)
             if r.fallbacks or r.stops > ref.stops or r.oscillations > ref.oscillations:
                 return None, (f"unstable on {b}: {r.fallbacks} fallbacks, stops {r.stops} (approved {ref.stops}), "
                               f"oscillations {r.oscillations} (approved {ref.oscillations})")

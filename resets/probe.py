@@ -21,14 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.cell.layout import FORCE, STATE_LAYOUT
+from hil.cell.layout import state_slice, wrist_force_n
 from hil.cell.protocol import AdaptableCell
 from hil.safety import SafetyLayer
 
 __all__ = ["ProbeResult", "touch_probe", "TOUCHES"]
 
-_POS = slice(0, 3)  # TCP position, world (m): state layout's first field
-assert STATE_LAYOUT[0][0] == "tcp_pos"
+_POS = state_slice("tcp_pos")  # TCP position, world (m)
 # (face axis, face sign, offset along the face in units of the half extent): two touches on
 # each of +x and +y give the face direction, one on each opposite face the centre.
 TOUCHES = (("x", +1, -0.5), ("x", +1, 0.5), ("x", -1, 0.0), ("y", +1, -0.5), ("y", +1, 0.5), ("y", -1, 0.0))
@@ -78,7 +77,7 @@ class _Mover:
         sent = self.safety.project(action.astype(np.float32), self.cell.safety_context()).sent
         obs, *_ = self.env.step(sent.astype(np.float32))
         self.state = obs["state"]
-        force = float(np.linalg.norm(self.state[FORCE]))
+        force = wrist_force_n(self.state)
         self.steps += 1
         self.impulse += force * self.period
         self.peak = max(self.peak, force)
@@ -134,7 +133,7 @@ def touch_probe(env, cell: AdaptableCell, safety: SafetyLayer, obs: dict, max_fo
             hit = None
             for _ in range(int((_STANDOFF_M + _OVERTRAVEL_M) / touch_step) + 2):
                 state = mover.step(to_world(*end, top - _BELOW_TOP_M), touch_step)
-                if float(np.linalg.norm(state[FORCE])) >= max_force_n:
+                if wrist_force_n(state) >= max_force_n:
                     hit = state[_POS].astype(np.float64)
                     break
             if hit is None:

@@ -243,7 +243,7 @@ def run_arm(ctx: ArmContext, route: str) -> list[dict]:
     try:
         records = ROUTES[route](ctx)
     except (ValueError, RuntimeError, OSError, CodecError, ConfigError, KeyError) as exc:
-        records = [_failed(route if route != "offline" else "offline", route, exc, t0)]
+        records = [_failed(route, route, exc, t0)]
     for rec in records:
         folder = ctx.out / ARMS_DIR / rec["name"]
         folder.mkdir(parents=True, exist_ok=True)

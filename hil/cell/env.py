@@ -119,6 +119,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._estimate = (0.0, 0.0, 1.0, 0.0, 0.0)  # x, y, cos yaw, sin yaw, yaw: set by every reset
         self._correction = (0.0, 0.0, 0.0)  # a measured calibration error, subtracted from every estimate
         self._gains = cfg.controller  # what the impedance law runs now (the approved gains at reset)
+        self._tuned = False  # _gains differ from the approved ones: the guard watches (kept, not compared per step)
         self._gain_fallback = ""
         self._force_hist = (0.0, 0.0)  # |F| one and two steps ago: the instability guard's input
 
@@ -275,7 +276,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         f1, f2 = self._force_hist
         self._force_hist = (force, f1)
         limit = self.cfg.gain_guard_swing_n
-        if limit <= 0 or self._gains == self.cfg.controller or self._gain_fallback:
+        if limit <= 0 or not self._tuned or self._gain_fallback:
             return ""
         d_now, d_before = force - f1, f1 - f2
         if d_now * d_before < 0 and min(abs(d_now), abs(d_before)) > limit:
@@ -288,6 +289,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         if self._gains != self.cfg.controller:
             self._gains = self.cfg.controller
             self.controller.set_gains(self._gains, PANDA_Q_HOME)
+        self._tuned = False
         if why:
             self._gain_fallback = why
 
@@ -405,6 +407,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         if gains != self._gains:
             self._gains = gains
             self.controller.set_gains(gains, PANDA_Q_HOME)
+            self._tuned = gains != self.cfg.controller
         return True
 
     @property
