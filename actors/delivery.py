@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -31,13 +32,14 @@ class LearnerLink(ActorHook):
     def __init__(self, actor_id: str, transport, keys: Keys, batch_transitions: int, resend_after_s: float,
                  max_lead_steps: float, rejections: Rejections, counters: Callable[[], dict],
                  hold_episodes: bool = False, flow_control: bool = True, reward_version: str = "",
-                 halted: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.monotonic) -> None:
+                 halted: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.monotonic,
+                 spool: Path | None = None) -> None:
         self.id, self.transport, self.keys, self.clock = actor_id, transport, keys, clock
         self.batch_transitions, self.max_lead_steps, self.flow_control = batch_transitions, max_lead_steps, flow_control
         self.hold_episodes = hold_episodes  # with resets, an episode's transitions wait for its reset verdict
         self.halted, self.status = halted, counters
         self.outbox = Outbox(actor_id, lambda b: transport.publish(keys.transitions(actor_id), b), resend_after_s,
-                             clock)
+                             clock, spool=spool)
         self.acks: Inbox[Ack] = Inbox(Ack.from_bytes, rejections).subscribe(transport, keys.acks)
         self.buffer: list[tuple] = []
         self.version = 0
@@ -123,4 +125,5 @@ class LearnerLink(ActorHook):
     def counters(self) -> dict:
         ob = self.outbox
         return {"sent_transitions": ob.sent_transitions, "sent_batches": ob.seq, "resent_batches": ob.resent_batches,
-                "unacked_transitions": ob.unacked, "quarantined_steps": self.quarantined_steps}
+                "unacked_transitions": ob.unacked, "quarantined_steps": self.quarantined_steps,
+                "restored_batches": ob.restored}

@@ -16,7 +16,7 @@ from hil.config import HilConfig
 from hil.policy import load_policy
 from hil.stats import SuccessRow, wilson_interval
 
-__all__ = ["evaluate", "run_episodes", "config_for_policy", "record_demos", "recording_loop"]
+__all__ = ["evaluate", "run_episodes", "config_for_policy", "record_demos", "recording_loop", "success_row_of"]
 
 
 def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
@@ -69,6 +69,20 @@ def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, s
     steps = sum(ep.steps for ep in records)
     return SuccessRow(slice_name, policy_file or "nominal skill", episodes, k, wilson_interval(k, episodes),
                       steps / max(1, episodes), reasons)
+
+
+def success_row_of(folder: Path, slice_name: str, policy: str) -> SuccessRow:
+    """The SuccessRow of an evaluation already on disk (its closed episode records), as
+    `evaluate` returned it when it ran."""
+    from hil.records import read_episode
+
+    records = [rec for rec in (read_episode(f)[1] for f in sorted(Path(folder).glob("ep-*.mcap"))) if rec]
+    reasons: dict[str, int] = {}
+    for rec in records:
+        reasons[rec["verdict_reason"]] = reasons.get(rec["verdict_reason"], 0) + 1
+    k, n = sum(bool(rec["success"]) for rec in records), len(records)
+    return SuccessRow(slice_name, policy or "nominal skill", n, k, wilson_interval(k, n),
+                      sum(rec["steps"] for rec in records) / max(1, n), reasons)
 
 
 def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = True, seed: int = 0,

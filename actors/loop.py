@@ -192,10 +192,11 @@ class ActorLoop:
             "mcap_steps": 0, "checkpoint_version": self.slot.version,
             "swapped_versions": [v for v, _ in self.slot.swaps], "stale_checkpoints": self.slot.stale,
             "rejected": dict(self.slot.rejections.counts), "sent_transitions": 0, "sent_batches": 0,
-            "resent_batches": 0, "unacked_transitions": 0, "projection_counts": dict(self.safety.counts),
+            "resent_batches": 0, "unacked_transitions": 0, "restored_batches": 0,
+            "projection_counts": dict(self.safety.counts),
             "estop_steps": self.stats.estop_steps, "quarantined_steps": 0, "operator": {}, "operator_rejected": {},
             "reward_version": self.reward_version, "reward_events": {}, "metered_ticks": 0, "keeper_wait_s": 0.0,
-            "keeper_resent": 0, "classifier_disagreement": 0, "classifier_steps": 0,
+            "keeper_resent": 0, "keeper_resynced": 0, "classifier_disagreement": 0, "classifier_steps": 0,
         }
 
     # -- the policy's proposal ------------------------------------------------------------------

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 from hil.actors.hooks import ActorHook, StepDone, StepStart
 from hil.codec import Rejections
@@ -43,11 +44,22 @@ class MeterLink(ActorHook):
         self.waited_s = 0.0
         self._touching = False
         self._last_charge = b""  # the encoded charge of `tick`, for a resend
+        self._last_record: StepCharge | None = None
         self.resent = 0
+        self.resynced = 0
 
     def _read(self, block_s: float) -> None:
         for ack in self.acks.drain(block_s):
-            self.metered = max(self.metered, ack.metered.get(self.id, 0))
+            count = ack.metered.get(self.id, 0)
+            if count > self.tick:
+                # The keeper metered ticks this process never sent: a killed predecessor's
+                # steps after its last snapshot. Go on after them, charging the last step again
+                # (the keeper took it for a resend), so that no step runs unmetered.
+                self.resynced += 1
+                self.tick = count
+                if self._last_record is not None:
+                    self._publish(replace(self._last_record, tick=count + 1))
+            self.metered = max(self.metered, count)
             self.budget_left = ack.budget_left
 
     def wait_turn(self, halted: Callable[[], bool] | None = None) -> bool:
@@ -70,11 +82,13 @@ class MeterLink(ActorHook):
         return not halted()
 
     def charge(self, episode: int, step: int, force_n: float, deadline_miss: bool) -> None:
-        self.tick += 1
         onset = force_n > 2.0 and not self._touching
         self._touching = force_n > 2.0
-        rec = StepCharge(self.id, self.tick, episode, step, self.period_s, force_n, onset, self.supervised,
-                         deadline_miss)
+        self._publish(StepCharge(self.id, self.tick + 1, episode, step, self.period_s, force_n, onset,
+                                 self.supervised, deadline_miss))
+
+    def _publish(self, rec: StepCharge) -> None:
+        self.tick, self._last_record = rec.tick, rec
         self._last_charge = encode_event(rec)
         self.transport.publish(self.keys.events(self.id), self._last_charge)
 
@@ -88,4 +102,5 @@ class MeterLink(ActorHook):
         return step
 
     def counters(self) -> dict:
-        return {"metered_ticks": self.tick, "keeper_wait_s": self.waited_s, "keeper_resent": self.resent}
+        return {"metered_ticks": self.tick, "keeper_wait_s": self.waited_s, "keeper_resent": self.resent,
+                "keeper_resynced": self.resynced}

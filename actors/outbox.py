@@ -4,13 +4,22 @@ says it is persisted; re-send on a new learner incarnation or after a timeout.
 zenoh's reliability setting retransmits nothing across a restart, so this layer
 owns sequence numbers and acknowledgements; the learner de-duplicates by
 (actor, episode, step), which makes re-sending harmless.
+
+With a `spool` folder the outbox survives its own process: each batch is written there
+(seq-<seq>-<transitions>.bin, write then rename) before it is published and deleted once
+persisted, and `high` holds the last sequence number used. A restarted actor's outbox
+takes the unpersisted batches back under their own numbers and goes on numbering after
+`high`, so the learner's per-actor sequence never has a gap or a number used twice
+(either would stall flow control, or drop data as already persisted).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from hil.messages import Ack
 
@@ -39,10 +48,39 @@ class Outbox:
     arrived: int = 0  # highest seq the learner holds in memory (1..arrived all there)
     learner_received: int = 0
     learner_covered: float = 0.0  # transitions the learner's updates pay for (its ack says)
+    spool: Path | None = None
+    restored: int = 0  # batches taken back from the spool at start
+
+    def __post_init__(self) -> None:
+        if self.spool is None:
+            return
+        self.spool = Path(self.spool)
+        self.spool.mkdir(parents=True, exist_ok=True)
+        try:
+            self.seq = max(self.seq, int((self.spool / "high").read_text()))
+        except (OSError, ValueError):
+            pass
+        for f in sorted(self.spool.glob("seq-*.bin")):
+            _, seq, size = f.stem.split("-")
+            # sent_at 0: re-sent at the first tick unless the learner's ack says it arrived
+            self.pending[int(seq)] = _Entry(f.read_bytes(), int(size), 0.0)
+            self.seq = max(self.seq, int(seq))
+        self.restored = len(self.pending)
+
+    def _spool_file(self, seq: int, size: int) -> Path:
+        return self.spool / f"seq-{seq:09d}-{size}.bin"
+
+    def _write(self, path: Path, data: bytes) -> None:
+        tmp = path.with_name("." + path.name)
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
 
     def send(self, payload_for_seq: Callable[[int], bytes], n: int) -> int:
         self.seq += 1
         payload = payload_for_seq(self.seq)
+        if self.spool is not None:  # durable before visible: a restart re-sends it under this number
+            self._write(self._spool_file(self.seq, n), payload)
+            self._write(self.spool / "high", str(self.seq).encode())
         self.pending[self.seq] = _Entry(payload, n, self.clock())
         self.sent_transitions += n
         self.publish(payload)
@@ -51,7 +89,9 @@ class Outbox:
     def on_ack(self, ack: Ack) -> None:
         persisted = ack.persisted.get(self.actor, 0)
         for s in [s for s in self.pending if s <= persisted]:
-            del self.pending[s]
+            entry = self.pending.pop(s)
+            if self.spool is not None:
+                self._spool_file(s, entry.size).unlink(missing_ok=True)
         restarted = self.learner is not None and ack.learner != self.learner
         self.learner = ack.learner
         self.arrived = ack.arrived.get(self.actor, 0)

@@ -7,6 +7,7 @@ operator link, reset side, classifier, recorder, keeper meter and learner link.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import torch
 from hil.actors.authority import AuthorityGate
 from hil.actors.build import make_components
 from hil.actors.delivery import LearnerLink
-from hil.actors.hooks import Events
+from hil.actors.hooks import ActorHook, EpisodeEnd, Events
 from hil.actors.loop import ActorLoop, NextFeatures
 from hil.actors.metering import MeterLink
 from hil.actors.recording import Recorder
@@ -30,7 +31,11 @@ from hil.keys import Keys
 from hil.proc import process_main
 from hil.transport import Bus, Transport, bus_refusals, open_transport
 
-__all__ = ["run_actor", "build_actor", "main", "add_arguments"]
+__all__ = ["run_actor", "build_actor", "main", "add_arguments", "merge_counters"]
+
+# Counters that hold a position rather than a count: a restarted incarnation carries them on
+# from its predecessor's value (see `run_actor`), so the newest value is the block's.
+_POSITIONS = frozenset({"steps", "sent_batches", "metered_ticks", "checkpoint_version", "unacked_transitions"})
 
 
 def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: Transport) -> ActorLoop:
@@ -53,7 +58,7 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
     link = LearnerLink(actor_id, transport, keys, cfg.actor.batch_transitions, cfg.actor.resend_after_s,
                        cfg.actor.max_lead_steps, slot.rejections, lambda: status(loop),
                        hold_episodes=cell is not None, flow_control=cfg.actor.mode != "nominal",
-                       reward_version=loop.reward_version, halted=loop.halt_requested)
+                       reward_version=loop.reward_version, halted=loop.halt_requested, spool=out / "outbox")
     transport.subscribe(keys.checkpoints, slot.inbox)
     hooks = [NextFeatures(loop), link,
              Recorder(actor_id, out / "episodes", events, cfg.actor.record_frames_every, loop.reward_version)]
@@ -84,33 +89,98 @@ def status(loop: ActorLoop) -> dict:
     return out
 
 
+def merge_counters(prior: dict, now: dict) -> dict:
+    """One actor's counters over its incarnations: counts add, lists join (in order), tables
+    merge key by key, positions, flags and names take the newest value."""
+    out = dict(prior)
+    for k, v in now.items():
+        p = prior.get(k)
+        if k in _POSITIONS or p is None or isinstance(v, (bool, str)) or isinstance(p, bool):
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(p, dict):
+            out[k] = merge_counters(p, v)
+        elif isinstance(v, list) and isinstance(p, list):
+            out[k] = p + v
+        elif isinstance(v, (int, float)) and isinstance(p, (int, float)):
+            out[k] = p + v
+        else:
+            out[k] = v
+    return out
+
+
+def _write_json(path: Path, data: dict) -> None:
+    """Write then rename: a SIGKILL leaves the old file or the new one, never half of one.
+    (No fsync: this guards against a dead process, not a dead machine.)"""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+class StatusSnapshot(ActorHook):
+    """After every episode: status.json as it stands, so that a killed actor's successor can
+    carry its counters on (`final` false until the actor ends normally)."""
+
+    RANK = {"end": 95}  # after the learner link has sent the episode
+
+    def __init__(self, path: Path, snapshot) -> None:
+        self.path, self.snapshot = path, snapshot
+
+    def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        _write_json(self.path, {**self.snapshot(), "final": False})
+        return end
+
+
+def _prior_status(out: Path) -> dict:
+    """The previous incarnation's counters (its last snapshot or final status), {} on a first start."""
+    try:
+        prior = json.loads((Path(out) / "status.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return prior if isinstance(prior, dict) else {}
+
+
 def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, bus: Bus | None = None,
               transport: Transport | None = None, drain_timeout_s: float = 60.0, stop=None) -> dict:
-    """Run episodes until `steps` transitions were sent (or a halt), drain, write status.json."""
+    """Run episodes until the actor's `steps` transitions were sent (or a halt), drain, write
+    status.json. A restarted actor (status.json and records already in `out`) goes on where its
+    predecessor's last complete episode left off: its quota, episode numbers, batch numbers and
+    meter ticks continue, and its counters add to the predecessor's."""
     torch.set_num_threads(cfg.actor.torch_threads)
     transport = transport or open_transport(cfg.transport, bus, principal=f"actor:{actor_id}")
     loop = build_actor(cfg, actor_id, out, seed, transport)
+    prior = {k: v for k, v in _prior_status(out).items() if k != "final"}
+    link = loop.hooks.find(LearnerLink)
+    loop.stats.steps = int(prior.get("steps", 0))
+    link.outbox.seq = max(link.outbox.seq, int(prior.get("sent_batches", 0)))
+    link.status = lambda: merge_counters(prior, status(loop))  # heartbeats show the block's counts
+    meter = loop.hooks.find(MeterLink)
+    if meter is not None:
+        meter.tick = meter.metered = int(prior.get("metered_ticks", 0))
+
+    def snapshot() -> dict:
+        resets = loop.hooks.find(ResetSide)
+        now = {**status(loop), "incarnations": 1, "episode_success": loop.stats.episode_success,
+               "interventions": loop.stats.interventions, "human_charges": _charges_by_role(loop.events.log),
+               **(resets.status() if resets else {}),
+               "swaps": [{"version": v, "latency_s": lat} for v, lat in loop.slot.swaps],
+               "bus_refused": bus_refusals(transport)}
+        return merge_counters(prior, now)
+
+    loop.attach([*loop.hooks.hooks, StatusSnapshot(Path(out) / "status.json", snapshot)])
     if stop is not None:  # a signal finishes the current step, closes the record, then leaves
         stop.on_stop = lambda: setattr(loop, "halted", True)
     try:
-        # A restarted actor goes on after its last record (records are never overwritten; the
-        # learner de-duplicates by (actor, episode, step), so new numbers are new data).
+        # Records are never overwritten: episode numbers go on after the last file (a partial
+        # one included); the learner de-duplicates by (actor, episode, step).
         episode = max((int(f.stem.split("-")[1]) for f in (Path(out) / "episodes").glob("ep-*.mcap")), default=0)
         first = episode + 1
         while loop.stats.steps < steps and not loop.halted and not (stop is not None and stop()):
             episode += 1
             loop.run_episode(episode, seed + episode - 1 if episode == first else None, max_steps=steps)
-        link = loop.hooks.find(LearnerLink)
         drained = link.drain(drain_timeout_s)
-        resets = loop.hooks.find(ResetSide)
-        result = {**status(loop), "drained": drained, "halted": loop.halted,
-                  "episode_success": loop.stats.episode_success, "interventions": loop.stats.interventions,
-                  "human_charges": _charges_by_role(loop.events.log),
-                  **(resets.status() if resets else {}),
-                  "swaps": [{"version": v, "latency_s": lat} for v, lat in loop.slot.swaps],
-                  "bus_refused": bus_refusals(transport)}
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "status.json").write_text(json.dumps(result, indent=2))
+        result = {**snapshot(), "drained": drained, "halted": loop.halted, "final": True}
+        _write_json(Path(out) / "status.json", result)
         link.beat()  # one last heartbeat with the final counters
         return result
     finally:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -29,6 +30,7 @@ from hil.transport import Bus, Transport, bus_refusals, open_transport
 
 __all__ = ["BudgetKeeper", "run_keeper", "METER_UNITS", "main"]
 log = logging.getLogger("hil.keeper")
+_SNAPSHOT_S = 2.0  # status.json is rewritten this often while the keeper runs
 
 
 
@@ -99,13 +101,31 @@ class BudgetKeeper:
         return {a: self.last_tick.get(a, 0) - self.halt_ticks.get(a, self.last_tick.get(a, 0))
                 for a in self.last_tick} if self.halt else {}
 
+    def restore(self, status: dict) -> None:
+        """Carry on from a predecessor's status.json (a restarted keeper or a resumed block):
+        its meters, human time, ticks and halt. Steps charged after its last snapshot (at most
+        `_SNAPSHOT_S` of them) were metered by nobody."""
+        for row in status.get("meters", []):
+            if row.get("meter") in self.used:
+                self.used[row["meter"]] = float(row["used"])
+        self.human_by_role = {str(k): float(v) for k, v in status.get("human_seconds_by_role", {}).items()}
+        self.deadline_misses = int(status.get("deadline_misses", 0))
+        self.metered = {str(k): int(v) for k, v in status.get("metered_ticks", {}).items()}
+        self.last_tick = {str(k): int(v) for k, v in status.get("last_ticks", self.metered).items()}
+        halt = status.get("halt")
+        if halt:
+            self.halt = Halt("keeper", str(halt["reason"]), str(halt["meter"]), float(halt["used"]),
+                             float(halt["limit"]))
+            self.halt_ticks = {str(k): int(v) for k, v in status.get("halt_ticks", self.metered).items()}
+
     def status(self) -> dict:
         return {"meters": [{"meter": m, "used": self.used[m], "limit": getattr(self.budget, m),
                             "unit": METER_UNITS[m]} for m in METER_UNITS],
                 "human_seconds_by_role": self.human_by_role, "deadline_misses": self.deadline_misses,
                 "halt": None if self.halt is None else {"meter": self.halt.meter, "reason": self.halt.reason,
                                                         "used": self.halt.used, "limit": self.halt.limit},
-                "overshoot_steps": self.overshoot(), "metered_ticks": self.metered}
+                "overshoot_steps": self.overshoot(), "metered_ticks": self.metered, "last_ticks": self.last_tick,
+                "halt_ticks": self.halt_ticks}
 
 
 def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus | None = None,
@@ -119,11 +139,15 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     transport = transport or open_transport(cfg.transport, bus, principal="keeper")
     keys = Keys(cfg.transport.block)
     keeper = BudgetKeeper(card.budget, card.thresholds.peak_force_n)
+    restored = out is not None and (out / "status.json").is_file()
+    if restored:
+        keeper.restore(json.loads((out / "status.json").read_text()))
+        log.info("carrying on from %s (budget left %.3f)", out / "status.json", keeper.budget_left())
     rejections = Rejections("keeper")
     events = Inbox(decode_event, rejections).subscribe(transport, keys.all_events)
     halts = HaltListener(transport, keys, rejections)
     t0 = time.monotonic()
-    last_beat = 0.0
+    last_beat = last_snapshot = 0.0
     done_at: float | None = None  # when the launcher halted the block
     last_charge = t0
     try:
@@ -150,19 +174,29 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
             if done_at is None and keeper.halt is not None and now - last_charge > linger_s:
                 log.info("no launcher halt and no charge for %.0f s after the halt: leaving", linger_s)
                 break
+            if out is not None and now - last_snapshot > _SNAPSHOT_S:
+                last_snapshot = now
+                _write_status(out, {**keeper.status(), "final": False})
             if now - last_beat > 0.5:
                 last_beat = now
                 transport.publish(keys.health("keeper"), Heartbeat("keeper", "keeper", {
                     "budget_left": keeper.budget_left(), "halt": keeper.halt.reason if keeper.halt else ""}).to_bytes())
     finally:
         status = {**keeper.status(), "wall_clock_s": time.monotonic() - t0, "rejected": dict(rejections.counts),
-                  "bus_refused": bus_refusals(transport)}
+                  "bus_refused": bus_refusals(transport), "restored": restored, "final": True}
         if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "status.json").write_text(json.dumps(status, indent=2))
+            _write_status(out, status)
         if own:
             transport.close()
     return status
+
+
+def _write_status(out: Path, status: dict) -> None:
+    """Write then rename: a killed keeper leaves a whole status.json for its successor."""
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / ".status.json.tmp"
+    tmp.write_text(json.dumps(status, indent=2))
+    os.replace(tmp, out / "status.json")
 
 
 def _add_arguments(p) -> None:

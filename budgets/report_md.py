@@ -154,6 +154,14 @@ def _ledger(r: dict) -> list[str]:
     return lines
 
 
+def _restarts(r: dict) -> str:
+    rs = r.get("restarts") or {}
+    if not rs.get("count"):
+        return "no process restarts"
+    return (f"{rs['count']} process restart{'s' * (rs['count'] > 1)} ("
+            + ", ".join(f"{p} ×{n}" for p, n in rs["by_process"].items()) + ", see restarts.jsonl)")
+
+
 def report_markdown(r: dict, plots: list[str]) -> str:
     card = r["card"]
     lines = [f"# Block report — {card['id']} v{card['version']}", "", f"**Verdict: {r['verdict']}**", ""]
@@ -163,7 +171,7 @@ def report_markdown(r: dict, plots: list[str]) -> str:
     if r.get("tampered"):
         lines += ["", f"**Evidence changed since the block:** {', '.join(r['tampered'][:10])}"]
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
-                  f"{r['reward_version'] or '—'}; evidence: {r['evidence']}.", "",
+                  f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}.", "",
               "## Baseline against candidate", ""] + _comparison(r)
     lines += ["", "## Attribution: every route on the same seeds", ""] + _attribution(r)
     lines += ["", "## Stages", ""] + _stages(r) + ["", "## ΔV ledger", ""] + _ledger(r)

@@ -269,6 +269,15 @@ class BlockConfig:
     select_episodes: int = 10  # validation episodes per checkpoint, on seeds disjoint from the evaluation's
     startup_timeout_s: float = 60.0
     keeper: bool = False  # actors wait for the budget keeper to meter each step (`hil block run` turns it on)
+    # A process that dies mid-block is started again in place, at most `restarts` times over the
+    # block, after restart_backoff_s, doubling with each restart of the same process.
+    restarts: int = 3
+    restart_backoff_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.restarts < 0 or self.restart_backoff_s < 0:
+            raise ConfigError(f"block.restarts and block.restart_backoff_s must be ≥ 0, got {self.restarts} and "
+                              f"{self.restart_backoff_s}")
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ class LearnerService:
         self.normalized = False
         self.resumed_from: int | None = None  # policy version of the state resumed from
         self.resumed_transitions = 0
+        self.orphaned = 0
         from hil.rewards.runtime import reward_version
 
         self.reward_version = reward_version(cfg)
@@ -92,9 +93,23 @@ class LearnerService:
         self.normalized = bool(info["normalized"])
         for i in range(1, self.segments + 1):
             self.replay.load_segment(self.replay_dir / f"seg-{i:06d}.safetensors")
+        self._set_aside_orphans()
         self.resumed_from = self.version
         self.resumed_transitions = self.replay.received
         log.info("learner resumed from version %d with %d transitions", self.version, self.replay.received)
+
+    def _set_aside_orphans(self) -> None:
+        """Files a killed predecessor wrote after its last state (a checkpoint cut short): never
+        published (publishing comes last) and not in the state, so their numbers will be written
+        again. They move to orphaned/<this incarnation>/ instead of being overwritten."""
+        policies = [p for p in self.ckpt_dir.glob("policy-*.safetensors") if int(p.stem.split("-")[1]) > self.version]
+        segments = [p for p in self.replay_dir.glob("seg-*.safetensors") if int(p.stem.split("-")[1]) > self.segments]
+        for p in policies + segments:
+            dest = self.out / "orphaned" / self.incarnation / p.parent.name / p.name
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            p.rename(dest)
+            log.info("set aside %s (written after the last state: a checkpoint cut short)", p.name)
+        self.orphaned = len(policies) + len(segments)
 
     # -- one iteration -----------------------------------------------------------------------
     def drain(self, max_items: int = 200) -> int:
@@ -229,7 +244,7 @@ class LearnerService:
             "freezes": self.freezes, "frozen_s": self.frozen_s, "frozen_now": sorted(self.frozen_by),
             "halted_by": self.halted_by,
             "resumed_transitions": self.resumed_transitions,
-            "incarnation": self.incarnation,
+            "incarnation": self.incarnation, "orphaned_files": self.orphaned,
         }
 
     def beat(self) -> None:

@@ -191,7 +191,7 @@ def test_a_restarted_actor_goes_on_after_its_last_record_and_nothing_is_lost(tmp
     cfg = load_config(overrides=["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50",
                                  "learner.hidden=[32, 32]", "learner.batch_size=32", "learner.utd=1"])
     out = tmp_path / "a0"
-    learner, statuses = run_in_process_block(cfg, tmp_path, [("a0", out, 150, 1), ("a0", out, 150, 2)])
+    learner, statuses = run_in_process_block(cfg, tmp_path, [("a0", out, 150, 1), ("a0", out, 300, 2)])
     files = sorted((out / "episodes").glob("ep-*.mcap"))
     numbers = [int(f.stem.split("-")[1]) for f in files]
     assert numbers == list(range(1, len(files) + 1))  # the second incarnation numbered on
@@ -199,3 +199,7 @@ def test_a_restarted_actor_goes_on_after_its_last_record_and_nothing_is_lost(tmp
 
     steps, episodes, closed = count_mcap_steps(out / "episodes")
     assert steps == 300 and learner["received"] == 300 and learner["duplicates"] == 0
+    first, second = statuses  # the second carried on from the first: its quota, numbers and counters
+    assert first["sent_transitions"] == 150 and second["sent_transitions"] == 300 and second["incarnations"] == 2
+    assert second["episodes"] == episodes and len(second["episode_success"]) == episodes
+    assert second["sent_batches"] > first["sent_batches"] and second["steps"] == 300

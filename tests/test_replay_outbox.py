@@ -134,3 +134,25 @@ def test_learner_config_rejects_a_zero_n_step():
     assert load_config(None, ["learner.n_step=3"]).learner.n_step == 3
     with pytest.raises(ConfigError, match="n_step"):
         load_config(None, ["learner.n_step=0"])
+
+
+def test_a_spooled_outbox_survives_its_process_and_never_reuses_a_number(tmp_path):
+    sent: list[bytes] = []
+    first = Outbox("a0", sent.append, spool=tmp_path / "outbox")
+    for i in range(4):
+        first.send(lambda seq, i=i: f"batch {i} seq {seq}".encode(), 25)
+    first.on_ack(Ack("L1", {"a0": 2}, {"a0": 3}, 100, 0))  # 1, 2 persisted; 3 arrived; 4 in transit
+    assert sorted(f.name for f in (tmp_path / "outbox").glob("seq-*")) == ["seq-000000003-25.bin",
+                                                                          "seq-000000004-25.bin"]
+    # The process dies here. Its successor takes 3 and 4 back under their own numbers ...
+    sent.clear()
+    second = Outbox("a0", sent.append, spool=tmp_path / "outbox")
+    assert sorted(second.pending) == [3, 4] and second.restored == 2 and second.unacked == 50
+    second.on_ack(Ack("L1", {"a0": 2}, {"a0": 3}, 100, 0))
+    second.tick()  # ... re-sends what never arrived (4), not what the learner holds (3) ...
+    assert sent == [b"batch 3 seq 4"]
+    assert second.send(lambda seq: b"new", 10) == 5  # ... and numbers on after the last number used
+    second.on_ack(Ack("L1", {"a0": 5}, {"a0": 5}, 135, 0))
+    assert not second.pending and not list((tmp_path / "outbox").glob("seq-*"))
+    third = Outbox("a0", sent.append, spool=tmp_path / "outbox")  # all persisted: nothing back, no reuse
+    assert not third.pending and third.send(lambda seq: b"x", 1) == 6

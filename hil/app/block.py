@@ -41,19 +41,26 @@ STAGES = (
 
 
 def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print,
-              card_path: Path | None = None, viz: str | None = None) -> dict:
-    """Run every stage of a block; returns the summary with the verdict and the report's path."""
+              card_path: Path | None = None, viz: str | None = None, resume: bool = False) -> dict:
+    """Run every stage of a block; returns the summary with the verdict and the report's path.
+    With `resume`, `out` is a stopped block: it goes on from training (`stages.resume`)."""
     from hil.budgets.card import DEFAULT_CARD
 
-    state = stages.BlockState(load_config(config, overrides or []), Path(out), Path(card_path or DEFAULT_CARD),
-                              echo, viz)
+    if resume:
+        state = stages.resume(Path(out), echo, viz)
+        todo = STAGES[STAGES.index(stages.train):]
+    else:
+        state = stages.BlockState(load_config(config, overrides or []), Path(out), Path(card_path or DEFAULT_CARD),
+                                  echo, viz)
+        todo = STAGES
     timings = {}
-    for stage in STAGES:
+    for stage in todo:
         t0 = time.monotonic()
         state = stage(state)
         timings[stage.__name__] = round(time.monotonic() - t0, 1)
         if state.finished:
             break
-    (state.out / "stage_timings.json").write_text(json.dumps(timings, indent=1))
+    name = "stage_timings-resumed.json" if resume else "stage_timings.json"
+    (state.out / name).write_text(json.dumps(timings, indent=1))
     echo("stages (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v >= 1.0))
     return state.result()

@@ -16,9 +16,14 @@ __all__ = ["add_commands"]
 def _block_run(args) -> int:
     from hil.app.block import BlockError, run_block
 
-    out = args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
+    if args.resume is not None and (args.config_file or args.overrides or args.card or args.out):
+        print("hil block run: --resume DIR takes no CONFIG, --set, --card or --out: a stopped block goes on "
+              "under its own frozen config and card", file=sys.stderr)
+        return 2
+    out = args.resume or args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
     try:
-        summary = run_block(args.config_file, out, args.overrides, card_path=args.card, viz=args.viz)
+        summary = run_block(args.config_file, out, args.overrides, card_path=args.card, viz=args.viz,
+                            resume=args.resume is not None)
     except BlockError as exc:
         print(f"hil block run: {exc}", file=sys.stderr)
         return 130 if "interrupted" in str(exc) else 1
@@ -96,8 +101,9 @@ def add_commands(sub, add_config_args) -> None:
                                       "meets the card's KPI), then start the learner, the budget keeper, N actors "
                                       "and their operators as separate processes on one zenoh session config "
                                       "(peer mode, loopback); show progress; stop cleanly on completion, a budget "
-                                      "halt, Ctrl-C, SIGTERM or a dead process; write DIR/summary.json and "
-                                      "DIR/report/report.{md,json} with the verdict (PROMOTE / REVISE / NO_RL).")
+                                      "halt, Ctrl-C or SIGTERM; restart a process that dies (block.restarts); "
+                                      "write DIR/summary.json and DIR/report/report.{md,json} with the verdict "
+                                      "(PROMOTE / REVISE / NO_RL). --resume DIR continues a stopped block.")
     run.add_argument("config_file", type=Path, nargs="?", default=None, metavar="CONFIG",
                      help="block config TOML (default: built-in defaults)")
     run.add_argument("--out", type=Path, default=None,
@@ -109,6 +115,9 @@ def add_commands(sub, add_config_args) -> None:
     run.add_argument("--viz", default=None, metavar="PATH.rrd|spawn",
                      help="at the end, write the block to a rerun .rrd file (or spawn a viewer): trajectories, "
                           "forces, reward vs evaluator, authority")
+    run.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                     help="continue a stopped block (Ctrl-C, SIGTERM, a crash) to its planned end: same block id, "
+                          "config, card, baseline and demos; actors and learner carry on from their records")
     run.set_defaults(handler=_block_run)
     rep = sub.add_parser("report", help="regenerate a block's report from its raw MCAP files (blinded)",
                          description="Recompute DIR/report/report.json and report.md from the MCAP files of a "

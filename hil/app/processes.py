@@ -1,10 +1,17 @@
 """The block's processes: start the learner, keeper, operators and actors on one zenoh
-session config, watch them, stop them.
+session config, watch them, restart the ones that die, stop them.
 
 Each process is `python -m <module>` in a session of its own, with its log in
 DIR/logs/. The launcher is a peer on the same loopback mesh: it hears every heartbeat
 and the keeper's halt. SIGINT and SIGTERM stop the block like a dead process would:
 every child is stopped and its records are closed.
+
+A process that dies mid-block is started again in place with the same arguments after
+`block.restart_backoff_s` (doubling for each restart of that process), at most
+`block.restarts` times over the block; each restart is a line in DIR/restarts.jsonl (the
+summary and the report count them). The restarted process carries on from its own files:
+the learner from its last state, an actor after its last complete episode, the keeper
+from its meters' snapshot.
 """
 
 from __future__ import annotations
@@ -47,9 +54,6 @@ class _Proc:
         except OSError:
             return ""
 
-    def died(self) -> bool:
-        return self.popen.poll() is not None and self.popen.returncode != 0
-
 
 class BlockProcesses:
     """`start()`, then `watch()` until every actor is done, then `finish()`; `stop()` on error.
@@ -70,10 +74,17 @@ class BlockProcesses:
         (self.out / "endpoints.json").write_text(json.dumps(self.endpoints, indent=1))  # who listens where
         self.keys = Keys(cfg.transport.block)
         self.procs: dict[str, _Proc] = {}
+        self.args: dict[str, list[str]] = {}  # how each process was started (a restart repeats it)
+        self.restart_at: dict[str, float] = {}  # dead processes waiting out their backoff
+        self.restarts: dict[str, int] = {}
         self.beats: dict[str, dict] = {}
         self.interrupted = False
         self.halt_reason = "complete: env-step quota reached"
         self.t0 = time.monotonic()
+        try:  # a resumed block: its stopped part's wall-clock counts too
+            self.prior_wall_s = float(json.loads((self.out / "launcher-status.json").read_text()).get("wall_s", 0.0))
+        except (OSError, ValueError, AttributeError):
+            self.prior_wall_s = 0.0
 
     def __enter__(self) -> "BlockProcesses":
         ep = self.endpoints
@@ -112,7 +123,8 @@ class BlockProcesses:
         env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1"}
         log = self.out / "logs" / f"{name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "w") as f:
+        self.args[name] = args
+        with open(log, "a") as f:  # a restarted process (or a resumed block) adds to its log
             popen = subprocess.Popen([sys.executable, "-m", *args, "--config", str(self.frozen),
                                       *self._transport_args(name)], stdout=f, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
@@ -155,17 +167,49 @@ class BlockProcesses:
         for hb in self.health.drain():
             self.beats[hb.proc] = hb.counters
 
+    def _dead(self, name: str) -> int | None:
+        """The exit code of a process that ended when it should not have, else None: the
+        learner leaves only at the launcher's halt; the others may end with code 0."""
+        if name in self.restart_at:
+            return None
+        rc = self.procs[name].popen.poll()
+        return rc if rc is not None and (rc != 0 or name == "learner") else None
+
+    def _restart_later(self, name: str, rc: int) -> None:
+        """Schedule a restart after the backoff, or fail the block when the budget is spent."""
+        proc, budget = self.procs[name], self.cfg.block.restarts
+        if sum(self.restarts.values()) >= budget:
+            raise BlockError(f"{name} exited with code {rc} and the block's restart budget ({budget}) is spent:\n"
+                             f"{proc.tail()}")
+        n = self.restarts[name] = self.restarts.get(name, 0) + 1
+        delay = self.cfg.block.restart_backoff_s * 2 ** (n - 1)
+        now = time.monotonic()
+        self.restart_at[name] = now + delay
+        event = {"t_s": round(now - self.t0, 2), "process": name, "exit_code": rc, "restart": n,
+                 "backoff_s": delay, "log_tail": proc.tail(5)}
+        with open(self.out / "restarts.jsonl", "a") as f:
+            f.write(json.dumps(event) + "\n")
+        self.echo(f"  RESTART: {name} exited with code {rc}; starting it again in {delay:.1f} s "
+                  f"(restart {sum(self.restarts.values())} of {budget}; see {proc.log})")
+
+    def _restart_due(self) -> None:
+        now = time.monotonic()
+        for name in [n for n, t in self.restart_at.items() if t <= now]:
+            del self.restart_at[name]
+            self.beats.pop(name, None)
+            self._spawn(name, self.args[name])
+
     def _check(self) -> bool:
-        """Raise BlockError for a dead process or a block that cannot learn; True when all actors are done."""
+        """Restart a dead process (or raise BlockError when the budget is spent); raise for a
+        block that cannot learn; True when all actors are done."""
         if self.interrupted:
             raise BlockError("interrupted (Ctrl-C or SIGTERM): processes stopped, records closed")
-        for name in ("keeper", *self.operators, *self.actors):
-            if self.procs[name].died():
-                raise BlockError(f"{name} exited with code {self.procs[name].popen.returncode}:\n"
-                                 f"{self.procs[name].tail()}")
+        for name in ("learner", "keeper", *self.operators, *self.actors):
+            rc = self._dead(name)
+            if rc is not None:
+                self._restart_later(name, rc)
+        self._restart_due()
         learner = self.procs["learner"]
-        if learner.popen.poll() is not None:
-            raise BlockError(f"learner exited with code {learner.popen.returncode} mid-block:\n{learner.tail()}")
         beat = self.beats.get("learner", {})
         refused = beat.get("rejected", {}).get("reward_version", 0)
         if refused >= _REFUSED_LIMIT and beat.get("received", 0) == 0:
@@ -173,7 +217,7 @@ class BlockProcesses:
             raise BlockError(f"the learner refused all {refused} batches so far for their reward version "
                              f"(learner: {beat.get('reward_version', '?')}); actors and learner must run "
                              f"the same code and config — see {learner.log}")
-        return all(self.procs[a].popen.poll() is not None for a in self.actors)
+        return all(self.procs[a].popen.poll() == 0 for a in self.actors) and not self.restart_at
 
     def watch(self) -> str:
         """Until every actor has finished: progress every 2 s, the keeper's halt noted. Returns the halt reason."""
@@ -190,6 +234,7 @@ class BlockProcesses:
             if now - last_print > 2.0:
                 last_print = now
                 self._progress(now)
+                self._write_status(now)
             time.sleep(0.1)
 
     def _progress(self, now: float) -> None:
@@ -205,6 +250,8 @@ class BlockProcesses:
         """The launcher's halt: the learner writes its final checkpoint; the rest leave. Returns wall-clock s."""
         self.link.publish(self.keys.halt, Halt("launcher", "complete").to_bytes())
         learner = self.procs["learner"]
+        if learner.popen.poll() is not None or "learner" in self.restart_at:
+            raise BlockError(f"the learner was not running at the block's end:\n{learner.tail()}")
         try:
             learner.popen.wait(timeout=120)
         except subprocess.TimeoutExpired as exc:
@@ -216,8 +263,16 @@ class BlockProcesses:
                 self.procs[name].popen.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.procs[name].popen.terminate()
-        (self.out / "launcher-status.json").write_text(json.dumps({"bus_refused": bus_refusals(self.link)}, indent=1))
-        return time.monotonic() - self.t0
+        now = time.monotonic()
+        self._write_status(now)
+        return self.prior_wall_s + now - self.t0
+
+    def _write_status(self, now: float) -> None:
+        status = {"bus_refused": bus_refusals(self.link), "restarts": self.restarts,
+                  "wall_s": self.prior_wall_s + now - self.t0}
+        tmp = self.out / ".launcher-status.json.tmp"
+        tmp.write_text(json.dumps(status, indent=1))
+        os.replace(tmp, self.out / "launcher-status.json")
 
     def stop(self, sig=signal.SIGTERM, grace_s: float = 20.0) -> None:
         for p in self.procs.values():

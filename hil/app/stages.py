@@ -28,7 +28,7 @@ from hil.config import ConfigError, HilConfig, config_hash, to_toml
 
 __all__ = ["BlockState", "freeze_card", "evaluate_baseline", "check_feasibility", "admit_classifier",
            "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate", "regression", "shadow",
-           "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0"]
+           "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0", "resume"]
 
 VALIDATION_SEED0 = 70_000  # selection seeds: disjoint from the evaluation seeds (50 000 + i)
 
@@ -198,6 +198,50 @@ def freeze_config(s: BlockState) -> BlockState:
     frozen.write_text(to_toml(cfg))
     (s.out / "config.sha256").write_text(config_hash(cfg) + "\n")
     return replace(s, cfg=cfg, frozen_config=frozen)
+
+
+def resume(out: Path, echo: Callable[[str], None] = print, viz: str | None = None) -> BlockState:
+    """The state of a stopped block, as `freeze_config` left it, for `hil block run --resume DIR`:
+    its frozen card and config (both hash-checked), its baseline from DIR/eval/baseline and its
+    demos; nothing is recorded again. What a stopped block's evaluation stages had started is
+    moved to DIR/superseded/<n>/ (records are never overwritten) and those stages run again."""
+    import shutil
+
+    from hil.actors.evaluate import success_row_of
+    from hil.budgets.card import card_hash, load_card
+    from hil.config import load_config
+
+    out = Path(out)
+    if (out / "report").exists() or (out / "summary.json").exists():
+        raise BlockError(f"{out} holds a finished block: nothing to resume")
+    for name in ("card.toml", "card.sha256", "config.toml", "config.sha256"):
+        if not (out / name).is_file():
+            raise BlockError(f"{out} has no {name}: not a block that reached training (start a new block)")
+    try:
+        card, cfg = load_card(out / "card.toml"), load_config(out / "config.toml")
+    except ConfigError as exc:
+        raise BlockError(f"{out}: {exc}") from exc
+    if card_hash(card) != (out / "card.sha256").read_text().strip():
+        raise BlockError(f"{out}/card.toml no longer matches its frozen hash: the block cannot be resumed")
+    if config_hash(cfg) != (out / "config.sha256").read_text().strip():
+        raise BlockError(f"{out}/config.toml no longer matches its frozen hash: the block cannot be resumed")
+    baseline = success_row_of(out / "eval" / "baseline", card.failure_slice, card.baseline)
+    if baseline.episodes != card.eval_episodes:
+        raise BlockError(f"{out}: the baseline evaluation holds {baseline.episodes} of the card's "
+                         f"{card.eval_episodes} episodes: start a new block")
+    later = [p for p in (*sorted((out / "eval").glob("*")), out / "eval-stages", out / "shadow", out / "arms")
+             if p.exists() and p.name != "baseline"]
+    if later:
+        dest = out / "superseded" / str(len(list((out / "superseded").glob("*"))) + 1)
+        for p in later:
+            target = dest / p.relative_to(out)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(p), str(target))
+        echo(f"set aside what the stopped block's evaluations had begun: {dest}")
+    echo(f"resuming block {cfg.transport.block} in {out}: card {card.id} v{card.version}, baseline "
+         f"{baseline.rate:.2f} (n={baseline.episodes}); actors and learner carry on from their records")
+    return BlockState(cfg, out, out / "card.toml", echo, viz, card=card, card_file_sha=_file_sha(out / "card.toml"),
+                      baseline=baseline, frozen_config=out / "config.toml")
 
 
 # -- train ----------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from hil.budgets.interventions import intervention_routing, intervention_table
 from hil.config import HilConfig
-from hil.records import count_mcap_steps
+from hil.records import read_episode
 from hil.resets.ledger import reset_ledger
 
 __all__ = ["write_summary", "echo_summary"]
@@ -34,9 +34,12 @@ def _actors(out: Path) -> tuple[dict, list, list]:
     actors, episodes, resets = {}, [], []
     for status_file in sorted((out / "actors").glob("*/status.json")):
         st = json.loads(status_file.read_text())
-        steps, eps, closed = count_mcap_steps(status_file.parent / "episodes")
+        steps, partial, eps, closed = _episode_counts(status_file.parent / "episodes")
         row = {k: st[src] for k, src in _ACTOR_KEYS.items()}
-        row.update(mcap_steps=steps, mcap_episodes=eps, mcap_closed=closed)
+        # An episode cut short by a killed actor was never sent (its transitions wait for the
+        # episode's end): it is kept, readable, and counted apart.
+        row.update(mcap_steps=steps, mcap_episodes=eps, mcap_closed=closed, mcap_partial_steps=partial,
+                   incarnations=st.get("incarnations", 1))
         row.update({k: st.get(src, default) for k, (src, default) in _ACTOR_OPTIONAL.items()})
         actors[status_file.parent.name] = row
         resets.extend(st.get("resets", []))
@@ -44,6 +47,19 @@ def _actors(out: Path) -> tuple[dict, list, list]:
                                                                          st["episode_success"]):
             episodes.append((so_far, takeovers, op_steps, length, success))
     return actors, episodes, resets
+
+
+def _episode_counts(folder: Path) -> tuple[int, int, int, int]:
+    """(steps of closed episodes, steps of files cut short, episodes, closed episodes)."""
+    steps = partial = closed = 0
+    files = sorted(folder.glob("*.mcap"))
+    for f in files:
+        rows, record = read_episode(f)
+        if record is None:
+            partial += len(rows)
+        else:
+            steps, closed = steps + len(rows), closed + 1
+    return steps, partial, len(files), closed
 
 
 def _reward(cfg: HilConfig, learner: dict, actors: dict) -> dict:
@@ -90,11 +106,25 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                                                   - {int(p.stem.split("-")[1]) for p in policies})},
         "actors": actors,
         "bus_refused": _bus_refused(out, actors, learner),
+        "restarts": _restarts(out),
         "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
                        "baseline": asdict(baseline) | {"rate": baseline.rate}},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _restarts(out: Path) -> dict:
+    """The launcher's restarts of dead processes (DIR/restarts.jsonl, one line each)."""
+    try:
+        events = [json.loads(line) for line in (out / "restarts.jsonl").read_text().splitlines() if line.strip()]
+    except OSError:
+        events = []
+    by: dict[str, int] = {}
+    for e in events:
+        by[e["process"]] = by.get(e["process"], 0) + 1
+    return {"count": len(events), "by_process": by,
+            "events": [{k: e[k] for k in ("t_s", "process", "exit_code", "restart")} for e in events]}
 
 
 def _bus_refused(out: Path, actors: dict, learner: dict) -> dict:
@@ -131,6 +161,11 @@ def echo_summary(summary: dict, out: Path, echo=print) -> None:
     if c:
         echo(f"candidate {Path(summary['checkpoints']['candidate']).name}: success {c['rate']:.2f} "
              f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]; baseline {b['rate']:.2f} [{b['ci95'][0]:.2f}, {b['ci95'][1]:.2f}]")
+    rs = summary.get("restarts", {})
+    if rs.get("count"):
+        echo(f"restarts: {rs['count']} (" + ", ".join(f"{p} {n}" for p, n in rs["by_process"].items())
+             + f"); partial episodes kept apart: {sum(a['mcap_partial_steps'] for a in summary['actors'].values())} "
+               "steps never sent")
     unknown = summary["checkpoints"].get("unknown_swapped")
     if unknown:
         echo(f"WARNING: actors ran checkpoint versions the learner never wrote: {unknown}")
