@@ -100,9 +100,10 @@ class LearnerLink(ActorHook):
         if now - self._last_beat >= 0.5:
             self.beat()
 
-    def beat(self) -> None:
+    def beat(self, counters: dict | None = None) -> None:
         self._last_beat = self.clock()
-        self.transport.publish(self.keys.health(self.id), Heartbeat(self.id, "actor", self.status()).to_bytes())
+        self.transport.publish(self.keys.health(self.id),
+                               Heartbeat(self.id, "actor", counters or self.status()).to_bytes())
 
     def wait_for_learner(self) -> None:
         """Flow control: pause while this actor is ahead of what the learner's updates cover."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -31,7 +32,7 @@ from hil.keys import Keys
 from hil.proc import process_main
 from hil.transport import Bus, Transport, bus_refusals, open_transport
 
-__all__ = ["run_actor", "build_actor", "main", "add_arguments", "merge_counters"]
+__all__ = ["run_actor", "build_actor", "main", "add_arguments", "merge_counters", "episode_counts"]
 
 # Counters that hold a position rather than a count: a restarted incarnation carries them on
 # from its predecessor's value (see `run_actor`), so the newest value is the block's.
@@ -141,7 +142,8 @@ def _prior_status(out: Path) -> dict:
 
 
 def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, bus: Bus | None = None,
-              transport: Transport | None = None, drain_timeout_s: float = 60.0, stop=None) -> dict:
+              transport: Transport | None = None, drain_timeout_s: float = 60.0, stop=None,
+              report_records: bool = False) -> dict:
     """Run episodes until the actor's `steps` transitions were sent (or a halt), drain, write
     status.json. A restarted actor (status.json and records already in `out`) goes on where its
     predecessor's last complete episode left off: its quota, episode numbers, batch numbers and
@@ -180,12 +182,32 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
             loop.run_episode(episode, seed + episode - 1 if episode == first else None, max_steps=steps)
         drained = link.drain(drain_timeout_s)
         result = {**snapshot(), "drained": drained, "halted": loop.halted, "final": True}
+        if report_records:
+            result["records"] = episode_counts(Path(out) / "episodes")
         _write_json(Path(out) / "status.json", result)
-        link.beat()  # one last heartbeat with the final counters
+        for _ in range(3 if report_records else 1):  # the last heartbeat: the final counters
+            link.beat(result)
+            time.sleep(0.2 if report_records else 0.0)
         return result
     finally:
         loop.env.close()
         transport.close()
+
+
+def episode_counts(folder: Path) -> dict:
+    """This actor's records: steps of closed episodes, steps of files cut short, files, closed files."""
+    from hil.records import read_episode
+
+    counts = {"steps": 0, "partial_steps": 0, "episodes": 0, "closed": 0}
+    for f in sorted(Path(folder).glob("ep-*.mcap")):
+        rows, record = read_episode(f)
+        counts["episodes"] += 1
+        if record is None:
+            counts["partial_steps"] += len(rows)
+        else:
+            counts["steps"] += len(rows)
+            counts["closed"] += 1
+    return counts
 
 
 def _charges_by_role(log_records: list) -> dict[str, float]:
@@ -209,6 +231,11 @@ def _run(cfg: HilConfig, args, stop) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a == "--join" or a.startswith("--join=") for a in argv):
+        from hil.actors.join import join_main
+
+        return join_main(argv)
     return process_main("hil actor", "Run one actor of a block (episodes → MCAP + zenoh).", add_arguments, _run,
                         argv, log_name=lambda a: f"actor {a.id}")
 

@@ -273,6 +273,15 @@ class BlockConfig:
     # block, after restart_backoff_s, doubling with each restart of the same process.
     restarts: int = 3
     restart_backoff_s: float = 1.0
+    # Actors on other hosts (README "several machines"): the block waits for this many to join
+    # with `hil actor --join ROUTER --credentials DIR/join/r<i>.json`, through the launcher's
+    # zenoh router, which then also listens on router_listen. A joined actor silent for
+    # remote_lost_s has left; the block goes on without it (as without one that never joins
+    # within join_timeout_s).
+    remote_actors: int = 0
+    router_listen: str = "tcp/0.0.0.0:7447"
+    join_timeout_s: float = 600.0
+    remote_lost_s: float = 120.0
 
     def __post_init__(self) -> None:
         if self.restarts < 0 or self.restart_backoff_s < 0:

@@ -30,7 +30,7 @@ from typing import Callable
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-__all__ = ["MAGIC", "block_principals", "generate_block_keys", "Signer", "Verifier", "SignedTransport",
+__all__ = ["MAGIC", "block_principals", "key_file", "generate_block_keys", "Signer", "Verifier", "SignedTransport",
            "BusRefusal", "load_signer", "load_verifier", "PUBLIC_FILE"]
 
 MAGIC = b"HS1"
@@ -51,7 +51,7 @@ def block_principals(actors: list[str], operators: bool = True) -> list[str]:
     return out
 
 
-def _key_file(folder: Path, principal: str) -> Path:
+def key_file(folder: Path, principal: str) -> Path:
     return Path(folder) / (principal.replace(":", "-") + ".key")
 
 
@@ -63,7 +63,7 @@ def generate_block_keys(folder: Path, principals: list[str]) -> Path:
     public = {}
     for p in principals:
         key = Ed25519PrivateKey.generate()
-        fd = os.open(_key_file(folder, p), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        fd = os.open(key_file(folder, p), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(key.private_bytes_raw().hex())
         public[p] = key.public_key().public_bytes_raw().hex()
@@ -108,7 +108,7 @@ class Verifier:
 
 
 def load_signer(folder: Path, principal: str) -> Signer:
-    f = _key_file(folder, principal)
+    f = key_file(folder, principal)
     try:
         raw = bytes.fromhex(f.read_text().strip())
     except (OSError, ValueError) as exc:

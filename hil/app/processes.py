@@ -61,9 +61,9 @@ class BlockProcesses:
 
     def __init__(self, cfg: HilConfig, out: Path, frozen_config: Path, echo: Callable[[str], None] = print) -> None:
         self.cfg, self.out, self.frozen, self.echo = cfg, Path(out), Path(frozen_config), echo
-        n = cfg.block.actors
-        self.actors = [f"a{i}" for i in range(n)]
-        self.operators = [] if cfg.operator.mode == "none" else [f"op-{a}" for a in self.actors]
+        self.actors = [f"a{i}" for i in range(cfg.block.actors)]
+        self.remote = [f"r{i}" for i in range(cfg.block.remote_actors)]  # join from other hosts
+        self.operators = [] if cfg.operator.mode == "none" else [f"op-{a}" for a in self.actors + self.remote]
         names = ["learner", "launcher", "keeper", *self.actors, *self.operators]
         # A signed block is a star around the launcher's zenoh router (hil.zenoh_auth); an
         # unsigned one (no keyring) is a full peer mesh on loopback.
@@ -71,12 +71,17 @@ class BlockProcesses:
         self.endpoints = dict(zip(names, loopback_endpoints(free_ports(len(names)))))
         if self.star:
             self.endpoints = {"router": self.endpoints["launcher"]}
+        elif self.remote:
+            raise BlockError("remote actors join through the block's authenticating router: the block needs its "
+                             "keyring (hil block run sets one)")
         (self.out / "endpoints.json").write_text(json.dumps(self.endpoints, indent=1))  # who listens where
         self.keys = Keys(cfg.transport.block)
         self.procs: dict[str, _Proc] = {}
         self.args: dict[str, list[str]] = {}  # how each process was started (a restart repeats it)
         self.restart_at: dict[str, float] = {}  # dead processes waiting out their backoff
         self.restarts: dict[str, int] = {}
+        self.last_seen: dict[str, float] = {}  # remote actor → when its last heartbeat came
+        self.gone: set[str] = set()  # remote actors that never joined or left
         self.beats: dict[str, dict] = {}
         self.interrupted = False
         self.halt_reason = "complete: env-step quota reached"
@@ -89,7 +94,8 @@ class BlockProcesses:
     def __enter__(self) -> "BlockProcesses":
         ep = self.endpoints
         if self.star:
-            link_cfg = replace(self.cfg.transport, mode="router", listen=(ep["router"],), connect=())
+            extra = (self.cfg.block.router_listen,) if self.remote else ()
+            link_cfg = replace(self.cfg.transport, mode="router", listen=(ep["router"], *extra), connect=())
         else:
             link_cfg = replace(self.cfg.transport, listen=(ep["launcher"],),
                                connect=tuple(v for k, v in ep.items() if k != "launcher"))
@@ -153,19 +159,59 @@ class BlockProcesses:
             self._spawn(op, ["hil.operator.process", "--mode", cfg.operator.mode, "--actor", op[3:],
                              "--out", str(out / "operators" / op[3:])])
         self._await_beats(["keeper", *self.operators], "keeper/operators")
-        quota = -(-cfg.block.total_env_steps // len(self.actors))
+        quota = -(-cfg.block.total_env_steps // (len(self.actors) + len(self.remote)))
         for i, aid in enumerate(self.actors):
             self._spawn(aid, ["hil.actors", "--id", aid, "--out", str(out / "actors" / aid), "--steps", str(quota),
                               "--seed", str(cfg.block.seed * 1000 + i)])
+        self._invite(quota)
         self.echo(f"block {cfg.transport.block}: learner + {len(self.actors)} actors"
+                  + (f" + {len(self.remote)} joining from other hosts" if self.remote else "")
                   + (f" + {cfg.operator.mode} operator per actor" if self.operators else "")
                   + f", {cfg.block.total_env_steps} env steps on {cfg.cell.slice} ({cfg.actor.mode} mode), "
                     f"output in {out}")
+
+    def _invite(self, quota: int) -> None:
+        """A join file per remote actor (DIR/join/r<i>.json, owner-only) and the command to run."""
+        if not self.remote:
+            return
+        from hil.credentials import write_credentials
+
+        cfg, frozen = self.cfg, self.frozen.read_text()
+        self.join_t0 = time.monotonic()
+        self.echo(f"waiting for {len(self.remote)} remote actors (up to {cfg.block.join_timeout_s:.0f} s); the router "
+                  f"listens on {cfg.block.router_listen}. On each actor host, with its join file copied there:")
+        for j, rid in enumerate(self.remote):
+            path = write_credentials(self.out / "join" / f"{rid}.json", Path(cfg.transport.keyring), cfg.transport.block,
+                                     rid, quota, cfg.block.seed * 1000 + len(self.actors) + j, frozen)
+            self.echo(f"  hil actor --join {cfg.block.router_listen.replace('0.0.0.0', '<this host>')} "
+                      f"--credentials {path.name} --out runs/{rid}")
+
+    def _remote_done(self, now: float) -> bool:
+        """Every remote actor has sent its final status, left, or never joined in time."""
+        for rid in self.remote:
+            if rid in self.gone or self.beats.get(rid, {}).get("final"):
+                continue
+            seen = self.last_seen.get(rid)
+            if seen is None and now - self.join_t0 > self.cfg.block.join_timeout_s:
+                self.gone.add(rid)
+                self.echo(f"  remote actor {rid} did not join within {self.cfg.block.join_timeout_s:.0f} s: the block "
+                          f"goes on without it")
+            elif seen is not None and now - seen > self.cfg.block.remote_lost_s:
+                self.gone.add(rid)
+                self.echo(f"  remote actor {rid} left (no heartbeat for {self.cfg.block.remote_lost_s:.0f} s): the "
+                          f"block goes on without it")
+            else:
+                return False
+        return True
 
     # -- watch ----------------------------------------------------------------------------------
     def read_health(self) -> None:
         for hb in self.health.drain():
             self.beats[hb.proc] = hb.counters
+            if hb.proc in self.remote:
+                if hb.proc not in self.last_seen:
+                    self.echo(f"  remote actor {hb.proc} joined")
+                self.last_seen[hb.proc] = time.monotonic()
 
     def _dead(self, name: str) -> int | None:
         """The exit code of a process that ended when it should not have, else None: the
@@ -217,7 +263,8 @@ class BlockProcesses:
             raise BlockError(f"the learner refused all {refused} batches so far for their reward version "
                              f"(learner: {beat.get('reward_version', '?')}); actors and learner must run "
                              f"the same code and config — see {learner.log}")
-        return all(self.procs[a].popen.poll() == 0 for a in self.actors) and not self.restart_at
+        return (all(self.procs[a].popen.poll() == 0 for a in self.actors) and not self.restart_at
+                and self._remote_done(time.monotonic()))
 
     def watch(self) -> str:
         """Until every actor has finished: progress every 2 s, the keeper's halt noted. Returns the halt reason."""
@@ -238,7 +285,7 @@ class BlockProcesses:
             time.sleep(0.1)
 
     def _progress(self, now: float) -> None:
-        total = {k: sum(self.beats.get(a, {}).get(k, 0) for a in self.actors)
+        total = {k: sum(self.beats.get(a, {}).get(k, 0) for a in self.actors + self.remote)
                  for k in ("sent_transitions", "episodes", "successes")}
         lb = self.beats.get("learner", {})
         self.echo(f"  {now - self.t0:6.1f} s  steps {total['sent_transitions']:>6}/{self.cfg.block.total_env_steps}  "
@@ -263,6 +310,10 @@ class BlockProcesses:
                 self.procs[name].popen.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.procs[name].popen.terminate()
+        for rid in self.remote:  # their records stay on their hosts: the final status they sent
+            status = {**self.beats.get(rid, {}), "remote": True, "left": rid in self.gone}
+            (self.out / "actors" / rid).mkdir(parents=True, exist_ok=True)
+            (self.out / "actors" / rid / "status.json").write_text(json.dumps(status, indent=2))
         now = time.monotonic()
         self._write_status(now)
         return self.prior_wall_s + now - self.t0

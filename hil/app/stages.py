@@ -143,8 +143,8 @@ def check_feasibility(s: BlockState) -> BlockState:
 def admit_classifier(s: BlockState) -> BlockState:
     """Refuse a classifier the challenge set did not admit, before anything runs; render its cameras."""
     cfg = s.cfg
-    if cfg.block.actors < 1:
-        raise BlockError("block.actors must be at least 1")
+    if cfg.block.actors < 0 or cfg.block.remote_actors < 0 or cfg.block.actors + cfg.block.remote_actors < 1:
+        raise BlockError("a block needs at least one actor (block.actors local + block.remote_actors joined)")
     if not cfg.reward.classifier:
         return _check_reward_version(s)
     from hil.rewards.challenge import AdmissionError, admission
@@ -188,7 +188,7 @@ def freeze_config(s: BlockState) -> BlockState:
     from hil.zenoh_auth import write_users
 
     block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
-    actors = [f"a{i}" for i in range(s.cfg.block.actors)]
+    actors = [f"a{i}" for i in range(s.cfg.block.actors)] + [f"r{i}" for i in range(s.cfg.block.remote_actors)]
     principals = block_principals(actors, s.cfg.operator.mode != "none")
     keyring = generate_block_keys(s.out / "keys", principals)
     write_users(keyring, principals)  # zenoh's own authentication and ACL (hil.zenoh_auth)

@@ -21,6 +21,7 @@ _ACTOR_KEYS = {"sent_transitions": "sent_transitions", "sent_batches": "sent_bat
                "resent_batches": "resent_batches", "episodes": "episodes", "successes": "successes",
                "swapped_versions": "swapped_versions", "stale_checkpoints": "stale_checkpoints",
                "rejected": "rejected", "drained": "drained", "projection_counts": "projection_counts"}
+_EMPTY = {"swapped_versions": [], "rejected": {}, "projection_counts": {}, "drained": False}  # a left actor's gaps
 _ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "operator": ("operator", {}),
                    "operator_rejected": ("operator_rejected", {}), "human_charges_s": ("human_charges", {}),
                    "reward_version": ("reward_version", ""), "reward_events": ("reward_events", {}),
@@ -34,17 +35,23 @@ def _actors(out: Path) -> tuple[dict, list, list]:
     actors, episodes, resets = {}, [], []
     for status_file in sorted((out / "actors").glob("*/status.json")):
         st = json.loads(status_file.read_text())
-        steps, partial, eps, closed = _episode_counts(status_file.parent / "episodes")
-        row = {k: st[src] for k, src in _ACTOR_KEYS.items()}
+        if st.get("remote"):  # its records stay on its host: the counts it sent in its final status
+            rec = st.get("records") or {"steps": st.get("sent_transitions", 0), "partial_steps": 0,
+                                        "episodes": st.get("episodes", 0), "closed": st.get("episodes", 0)}
+            steps, partial, eps, closed = rec["steps"], rec["partial_steps"], rec["episodes"], rec["closed"]
+        else:
+            steps, partial, eps, closed = _episode_counts(status_file.parent / "episodes")
+        row = {k: st.get(src, _EMPTY.get(k, 0)) for k, src in _ACTOR_KEYS.items()}
         # An episode cut short by a killed actor was never sent (its transitions wait for the
         # episode's end): it is kept, readable, and counted apart.
         row.update(mcap_steps=steps, mcap_episodes=eps, mcap_closed=closed, mcap_partial_steps=partial,
-                   incarnations=st.get("incarnations", 1))
+                   incarnations=st.get("incarnations", 1), remote=bool(st.get("remote")),
+                   left=bool(st.get("left")), records_verified=not st.get("remote") or "records" in st)
         row.update({k: st.get(src, default) for k, (src, default) in _ACTOR_OPTIONAL.items()})
         actors[status_file.parent.name] = row
         resets.extend(st.get("resets", []))
         for (so_far, takeovers, op_steps, length), (_, success) in zip(st.get("interventions", []),
-                                                                         st["episode_success"]):
+                                                                         st.get("episode_success", [])):
             episodes.append((so_far, takeovers, op_steps, length, success))
     return actors, episodes, resets
 
