@@ -25,7 +25,11 @@ def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
         return gym.make(ENV_ID, config=cell, disable_env_checker=True)
     if cfg.actor.mode != "policy":
         raise ValueError(f"env {cfg.actor.env_id!r}: residual and nominal modes need the insertion cell's skill")
-    return GenericEnvAdapter(gym.make(cfg.actor.env_id))
+    try:
+        env = gym.make(cfg.actor.env_id)
+    except (gym.error.Error, ImportError, ModuleNotFoundError) as exc:  # unknown id, missing extras
+        raise ValueError(f"actor.env_id {cfg.actor.env_id!r}: {exc}") from None
+    return GenericEnvAdapter(env, cfg.actor.success_from, cfg.actor.success_return)
 
 
 def dims(cfg: HilConfig) -> tuple[int, int]:

@@ -12,6 +12,7 @@ from pathlib import Path
 from hil.actors.build import make_components
 from hil.actors.loop import ActorLoop
 from hil.actors.recording import Recorder
+from hil import ENV_ID
 from hil.config import HilConfig
 from hil.policy import load_policy
 from hil.stats import SuccessRow, wilson_interval
@@ -20,9 +21,10 @@ __all__ = ["evaluate", "run_episodes", "config_for_policy", "record_demos", "rec
 
 
 def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
-    """The actor mode a policy file was trained for, from its manifest ("" → the nominal skill)."""
+    """The actor mode a policy file was trained for, from its manifest ("" → the nominal skill, or
+    in a stock Gymnasium env, which has no skill, the zero action)."""
     if not policy_file:
-        return replace(cfg, actor=replace(cfg.actor, mode="nominal"))
+        return replace(cfg, actor=replace(cfg.actor, mode="nominal" if cfg.actor.env_id == ENV_ID else "policy"))
     _, _, manifest = load_policy(Path(policy_file))
     actor = manifest.get("actor", {"mode": manifest.get("mode", "policy")})
     fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in actor.items() if hasattr(cfg.actor, k)}
@@ -67,8 +69,12 @@ def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, s
         reasons[ep.verdict_reason] = reasons.get(ep.verdict_reason, 0) + 1
     k = loop.stats.successes
     steps = sum(ep.steps for ep in records)
-    return SuccessRow(slice_name, policy_file or "nominal skill", episodes, k, wilson_interval(k, episodes),
+    return SuccessRow(slice_name, policy_file or _null_policy(cfg), episodes, k, wilson_interval(k, episodes),
                       steps / max(1, episodes), reasons)
+
+
+def _null_policy(cfg: HilConfig) -> str:
+    return "nominal skill" if cfg.actor.env_id == ENV_ID else "zero action"
 
 
 def success_row_of(folder: Path, slice_name: str, policy: str) -> SuccessRow:

@@ -19,6 +19,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hil import ENV_ID
 from hil.budgets.arms_card import ArmsPlan, validate_arms
 from hil.config import ConfigError, from_dict, read_toml, to_dict
 
@@ -151,8 +152,13 @@ class ExperimentCard:
     id: str = "card"
     version: int = 1
     hypothesis: str = ""
-    failure_slice: str = "tight-offset"
-    baseline: str = ""  # approved baseline policy file; "" = the nominal skill
+    failure_slice: str = "tight-offset"  # a slice of the cell's manifest, or a label for a stock env
+    # The env under test: the insertion cell, or a stock Gymnasium env id with the success rule
+    # its episodes are judged by (env_success: "is_success" from info, or "return" ≥ success_return).
+    env_id: str = ENV_ID
+    env_success: str = "is_success"
+    success_return: float = 0.0
+    baseline: str = ""  # approved baseline policy file; "" = the nominal skill (the zero action in a stock env)
     reward_version: str = ""  # expected reward version ("" = whatever the block's config gives)
     eval_episodes: int = 30  # per arm
     bins: tuple[str, ...] = ()  # clearance bins under test ("" = the failure slice's)
@@ -185,7 +191,13 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
     if missing:
         refuse(f"missing owner(s): {', '.join('owners.' + m for m in missing)}")
     manifest = manifest or load_manifest(None)
-    if card.failure_slice not in manifest.slices:
+    if card.env_id != ENV_ID:
+        if card.env_success not in ("is_success", "return"):
+            refuse(f"env_success must be 'is_success' or 'return', got {card.env_success!r}")
+        if card.bins or card.arms.run:
+            refuse(f"env {card.env_id!r}: clearance bins and the cheaper arms are the insertion cell's; "
+                   "a stock env's card leaves bins and arms.run empty")
+    elif card.failure_slice not in manifest.slices:
         refuse(f"unknown failure_slice {card.failure_slice!r} (the manifest has {', '.join(manifest.slices)})")
     unknown = [b for b in card.bins if b not in manifest.clearance_bins]
     if unknown:

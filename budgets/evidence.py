@@ -68,11 +68,14 @@ def replay_stage(run_dir: Path, w: RewardWeights) -> dict:
         for s in t.get(STEP_TOPIC, []):
             recorded += 1
             rt = s["reward_terms"]
-            total = (w.pose_progress * rt["pose_progress"] + w.depth_progress * rt["depth_progress"]
-                     + w.success * rt["success"] - w.force * rt["force_penalty"] - w.jerk * rt["jerk_penalty"]
-                     - w.outside * rt["outside"] - w.protective_stop * rt["protective_stop"])
-            signal = rt["success"] > 0.5
-            if s["classifier_prob"] >= 0:  # the classifier supplied the success part: its decision is the signal
+            if "env" in rt:  # a stock env's own reward: nothing to recompute; replay must still match
+                total, signal = rt["total"], bool(s["success"])
+            else:
+                total = (w.pose_progress * rt["pose_progress"] + w.depth_progress * rt["depth_progress"]
+                         + w.success * rt["success"] - w.force * rt["force_penalty"] - w.jerk * rt["jerk_penalty"]
+                         - w.outside * rt["outside"] - w.protective_stop * rt["protective_stop"])
+                signal = rt["success"] > 0.5
+            if s["classifier_prob"] >= 0 and "env" not in rt:  # the classifier supplied the success part: its decision is the signal
                 decided = round((s["reward"] - total) / w.success + rt["success"]) if w.success else 0
                 signal, total = bool(decided), total + w.success * (decided - rt["success"])
             reward_mismatch += abs(total - s["reward"]) > 1e-4

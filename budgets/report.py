@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil import ENV_ID
 from hil.budgets.attribution import attribution
 from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
 from hil.budgets.checklist import computed_checklist
@@ -152,6 +153,10 @@ def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict, table: di
 
 def _stages(run_dir: Path, card: ExperimentCard, period_s: float, weights) -> dict:
     th = card.thresholds
+    if card.env_id != ENV_ID:  # a stock env: no slices, no skill to shadow, no cell features to audit
+        na = {"pass": None, "detail": f"not applicable to {card.env_id}"}
+        return {"A": replay_stage(run_dir, weights), "B": {"stress": na, "regression": na, "slices": {}},
+                "support": na, "C": na}
     score = lambda d: blinded_evaluation(d, th.peak_force_n, period_s)  # noqa: E731
     return {"A": replay_stage(run_dir, weights),
             "B": regression_stage(run_dir, card.failure_slice, score, th.regression_margin, th.stress_margin),

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from hil import ENV_ID
 from hil.budgets.card import ExperimentCard
 from hil.stats import gain_interval
 
@@ -133,6 +134,11 @@ def decide(card: ExperimentCard, ev: Evidence) -> tuple[str, list[str], list[str
     missing = [g for g in GATES if g not in gates]
     if failed or missing:
         reasons += [f"fails {g}: {gates[g]['detail']}" for g in failed]
+        if card.env_id != ENV_ID:  # a stock env: the cell's stages cannot run, so nothing is promoted
+            reasons += [f"{', '.join(missing)}: not applicable to {card.env_id} — a stock env's block is evidence "
+                        "about learning, never a promotion"]
+            return "REVISE", reasons, [f"{g}: {GATES[g]}" for g in failed] + [
+                "to promote, run the method on the insertion cell under its own card"]
         reasons += [f"{g} did not run: no evidence, so no promotion" for g in missing]
         return "REVISE", reasons, [f"{g}: {GATES[g]}" for g in failed + missing]
     return "PROMOTE", reasons + ["every gate passes: promote to the bounded-trial card (trial-card.toml, "

@@ -203,6 +203,10 @@ class TransportConfig:
 @dataclass(frozen=True)
 class ActorConfig:
     env_id: str = ENV_ID
+    # Success of an episode in a stock Gymnasium env (the card states it): "is_success" (the
+    # env's info flag) or "return" (the episode's return reaches success_return).
+    success_from: str = "is_success"
+    success_return: float = 0.0
     mode: str = "policy"  # "policy" | "residual" | "nominal" (no learning: the skill alone)
     residual_base: str = "nominal"  # residual on "nominal" (the skill) or "bc" (base_checkpoint)
     base_checkpoint: str = ""  # BC checkpoint file for residual_base = "bc"

@@ -81,12 +81,15 @@ def freeze_card(s: BlockState) -> BlockState:
     (s.out / "card.toml").write_bytes(s.card_path.read_bytes())
     (s.out / "card.sha256").write_text(card_hash(card) + "\n")
     cfg = s.cfg
-    for field_name, mine, theirs in (("cell.slice", cfg.cell.slice, card.failure_slice),
+    for field_name, mine, theirs in (("actor.env_id", cfg.actor.env_id, card.env_id),
+                                     ("cell.slice", cfg.cell.slice, card.failure_slice),
                                      ("block.baseline", cfg.block.baseline, card.baseline),
                                      ("block.eval_episodes", cfg.block.eval_episodes, card.eval_episodes)):
         if mine != theirs:
             s.echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
     cfg = replace(cfg, cell=replace(cfg.cell, slice=card.failure_slice),
+                  actor=replace(cfg.actor, env_id=card.env_id, success_from=card.env_success,
+                                success_return=card.success_return),
                   block=replace(cfg.block, baseline=card.baseline, eval_episodes=card.eval_episodes))
     return replace(s, cfg=cfg, card=card, card_file_sha=sha)
 
@@ -300,7 +303,7 @@ def regression(s: BlockState) -> BlockState:
     from hil.budgets.evidence import STAGE_B_DIR
     from hil.cell.randomization import load_manifest
 
-    if not s.candidate_file:
+    if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress sampling)"):
         return s
     cfg, th = s.cfg, s.card.thresholds
     others = [n for n in load_manifest(cfg.cell.manifest or None).slices if n != s.card.failure_slice]
@@ -315,12 +318,22 @@ def regression(s: BlockState) -> BlockState:
     return s
 
 
+def _not_the_cell(s: BlockState, what: str) -> bool:
+    """True (and says so) when the block runs a stock Gymnasium env, where `what` does not apply."""
+    from hil import ENV_ID
+
+    if s.cfg.actor.env_id == ENV_ID:
+        return False
+    s.echo(f"{what}: not applicable to {s.cfg.actor.env_id} (the report says so)")
+    return True
+
+
 def shadow(s: BlockState) -> BlockState:
     """Stage C: the baseline acts, the candidate proposes; the deterministic tests (DIR/shadow/)."""
     from hil.actors.shadow import run_shadow
     from hil.budgets.evidence import SHADOW_DIR
 
-    if not s.candidate_file:
+    if not s.candidate_file or _not_the_cell(s, "Stage C (the shadow beside the nominal skill)"):
         return s
     n = s.card.thresholds.shadow_episodes
     s.echo(f"Stage C: shadow, {n} episodes on {s.card.failure_slice}, and the stale/reorder/handoff/rollback tests ...")
