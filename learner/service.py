@@ -80,7 +80,8 @@ class LearnerService:
     # -- resume ------------------------------------------------------------------------------
     def _resume(self) -> None:
         states = sorted(self.ckpt_dir.glob("state-*.safetensors"))
-        if not states:
+        if not states:  # a first start, or a predecessor killed before its first state: nothing it
+            self._set_aside_orphans()  # wrote was published (publishing comes after the state)
             return
         data = states[-1].read_bytes()
         tensors = stnp.load(data)
