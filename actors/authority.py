@@ -48,6 +48,7 @@ class AuthorityGate:
         self._action: np.ndarray | None = None
         self._action_stamp = 0.0
         self._recovered = False
+        self._silent = 0  # steps in a row the holding operator sent no fresh command
         self._takeover_step = 0
         self._records: list[AuthorityEvent | HumanCharge] = []
         self.episode, self.step, self.cell_time_s = 0, 0, 0.0
@@ -86,13 +87,20 @@ class AuthorityGate:
         return True
 
     def command(self) -> tuple[str, np.ndarray | None]:
-        """("estop", None) | ("operator", action (4,)) | ("policy", None) for this step."""
+        """("estop", None) | ("operator", action (4,)) | ("hold", None) | ("policy", None) for this step.
+        "hold": the operator holds authority but sent no fresh command — the cell holds still,
+        and after `silent_hold_steps` such steps in a row the takeover ends (operator silent)."""
         if self.estop:
             return "estop", None
         if self.holder == "operator":
             if self._action is None or self.clock() - self._action_stamp > self.cfg.deadline_s:
                 self.counts["operator_hold_steps"] += 1
-                return "operator", np.zeros(4, np.float32)  # no fresh command: hold (never the policy's)
+                self._silent += 1
+                if self._silent >= self.cfg.silent_hold_steps:
+                    self.counts["silent_releases"] += 1
+                    self._release(f"operator silent for {self._silent} steps")
+                return "hold", None  # never the policy's action, never a replay label
+            self._silent = 0
             if not self._recovered:
                 self._recovered = True
                 self._event("human_recovery", self._role, self._sender, -1, self._action_stamp, "first operator action sent")
@@ -161,7 +169,7 @@ class AuthorityGate:
                 return False
             self._event("intervention_request", msg.role, msg.sender, msg.seq, msg.stamp)
             self.holder, self._sender, self._role = "operator", msg.sender, msg.role
-            self._action, self._recovered, self._takeover_step = None, False, self.step
+            self._action, self._recovered, self._takeover_step, self._silent = None, False, self.step, 0
             self.counts["takeovers"] += 1
             self._event("controller_acceptance", "actor", self.id, -1, self.clock(), "operator holds authority")
             # The actor computes a policy proposal only inside the step, so at most the one

@@ -54,7 +54,7 @@ class LearnerLink(ActorHook):
 
     def after(self, step: StepDone) -> StepDone:
         self.version = step.checkpoint_version
-        if step.authority != "estop":  # E-stop steps are nobody's action: kept out of replay
+        if step.authority not in ("estop", "hold"):  # nobody's action: kept out of replay
             self.buffer.append((step.pobs, step.policy_action, step.reward, step.next_pobs, step.terminated,
                                 step.truncated or step.quota_hit, step.authority == "operator", step.success,
                                 step.episode, step.t))

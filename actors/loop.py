@@ -27,7 +27,7 @@ from hil.actors.slot import PolicySlot
 from hil.cell.protocol import safety_cell_of
 from hil.config import ActorConfig
 from hil.records import EpisodeRecord
-from hil.residual import alpha_at, residual_equivalent
+from hil.residual import alpha_at, compose_residual, residual_equivalent
 from hil.safety import SafetyLayer
 
 __all__ = ["ActorLoop", "ActorStats", "EpisodeCounts", "NextFeatures"]
@@ -43,6 +43,9 @@ class ActorStats:
     episode_success: list[tuple[int, bool]] = field(default_factory=list)  # (steps so far, success)
     # (steps so far, takeovers, intervention steps, episode length) per episode
     interventions: list[tuple[int, int, int, int]] = field(default_factory=list)
+    intervention_labels: int = 0  # operator steps in residual mode (their δa is a replay label)
+    saturated_labels: int = 0  # of those, commands outside base + α·[−1, 1]: the label is clipped
+    hold_steps: int = 0  # an operator held authority without a fresh command: the cell held still
 
 
 @dataclass
@@ -58,7 +61,7 @@ class EpisodeCounts:
             self.takeovers += self._last != "operator"
         elif authority == "estop":
             self.estop_steps += 1
-        self._last = authority
+        self._last = "operator" if authority == "hold" else authority  # a hold is inside its takeover
 
 
 class ActorLoop:
@@ -131,15 +134,22 @@ class ActorLoop:
     def _step(self, step: StepStart, pobs: np.ndarray, max_steps: int | None) -> StepDone:
         """proposal → residual composition → Π_C → env.step → hooks.after."""
         authority, base = step.authority, step.base
-        if authority == "estop":
-            self.cell.protective_stop("E-stop (operator)")
+        if authority in ("estop", "hold"):  # nobody's action: the cell holds still
+            if authority == "estop":
+                self.cell.protective_stop("E-stop (operator)")
             policy_action = np.zeros(self.safety.act_dim, np.float32)
             proposal = np.zeros(4, np.float32)
         elif authority == "operator":
             proposal = step.operator_action
-            policy_action = (residual_equivalent(proposal, base.action, alpha_at(self.cfg.residual_alpha,
-                                                                                   base.phase_index))
-                             if self.residual else proposal.copy())
+            if self.residual:
+                alpha = alpha_at(self.cfg.residual_alpha, base.phase_index)
+                policy_action = residual_equivalent(proposal, base.action, alpha)
+                # A label the residual cannot express: its composition differs from what was sent.
+                self.stats.intervention_labels += 1
+                self.stats.saturated_labels += bool(np.any(np.abs(
+                    compose_residual(base.action, policy_action, alpha) - proposal) > 1e-4))
+            else:
+                policy_action = proposal.copy()
         else:
             policy_action = self._policy_action(pobs)
             proposal = compose(self.cfg.mode, base, policy_action, self.cfg.residual_alpha)
@@ -149,10 +159,12 @@ class ActorLoop:
         obs2, reward, terminated, truncated, info = self.env.step(projection.sent.astype(np.float32))
         t = step.t + 1
         quota_hit = max_steps is not None and self.stats.steps + 1 >= max_steps
-        if authority != "estop":  # E-stop steps are nobody's action: kept out of replay and the quota
-            self.stats.steps += 1
-        else:
+        if authority == "estop":  # E-stop and hold steps are nobody's action: kept out of replay and the quota
             self.stats.estop_steps += 1
+        elif authority == "hold":
+            self.stats.hold_steps += 1
+        else:
+            self.stats.steps += 1
         done = StepDone(step.episode, t, authority, step.state, base, pobs, policy_action, proposal, projection,
                         obs2, float(reward), bool(terminated), bool(truncated), info["record"],
                         bool(info["is_success"]), self.slot.version, t * self._control_period,
@@ -196,6 +208,7 @@ class ActorLoop:
             "projection_counts": dict(self.safety.counts),
             "estop_steps": self.stats.estop_steps, "quarantined_steps": 0, "operator": {}, "operator_rejected": {},
             "reward_version": self.reward_version, "reward_events": {}, "metered_ticks": 0, "keeper_wait_s": 0.0,
+            "hold_steps": self.stats.hold_steps, "intervention_labels": self.stats.intervention_labels, "saturated_labels": self.stats.saturated_labels,
             "keeper_resent": 0, "keeper_resynced": 0, "classifier_disagreement": 0, "classifier_steps": 0,
         }
 

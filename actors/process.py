@@ -67,7 +67,8 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
         gate = AuthorityGate(actor_id, cfg.operator)
         transport.subscribe(keys.operator(actor_id), gate.inbox)
         hooks.append(OperatorLink(actor_id, gate, cfg.operator, transport, keys, events, cell, period,
-                                  halted=loop.halt_requested, service=link.service))
+                                  halted=loop.halt_requested, service=link.service,
+                                  residual_alpha=cfg.actor.residual_alpha if cfg.actor.mode == "residual" else ()))
     if cell is not None:
         hooks.append(ResetSide(actor_id, cfg, env, cell, events, transport, keys, seed))
     if cfg.reward.classifier:

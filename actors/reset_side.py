@@ -58,7 +58,7 @@ class ResetSide(ActorHook):
         return replace(start, obs=obs)
 
     def before(self, step: StepStart) -> StepStart:
-        self.authorize(step.authority, step.authority == "operator", step.authority == "estop",
+        self.authorize(step.authority, step.authority in ("operator", "hold"), step.authority == "estop",
                        step.t / self.cfg.cell.control_hz)
         self.faults.before_step(step.t, self.cell)
         return step
@@ -80,7 +80,7 @@ class ResetSide(ActorHook):
         self.fsm.set_estop(estop)
         if not estop:
             self.fsm.set_operator(operator_holds)
-            self.fsm.check(authority)
+            self.fsm.check("operator" if authority == "hold" else authority)  # a hold is its operator's step
 
     def after_step(self, t: int, obs: dict) -> tuple[dict, bool]:
         """(observation as the actor sees it, fault detected: end the episode now)."""

@@ -22,6 +22,7 @@ from hil.cell.protocol import Cell
 from hil.config import OperatorConfig
 from hil.keys import Keys
 from hil.messages import ActorState
+from hil.residual import alpha_at
 
 __all__ = ["OperatorLink"]
 
@@ -31,10 +32,12 @@ class OperatorLink(ActorHook):
 
     def __init__(self, actor_id: str, gate: AuthorityGate, cfg: OperatorConfig, transport, keys: Keys,
                  events: Events, cell: Cell | None, period_s: float, halted: Callable[[], bool] = lambda: False,
-                 clock: Callable[[], float] = time.monotonic, service: Callable[[], None] = lambda: None) -> None:
+                 clock: Callable[[], float] = time.monotonic, service: Callable[[], None] = lambda: None,
+                 residual_alpha: tuple[float, ...] = ()) -> None:
         self.id, self.gate, self.cfg, self.transport, self.keys = actor_id, gate, cfg, transport, keys
         self.events, self.cell, self.period_s, self.halted, self.clock = events, cell, period_s, halted, clock
         self.service = service  # keeps acks and heartbeats flowing while the E-stop holds
+        self.residual_alpha = residual_alpha  # the actor's α by phase in residual mode, () otherwise
 
     # -- as an actor hook -----------------------------------------------------------------------
     def begin(self, start: EpisodeStart) -> EpisodeStart:
@@ -59,10 +62,12 @@ class OperatorLink(ActorHook):
         """Show the operator this state, take its messages at the step boundary, say who acts."""
         gate, t = self.gate, step.t
         gate.at(step.episode, t, t * self.period_s)
-        self._publish_state(step.episode, t, step.state, step.base.phase, step.frames)
+        alpha = (alpha_at(self.residual_alpha, step.base.phase_index) if self.residual_alpha else -1.0)
+        show = lambda: self._publish_state(step.episode, t, step.state, step.base.phase, step.frames,  # noqa: E731
+                                           step.base.action, alpha)
+        show()
         if self.cfg.lockstep:
-            gate.wait_reply(t, self.cfg.reply_timeout_s,
-                            lambda: self._publish_state(step.episode, t, step.state, step.base.phase, step.frames))
+            gate.wait_reply(t, self.cfg.reply_timeout_s, show)
         else:
             # Realtime: wait for the tick, but a takeover or E-stop preempts the wait, so the
             # operator's first command goes out without waiting out the policy's period.
@@ -77,12 +82,12 @@ class OperatorLink(ActorHook):
         return authority, action
 
     def _publish_state(self, episode: int, t: int, state: np.ndarray, phase: str,
-                       frames: dict[str, np.ndarray]) -> None:
+                       frames: dict[str, np.ndarray], base_action=(0.0, 0.0, 0.0, 0.0), alpha: float = -1.0) -> None:
         gate = self.gate
         true_state = self.cell.true_state() if self.cell is not None else state
         authority = "estop" if gate.estop else gate.holder
         msg = ActorState(self.id, episode, t, phase, authority, gate.estop, wrist_force_n(state), time.time(),
-                         state, true_state, frames)
+                         state, true_state, frames, tuple(float(v) for v in base_action), float(alpha))
         self.transport.publish(self.keys.state(self.id), msg.to_bytes())
 
     def _wait_estop_clear(self, episode: int) -> bool:

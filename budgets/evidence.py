@@ -83,7 +83,7 @@ def replay_stage(run_dir: Path, w: RewardWeights) -> dict:
             confusion[key] += 1
             by_phase.setdefault(s["phase"], Counter())[signal != s["success"]] += 1
             got = replay.get((s["actor"], s["episode"], s["step"]))
-            if s["authority"] == "estop":
+            if s["authority"] in ("estop", "hold"):
                 estop_in_replay += got is not None
             elif ep.get("quarantined"):
                 quarantined_in_replay += got is not None

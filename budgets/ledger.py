@@ -41,9 +41,11 @@ class Costs:
 
 
 def block_costs(human_s_by_role: dict[str, float], supervised: bool, train_steps: int, period_s: float,
-                reset_minutes: float, impulse_ns: float, replaced_parts: int, compute_min: float = 0.0) -> Costs:
-    """Costs from the block's records: human seconds by role, the training steps (cell time)."""
-    shift_min = train_steps * period_s / 60.0 if supervised else 0.0
+                reset_minutes: float, impulse_ns: float, replaced_parts: int, compute_min: float = 0.0,
+                rest_min: float = 0.0) -> Costs:
+    """Costs from the block's records: human seconds by role, the training steps (cell time);
+    a supervising person's rests (`rest_min`, fatigue) are paid as part of the shift."""
+    shift_min = train_steps * period_s / 60.0 + rest_min if supervised else 0.0
     by_role = minutes_by_budget_role(human_s_by_role)  # the reset role is C_reset's, not counted here
     correction_min = by_role["correction"]
     if supervised:  # corrections happen inside the shift the supervisor is already paid for

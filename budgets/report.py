@@ -109,8 +109,8 @@ def versions() -> dict[str, str]:
 def _human(summary: dict, card: ExperimentCard, supervised: bool, train_steps: int, period_s: float) -> tuple:
     """Human seconds by charged role (supervision as the whole shift), and used/limit per budgeted role."""
     human = dict(summary.get("human_time_s", {}))
-    if supervised:
-        human["supervision"] = train_steps * period_s  # a person watches the whole shift
+    if supervised:  # a person watches the whole shift, and rests on it (fatigue)
+        human["supervision"] = train_steps * period_s + summary.get("interventions", {}).get("fatigue_rest_s", 0.0)
     used = minutes_by_budget_role(human)
     budget = {r: {"used": used[r], "limit": getattr(card.budget.human_by_role, r)} for r in used}
     return human, budget
@@ -195,7 +195,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
             if base and cfg is not None else None)
     costs = block_costs(summary.get("human_time_s", {}), supervised, train["env_steps"], period_s,
                         resets["reset_minutes"], train["force_impulse_ns"], resets["replaced_parts"],
-                        compute_min=float(summary.get("wall_clock_s") or 0.0) / 60.0)
+                        compute_min=float(summary.get("wall_clock_s") or 0.0) / 60.0,
+                        rest_min=float(iv.get("fatigue_rest_s", 0.0)) / 60.0)
     ledger = delta_v(card, base, cand, costs) if base and cand else None
     table = attribution(card, run_dir, arms, base, costs if cand else None,
                         {"env_steps": train["env_steps"], "interventions_used": iv["intervention_steps"],
@@ -208,6 +209,12 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     gates = _gates(card, base, cand, stages, table) if base and cand else {}
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
     verdict, reasons, changes = decide(card, evidence)
+    trend = iv.get("trend") or {}
+    if iv.get("takeovers") and trend.get("direction") in ("flat", "rising"):
+        lo, hi = trend["ci95"]
+        reasons = [*reasons, f"interventions do not fall over the block ({trend['direction']}: slope "
+                             f"{trend['slope']:+.3f} [{lo:+.3f}, {hi:+.3f}] per block): the supervisor's help did not "
+                             "taper as the hypothesis expects"]
     gain = None
     if base and cand:
         lo, hi = gain_interval(cand["successes"], cand["episodes"], base["successes"], base["episodes"])

@@ -154,6 +154,14 @@ def _ledger(r: dict) -> list[str]:
     return lines
 
 
+def _trend(iv: dict) -> str:
+    tr = iv.get("trend") or {}
+    if tr.get("slope") is None:
+        return f"Trend: {tr.get('direction', 'not measured')}."
+    return (f"Trend over the block: **{tr['direction']}**, slope {tr['slope']:+.3f} per block "
+            f"[{tr['ci95'][0]:+.3f}, {tr['ci95'][1]:+.3f}] (the card expects interventions to fall).")
+
+
 def _restarts(r: dict) -> str:
     rs = r.get("restarts") or {}
     if not rs.get("count"):
@@ -190,7 +198,12 @@ def report_markdown(r: dict, plots: list[str]) -> str:
     if iv.get("takeovers"):
         lines += ["", "## Interventions", "",
                   f"{iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps (rate {iv['rate']:.3f}); "
-                  f"the learner replays them from {intervention_routing(iv)} (`learner.interventions_to_demo`).", "",
+                  f"the learner replays them from {intervention_routing(iv)} (`learner.interventions_to_demo`). "
+                  f"{_trend(iv)} Saturated labels (commands the residual cannot express): "
+                  f"{iv.get('saturated_labels', 0)} of {iv.get('labels', 0)} ({iv.get('saturated_fraction', 0.0):.1%})"
+                  + (f"; supervisor `{iv['supervisor']}`" if iv.get("supervisor") else "")
+                  + (f"; its rests (fatigue) {iv['fatigue_rest_s'] / 60:.0f} min, charged as supervision"
+                     if iv.get("fatigue_rest_s") else "") + ".", "",
                   "| steps up to | episodes | takeovers / episode | intervention rate | success (supervised) |",
                   "|---|---|---|---|---|"]
         lines += [f"| {x['steps_upto']} | {x['episodes']} | {x['takeovers_per_episode']:.2f} | {x['rate']:.3f} | "

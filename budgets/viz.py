@@ -18,7 +18,7 @@ from hil.records import CAMERA_TOPIC, EPISODE_TOPIC, STEP_TOPIC, read_topics
 
 __all__ = ["write_rerun"]
 
-_AUTHORITY = {"policy": 0.0, "operator": 1.0, "estop": 2.0}
+_AUTHORITY = {"policy": 0.0, "operator": 1.0, "hold": 1.5, "estop": 2.0}
 
 
 def write_rerun(run_dir: Path, target: str, max_episodes: int = 400) -> str:

@@ -295,17 +295,52 @@ class BlockConfig:
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """Thresholds of the scripted supervisor, which watches what a person at the cell sees
-    (the true fixture frame) and corrects with the nominal skill driven from it."""
+    """The scripted supervisor. preset "person" (the default) models a person at the cell
+    (`hil.operator.person`); preset "oracle" is the first wave's supervisor, kept for
+    comparison: it watches the true fixture frame and corrects with the nominal skill.
+    Step counts are control steps (0.1 s at 10 Hz)."""
 
+    preset: str = "person"  # "person" | "oracle"
     near_contact_m: float = 0.004  # peg tip this close above the fixture top counts as "near contact"
-    misalign_m: float = 0.003  # gross lateral error (true frame) near contact: beyond the chamfer
-    force_spike_n: float = 35.0  # wrist force that triggers a takeover
-    stall_steps: int = 10  # no depth progress for this many steps near contact is a stall
+    misalign_m: float = 0.003  # gross lateral error near contact: beyond the chamfer
+    force_spike_n: float = 35.0  # wrist force that triggers a takeover (a safety trigger: no patience)
+    stall_steps: int = 10  # no depth progress for this many steps near contact is a stall (person: 40)
     stall_progress_m: float = 0.0005
-    handback_depth_m: float = 0.004  # hand back once the peg is this deep in the hole
+    handback_depth_m: float = 0.004  # oracle: hand back once the peg is this deep in the hole
     max_takeover_steps: int = 35  # hand back anyway after this long
     max_takeovers_per_episode: int = 1
+    # -- the person --
+    reaction_steps_mean: float = 3.0  # noticing → first command: lognormal, mean 0.3 s (human simple RT)
+    reaction_steps_sd: float = 1.0
+    attention: float = 0.85  # chance that a non-safety event is noticed while it lasts, per episode
+    perception_sd_m: float = 0.001  # a person sees the hole to about a millimetre (per takeover)
+    # The policy explores this long in the phases where it can act (α > 0) before any
+    # correction but a safety one: 1 s of an 8 s episode (HIL-SERL waits 20–30 steps of longer ones).
+    patience_steps: int = 10
+    person_stall_steps: int = 20  # the skill's spiral search gets this long before a stall counts
+    engage_depth_m: float = 0.001  # hand back once the peg is this far into the chamfer
+    correction_steps: int = 10  # a correction is short: hand back after this many steps anyway
+    correction_gain: float = 0.6  # of the perceived lateral error closed per step
+    trust_window: int = 10  # episodes over which the person judges the policy's recent success
+    trust_success: float = 0.9  # recent success at which corrections stop (safety ones stay)
+    min_willingness: float = 0.0
+    fatigue_per_hour: float = 0.25  # reaction time grows, attention falls by this fraction per shift hour
+    rest_every_min: float = 50.0  # a supervisor rests rest_min after this long on shift (charged)
+    rest_min: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.preset not in ("person", "oracle"):
+            raise ConfigError(f"operator.supervisor.preset must be 'person' or 'oracle', got {self.preset!r}")
+        checks = {"reaction_steps_mean": self.reaction_steps_mean >= 0, "reaction_steps_sd": self.reaction_steps_sd >= 0,
+                  "attention": 0.0 <= self.attention <= 1.0, "perception_sd_m": self.perception_sd_m >= 0,
+                  "patience_steps": self.patience_steps >= 0, "correction_steps": self.correction_steps >= 1,
+                  "trust_window": self.trust_window >= 1, "trust_success": 0.0 < self.trust_success <= 1.0,
+                  "min_willingness": 0.0 <= self.min_willingness <= 1.0, "fatigue_per_hour": self.fatigue_per_hour >= 0,
+                  "rest_every_min": self.rest_every_min > 0, "rest_min": self.rest_min >= 0,
+                  "correction_gain": 0.0 < self.correction_gain <= 1.0, "engage_depth_m": self.engage_depth_m >= 0}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError("operator.supervisor: out of range: " + ", ".join(f"{k} = {getattr(self, k)}" for k in bad))
 
 
 @dataclass(frozen=True)
@@ -322,6 +357,10 @@ class OperatorConfig:
     lockstep: bool = True
     reply_timeout_s: float = 2.0  # lockstep: give up waiting for a reply after this long
     deadline_s: float = 0.25  # operator messages older than this (wall clock) are stale
+    # An operator holding authority that sends no fresh command leaves the cell in a safe hold
+    # (zero motion, nobody's action: kept out of replay); after this many such steps the
+    # takeover ends ("operator silent") and the policy acts again.
+    silent_hold_steps: int = 10
     teleop_speed: float = 0.5  # normalized action per held key
     window: bool = True  # teleop: show the pygame window (SDL's dummy driver when headless)
     takeover_overhead_s: float = 3.0  # human cell time per takeover beyond its duration
@@ -403,6 +442,12 @@ class HilConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     resets: ResetConfig = field(default_factory=ResetConfig)
+
+    def __post_init__(self) -> None:
+        sup = self.operator.supervisor
+        if sup.patience_steps >= self.cell.max_episode_steps:
+            raise ConfigError(f"operator.supervisor.patience_steps = {sup.patience_steps} is not shorter than an "
+                              f"episode (cell.max_episode_steps = {self.cell.max_episode_steps})")
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:

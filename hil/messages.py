@@ -12,6 +12,7 @@ actor (`hil.actors.authority`); decoding only checks that a payload is well form
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +21,7 @@ import numpy as np
 from hil.cell.layout import STATE_DIM
 from hil.codec import CodecError, MessageSpec, TensorSpec, decode, encode
 
-__all__ = ["TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "KeeperAck", "Halt",
+__all__ = ["first_seq", "TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "KeeperAck", "Halt",
            "transition_spec", "MAX_BATCH", "KINDS", "ROLES", "ALLOWED_ROLES", "OperatorMessage", "ActorState"]
 
 MAX_BATCH = 4096
@@ -217,6 +218,13 @@ class Halt:
 
 # watch: "I have seen state `reply_to` and have nothing to do" (lets a lockstep actor go on).
 KINDS = ("watch", "takeover", "action", "handback", "label", "estop", "estop_clear")
+
+
+def first_seq() -> int:
+    """Where an operator's message numbers start: microseconds since the epoch, so that a
+    restarted operator's numbers lie after its predecessor's (the actor refuses any number
+    not above the last it took from that sender)."""
+    return time.time_ns() // 1000
 ROLES = ("dataset_source", "reward_labeler", "supervisor", "intervention_actor", "safety_operator")
 # Which roles may send which kind. E-stop is anyone's; only the safety operator clears it.
 ALLOWED_ROLES: dict[str, frozenset[str]] = {
@@ -306,11 +314,17 @@ class ActorState:
     state: np.ndarray
     true_state: np.ndarray
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera → (H, W, 3) uint8, when the cell has cameras
+    # The action interface a correction goes through: the base action of this step (4,) and
+    # the residual's α here (a correction base + α·δa, δa ∈ [−1, 1], is one the policy can
+    # express); alpha < 0 when the actor is not in residual mode (any action in [−1, 1]).
+    base_action: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    alpha: float = -1.0
 
     def to_bytes(self) -> bytes:
         return encode("actor_state", {"actor": self.actor, "episode": self.episode, "step": self.step,
                                       "phase": self.phase, "authority": self.authority, "estop": self.estop,
-                                      "force_n": self.force_n, "stamp": self.stamp},
+                                      "force_n": self.force_n, "stamp": self.stamp,
+                                      "base_action": [float(v) for v in self.base_action], "alpha": self.alpha},
                       {"state": self.state.astype(np.float32), "true_state": self.true_state.astype(np.float32),
                        **self.images})
 
@@ -319,6 +333,13 @@ class ActorState:
         cams = tuple(c for c in ("front", "wrist") if f'"{c}"'.encode() in payload[:4096])
         msg = decode(payload, _STATE_SPECS.get(cams, _STATE_SPECS[()]), max_bytes=1 << 20)
         m = msg.meta
+        try:
+            base = tuple(float(v) for v in m.get("base_action", (0.0,) * 4))
+            alpha = float(m.get("alpha", -1.0))
+        except (TypeError, ValueError) as exc:
+            raise CodecError("bad_meta", str(exc)) from exc
+        if len(base) != 4 or not all(math.isfinite(v) for v in (*base, alpha)):
+            raise CodecError("bad_meta", "base_action must be 4 finite numbers and alpha finite")
         return cls(str(m["actor"]), int(m["episode"]), int(m["step"]), str(m["phase"]), str(m["authority"]),
                    bool(m["estop"]), float(m["force_n"]), float(m["stamp"]), msg.tensors["state"],
-                   msg.tensors["true_state"], {c: msg.tensors[c] for c in cams})
+                   msg.tensors["true_state"], {c: msg.tensors[c] for c in cams}, base, alpha)

@@ -50,7 +50,7 @@ class _Supervisor:
     def status(self) -> dict:
         out: dict = {}
         if self.brain is not None:
-            out["triggers"] = self.brain.triggers
+            out.update(self.brain.status() if hasattr(self.brain, "status") else {"triggers": self.brain.triggers})
         if self.core is not None:
             out["joystick"] = self.core.joystick_note
             out["key_events"] = self.core.key_events
@@ -60,7 +60,13 @@ class _Supervisor:
 
 def _supervisor(cfg: HilConfig, actor_id: str, mode: str, sender: str, script: str | None) -> _Supervisor:
     oc = cfg.operator
-    if mode == "scripted":
+    if mode == "scripted" and oc.supervisor.preset == "person":
+        from hil.operator.person import PersonSupervisor
+
+        seed = cfg.block.seed * 1000 + sum(map(ord, actor_id))  # one person per actor, reproducible
+        return _Supervisor(brain=PersonSupervisor(sender, oc.supervisor, cfg.cell.action, 1.0 / cfg.cell.control_hz,
+                                                  seed))
+    if mode == "scripted":  # preset "oracle": the first wave's supervisor
         from hil.operator.scripted import ScriptedSupervisor
 
         return _Supervisor(brain=ScriptedSupervisor(sender, oc.supervisor, cfg.cell.action, skill=cfg.cell.skill))

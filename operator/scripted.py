@@ -16,7 +16,7 @@ from collections.abc import Callable
 from hil.cell.layout import TCP_IN_FIXTURE
 from hil.cell.skill import NominalSkill
 from hil.config import ActionConfig, SkillConfig, SupervisorConfig
-from hil.messages import ActorState, OperatorMessage
+from hil.messages import ActorState, OperatorMessage, first_seq
 
 __all__ = ["ScriptedSupervisor"]
 
@@ -29,7 +29,7 @@ class ScriptedSupervisor:
                  clock: Callable[[], float] = time.time, skill: SkillConfig | None = None) -> None:
         self.sender, self.cfg, self.clock = sender, cfg, clock
         self.skill = NominalSkill(action or ActionConfig(), skill)
-        self.seq = 0
+        self.seq = first_seq()  # a restarted operator numbers on after its predecessor
         self.episode = -1
         self.holding = False
         self.takeovers_this_episode = 0

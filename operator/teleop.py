@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.config import OperatorConfig
-from hil.messages import ActorState, OperatorMessage
+from hil.messages import ActorState, OperatorMessage, first_seq
 
 __all__ = ["KEY_HELP", "StubScript", "StubEvent", "TeleopCore", "load_stub_script"]
 
@@ -120,7 +120,7 @@ class TeleopCore:
         self.joystick = pygame.joystick.Joystick(0) if pygame.joystick.get_count() else None
         self.joystick_note = (f"joystick: {self.joystick.get_name()}" if self.joystick else
                               "no joystick connected: keyboard only")
-        self.seq = 0
+        self.seq = first_seq()  # a restarted operator numbers on after its predecessor
         self.held: set[str] = set()
         self.holding = False
         self.quit = False

@@ -69,7 +69,7 @@ def test_stale_reordered_and_unauthorised_messages_are_rejected():
     kind, action = gate.command()
     assert kind == "operator" and np.allclose(action, (0.2, 0, 0, 0))
     clock.t += 1.0  # the operator's last action goes stale: hold, never the policy
-    assert gate.command()[0] == "operator" and np.all(gate.command()[1] == 0)
+    assert gate.command() == ("hold", None)  # no fresh command: the cell holds, nobody's action
 
 
 def test_operator_messages_are_validated_on_decode():

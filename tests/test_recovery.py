@@ -164,3 +164,51 @@ def test_resume_completes_a_stopped_block_under_its_own_id(tmp_path):
     again = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", "--resume", str(out)],
                            capture_output=True, text=True, env=ENV)
     assert again.returncode == 1 and "finished block" in again.stderr
+
+
+def _open_takeover(folder: Path):
+    """The actor's open episode file while an operator holds authority in it (on disk so far)."""
+    from hil.records import AUTHORITY_TOPIC, read_topics
+
+    files = sorted(folder.glob("ep-*.mcap"))
+    if not files:
+        return None
+    kinds = [e["kind"] for e in read_topics(files[-1]).get(AUTHORITY_TOPIC, [])]
+    return files[-1] if kinds.count("controller_acceptance") > kinds.count("handback_approval") else None
+
+
+@pytest.mark.slow
+def test_an_operator_killed_mid_takeover_leaves_a_safe_hold_and_nothing_half_applied_in_replay(tmp_path):
+    from hil.records import AUTHORITY_TOPIC, STEP_TOPIC, read_topics
+
+    out = tmp_path / "block"
+    sets = [s for s in SETS if not s.startswith("block.actors")] + [
+        "block.actors=1", "block.total_env_steps=900", "operator.mode=scripted", "cell.slice=tight-offset",
+        'operator.supervisor.preset="oracle"', "operator.reply_timeout_s=0.5"]
+    launcher = _launch(["--out", str(out), "--card", str(_card(tmp_path)), *[x for s in sets for x in ("--set", s)]])
+    try:
+        op = _wait("the operator", lambda: _pid(out, "hil.operator.process"), launcher)
+        episode = _wait("a takeover on disk", lambda: _open_takeover(out / "actors" / "a0" / "episodes"), launcher,
+                        every=0.02)
+        os.kill(op, signal.SIGKILL)  # mid-takeover, without warning
+        text, _ = launcher.communicate(timeout=600)
+    finally:
+        _cleanup(out, launcher)
+    assert launcher.returncode == 0, text[-4000:]
+    assert "RESTART: op-a0" in text
+    topics = read_topics(episode)
+    events = topics[AUTHORITY_TOPIC]
+    silent = [e for e in events if e["kind"] == "handback_approval" and "operator silent" in e["detail"]]
+    assert silent, [e["kind"] + ":" + e["detail"] for e in events]  # the takeover ended by the timeline's rule
+    steps = topics[STEP_TOPIC]
+    held = [s for s in steps if s["authority"] == "hold"]
+    assert held and all(max(map(abs, s["proposal"])) == 0.0 and not s["intervened"] for s in held)  # hold still
+    # The release comes at the boundary before step k + 1 (event step k), which still holds;
+    # the policy acts from the step after it.
+    around = [s["authority"] for s in steps if s["step"] > silent[0]["step"]]
+    assert around[:2] == ["hold", "policy"], around[:5]
+    summary = json.loads((out / "summary.json").read_text())
+    t = summary["transitions"]
+    assert t["match"] and t["hold_steps"] >= len(held)  # hold steps never reached replay
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["stages"]["A"]["pass"]  # replay holds exactly the recorded labels, no hold step among them

@@ -22,12 +22,13 @@ _ACTOR_KEYS = {"sent_transitions": "sent_transitions", "sent_batches": "sent_bat
                "swapped_versions": "swapped_versions", "stale_checkpoints": "stale_checkpoints",
                "rejected": "rejected", "drained": "drained", "projection_counts": "projection_counts"}
 _EMPTY = {"swapped_versions": [], "rejected": {}, "projection_counts": {}, "drained": False}  # a left actor's gaps
-_ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "operator": ("operator", {}),
+_ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "hold_steps": ("hold_steps", 0), "operator": ("operator", {}),
                    "operator_rejected": ("operator_rejected", {}), "human_charges_s": ("human_charges", {}),
                    "reward_version": ("reward_version", ""), "reward_events": ("reward_events", {}),
                    "classifier_steps": ("classifier_steps", 0), "quarantined_steps": ("quarantined_steps", 0),
                    "faults_injected": ("faults_injected", {}), "reset_violations": ("reset_violations", 0),
-                   "classifier_disagreement": ("classifier_disagreement", 0), "bus_refused": ("bus_refused", {})}
+                   "classifier_disagreement": ("classifier_disagreement", 0), "bus_refused": ("bus_refused", {}),
+               "intervention_labels": ("intervention_labels", 0), "saturated_labels": ("saturated_labels", 0)}
 
 
 def _actors(out: Path) -> tuple[dict, list, list]:
@@ -83,10 +84,13 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                   selection: list[dict]) -> dict:
     """DIR/summary.json from the status files and records; `baseline`/`candidate` are SuccessRows."""
     actors, episodes_table, reset_rows = _actors(out)
+    rest_s = 60.0 * sum(json.loads(f.read_text()).get("rest_minutes", 0.0)
+                        for f in sorted((out / "operators").glob("*/status.json")))  # the person's rests
     learner = json.loads((out / "learner" / "status.json").read_text())
     policies = sorted((out / "learner" / "checkpoints").glob("policy-*.safetensors"))
     mcap_total = sum(a["mcap_steps"] for a in actors.values())
     estop_total = sum(a["estop_steps"] for a in actors.values())  # E-stop steps never go to replay
+    hold_total = sum(a["hold_steps"] for a in actors.values())  # nor do an operator's silent holds
     quarantined_total = sum(a["quarantined_steps"] for a in actors.values())  # nor do quarantined episodes
     received = learner["received"]  # every accepted online transition, after de-duplication
     summary = {
@@ -94,10 +98,12 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
         "cell_time_s": mcap_total / cfg.cell.control_hz,
         "transitions": {"sent": sum(a["sent_transitions"] for a in actors.values()), "received_deduplicated": received,
                         "duplicates_dropped": learner["duplicates"], "mcap_steps": mcap_total,
-                        "estop_steps": estop_total, "quarantined_steps": quarantined_total,
-                        "match": received == mcap_total - estop_total - quarantined_total},
+                        "estop_steps": estop_total, "hold_steps": hold_total, "quarantined_steps": quarantined_total,
+                        "match": received == mcap_total - estop_total - hold_total - quarantined_total},
         "interventions": {**intervention_table(episodes_table), "to_demo_buffer": cfg.learner.interventions_to_demo,
-                          "learner_intervened_steps": learner.get("intervened", 0)},
+                          "learner_intervened_steps": learner.get("intervened", 0), **_labels(actors),
+                          "supervisor": cfg.operator.supervisor.preset if cfg.operator.mode == "scripted" else "",
+                          "fatigue_rest_s": rest_s},
         "reset_ledger": reset_ledger(reset_rows, sum(a["episodes"] for a in actors.values())),
         "training_freezes": {"count": learner.get("freezes", 0), "frozen_s": learner.get("frozen_s", 0.0)},
         "reward": _reward(cfg, learner, actors),
@@ -119,6 +125,14 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _labels(actors: dict) -> dict:
+    """Intervention steps in residual mode, and those whose command the residual could not
+    express (their replay label is clipped)."""
+    n = sum(a.get("intervention_labels", 0) for a in actors.values())
+    k = sum(a.get("saturated_labels", 0) for a in actors.values())
+    return {"labels": n, "saturated_labels": k, "saturated_fraction": k / n if n else 0.0}
 
 
 def _restarts(out: Path) -> dict:
@@ -159,8 +173,12 @@ def echo_summary(summary: dict, out: Path, echo=print) -> None:
             f"ambiguity events {rw['events']}" if rw["classifier"] else ""))
     iv = summary["interventions"]
     if iv["takeovers"]:
+        tr = iv["trend"]
         echo(f"interventions: {iv['takeovers']} takeovers, {iv['intervention_steps']} operator steps "
-             f"(rate {iv['rate']:.3f}), replayed from {intervention_routing(iv)}; by block progress:")
+             f"(rate {iv['rate']:.3f}), replayed from {intervention_routing(iv)}; saturated labels "
+             f"{iv['saturated_labels']}/{iv['labels']} ({iv['saturated_fraction']:.1%}); trend {tr['direction']}"
+             + (f" (slope {tr['slope']:+.3f} [{tr['ci95'][0]:+.3f}, {tr['ci95'][1]:+.3f}] per block)"
+                if tr.get("slope") is not None else "") + "; by block progress:")
         for row in iv["by_steps"]:
             echo(f"  steps ≤ {row['steps_upto']:>6}: episodes {row['episodes']:>4}  takeovers/episode "
                  f"{row['takeovers_per_episode']:.2f}  intervention rate {row['rate']:.3f}  success {row['success']:.2f}")

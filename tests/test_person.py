@@ -1,0 +1,121 @@
+"""The supervisor that models a person: reaction delay, patience, handback at engagement,
+corrections the residual can express, trust that tapers, fatigue and rests, and the
+config's refusals."""
+
+import numpy as np
+import pytest
+
+from hil.cell.layout import STATE_DIM, TCP_IN_FIXTURE
+from hil.config import ConfigError, SupervisorConfig, load_config
+from hil.messages import ActorState
+from hil.operator.person import PersonSupervisor
+
+BASE = (0.1, -0.1, -0.5, 0.0)
+
+
+def _state(episode, step, dx=0.0, dz=0.002, force=0.0, alpha=0.5, authority="policy"):
+    true = np.zeros(STATE_DIM, np.float32)
+    true[TCP_IN_FIXTURE] = (dx, 0.0, dz, 0.0)
+    return ActorState("a0", episode, step, "insert", authority, False, force, 0.0, np.zeros(STATE_DIM, np.float32),
+                      true, {}, BASE, alpha)
+
+
+def _person(**kw):
+    cfg = SupervisorConfig(**{"reaction_steps_mean": 3.0, "reaction_steps_sd": 0.0, "attention": 1.0,
+                              "min_willingness": 1.0, "patience_steps": 5, **kw})
+    return PersonSupervisor("op-a0", cfg, seed=1)
+
+
+def _run(person, states):
+    """(step, kinds, action) per state, the authority following the person's own messages."""
+    out, holding = [], False
+    for st in states:
+        if holding:
+            st = ActorState(**{**st.__dict__, "authority": "operator"})
+        msgs = person.on_state(st)
+        kinds = [m.kind for m in msgs]
+        holding = (holding or "takeover" in kinds) and "handback" not in kinds
+        out.append((st.step, kinds, next((m.action for m in msgs if m.kind == "action"), None)))
+    return out
+
+
+def test_the_person_waits_out_patience_then_reacts_after_the_delay():
+    person = _person()
+    rows = _run(person, [_state(1, t, dx=0.004) for t in range(20)])  # misaligned near contact from step 0
+    first = next(step for step, kinds, _ in rows if "takeover" in kinds)
+    # α > 0 from step 0: patience ends after step 4 (5 active steps); noticed there; 3 steps to react.
+    assert first == 4 + 3
+    assert all(kinds == ["watch"] for step, kinds, _ in rows if step < first)
+
+
+def test_a_force_spike_needs_no_patience_but_still_a_reaction():
+    person = _person(patience_steps=30)
+    rows = _run(person, [_state(1, 0, force=50.0)] + [_state(1, t) for t in range(1, 10)])
+    assert next(step for step, kinds, _ in rows if "takeover" in kinds) == 3
+
+
+def test_handback_as_soon_as_the_peg_engages_the_chamfer_and_corrections_stay_residual():
+    person = _person(patience_steps=0)
+    states = [_state(1, t, dx=0.004) for t in range(6)] + [_state(1, 6, dx=0.0005, dz=-0.0015)]
+    rows = _run(person, states)
+    assert "takeover" in rows[3][1] and "handback" in rows[6][1]  # engaged at 1.5 mm: not at depth
+    for _, _, action in rows:
+        if action is not None:
+            delta = (np.asarray(action) - np.asarray(BASE)) / 0.5
+            assert np.all(np.abs(delta) <= 1.0 + 1e-9)  # base + α·δa with δa ∈ [−1, 1]
+            assert action[0] < BASE[0]  # toward the hole: the peg is +x of it
+
+
+def test_corrections_taper_as_the_policy_succeeds():
+    person = _person(min_willingness=0.0, patience_steps=0)
+    assert person.willingness() == 1.0
+    for ep in range(1, 11):  # ten episodes the person sees end with the peg inserted
+        _run(person, [_state(ep, 0), _state(ep, 1, dz=-0.006)])
+    assert person.willingness() == 0.0
+    rows = _run(person, [_state(11, t, dx=0.004) for t in range(10)])
+    assert not any("takeover" in kinds for _, kinds, _ in rows) and person.missed["misaligned"] == 1
+
+
+def test_fatigue_slows_the_reaction_and_rests_are_counted():
+    person = _person(rest_every_min=100.0, fatigue_per_hour=1.0)
+    fresh = person.reaction_steps()
+    person.shift_steps = 36_000  # an hour on shift at 10 Hz
+    assert person.fatigue == pytest.approx(2.0) and person.reaction_steps() == 2 * fresh
+    resting = _person(rest_every_min=0.05)  # 30 steps
+    _run(resting, [_state(1, t) for t in range(65)])
+    assert resting.rests == 2 and resting.rest_minutes == 2 * resting.cfg.rest_min
+
+
+@pytest.mark.parametrize("override", ["operator.supervisor.reaction_steps_mean=-1",
+                                      "operator.supervisor.attention=1.5",
+                                      "operator.supervisor.patience_steps=500",
+                                      "operator.supervisor.preset=\"psychic\""])
+def test_out_of_range_supervisor_parameters_are_refused_at_load(override):
+    with pytest.raises(ConfigError, match="supervisor"):
+        load_config(overrides=[override])
+
+
+def test_the_oracles_labels_saturate_and_the_persons_do_not(tmp_path):
+    from inproc import run_in_process_block
+
+    base = ["cell.slice=tight-offset", "actor.mode=residual", "operator.mode=scripted", "learner.warmup_transitions=50",
+            "learner.hidden=[32, 32]", "learner.batch_size=32", "learner.utd=1"]
+    out = {}
+    for preset in ("oracle", "person"):
+        cfg = load_config(overrides=[*base, f'operator.supervisor.preset="{preset}"'])
+        _, statuses = run_in_process_block(cfg, tmp_path / preset, [("a0", tmp_path / preset / "a0", 800, 3)])
+        out[preset] = statuses[0]
+    oracle, person = out["oracle"], out["person"]
+    assert oracle["intervention_labels"] > 0 and oracle["saturated_labels"] / oracle["intervention_labels"] > 0.1
+    assert person["intervention_labels"] > 0 and person["saturated_labels"] <= 0.02 * person["intervention_labels"]
+
+
+def test_the_intervention_trend_says_falling_flat_or_rising():
+    from hil.budgets.interventions import intervention_trend
+
+    falling = [(i * 80, 1, max(0, 20 - i), 80, True) for i in range(1, 21)]
+    flat = [(i * 80, 1, 10 + (i % 2), 80, True) for i in range(1, 21)]
+    assert intervention_trend(falling)["direction"] == "falling" and intervention_trend(falling)["slope"] < 0
+    assert intervention_trend(flat)["direction"] == "flat"
+    assert intervention_trend([(i * 80, 1, i, 80, True) for i in range(1, 21)])["direction"] == "rising"
+    assert intervention_trend(falling[:2])["slope"] is None
