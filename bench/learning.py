@@ -73,13 +73,13 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
     from hil.budgets.card import DEFAULT_CARD
 
     mode = ["actor.mode=policy"] if variant == "rlpd" else ["actor.mode=residual", "actor.residual_base=nominal"]
-    # This bench evaluates the checkpoints itself: a card with a one-episode evaluation and
-    # no checkpoint selection keeps the block's own evaluation out of the way, and a KPI no
-    # rate can meet keeps that one episode from halting the block as NO_RL.
+    # This bench evaluates the checkpoints itself: a card with a 20-episode evaluation and
+    # no checkpoint selection keeps the block's own evaluation out of the way, and a KPI of 1.0
+    # keeps it from halting the block as NO_RL (the card refuses a KPI above 1).
     card = out / "bench-card.toml"
     out.mkdir(parents=True, exist_ok=True)
     text = DEFAULT_CARD.read_text()
-    for key, value in (("eval_episodes", 1), ("kpi_success", 1.01), ("env_steps", 10 * steps),
+    for key, value in (("eval_episodes", 20), ("kpi_success", 1.0), ("env_steps", 10 * steps),
                        ("takeovers", 100000)):
         text = re.sub(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
     card.write_text(text)
