@@ -3,22 +3,21 @@
 Every component takes its own section (a frozen dataclass). `load_config` reads a
 TOML file into the root `HilConfig`, applies `key.path=value` overrides from the
 CLI, validates every key and type (unknown keys are errors, not silently dropped),
-and `config_hash` gives a stable SHA-256 of the result.
+and `config_hash` gives a stable SHA-256 of the result. The cell's sections live in
+`hil.cell_config`, the TOML/typing machinery in `hil.configio`; both are re-exported here.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from hil import ENV_ID
+from hil.cell_config import (ActionConfig, CameraConfig, CellConfig, ControllerConfig, EvaluatorConfig,
+                             RewardWeights, SafetyConfig, SkillConfig)
+from hil.configio import (ConfigError, apply_overrides, config_hash, from_dict, read_toml, to_dict,
+                          to_toml)
 
 __all__ = [
     "ConfigError",
@@ -52,132 +51,6 @@ __all__ = [
 ]
 
 DEFAULT_CONFIG_DIR = Path(__file__).parent / "configs"
-T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """A config file or override that does not match the typed schema."""
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    """Cartesian impedance gains (the seed's gain-adaptation parameters)."""
-
-    stiffness_pos: float = 3000.0  # N/m, per axis
-    damping_pos: float = 120.0  # N·s/m
-    stiffness_rot: float = 80.0  # N·m/rad
-    damping_rot: float = 4.0  # N·m·s/rad
-    nullspace_stiffness: float = 1.0  # N·m/rad towards the home posture
-    # Anti-windup: the target stays within this of the TCP, so a peg pressed on the fixture top
-    # or jammed meets at most ~24 N from the spring when it slips (8 mm × 3000 N/m). 15 mm (45 N)
-    # doubled the skill's protective stops on tight-offset and the learned residual's (NOTES.md).
-    max_target_lag_m: float = 0.008
-
-
-@dataclass(frozen=True)
-class ActionConfig:
-    """Scale of the normalized [-1, 1] action (x, y, z, yaw) per 10 Hz step."""
-
-    scale_pos_m: float = 0.01
-    scale_yaw_rad: float = 0.05
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    names: tuple[str, ...] = ()  # any of "front", "wrist"; empty = no images
-    width: int = 64
-    height: int = 64
-
-
-@dataclass(frozen=True)
-class RewardWeights:
-    """Weights of the separately logged reward terms (DESIGN §8)."""
-
-    pose_progress: float = 10.0  # per metre of approach to the hole mouth
-    depth_progress: float = 40.0  # per metre of insertion
-    success: float = 5.0
-    # The knee sits above the skill's own 15 N push: a 5 N knee (with weight 0.1, then 1.0)
-    # either barely counted the 60 N spikes that end episodes in protective stops, or taught
-    # the residual not to push at all (success 0.00). Measured in NOTES.md (third session).
-    force: float = 1.0  # per unit of the force penalty φ(F) = max(0, F − force_free_n) / force_free_n
-    force_free_n: float = 20.0  # wrist force (N) below which the force penalty is zero
-    jerk: float = 0.05
-    outside: float = 1.0
-    protective_stop: float = 0.0  # once, on the step a protective stop ends the episode
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """Limits of the projection Π_C, which lives outside every policy."""
-
-    workspace_lo: tuple[float, float, float] = (0.35, -0.2, 0.0)  # TCP box, m
-    workspace_hi: tuple[float, float, float] = (0.75, 0.2, 0.30)
-    max_rate: float = 0.6  # max |a_t - a_{t-1}| per component, normalized units
-    joint_margin_rad: float = 0.05
-    force_limit_n: float = 60.0  # wrist force that raises a protective stop
-    deadline_s: float = 0.05  # actions older than this are rejected
-    force_free_n: float = 5.0  # wrist force (N) below which the arm counts as free (reset evidence)
-
-
-@dataclass(frozen=True)
-class EvaluatorConfig:
-    """Physical success, judged from simulator state only."""
-
-    success_depth_m: float = 0.018  # peg tip this far below the fixture top
-    yaw_tolerance_rad: float = 0.05
-    lateral_slack_m: float = 0.0005  # beyond half the clearance
-
-
-@dataclass(frozen=True)
-class SkillConfig:
-    """The nominal skill (hil/cell/skill.py): the demo source, the residual base and the
-    scripted supervisor's correction. Distances in m, per-step amounts per control step."""
-
-    hover_m: float = 0.015  # above the fixture top while aligning
-    contact_m: float = 0.002  # where the slow insert phase starts
-    approach_tol_m: float = 0.002
-    align_tol_m: float = 0.0003
-    yaw_tol_rad: float = 0.01
-    settle_speed: float = 0.01  # m/s below which the TCP counts as settled
-    gain: float = 0.8  # fraction of the remaining error commanded per step
-    insert_speed_m: float = 0.003  # per step, downwards
-    descend_speed_m: float = 0.006
-    push_force_n: float = 15.0  # insert pushes down only while the wrist force is below this
-    # Spiral search when the insert stalls on the fixture top (the peg landed beside the hole):
-    search: bool = True
-    search_stall_force_n: float = 9.0  # pressing at least this hard ...
-    search_stall_steps: int = 3  # ... this many steps, still above the drop depth, starts it
-    search_drop_m: float = 0.0005  # below the fixture top by this much: in the chamfer, search over
-    search_pitch_m: float = 0.0015  # spiral pitch: under the 2.9 mm capture width (chamfer + clearance)
-    search_step_m: float = 0.0005  # arc length per step; faster sweeps skip over the chamfer
-    search_force_n: float = 5.0  # press lightly while sliding (friction)
-    search_radius_m: float = 0.004  # restart from the estimate beyond this (3σ of the large calibration error)
-
-
-@dataclass(frozen=True)
-class CellConfig:
-    control_hz: float = 10.0
-    physics_dt: float = 0.002
-    max_episode_steps: int = 80
-    slice: str = "nominal"
-    sampling: str = "nominal"  # "nominal" or "stress" (held-out ranges)
-    manifest: str = ""  # path to a randomization manifest; "" = the packaged default
-    calibration_epoch_episodes: int = 10
-    hardware_force_limit_n: float = 150.0  # the arm's own reflex, beyond Π_C
-    # Instability fallback: gains other than `controller` (a tuned schedule) fall back to it at
-    # once when the wrist force swings by more than this with alternating sign (0 = off).
-    gain_guard_swing_n: float = 25.0
-    # Initial-state bin: TCP start relative to the true hole mouth (m, rad).
-    start_offset_xy: float = 0.03  # uniform half-range in x and y
-    start_height: tuple[float, float] = (0.05, 0.08)  # above the fixture top
-    start_yaw: float = 0.15  # uniform half-range of TCP yaw
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
-    action: ActionConfig = field(default_factory=ActionConfig)
-    skill: SkillConfig = field(default_factory=SkillConfig)
-    cameras: CameraConfig = field(default_factory=CameraConfig)
-    reward: RewardWeights = field(default_factory=RewardWeights)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
-    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
 
 
 @dataclass(frozen=True)
@@ -450,133 +323,8 @@ class HilConfig:
                               f"episode (cell.max_episode_steps = {self.cell.max_episode_steps})")
 
 
-def _coerce(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
-        return from_dict(tp, value, where)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {type(value).__name__}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}")
-        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if origin in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
-            try:
-                return _coerce(arg, value, where)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{where}: {value!r} matches none of {tp}")
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp in (str, bool):
-        if not isinstance(value, tp):
-            raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
-        return value
-    if tp is type(None):
-        if value is not None:
-            raise ConfigError(f"{where}: expected nothing, got {value!r}")
-        return None
-    raise ConfigError(f"{where}: unsupported config type {tp}")
-
-
-def from_dict(cls: type[T], data: dict[str, Any], where: str = "") -> T:
-    """Build the dataclass `cls` from a nested dict, rejecting unknown keys and bad types."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ConfigError(f"{where or cls.__name__}: unknown keys {sorted(unknown)}; known: {sorted(names)}")
-    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}".lstrip(".")) for k, v in data.items()}
-    return cls(**kwargs)
-
-
-def to_dict(cfg: Any) -> dict[str, Any]:
-    """Plain nested dict (tuples as lists), suitable for TOML/JSON."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply `a.b.c=value` strings; value is parsed as TOML (so 3, 0.5, "x", [1,2], true)."""
-    out = json.loads(json.dumps(data))
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected key.path=value")
-        key, raw = item.split("=", 1)
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw  # bare words are strings: cell.slice=tight
-        node = out
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {item!r}: {p} is not a table")
-        node[parts[-1]] = value
-    return out
-
-
-def read_toml(path: str | Path, what: str = "config file") -> dict[str, Any]:
-    """The TOML table of a file; ConfigError when it is missing or not TOML."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{what} not found: {p}")
-    try:
-        return tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-
-
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> HilConfig:
     """Read a TOML config (or the defaults when path is None) and apply overrides."""
     data: dict[str, Any] = read_toml(path) if path is not None else {}
     data = apply_overrides(data, overrides or [])
     return from_dict(HilConfig, data)
-
-
-def config_hash(cfg: Any) -> str:
-    """SHA-256 of the canonical JSON form of a config dataclass."""
-    blob = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a valid TOML basic string
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ConfigError(f"cannot write {type(v).__name__} to TOML")
-
-
-def to_toml(cfg: Any) -> str:
-    """TOML text of a config dataclass; `load_config` reads it back to an equal config."""
-    lines: list[str] = []
-
-    def table(prefix: str, data: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
-        if prefix:
-            lines.append(f"[{prefix}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
-        lines.append("")
-        for k, v in data.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", to_dict(cfg))
-    return "\n".join(lines)
