@@ -16,8 +16,8 @@ How it corrects, after HIL-SERL's practice:
 - a short corrective motion from the current state toward the perceived hole, through the
   policy's action interface: in residual mode base + α·δa with δa ∈ [−1, 1] (so the replay
   label is exact); no skill restart;
-- handback as soon as the peg is engaged in the chamfer (`engage_depth_m`), or after
-  `correction_steps`;
+- handback as soon as the peg is engaged in the chamfer (`engage_depth_m`), after a force
+  spike once the force has eased (below half the spike threshold), or after `correction_steps`;
 - trust: corrections taper as the policy's recent success (over `trust_window` episodes,
   judged by what the person sees at the episode's end) rises towards `trust_success`.
 """
@@ -38,6 +38,7 @@ from hil.messages import ActorState, OperatorMessage, first_seq
 __all__ = ["PersonSupervisor", "SEEN_INSERTED_M"]
 
 SEEN_INSERTED_M = 0.004  # the peg this deep at the episode's end looks inserted to the person
+_MIN_BACKOFF_STEPS = 2  # after a force spike the person backs off at least this long
 
 
 class PersonSupervisor:
@@ -154,8 +155,12 @@ class PersonSupervisor:
     def _correct(self, st: ActorState, dx: float, dy: float, dz: float) -> list[OperatorMessage]:
         """One short corrective command toward the perceived hole, or the handback."""
         c = self.cfg
-        engaged = dz < -c.engage_depth_m and math.hypot(dx, dy) < c.misalign_m
-        if engaged or st.step - self.start_step >= c.correction_steps:
+        held = st.step - self.start_step
+        if self.trigger == "force_spike":  # back off until the force has eased, then hand back
+            done = held >= _MIN_BACKOFF_STEPS and st.force_n < 0.5 * c.force_spike_n
+        else:
+            done = dz < -c.engage_depth_m and math.hypot(dx, dy) < c.misalign_m  # engaged in the chamfer
+        if done or held >= c.correction_steps:
             self.holding = False
             self._best_dz, self._best_at = dz, st.step
             return [self._msg("handback", st.step)]
