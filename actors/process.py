@@ -152,7 +152,7 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     torch.set_num_threads(cfg.actor.torch_threads)
     transport = transport or open_transport(cfg.transport, bus, principal=f"actor:{actor_id}")
     loop = build_actor(cfg, actor_id, out, seed, transport)
-    prior = {k: v for k, v in _prior_status(out).items() if k != "final"}
+    prior = {k: v for k, v in _prior_status(out).items() if k not in ("final", "records")}  # recounted at the end
     link = loop.hooks.find(LearnerLink)
     loop.stats.steps = int(prior.get("steps", 0))
     link.outbox.seq = max(link.outbox.seq, int(prior.get("sent_batches", 0)))

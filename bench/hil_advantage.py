@@ -13,6 +13,7 @@ the saturated-label fraction.
 
     python bench/hil_advantage.py [--seeds 3] [--steps 20000] [--preset person|oracle]
                                   [--eval-episodes 200] [--out bench-out/hil] [--reuse]
+                                  [--supervised-set learner.interventions_to_demo=false --tag no-demo]
 """
 
 from __future__ import annotations
@@ -49,20 +50,22 @@ def _card(out: Path, steps: int) -> Path:
     return path
 
 
-def run_pair(seed: int, out: Path, demos: Path, steps: int, preset: str, reuse: bool) -> dict:
+def run_pair(seed: int, out: Path, demos: Path, steps: int, preset: str, reuse: bool,
+             supervised_sets: list[str] = (), tag: str = "supervised") -> dict:
     from hil.app.block import run_block
 
     card = _card(out, steps)
     dirs = {}
     for arm, mode in (("supervised", "scripted"), ("unsupervised", "none")):
-        run_dir = out / f"{arm}-{seed}"
+        run_dir = out / f"{tag if arm == 'supervised' else arm}-{seed}"
         dirs[arm] = run_dir
         if reuse and (run_dir / "summary.json").exists():
             continue
         print(f"seed {seed}: {arm} block ({steps} steps) ...", flush=True)
         run_block(CONFIG, run_dir, [f"operator.mode={mode}", f'operator.supervisor.preset="{preset}"',
                                     f"block.total_env_steps={steps}", f"block.demos={demos}", f"block.seed={seed}",
-                                    f"learner.seed={seed}", "block.select_checkpoints=1"],
+                                    f"learner.seed={seed}", "block.select_checkpoints=1",
+                                    *(supervised_sets if arm == "supervised" else ())],
                   echo=lambda *a: None, card_path=card)
     return dirs
 
@@ -85,10 +88,13 @@ def supervision(run_dir: Path) -> dict:
     summary = json.loads((run_dir / "summary.json").read_text())
     iv = summary["interventions"]
     episodes = sum(r["episodes"] for r in iv["by_steps"]) or 1
-    shift_s = summary["cell_time_s"] + iv.get("fatigue_rest_s", 0.0)
-    human_min = (shift_s + sum(v for k, v in summary["human_time_s"].items() if k != "supervision")) / 60.0
+    # The supervisor's minutes: the whole shift (cell time, corrections happen inside it) and its
+    # rests; reset minutes are the reset owner's and come with or without a supervisor.
+    human_min = (summary["cell_time_s"] + iv.get("fatigue_rest_s", 0.0)) / 60.0
     return {"rate_by_fifth": [r["rate"] for r in iv["by_steps"]], "trend": iv["trend"], "rate": iv["rate"],
             "takeovers_per_episode": iv["takeovers"] / episodes, "human_min": human_min,
+            "correction_min": summary["human_time_s"].get("supervisor", 0.0) / 60.0,
+            "reset_min": summary["human_time_s"].get("reset", 0.0) / 60.0,
             "saturated_fraction": iv.get("saturated_fraction", 0.0)}
 
 
@@ -101,6 +107,9 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=200)
     ap.add_argument("--out", type=Path, default=Path("bench-out/hil"))
     ap.add_argument("--reuse", action="store_true", help="evaluate the finished blocks under --out, train nothing")
+    ap.add_argument("--supervised-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override for the supervised blocks only (a learner treatment of interventions)")
+    ap.add_argument("--tag", default="supervised", help="folder prefix of the supervised blocks (a variant's name)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     demos = args.out / "demos"
@@ -111,7 +120,7 @@ def main() -> None:
     by_arm: dict[str, dict[int, list]] = {"supervised": {}, "unsupervised": {}}
     sup = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        dirs = run_pair(seed, args.out, demos, args.steps, args.preset, args.reuse)
+        dirs = run_pair(seed, args.out, demos, args.steps, args.preset, args.reuse, args.supervised_set, args.tag)
         for arm, run_dir in dirs.items():
             for row in milestone_rows(run_dir, args.steps, args.eval_episodes):
                 by_arm[arm].setdefault(row["milestone"], []).append(row)
@@ -132,7 +141,8 @@ def main() -> None:
     fifths = [sum(x["rate_by_fifth"][i] for x in sup) / len(sup) for i in range(min(len(x["rate_by_fifth"]) for x in sup))]
     print("\nsupervised blocks: intervention rate by fifth " + " / ".join(f"{r:.3f}" for r in fifths)
           + "; trends " + ", ".join(x["trend"]["direction"] for x in sup)
-          + f"; human min per block {sum(x['human_min'] for x in sup) / len(sup):.1f}"
+          + f"; supervisor min per block {sum(x['human_min'] for x in sup) / len(sup):.1f} (of which corrections "
+            f"{sum(x['correction_min'] for x in sup) / len(sup):.1f}; reset owner {sum(x['reset_min'] for x in sup) / len(sup):.1f})"
           + f"; takeovers/episode {sum(x['takeovers_per_episode'] for x in sup) / len(sup):.3f}"
           + f"; saturated labels {sum(x['saturated_fraction'] for x in sup) / len(sup):.1%}")
     (args.out / "hil_advantage.json").write_text(json.dumps({"table": table, "supervision": sup,
