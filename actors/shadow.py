@@ -8,6 +8,7 @@ written to DIR/shadow/tests.json:
     stale     a candidate proposal stamped past Π_C's deadline is rejected (held)
     reorder   checkpoints arriving newest-first: the older one is refused
     handoff   takeover → action → handback on the authority gate gives the timeline in order
+              (hold until the first command, the operator's action, then the policy)
     rollback  swapping the rollback checkpoint in mid-episode makes the candidate's
               proposals the baseline's, exactly, from the next step on
 """
@@ -142,5 +143,6 @@ def _handoff_test(cfg: HilConfig) -> dict:
     kinds = [e.kind for e in gate.drain_records() if hasattr(e, "kind")]
     want = ["intervention_request", "controller_acceptance", "policy_queue_purge", "human_recovery",
             "handback_request", "handback_approval"]
-    ok = holders == ["operator", "operator", "policy"] and kinds == want
+    # Between the takeover and the operator's first command the cell holds still (nobody's action).
+    ok = holders == ["hold", "operator", "policy"] and kinds == want
     return {"pass": ok, "detail": f"authority {holders}; timeline {kinds}"}
