@@ -21,7 +21,7 @@ import numpy as np
 from hil.cell.layout import STATE_DIM
 from hil.codec import CodecError, MessageSpec, TensorSpec, decode, encode
 
-__all__ = ["first_seq", "TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "KeeperAck", "Halt",
+__all__ = ["first_seq", "supervisor_message", "TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "KeeperAck", "Halt",
            "transition_spec", "MAX_BATCH", "KINDS", "ROLES", "ALLOWED_ROLES", "OperatorMessage", "ActorState"]
 
 MAX_BATCH = 4096
@@ -218,6 +218,12 @@ class Halt:
 
 # watch: "I have seen state `reply_to` and have nothing to do" (lets a lockstep actor go on).
 KINDS = ("watch", "takeover", "action", "handback", "label", "estop", "estop_clear")
+
+
+def supervisor_message(sender: str, seq: int, stamp: float, kind: str, reply_to: int, action=None) -> "OperatorMessage":
+    """A scripted supervisor's message (role "supervisor"), its action as a tuple of floats."""
+    return OperatorMessage(sender, seq, stamp, "supervisor", kind, reply_to,
+                           tuple(float(v) for v in action) if action is not None else None)
 
 
 def first_seq() -> int:

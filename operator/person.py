@@ -33,7 +33,7 @@ import numpy as np
 
 from hil.cell.layout import FIXTURE_ESTIMATE, TCP_IN_FIXTURE
 from hil.config import ActionConfig, SupervisorConfig
-from hil.messages import ActorState, OperatorMessage, first_seq
+from hil.messages import ActorState, OperatorMessage, first_seq, supervisor_message
 
 __all__ = ["PersonSupervisor", "SEEN_INSERTED_M"]
 
@@ -93,8 +93,7 @@ class PersonSupervisor:
     # -- one state -----------------------------------------------------------------------------
     def _msg(self, kind: str, reply_to: int, action=None) -> OperatorMessage:
         self.seq += 1
-        return OperatorMessage(self.sender, self.seq, self.clock(), "supervisor", kind, reply_to,
-                               tuple(float(v) for v in action) if action is not None else None)
+        return supervisor_message(self.sender, self.seq, self.clock(), kind, reply_to, action)
 
     def on_state(self, st: ActorState) -> list[OperatorMessage]:
         c = self.cfg

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from hil.cell.layout import TCP_IN_FIXTURE
 from hil.cell.skill import NominalSkill
 from hil.config import ActionConfig, SkillConfig, SupervisorConfig
-from hil.messages import ActorState, OperatorMessage, first_seq
+from hil.messages import ActorState, OperatorMessage, first_seq, supervisor_message
 
 __all__ = ["ScriptedSupervisor"]
 
@@ -40,8 +40,7 @@ class ScriptedSupervisor:
 
     def _msg(self, kind: str, reply_to: int, action=None) -> OperatorMessage:
         self.seq += 1
-        return OperatorMessage(self.sender, self.seq, self.clock(), "supervisor", kind, reply_to,
-                               tuple(float(v) for v in action) if action is not None else None)
+        return supervisor_message(self.sender, self.seq, self.clock(), kind, reply_to, action)
 
     def on_state(self, st: ActorState) -> list[OperatorMessage]:
         c = self.cfg

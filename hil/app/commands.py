@@ -93,7 +93,8 @@ def _eval(args) -> int:
     return 0
 
 
-def add_commands(sub, add_config_args) -> None:
+def _add_block_command(sub) -> None:
+    """`hil block run` and its options."""
     block = sub.add_parser("block", help="training blocks", description="Run a supervised training block.")
     bsub = block.add_subparsers(dest="block_command", required=True, metavar="ACTION")
     run = bsub.add_parser("run", help="a training block under an experiment card; report + verdict at the end",
@@ -119,6 +120,10 @@ def add_commands(sub, add_config_args) -> None:
                      help="continue a stopped block (Ctrl-C, SIGTERM, a crash) to its planned end: same block id, "
                           "config, card, baseline and demos; actors and learner carry on from their records")
     run.set_defaults(handler=_block_run)
+
+
+def add_commands(sub, add_config_args) -> None:
+    _add_block_command(sub)
     rep = sub.add_parser("report", help="regenerate a block's report from its raw MCAP files (blinded)",
                          description="Recompute DIR/report/report.json and report.md from the MCAP files of a "
                                      "finished block: evaluation episodes are scored under shuffled arm codes, "
