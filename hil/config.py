@@ -106,6 +106,10 @@ class LearnerConfig:
     utd: int = 2  # critic updates per env transition received
     demo_ratio: float = 0.5  # fraction of each batch drawn from the demo buffer
     interventions_to_demo: bool = True  # HIL-SERL: intervention steps join the demo buffer too
+    # Subtracted from the reward of the policy's step just before a takeover (RLIF, Luo et al.
+    # 2023): a correction stops the episode's own consequence, so without it the policy never
+    # pays for what made the person step in. 0 = off.
+    intervention_penalty: float = 0.0
     gamma: float = 0.95
     n_step: int = 1  # reward summed along the episode over up to this many steps before bootstrapping
     lr: float = 3e-4

@@ -96,10 +96,13 @@ class Buffer:
 
 
 class ReplayStore:
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int, interventions_to_demo: bool = True) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, interventions_to_demo: bool = True,
+                 intervention_penalty: float = 0.0) -> None:
         self.demo = Buffer(obs_dim, act_dim, capacity)
         self.online = Buffer(obs_dim, act_dim, capacity)
         self.interventions_to_demo = interventions_to_demo
+        self.intervention_penalty = intervention_penalty
+        self.penalized = 0  # policy steps that led to a takeover, their reward lowered
         self.seen: set[tuple[str, int, int]] = set()
         self.seqs: dict[str, set[int]] = defaultdict(set)  # received seqs per actor
         self.received = 0  # accepted online transitions
@@ -149,6 +152,8 @@ class ReplayStore:
         n = len(arrays["reward"])
         source = self._sources.setdefault(actor, len(self._sources))
         rows = {k: arrays[k] for k in _FIELDS}
+        if self.intervention_penalty:
+            rows["reward"] = self._penalize(arrays)
         keys = {"source": np.full(n, source, np.int64), "episode": arrays["episode"].astype(np.int64),
                 "step": arrays["step"].astype(np.int64)}
         self.online.add(**rows, **keys)
@@ -157,6 +162,18 @@ class ReplayStore:
         self.intervened += int(hit.sum())
         if hit.any() and self.interventions_to_demo:  # HIL-SERL: interventions also join the demo buffer
             self.demo.add(**{k: v[hit] for k, v in rows.items()}, **{k: v[hit] for k, v in keys.items()})
+
+    def _penalize(self, arrays: dict[str, np.ndarray]) -> np.ndarray:
+        """Rewards (N,) with the penalty on each policy step followed, in the same episode, by an
+        operator step: the step whose outcome made the person take over. The stored segment
+        keeps the actor's rewards; the penalty is the learner's treatment, applied on insert."""
+        hit = arrays["intervened"].astype(bool)
+        episode = arrays["episode"]  # rows in step order; hold steps in between are not in replay
+        before = ~hit[:-1] & hit[1:] & (episode[:-1] == episode[1:])
+        reward = arrays["reward"].astype(np.float32).copy()
+        reward[:-1][before] -= np.float32(self.intervention_penalty)
+        self.penalized += int(before.sum())
+        return reward
 
     def sample(self, batch_size: int, demo_ratio: float, rng: np.random.Generator, n_step: int = 1,
                gamma: float = 0.99) -> dict[str, torch.Tensor]:

@@ -48,7 +48,8 @@ class LearnerService:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.set_num_threads(self.lc.torch_threads)
         self.agent = RLPDAgent(obs_dim, act_dim, self.lc, seed=self.lc.seed)
-        self.replay = ReplayStore(obs_dim, act_dim, self.lc.replay_capacity, self.lc.interventions_to_demo)
+        self.replay = ReplayStore(obs_dim, act_dim, self.lc.replay_capacity, self.lc.interventions_to_demo,
+                                  self.lc.intervention_penalty)
         self.rng = np.random.default_rng(self.lc.seed)
         self.rejections = Rejections("learner")
         self.incarnation = uuid.uuid4().hex[:8]
@@ -238,7 +239,7 @@ class LearnerService:
     def counters(self) -> dict:
         return {
             "received": self.replay.received, "duplicates": self.replay.duplicates,
-            "intervened": self.replay.intervened, "demo_size": len(self.replay.demo),
+            "intervened": self.replay.intervened, "penalized": self.replay.penalized, "demo_size": len(self.replay.demo),
             "updates": self.agent.critic_updates, "version": self.version,
             "rejected": dict(self.rejections.counts), "resumed_from": self.resumed_from,
             "reward_version": self.reward_version,

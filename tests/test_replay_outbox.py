@@ -19,6 +19,28 @@ def test_duplicates_are_dropped_and_interventions_join_both_buffers():
     assert len(online_only.online) == 5 and len(online_only.demo) == 0 and online_only.intervened == 5
 
 
+def test_intervention_penalty_lands_on_the_policy_step_before_each_takeover(tmp_path):
+    from dataclasses import replace
+    b = _batch(n=8)
+    # steps 0..7 of episode 7; the operator holds steps 2-3 and 6 (step 5 was a hold: not sent)
+    flags = np.array([0, 0, 1, 1, 0, 0, 1, 0], np.uint8)
+    rows = np.array([0, 1, 2, 3, 4, 6, 7, 8])
+    b = replace(b, intervened=flags, step=rows.astype(np.int64))
+    store = ReplayStore(25, 4, 1000, interventions_to_demo=False, intervention_penalty=0.5)
+    store.ingest(b)
+    got = store.online.data["reward"][:8]
+    want = b.reward.copy()
+    want[[1, 5]] -= 0.5  # the policy's last step before each takeover, across the hold
+    assert np.allclose(got, want) and store.penalized == 2
+    path = store.persist(tmp_path, 1, {"a0": 1})
+    again = ReplayStore(25, 4, 1000, intervention_penalty=0.5)
+    again.load_segment(path)  # the segment keeps the actor's rewards; the penalty is applied once on load
+    assert np.allclose(again.online.data["reward"][:8], want)
+    plain = ReplayStore(25, 4, 1000)
+    plain.ingest(b)
+    assert np.allclose(plain.online.data["reward"][:8], b.reward) and plain.penalized == 0
+
+
 def test_contiguous_seq_waits_for_gaps():
     store = ReplayStore(25, 4, 1000)
     store.ingest(_batch(seq=1))
