@@ -209,7 +209,7 @@ class ActorLoop:
             "estop_steps": self.stats.estop_steps, "quarantined_steps": 0, "operator": {}, "operator_rejected": {},
             "reward_version": self.reward_version, "reward_events": {}, "metered_ticks": 0, "keeper_wait_s": 0.0,
             "hold_steps": self.stats.hold_steps, "intervention_labels": self.stats.intervention_labels, "saturated_labels": self.stats.saturated_labels,
-            "keeper_resent": 0, "keeper_resynced": 0, "classifier_disagreement": 0, "classifier_steps": 0,
+            "keeper_resent": 0, "keeper_resynced": 0, "keeper_stale_grants": 0, "keeper_lease_waits": 0, "classifier_disagreement": 0, "classifier_steps": 0,
         }
 
     # -- the policy's proposal ------------------------------------------------------------------

@@ -1,8 +1,13 @@
 """The actor's link to the budget keeper: one step charge per control step, and the rule
-that step k waits until step k−1 is metered — so that a halt at a limit leaves every
-actor at most one control step past it. A charge left unanswered for `resend_s` is sent
-again (the keeper counts each tick once), so a charge lost while the links come up
-costs a second, not the block."""
+that step k waits until the keeper has leased it (`hil.budgets.lease`): up to
+`block.lease_max_steps` ahead of the meters far from every limit, one step past the last
+metered step near one, so that a halt at a limit leaves every actor at most one control
+step past it. A charge left unanswered for `resend_s` is sent again (the keeper counts each
+tick once), so a charge or a grant lost while the links come up costs a second, not the
+block, and never an unmetered step. A grant whose number is not above the last one taken is
+ignored and counted (`keeper_stale_grants`). Within a lease the charges go out in groups of
+`batch_steps` (one publish each, `StepCharges`); a group is sent early when the lease is
+spent, on a halt and at an episode's end."""
 
 from __future__ import annotations
 
@@ -10,14 +15,20 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
-from hil.actors.hooks import ActorHook, StepDone, StepStart
+from hil.actors.hooks import ActorHook, EpisodeEnd, StepDone, StepStart
 from hil.codec import Rejections
-from hil.events import StepCharge, encode_event
+from hil.events import StepCharge, StepCharges, encode_event
 from hil.inbox import Inbox
 from hil.keys import Keys
 from hil.messages import KeeperAck
 
-__all__ = ["MeterLink", "KeeperLost"]
+__all__ = ["MeterLink", "KeeperLost", "charge_batch_steps"]
+
+
+def charge_batch_steps(lease_max_steps: int) -> int:
+    """Charges per message under leases of up to `lease_max_steps`: a quarter of the lease, so
+    the keeper hears of a lease's use three quarters before it is spent."""
+    return max(1, lease_max_steps // 4)
 
 
 class KeeperLost(RuntimeError):
@@ -32,7 +43,7 @@ class MeterLink(ActorHook):
 
     def __init__(self, actor_id: str, transport, keys: Keys, period_s: float, supervised: bool,
                  timeout_s: float = 10.0, resend_s: float = 1.0, halted: Callable[[], bool] = lambda: False,
-                 rejections: Rejections | None = None) -> None:
+                 rejections: Rejections | None = None, batch_steps: int = 1) -> None:
         self.id, self.transport, self.keys = actor_id, transport, keys
         self.period_s, self.supervised, self.timeout_s, self.resend_s = period_s, supervised, timeout_s, resend_s
         self.halted = halted
@@ -40,6 +51,14 @@ class MeterLink(ActorHook):
         self.acks.subscribe(transport, keys.keeper)
         self.tick = 0  # steps charged so far
         self.metered = 0  # the keeper's last metered tick for this actor
+        self.lease = 1  # the last tick this actor may charge (the first needs no grant)
+        self.grant_seq = -1
+        self.stale_grants = 0
+        self.lease_waits = 0  # steps that had to wait for a grant
+        self._heard_at = 0.0  # monotonic time of the last ack taken
+        self.batch_steps = max(1, batch_steps)
+        self._pending: list[StepCharge] = []  # charged, not yet sent
+        self.published = 0  # charge messages sent (a group counts once)
         self.budget_left = 1.0
         self.waited_s = 0.0
         self._touching = False
@@ -50,6 +69,11 @@ class MeterLink(ActorHook):
 
     def _read(self, block_s: float) -> None:
         for ack in self.acks.drain(block_s):
+            if ack.seq <= self.grant_seq:
+                self.stale_grants += 1  # a replayed or reordered grant: its lease may be one already spent
+                continue
+            self.grant_seq = ack.seq
+            self._heard_at = time.monotonic()
             count = ack.metered.get(self.id, 0)
             if count > self.tick:
                 # The keeper metered ticks this process never sent: a killed predecessor's
@@ -60,19 +84,24 @@ class MeterLink(ActorHook):
                 if self._last_record is not None:
                     self._publish(replace(self._last_record, tick=count + 1))
             self.metered = max(self.metered, count)
+            self.lease = max(self.lease, ack.lease(self.id))
             self.budget_left = ack.budget_left
 
     def wait_turn(self, halted: Callable[[], bool] | None = None) -> bool:
-        """Before a step: True once the previous step is metered; False on a halt."""
+        """Before a step: True once the next tick is leased; False on a halt."""
         halted = halted or self.halted
         start = last_send = time.monotonic()
         self._read(0.0)
-        while self.metered < self.tick:
+        if self.tick + 1 > self.lease or halted():
+            self.flush()  # the keeper must see these charges to grant more
+        self.lease_waits += self.tick + 1 > self.lease
+        while self.tick + 1 > self.lease:
             if halted():
                 return False
             now = time.monotonic()
-            if now - start > self.timeout_s:
-                raise KeeperLost(f"actor {self.id}: the keeper metered nothing for {self.timeout_s:.0f} s")
+            # Acks without a grant (others' leases come first near a limit) are the keeper alive.
+            if now - max(start, self._heard_at) > self.timeout_s:
+                raise KeeperLost(f"actor {self.id}: no word from the keeper for {self.timeout_s:.0f} s")
             if now - last_send > self.resend_s:
                 last_send = now
                 self.resent += 1
@@ -89,7 +118,17 @@ class MeterLink(ActorHook):
 
     def _publish(self, rec: StepCharge) -> None:
         self.tick, self._last_record = rec.tick, rec
-        self._last_charge = encode_event(rec)
+        self._pending.append(rec)
+        if len(self._pending) >= self.batch_steps or self.tick + 1 > self.lease:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the charges not sent yet (one message); the last message is kept for a resend."""
+        if not self._pending:
+            return
+        rows, self._pending = tuple(self._pending), []
+        self._last_charge = encode_event(rows[0] if len(rows) == 1 else StepCharges(self.id, rows))
+        self.published += 1
         self.transport.publish(self.keys.events(self.id), self._last_charge)
 
     # -- as an actor hook -----------------------------------------------------------------------
@@ -99,8 +138,15 @@ class MeterLink(ActorHook):
 
     def after(self, step: StepDone) -> StepDone:
         self.charge(step.episode, step.t, step.record.force_n, step.projection.flags.rejected_stale)
+        if step.terminated or step.truncated or step.quota_hit:
+            self.flush()  # the episode's last charges go before its reset records
         return step
+
+    def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        self.flush()
+        return end
 
     def counters(self) -> dict:
         return {"metered_ticks": self.tick, "keeper_wait_s": self.waited_s, "keeper_resent": self.resent,
-                "keeper_resynced": self.resynced}
+                "keeper_resynced": self.resynced, "keeper_stale_grants": self.stale_grants,
+                "keeper_lease_waits": self.lease_waits}

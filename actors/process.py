@@ -19,7 +19,7 @@ from hil.actors.build import make_components
 from hil.actors.delivery import LearnerLink
 from hil.actors.hooks import ActorHook, EpisodeEnd, Events
 from hil.actors.loop import ActorLoop, NextFeatures
-from hil.actors.metering import MeterLink
+from hil.actors.metering import MeterLink, charge_batch_steps
 from hil.actors.recording import Recorder
 from hil.actors.reset_side import ResetSide
 from hil.actors.rewarding import ClassifierHook
@@ -76,7 +76,8 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
                                     cfg.cell.reward.success, events))
     if cfg.block.keeper:
         hooks.append(MeterLink(actor_id, transport, keys, period, cfg.operator.mode != "none",
-                               halted=loop.halt_requested, rejections=slot.rejections))
+                               halted=loop.halt_requested, rejections=slot.rejections,
+                               batch_steps=charge_batch_steps(cfg.block.lease_max_steps)))
     loop.attach(hooks)
     loop.events = events
     return loop
@@ -160,6 +161,7 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     meter = loop.hooks.find(MeterLink)
     if meter is not None:
         meter.tick = meter.metered = int(prior.get("metered_ticks", 0))
+        meter.lease = meter.tick + 1  # one step, as for a first step: then the keeper's grants
 
     def snapshot() -> dict:
         resets = loop.hooks.find(ResetSide)

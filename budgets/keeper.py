@@ -4,7 +4,9 @@ It subscribes to every actor's `events/<actor>` (step charges, takeovers, human 
 resets), keeps the card's meters, and acknowledges each metered step on
 `hil/<block>/keeper`. Actors take step k only once step k−1 is metered, so when a meter
 reaches its limit the keeper halts the block (`halt`, with the reason) and no actor
-runs more than one control step past the limit. Meters count cell time; the
+runs more than one control step past the limit. Far from every limit an actor runs ahead
+of its meters by a lease of up to `block.lease_max_steps` steps (`hil.budgets.lease`), so
+that metering costs it no round trip per step. Meters count cell time; the
 keeper's status.json has wall-clock beside it, and each actor's overshoot.
 """
 
@@ -18,14 +20,15 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from hil.budgets.lease import StepBounds, lease_steps, step_bounds
 from hil.budgets.card import METER_UNITS, Budget, ExperimentCard, load_card, minutes_by_budget_role
 from hil.codec import Rejections
 from hil.config import ConfigError, HilConfig
-from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, decode_event
+from hil.events import AuthorityEvent, HumanCharge, ResetRecord, StepCharge, StepCharges, decode_event
 from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.proc import process_main
-from hil.messages import Halt, Heartbeat, KeeperAck
+from hil.messages import Halt, Heartbeat, KeeperAck, first_seq
 from hil.transport import Bus, Transport, bus_refusals, open_transport
 
 __all__ = ["BudgetKeeper", "run_keeper", "METER_UNITS", "main"]
@@ -38,8 +41,12 @@ class BudgetKeeper:
     """Meters from typed events; `charge(record)` returns a Halt the first time a meter
     reaches its limit."""
 
-    def __init__(self, budget: Budget, peak_force_n: float) -> None:
+    def __init__(self, budget: Budget, peak_force_n: float, bounds: StepBounds | None = None, actors: int = 1,
+                 max_lease: int = 1) -> None:
         self.budget, self.peak_force_n = budget, peak_force_n
+        self.bounds, self.actors, self.max_lease = bounds, actors, max_lease
+        self.leases: dict[str, int] = {}  # actor → the last tick it may charge (only ever extended)
+        self.grant_seq = first_seq()
         self.used = {k: 0.0 for k in METER_UNITS}
         self.human_by_role: dict[str, float] = {}  # seconds of cell time
         self.deadline_misses = 0
@@ -49,6 +56,9 @@ class BudgetKeeper:
         self.last_tick: dict[str, int] = {}  # actor → last tick seen (also after the halt)
 
     def charge(self, rec) -> Halt | None:
+        if isinstance(rec, StepCharges):  # a group: each charge in order, the first halt returned
+            halts = [self.charge(c) for c in rec.charges]
+            return next((h for h in halts if h is not None), None)
         u = self.used
         if isinstance(rec, StepCharge):
             if rec.tick <= self.last_tick.get(rec.actor, 0):
@@ -93,6 +103,25 @@ class BudgetKeeper:
         self.human_by_role[role] = self.human_by_role.get(role, 0.0) + seconds
         self.used["human_minutes"] += seconds / 60.0
 
+    def grant(self) -> dict[str, int]:
+        """Extend each known actor's lease (`hil.budgets.lease`); none past a halt."""
+        if self.halt is None and self.bounds is not None and self.max_lease > 1:
+            meters = [(m, used, limit) for m, used, limit, _ in self._limits()]
+            for actor in sorted(self.last_tick):
+                ahead = {a: max(0, self.leases.get(a, self.last_tick[a] + 1) - self.last_tick[a])
+                         for a in self.last_tick if a != actor}
+                unknown = max(0, self.actors - len(self.last_tick))  # not charged yet: one step each
+                k = lease_steps(meters, self.bounds, sum(ahead.values()) + unknown, self.actors, self.max_lease,
+                                others_hold=any(ahead.values()))
+                self.leases[actor] = max(self.leases.get(actor, 0), self.last_tick[actor] + k)
+                # A zero grant leaves the actor at its tick (+1 only before leases were on).
+        self.grant_seq += 1
+        return dict(self.leases)
+
+    def ack(self) -> KeeperAck:
+        leases = self.grant()
+        return KeeperAck(dict(self.metered), self.budget_left(), leases, self.grant_seq)
+
     def budget_left(self) -> float:
         return min(max(0.0, 1.0 - self.used[m] / getattr(self.budget, m)) for m in METER_UNITS)
 
@@ -112,6 +141,8 @@ class BudgetKeeper:
         self.deadline_misses = int(status.get("deadline_misses", 0))
         self.metered = {str(k): int(v) for k, v in status.get("metered_ticks", {}).items()}
         self.last_tick = {str(k): int(v) for k, v in status.get("last_ticks", self.metered).items()}
+        # Grants after the last snapshot are unknown: take every lease as whole.
+        self.leases = {a: t + self.max_lease for a, t in self.last_tick.items()}
         halt = status.get("halt")
         if halt:
             self.halt = Halt("keeper", str(halt["reason"]), str(halt["meter"]), float(halt["used"]),
@@ -125,7 +156,7 @@ class BudgetKeeper:
                 "halt": None if self.halt is None else {"meter": self.halt.meter, "reason": self.halt.reason,
                                                         "used": self.halt.used, "limit": self.halt.limit},
                 "overshoot_steps": self.overshoot(), "metered_ticks": self.metered, "last_ticks": self.last_tick,
-                "halt_ticks": self.halt_ticks}
+                "halt_ticks": self.halt_ticks, "leases": self.leases, "lease_max_steps": self.max_lease}
 
 
 def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus | None = None,
@@ -138,7 +169,8 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     own = transport is None
     transport = transport or open_transport(cfg.transport, bus, principal="keeper")
     keys = Keys(cfg.transport.block)
-    keeper = BudgetKeeper(card.budget, card.thresholds.peak_force_n)
+    keeper = BudgetKeeper(card.budget, card.thresholds.peak_force_n, step_bounds(cfg),
+                          max(1, cfg.block.actors + cfg.block.remote_actors), cfg.block.lease_max_steps)
     restored = out is not None and (out / "status.json").is_file()
     if restored:
         keeper.restore(json.loads((out / "status.json").read_text()))
@@ -155,7 +187,7 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
             batch = events.drain(block_s=0.05)
             straggler = False
             for rec in batch:
-                straggler |= keeper.halt is not None and isinstance(rec, StepCharge)
+                straggler |= keeper.halt is not None and isinstance(rec, StepCharge | StepCharges)
                 halt = keeper.charge(rec)
                 if halt is not None:
                     log.info("halt: %s", halt.reason)
@@ -166,7 +198,7 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
             if straggler:
                 transport.publish(keys.halt, keeper.halt.to_bytes())
             elif batch and keeper.halt is None:
-                transport.publish(keys.keeper, KeeperAck(keeper.metered, keeper.budget_left()).to_bytes())
+                transport.publish(keys.keeper, keeper.ack().to_bytes())
             if done_at is None and any(h.by != "keeper" for h in halts.poll()):
                 done_at = now  # the launcher's halt: count the stragglers, then leave
             if done_at is not None and now - done_at > 1.0:

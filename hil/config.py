@@ -150,6 +150,9 @@ class BlockConfig:
     select_episodes: int = 10  # validation episodes per checkpoint, on seeds disjoint from the evaluation's
     startup_timeout_s: float = 60.0
     keeper: bool = False  # actors wait for the budget keeper to meter each step (`hil block run` turns it on)
+    # How far an actor may run ahead of its meters, far from every limit (hil.budgets.lease);
+    # near a limit the lease shrinks to one step. 1 = wait for every step to be metered.
+    lease_max_steps: int = 64
     # A process that dies mid-block is started again in place, at most `restarts` times over the
     # block, after restart_backoff_s, doubling with each restart of the same process.
     restarts: int = 3
@@ -165,6 +168,8 @@ class BlockConfig:
     remote_lost_s: float = 120.0
 
     def __post_init__(self) -> None:
+        if self.lease_max_steps < 1:
+            raise ConfigError(f"block.lease_max_steps must be ≥ 1, got {self.lease_max_steps}")
         if self.restarts < 0 or self.restart_backoff_s < 0:
             raise ConfigError(f"block.restarts and block.restart_backoff_s must be ≥ 0, got {self.restarts} and "
                               f"{self.restart_backoff_s}")

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 from hil.codec import MessageSpec, decode, encode
 
-__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "StepCharge", "ControlEvent", "Event",
+__all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "StepCharge", "StepCharges", "ControlEvent", "Event",
            "encode_event", "decode_event"]
 
 # One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
@@ -123,10 +123,25 @@ class StepCharge:
     deadline_miss: bool  # Π_C rejected a stale action
 
 
+@dataclass(frozen=True)
+class StepCharges:
+    """Consecutive step charges of one actor in one message: under a lease an actor sends its
+    charges in groups (`hil.actors.metering`), so that metering costs a publish per group."""
+
+    actor: str
+    charges: tuple[StepCharge, ...]
+
+    def __post_init__(self) -> None:
+        rows = tuple(c if isinstance(c, StepCharge) else StepCharge(**c) for c in self.charges)
+        if not rows or any(c.actor != self.actor for c in rows):
+            raise TypeError("step charges must be non-empty and all of the named actor")
+        object.__setattr__(self, "charges", rows)
+
+
 _EVENT = MessageSpec("event", {}, ("type", "record"))
 _TYPES = {"AuthorityEvent": AuthorityEvent, "HumanCharge": HumanCharge, "RewardEvent": RewardEvent,
-          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord, "StepCharge": StepCharge, "ControlEvent": ControlEvent}
-Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord | StepCharge | ControlEvent
+          "ResetEvent": ResetEvent, "ResetRecord": ResetRecord, "StepCharge": StepCharge, "StepCharges": StepCharges, "ControlEvent": ControlEvent}
+Event = AuthorityEvent | HumanCharge | RewardEvent | ResetEvent | ResetRecord | StepCharge | StepCharges | ControlEvent
 
 
 def encode_event(record: "Event") -> bytes:

@@ -179,19 +179,33 @@ _KEEPER = MessageSpec("keeper", {}, ("metered", "budget_left"))
 
 @dataclass(frozen=True)
 class KeeperAck:
-    """The keeper's word to the actors: every tick up to metered[actor] is on the meters;
-    budget_left is the smallest fraction left over all meters (for the operator's window)."""
+    """The keeper's word to the actors: every tick up to metered[actor] is on the meters, and
+    an actor may charge ticks up to leases[actor] (`hil.budgets.lease`; an actor not named may
+    run one tick past metered, the rule before leases). budget_left is the smallest fraction
+    left over all meters (for the operator's window). seq grows with every ack of the keeper
+    (from the wall-clock µs, so a restarted keeper's go on): an actor ignores, and counts, an
+    ack whose seq is not above the last it took."""
 
     metered: dict[str, int]
     budget_left: float
+    leases: dict[str, int] = field(default_factory=dict)
+    seq: int = 0
+
+    def lease(self, actor: str) -> int:
+        return self.leases[actor] if actor in self.leases else self.metered.get(actor, 0) + 1
 
     def to_bytes(self) -> bytes:
-        return encode("keeper", {"metered": self.metered, "budget_left": self.budget_left})
+        return encode("keeper", {"metered": self.metered, "budget_left": self.budget_left, "leases": self.leases,
+                                 "seq": self.seq})
 
     @classmethod
     def from_bytes(cls, payload: bytes) -> "KeeperAck":
         m = decode(payload, _KEEPER, max_bytes=64 * 1024).meta
-        return cls({str(k): int(v) for k, v in dict(m["metered"]).items()}, float(m["budget_left"]))
+        try:
+            return cls({str(k): int(v) for k, v in dict(m["metered"]).items()}, float(m["budget_left"]),
+                       {str(k): int(v) for k, v in dict(m.get("leases", {})).items()}, int(m.get("seq", 0)))
+        except (TypeError, ValueError) as exc:
+            raise CodecError("bad_meta", f"keeper ack: {exc}") from exc
 
 
 _HALT = MessageSpec("halt", {}, ("by", "reason"))
