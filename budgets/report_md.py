@@ -170,6 +170,24 @@ def _restarts(r: dict) -> str:
             + ", ".join(f"{p} ×{n}" for p, n in rs["by_process"].items()) + ", see restarts.jsonl)")
 
 
+def _machinery(r: dict) -> str:
+    """How the block ran: the learner's speed and mode, the keeper's lease."""
+    parts = []
+    lr = r.get("learner") or {}
+    if lr.get("updates"):
+        speed = f" at {lr['updates_per_s']:.0f}/s" if lr.get("updates_per_s") else ""
+        mode = "compiled" if lr.get("compiled") else ("eager: " + lr["compile_fallback"] if lr.get("compile_fallback")
+                                                      else "eager")
+        parts.append(f"learner {lr['updates']} critic updates{speed} (UTD achieved {lr.get('utd_achieved', 0):.2f}, "
+                     f"{mode})")
+    k = r.get("keeper") or {}
+    if k:
+        over = max((k.get("overshoot_steps") or {}).values(), default=0)
+        parts.append(f"metered by leases of up to {k.get('lease_max_steps', 1)} steps, overshoot {over} "
+                     f"step{'s' if over != 1 else ''}")
+    return "; ".join(parts)
+
+
 def report_markdown(r: dict, plots: list[str]) -> str:
     card = r["card"]
     lines = [f"# Block report — {card['id']} v{card['version']}", "", f"**Verdict: {r['verdict']}**", ""]
@@ -179,7 +197,8 @@ def report_markdown(r: dict, plots: list[str]) -> str:
     if r.get("tampered"):
         lines += ["", f"**Evidence changed since the block:** {', '.join(r['tampered'][:10])}"]
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
-                  f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}.", "",
+                  f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}."
+              + (f" {_machinery(r)[:1].upper()}{_machinery(r)[1:]}." if _machinery(r) else ""), "",
               "## Baseline against candidate", ""] + _comparison(r)
     lines += ["", "## Attribution: every route on the same seeds", ""] + _attribution(r)
     lines += ["", "## Stages", ""] + _stages(r) + ["", "## ΔV ledger", ""] + _ledger(r)

@@ -126,6 +126,7 @@ class LearnerConfig:
     checkpoint_every_updates: int = 250
     checkpoint_every_s: float = 10.0
     torch_threads: int = 1
+    compile: bool = False  # torch.compile (inductor) the losses; eager with one warning where it cannot
     replay_capacity: int = 200_000
     seed: int = 0
 

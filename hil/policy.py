@@ -87,11 +87,12 @@ class PolicyNet(nn.Module):
         z = self.trunk(self.normalize(obs))
         return self.mean(z), self.log_std(z).clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterized tanh-Gaussian sample (B, A) and its log-probability (B,)."""
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterized tanh-Gaussian sample (B, A) and its log-probability (B,); `noise`
+        (B, A) standard normal, drawn here when not given."""
         mu, log_std = self(obs)
         std = log_std.exp()
-        u = mu + std * torch.randn_like(mu)
+        u = mu + std * (torch.randn_like(mu) if noise is None else noise)
         a = torch.tanh(u)
         logp = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         logp = logp - (2 * (math.log(2) - u - nn.functional.softplus(-2 * u))).sum(-1)

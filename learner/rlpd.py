@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from hil.config import LearnerConfig
+from hil.learner.compiled import CompiledLoss
 from hil.policy import PolicyNet
 
 __all__ = ["EnsembleCritic", "RLPDAgent", "Batch"]
@@ -53,14 +54,19 @@ class EnsembleCritic(nn.Module):
         self.layer_norm = layer_norm
         self.ensemble = ensemble
 
-    def forward(self, obs_n: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([obs_n, action], -1).unsqueeze(0).expand(self.ensemble, -1, -1)
+    def forward(self, obs_n: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        """Q of every member (E, B), or of `members` only (M,) → (M, B): the target's random
+        subset needs no more."""
+        pick = (lambda p: p) if members is None else (lambda p: p[members])  # noqa: E731
+        x = torch.cat([obs_n, action], -1).unsqueeze(0)
+        x = x.expand(self.ensemble if members is None else members.shape[0], -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w)
+            x = torch.baddbmm(pick(b), x, pick(w))
             if i < last:
-                if self.layer_norm:
-                    x = nn.functional.layer_norm(x, x.shape[-1:]) * self.ln_scale[i] + self.ln_shift[i]
+                if self.layer_norm:  # per-member affine in one op (E, 1, H): fewer passes over (E, B, H)
+                    x = torch.addcmul(pick(self.ln_shift[i]), nn.functional.layer_norm(x, x.shape[-1:]),
+                                      pick(self.ln_scale[i]))
                 x = torch.relu(x)
         return x.squeeze(-1)
 
@@ -75,9 +81,17 @@ class RLPDAgent:
         self.target.load_state_dict(self.critic.state_dict())
         self.policy_ema = copy.deepcopy(self.actor) if cfg.policy_ema > 0 else None
         self.log_alpha = nn.Parameter(torch.tensor(float(np.log(cfg.init_temperature))))
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        # The fused kernel: one pass per parameter instead of a dozen small ops (torch's CPU default
+        # is the per-op loop).
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.target.parameters())
+        self.act_dim = act_dim
+        params = lambda: [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]  # noqa: E731
+        self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params)
+        self.actor_loss = CompiledLoss(self._actor_loss, "actor", cfg.compile, params)
         self.target_entropy = -act_dim / 2.0
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.critic_updates = 0
@@ -92,34 +106,53 @@ class RLPDAgent:
         """What actors run and checkpoints hold: the averaged actor when `policy_ema` > 0."""
         return self.policy_ema if self.policy_ema is not None else self.actor
 
-    def _q(self, net: EnsembleCritic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return net(self.actor.normalize(obs), action)
+    def _q(self, net: EnsembleCritic, obs: torch.Tensor, action: torch.Tensor,
+           members: torch.Tensor | None = None) -> torch.Tensor:
+        return net(self.actor.normalize(obs), action, members)
 
-    def critic_step(self, b: Batch) -> float:
-        cfg = self.cfg
+    # The two losses are pure functions of tensors (noise and the target subset drawn outside),
+    # so that torch.compile can take them whole and eager and compiled agree on a fixed batch.
+    def _critic_loss(self, obs, action, reward, next_obs, bootstrap, subset, noise) -> torch.Tensor:
         with torch.no_grad():
-            next_a, next_logp = self.actor.sample(b["next_obs"])
-            q_next = self._q(self.target, b["next_obs"], next_a)  # (E, B)
-            subset = torch.randperm(cfg.ensemble, generator=self.generator)[: cfg.subset]
-            q_min = q_next[subset].min(0).values
-            alpha = self.log_alpha.exp()
-            y = b["reward"] + b.get("discount", cfg.gamma) * (1.0 - b["terminated"]) * (q_min - alpha * next_logp)
-        q = self._q(self.critic, b["obs"], b["action"])
-        loss = ((q - y.unsqueeze(0)) ** 2).mean()
+            next_a, next_logp = self.actor.sample(next_obs, noise)
+            q_min = self._q(self.target, next_obs, next_a, subset).min(0).values  # (B,)
+            y = reward + bootstrap * (q_min - self.log_alpha.exp() * next_logp)
+        q = self._q(self.critic, obs, action)  # (E, B)
+        return ((q - y.unsqueeze(0)) ** 2).mean()
+
+    def _actor_loss(self, obs, noise) -> tuple[torch.Tensor, torch.Tensor]:
+        a, logp = self.actor.sample(obs, noise)
+        q = self._q(self.critic, obs, a).mean(0)
+        return (self.log_alpha.exp().detach() * logp - q).mean(), logp
+
+    def critic_inputs(self, b: Batch) -> tuple[torch.Tensor, ...]:
+        """The critic loss's inputs for batch b: the batch, the bootstrap weight γ^k·(1 − done)
+        (B,), the target subset (subset,) and the next action's noise (B, A)."""
+        discount = b.get("discount")
+        discount = torch.full_like(b["reward"], self.cfg.gamma) if discount is None else discount
+        subset = torch.randperm(self.cfg.ensemble, generator=self.generator)[: self.cfg.subset]
+        noise = torch.randn(b["next_obs"].shape[0], self.act_dim)
+        return b["obs"], b["action"], b["reward"], b["next_obs"], discount * (1.0 - b["terminated"]), subset, noise
+
+    def critic_step(self, b: Batch) -> torch.Tensor:
+        """One critic update on batch b; returns its loss (a 0-d tensor: read once per update)."""
+        loss = self.critic_loss(*self.critic_inputs(b))
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
         with torch.no_grad():
-            for p, tp in zip(self.critic.parameters(), self.target.parameters()):
-                tp.lerp_(p, cfg.tau)
+            torch._foreach_lerp_(self._target_params, self._critic_params, self.cfg.tau)
         self.critic_updates += 1
-        return loss.item()
+        return loss.detach()
 
     def actor_step(self, b: Batch) -> dict[str, float]:
-        a, logp = self.actor.sample(b["obs"])
-        q = self._q(self.critic, b["obs"], a).mean(0)
-        alpha = self.log_alpha.exp().detach()
-        actor_loss = (alpha * logp - q).mean()
+        for p in self._critic_params:  # the actor's loss needs dQ/da, not the critic's weight gradients
+            p.requires_grad_(False)
+        try:
+            actor_loss, logp = self.actor_loss(b["obs"], torch.randn(b["obs"].shape[0], self.act_dim))
+        finally:
+            for p in self._critic_params:
+                p.requires_grad_(True)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -129,9 +162,9 @@ class RLPDAgent:
         self.alpha_opt.step()
         if self.policy_ema is not None:
             with torch.no_grad():
-                for p, ep in zip(self.actor.parameters(), self.policy_ema.parameters()):
-                    ep.lerp_(p, self.cfg.policy_ema)
-        return {"actor_loss": actor_loss.item(), "alpha": alpha.item(), "entropy": -logp.mean().item()}
+                torch._foreach_lerp_(list(self.policy_ema.parameters()), list(self.actor.parameters()),
+                                     self.cfg.policy_ema)
+        return {"actor_loss": actor_loss.item(), "alpha": self.log_alpha.exp().item(), "entropy": -logp.mean().item()}
 
     def update(self, sample: Callable[[], Batch]) -> dict[str, float]:
         """`utd` critic updates, then one actor/temperature update; each on a fresh batch.
@@ -139,7 +172,7 @@ class RLPDAgent:
         The actor waits until the critic has had `actor_warmup_updates` updates."""
         losses = [self.critic_step(sample()) for _ in range(self.cfg.utd)]
         out = self.actor_step(sample()) if self.critic_updates >= self.cfg.actor_warmup_updates else {}
-        out["critic_loss"] = float(np.mean(losses))
+        out["critic_loss"] = float(torch.stack(losses).mean())
         return out
 
     # -- persistence: every tensor to safetensors, every scalar to JSON -------------------------

@@ -60,6 +60,8 @@ class LearnerService:
         self.resumed_from: int | None = None  # policy version of the state resumed from
         self.resumed_transitions = 0
         self.orphaned = 0
+        self.update_s = 0.0
+        self.resumed_updates = 0
         from hil.rewards.runtime import reward_version
 
         self.reward_version = reward_version(cfg)
@@ -97,6 +99,7 @@ class LearnerService:
             self.replay.load_segment(self.replay_dir / f"seg-{i:06d}.safetensors")
         self._set_aside_orphans()
         self.resumed_from = self.version
+        self.resumed_updates = self.agent.critic_updates
         self.resumed_transitions = self.replay.received
         log.info("learner resumed from version %d with %d transitions", self.version, self.replay.received)
 
@@ -184,8 +187,10 @@ class LearnerService:
         if owed > 0 and not self.normalized:
             self._normalize_once()
         for _ in range(min(max_updates, max(0, owed) // self.lc.utd)):
+            t0 = time.perf_counter()
             metrics = self.agent.update(lambda: self.replay.sample(
                 self.lc.batch_size, self.lc.demo_ratio, self.rng, self.lc.n_step, self.lc.gamma))
+            self.update_s += time.perf_counter() - t0
         now = self.clock()
         due_updates = self.agent.critic_updates - self._last_ckpt_updates >= self.lc.checkpoint_every_updates
         due_time = now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.agent.critic_updates > self._last_ckpt_updates
@@ -247,6 +252,9 @@ class LearnerService:
             "halted_by": self.halted_by,
             "resumed_transitions": self.resumed_transitions,
             "incarnation": self.incarnation, "orphaned_files": self.orphaned,
+            "update_s": self.update_s, "resumed_updates": self.resumed_updates,  # time inside agent.update (this incarnation): updates/s is the learner's speed
+            "compiled": self.agent.critic_loss.active and self.agent.actor_loss.active,
+            "compile_fallback": self.agent.critic_loss.fallback or self.agent.actor_loss.fallback,
         }
 
     def beat(self) -> None:

@@ -72,3 +72,73 @@ def test_the_critic_bootstraps_with_the_batch_discount():
     assert torch.allclose(q, b["reward"], atol=0.1)
     b["discount"] = torch.full((16,), 0.95)
     assert agent.critic_step(b) > 10 * agent.critic_step(b | {"discount": torch.zeros(16)})
+
+
+def _twins(cfg):
+    """An eager and a compiled agent with the same weights."""
+    eager = RLPDAgent(6, 2, replace(cfg, compile=False), seed=3)
+    compiled = RLPDAgent(6, 2, replace(cfg, compile=True), seed=3)
+    tensors, meta = eager.state_tensors()
+    compiled.load_state_tensors(tensors, meta)
+    return eager, compiled
+
+
+def test_compiled_and_eager_updates_give_the_same_numbers_on_a_fixed_batch():
+    import pytest
+
+    from hil.learner.compiled import compiler_missing
+
+    if compiler_missing():
+        pytest.skip(compiler_missing())  # the fallback test below covers that machine
+    cfg = replace(LearnerConfig(), hidden=(32, 32), batch_size=32, utd=2, ensemble=4, subset=2)
+    eager, compiled = _twins(cfg)
+    for step in range(3):
+        b = _batch(seed=step)
+        torch.manual_seed(100 + step)  # the same noise for both
+        out_e = eager.update(lambda: b)
+        torch.manual_seed(100 + step)
+        out_c = compiled.update(lambda: b)
+        assert compiled.critic_loss.active and compiled.actor_loss.active, compiled.critic_loss.fallback
+        for k in ("critic_loss", "actor_loss", "alpha", "entropy"):
+            assert abs(out_e[k] - out_c[k]) <= 1e-4 * (1 + abs(out_e[k])), (step, k, out_e[k], out_c[k])
+    for (name, pe), pc in zip(eager.critic.named_parameters(), compiled.critic.parameters()):
+        assert torch.allclose(pe, pc, atol=1e-5), name
+    for pe, pc in zip(eager.actor.parameters(), compiled.actor.parameters()):
+        assert torch.allclose(pe, pc, atol=1e-5)
+
+
+def test_without_a_compiler_the_learner_runs_eager_with_one_warning(monkeypatch, caplog):
+    import logging
+
+    monkeypatch.setenv("PATH", "/nonexistent")  # no g++, c++ or clang++ to be found
+    monkeypatch.delenv("CXX", raising=False)
+    cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=1)
+    with caplog.at_level(logging.WARNING, logger="hil.learner"):
+        agent = RLPDAgent(6, 2, replace(cfg, compile=True))
+        out = agent.update(lambda: _batch())
+    assert not agent.critic_loss.active and "no C++ compiler" in agent.critic_loss.fallback
+    warnings = [r for r in caplog.records if "fell back to eager" in r.getMessage()]
+    assert len(warnings) == 2 and all("\n" not in r.getMessage() for r in warnings)  # one line per loss
+    assert all(v == v for v in out.values())  # the update ran (no NaN)
+
+
+def test_a_compilation_that_fails_falls_back_to_eager_and_the_update_goes_on(monkeypatch, caplog):
+    import logging
+
+    def broken(*args, **kwargs):
+        def fails(*a, **k):
+            raise RuntimeError("inductor exploded\nwith a long traceback")
+        return fails
+
+    monkeypatch.setattr(torch, "compile", broken)
+    cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=1)
+    eager, compiled = _twins(cfg)
+    b = _batch()
+    torch.manual_seed(7)
+    out_e = eager.update(lambda: b)
+    with caplog.at_level(logging.WARNING, logger="hil.learner"):
+        torch.manual_seed(7)
+        out_c = compiled.update(lambda: b)
+    assert not compiled.critic_loss.active and compiled.critic_loss.fallback == "RuntimeError: inductor exploded"
+    assert abs(out_e["critic_loss"] - out_c["critic_loss"]) < 1e-6  # the probe left no trace in the update
+    assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2

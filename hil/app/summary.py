@@ -111,7 +111,11 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                          for role in sorted({r for a in actors.values() for r in a["human_charges_s"]})},
         "learner": {"updates": learner["updates"], "final_version": learner["version"],
                     "utd_achieved": learner["updates"] / max(1, received - cfg.learner.warmup_transitions),
-                    "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from")},
+                    "rejected": learner["rejected"], "resumed_from": learner.get("resumed_from"),
+                    # updates/s over the last incarnation's time inside agent.update
+                    "updates_per_s": (learner["updates"] - learner.get("resumed_updates", 0))
+                    / max(learner.get("update_s", 0.0), 1e-9) if learner.get("update_s") else None,
+                    "compiled": learner.get("compiled", False), "compile_fallback": learner.get("compile_fallback", "")},
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
                         "versions": [int(p.stem.split("-")[1]) for p in policies],
                         # a version an actor ran that the learner never wrote: a forged or foreign policy
