@@ -1,61 +1,162 @@
-"""Learner throughput at the default config: RLPD critic updates per second, for the default
-sizes and a few alternatives (why the defaults are what they are), on one torch thread and
-on two (`learner.torch_threads`; two pay off only when the learner has a core to spare,
-as beside one actor in `bench/learning.py`).
+"""Learner throughput: RLPD critic updates per second, as ratios taken in one run.
 
-    python bench/learner.py [--seconds 5] [--threads 1,2]
+1. The default block's learner sizes (`hil/configs/block.toml`: UTD 4, batch 256, ensemble 4,
+   128×128, LayerNorm): this version eager and compiled (`learner.compile`), against the
+   learner of an earlier revision (`--baseline-rev`, loaded from git), on 1 and 2 torch threads.
+2. Equal work beside a peer: Stable-Baselines3 SAC's gradient steps/s against this learner
+   with the same batch and hidden sizes, 2 critics, no LayerNorm and one actor update per
+   critic update (SB3's `train` step), on the same threads (`pip install -e ".[bench]"`).
+
+Rounds alternate the variants and keep each one's best: the machine is shared and noisy.
+
+    python bench/learner.py [--seconds 3] [--rounds 3] [--threads 1,2] [--baseline-rev 3af0481]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import hil  # noqa: F401
 import numpy as np
 import torch
 
-from hil.config import LearnerConfig
+from hil.config import LearnerConfig, load_config
 from hil.learner.replay import ReplayStore
 from hil.learner.rlpd import RLPDAgent
 
+ROOT = Path(__file__).resolve().parent.parent
+OBS, ACT = 33, 4
 
-def rate(cfg: LearnerConfig, seconds: float, obs_dim: int = 33) -> float:
-    agent = RLPDAgent(obs_dim, 4, cfg)
-    store = ReplayStore(obs_dim, 4, 10_000)
-    n = 5000
-    store.online.add(obs=np.random.randn(n, obs_dim).astype(np.float32), action=np.random.uniform(-1, 1, (n, 4)).astype(np.float32),
-                     reward=np.random.randn(n).astype(np.float32), next_obs=np.random.randn(n, obs_dim).astype(np.float32),
-                     terminated=np.zeros(n, np.float32))
+
+def _store(n: int = 5000) -> ReplayStore:
     rng = np.random.default_rng(0)
-    sample = lambda: store.sample(cfg.batch_size, 0.0, rng)  # noqa: E731
-    agent.update(sample)
-    t0, before = time.perf_counter(), agent.critic_updates
-    while time.perf_counter() - t0 < seconds:
-        agent.update(sample)
-    return (agent.critic_updates - before) / (time.perf_counter() - t0)
+    store = ReplayStore(OBS, ACT, 10_000)
+    for buf in (store.online, store.demo):
+        buf.add(obs=rng.normal(size=(n, OBS)).astype(np.float32), action=rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
+                reward=rng.normal(size=n).astype(np.float32), next_obs=rng.normal(size=(n, OBS)).astype(np.float32),
+                terminated=np.zeros(n, np.float32))
+    return store
+
+
+def _baseline_agent_class(rev: str):
+    """RLPDAgent as revision `rev` wrote it (learner/rlpd.py from git), on today's config."""
+    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:learner/rlpd.py"], check=True,
+                            capture_output=True, text=True).stdout
+    path = Path(tempfile.mkdtemp()) / "rlpd_baseline.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("rlpd_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.RLPDAgent
+
+
+class HilRunner:
+    def __init__(self, agent_cls, cfg: LearnerConfig, store: ReplayStore) -> None:
+        self.agent, self.cfg = agent_cls(OBS, ACT, cfg), cfg
+        rng = np.random.default_rng(1)
+        self.sample = lambda: store.sample(cfg.batch_size, cfg.demo_ratio, rng, cfg.n_step, cfg.gamma)  # noqa: E731
+        t0 = time.perf_counter()
+        for _ in range(3):
+            self.agent.update(self.sample)  # warm-up (and compilation)
+        self.setup_s = time.perf_counter() - t0
+
+    def rate(self, seconds: float) -> float:
+        t0, before = time.perf_counter(), self.agent.critic_updates
+        while time.perf_counter() - t0 < seconds:
+            self.agent.update(self.sample)
+        return (self.agent.critic_updates - before) / (time.perf_counter() - t0)
+
+
+class Sb3Runner:
+    """SB3 SAC's `train()` on a full replay buffer of random transitions."""
+
+    def __init__(self, batch: int, hidden: tuple[int, ...]) -> None:
+        import gymnasium as gym
+        from stable_baselines3 import SAC
+        from stable_baselines3.common.logger import configure
+
+        class Spaces(gym.Env):
+            observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
+            action_space = gym.spaces.Box(-1.0, 1.0, (ACT,), np.float32)
+
+            def reset(self, *, seed=None, options=None):
+                return np.zeros(OBS, np.float32), {}
+
+            def step(self, action):
+                return np.zeros(OBS, np.float32), 0.0, False, False, {}
+
+        self.model = SAC("MlpPolicy", Spaces(), batch_size=batch, buffer_size=10_000, learning_starts=0,
+                         policy_kwargs={"net_arch": list(hidden)}, device="cpu", seed=0)
+        self.model.set_logger(configure(None, []))
+        rb, n, rng = self.model.replay_buffer, 5000, np.random.default_rng(0)
+        rb.observations[:n, 0] = rng.normal(size=(n, OBS))
+        rb.next_observations[:n, 0] = rng.normal(size=(n, OBS))
+        rb.actions[:n, 0] = rng.uniform(-1, 1, (n, ACT))
+        rb.rewards[:n, 0] = rng.normal(size=n)
+        rb.pos = n
+        self.model.train(gradient_steps=5, batch_size=batch)
+        self.setup_s = 0.0
+
+    def rate(self, seconds: float) -> float:
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            self.model.train(gradient_steps=20, batch_size=self.model.batch_size)
+            steps += 20
+        return steps / (time.perf_counter() - t0)
+
+
+def _best(runners: dict, seconds: float, rounds: int) -> dict[str, float]:
+    best = {k: 0.0 for k in runners}
+    for _ in range(rounds):
+        for name, r in runners.items():
+            best[name] = max(best[name], r.rate(seconds))
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=5.0)
-    ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
+    ap.add_argument("--seconds", type=float, default=3.0, help="per variant and round")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
+    ap.add_argument("--baseline-rev", default="3af0481", help="git revision whose learner/rlpd.py is 'before'")
+    ap.add_argument("--no-peer", action="store_true", help="skip Stable-Baselines3")
     args = ap.parse_args()
-    base = LearnerConfig()
-    bench_best = replace(base, batch_size=512, utd=4, policy_ema=0.002)  # bench/learning.py's best variant
-    variants = [("default", base),
-                ("E=10 (RLPD paper)", replace(base, ensemble=10)),
-                ("hidden 256x256", replace(base, hidden=(256, 256))),
-                ("batch 256", replace(base, batch_size=256)),
-                ("no LayerNorm", replace(base, layer_norm=False)),
-                ("batch 512, UTD 4", bench_best)]
+    block = load_config(ROOT / "hil" / "configs" / "block.toml").learner
+    store = _store()
+    before = _baseline_agent_class(args.baseline_rev)
+    equal = replace(block, ensemble=2, subset=2, layer_norm=False, utd=1, policy_ema=0.0, demo_ratio=0.0)
     for threads in (int(t) for t in args.threads.split(",")):
         torch.set_num_threads(threads)
-        for name, cfg in variants:
-            r = rate(cfg, args.seconds)
-            print(f"threads={threads} {name:<20} E={cfg.ensemble:<3} hidden={list(cfg.hidden)} batch={cfg.batch_size:<4} "
-                  f"{r:7.0f} critic updates/s  (≈ {r / cfg.utd:5.0f} env steps/s at UTD {cfg.utd})", flush=True)
+        runners = {f"before ({args.baseline_rev})": HilRunner(before, replace(block, compile=False), store),
+                   "eager": HilRunner(RLPDAgent, replace(block, compile=False), store),
+                   "compiled": HilRunner(RLPDAgent, replace(block, compile=True), store)}
+        best = _best(runners, args.seconds, args.rounds)
+        ref = best[f"before ({args.baseline_rev})"]
+        print(f"threads={threads} default block sizes (UTD {block.utd}, batch {block.batch_size}, E={block.ensemble}, "
+              f"hidden {list(block.hidden)}, LayerNorm): " + ", ".join(
+                  f"{k} {v:.0f}/s ({v / ref:.2f}×)" for k, v in best.items())
+              + f"; compile + warm-up {runners['compiled'].setup_s:.0f} s", flush=True)
+        if args.no_peer:
+            continue
+        try:
+            peer = {"SB3 SAC": Sb3Runner(equal.batch_size, equal.hidden)}
+        except ImportError:
+            print("  (Stable-Baselines3 is not installed: pip install -e '.[bench]')", file=sys.stderr)
+            continue
+        peer |= {"hil eager": HilRunner(RLPDAgent, replace(equal, compile=False), store),
+                 "hil compiled": HilRunner(RLPDAgent, replace(equal, compile=True), store)}
+        best = _best(peer, args.seconds, args.rounds)
+        sb3 = best["SB3 SAC"]
+        print(f"threads={threads} equal work (2 critics, no LayerNorm, batch {equal.batch_size}, hidden "
+              f"{list(equal.hidden)}, one actor update per critic update): " + ", ".join(
+                  f"{k} {v:.0f} gradient steps/s ({v / sb3:.2f}× SB3)" for k, v in best.items()), flush=True)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,15 @@ def compiler_missing() -> str:
     return "no C++ compiler on PATH (g++, c++, clang++ or $CXX)"
 
 
+def _reason(exc: BaseException) -> str:
+    """One line: the exception and, for a wrapped one (inductor's BackendCompilerFailed), the
+    first line of what it wraps (CppCompileError: C++ compile error)."""
+    root = getattr(exc, "inner_exception", None) or exc.__cause__ or exc
+    head = next((line for line in str(root).splitlines() if line.strip()), "")
+    kind = type(exc).__name__ if root is exc else f"{type(exc).__name__} ({type(root).__name__})"
+    return f"{kind}: {head}" if head else kind
+
+
 class CompiledLoss:
     """`loss(*tensors)` through torch.compile when `enabled` and possible, else eager.
 
@@ -51,14 +60,16 @@ class CompiledLoss:
                 try:
                     self.compiled = torch.compile(fn, dynamic=False)
                 except Exception as exc:  # noqa: BLE001 - any failure means eager
-                    self._fall_back(f"{type(exc).__name__}: {exc}")
+                    self._fall_back(exc)
 
     @property
     def active(self) -> bool:
         return self.compiled is not None
 
-    def _fall_back(self, why: str) -> None:
-        self.compiled, self.fallback = None, why.splitlines()[0][:200] if why else "failed"
+    def _fall_back(self, why: str | BaseException) -> None:
+        if isinstance(why, BaseException):
+            why = _reason(why)
+        self.compiled, self.fallback = None, (why.splitlines() or ["failed"])[0][:240]
         log.warning("learner: torch.compile of the %s loss fell back to eager mode (%s)", self.name, self.fallback)
 
     def __call__(self, *args: torch.Tensor) -> Any:
@@ -71,10 +82,10 @@ class CompiledLoss:
                 for p in self.params():
                     p.grad = None
             except Exception as exc:  # noqa: BLE001
-                self._fall_back(f"{type(exc).__name__}: {exc}")
+                self._fall_back(exc)
         if self.compiled is not None:
             try:
                 return self.compiled(*args)
             except Exception as exc:  # noqa: BLE001 - e.g. a recompilation that fails
-                self._fall_back(f"{type(exc).__name__}: {exc}")
+                self._fall_back(exc)
         return self.fn(*args)

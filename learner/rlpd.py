@@ -125,12 +125,15 @@ class RLPDAgent:
         q = self._q(self.critic, obs, a).mean(0)
         return (self.log_alpha.exp().detach() * logp - q).mean(), logp
 
-    def critic_inputs(self, b: Batch) -> tuple[torch.Tensor, ...]:
+    def critic_inputs(self, b: Batch) -> tuple[torch.Tensor | None, ...]:
         """The critic loss's inputs for batch b: the batch, the bootstrap weight γ^k·(1 − done)
-        (B,), the target subset (subset,) and the next action's noise (B, A)."""
+        (B,), the target subset (subset,) or None for all members, and the next action's noise
+        (B, A)."""
         discount = b.get("discount")
         discount = torch.full_like(b["reward"], self.cfg.gamma) if discount is None else discount
         subset = torch.randperm(self.cfg.ensemble, generator=self.generator)[: self.cfg.subset]
+        if self.cfg.subset >= self.cfg.ensemble:
+            subset = None  # every member: the same minimum, without copying their weights
         noise = torch.randn(b["next_obs"].shape[0], self.act_dim)
         return b["obs"], b["action"], b["reward"], b["next_obs"], discount * (1.0 - b["terminated"]), subset, noise
 
