@@ -210,6 +210,10 @@ class SupervisorConfig:
     fatigue_per_hour: float = 0.25  # reaction time grows, attention falls by this fraction per shift hour
     rest_every_min: float = 50.0  # a supervisor rests rest_min after this long on shift (charged)
     rest_min: float = 10.0
+    # When the first command is due, look again and let be an event that has passed (a spike
+    # already eased, a peg already aligned, a stall already moving): in the 5 k bench blocks 50
+    # of 93 spike takeovers began after the force had fallen below half the threshold.
+    recheck_before_acting: bool = False
 
     def __post_init__(self) -> None:
         if self.preset not in ("person", "oracle"):

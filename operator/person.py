@@ -19,7 +19,9 @@ How it corrects, after HIL-SERL's practice:
 - handback as soon as the peg is engaged in the chamfer (`engage_depth_m`), after a force
   spike once the force has eased (below half the spike threshold), or after `correction_steps`;
 - trust: corrections taper as the policy's recent success (over `trust_window` episodes,
-  judged by what the person sees at the episode's end) rises towards `trust_success`.
+  judged by what the person sees at the episode's end) rises towards `trust_success`;
+- with `recheck_before_acting`, when the first command is due the person looks again and
+  lets be an event that has passed (counted as "<trigger>:passed" in `missed`).
 """
 
 from __future__ import annotations
@@ -119,12 +121,24 @@ class PersonSupervisor:
         if self.pending is not None and st.step >= self.pending[1]:
             trigger, _ = self.pending
             self.pending = None
+            if c.recheck_before_acting and not self._still(trigger, st, dz, math.hypot(dx, dy)):
+                self.missed[f"{trigger}:passed"] = self.missed.get(f"{trigger}:passed", 0) + 1
+                return [self._msg("watch", st.step)]
             self.triggers[trigger] = self.triggers.get(trigger, 0) + 1
             self.holding, self.start_step, self.trigger = True, st.step, trigger
             self.takeovers_this_episode += 1
             self.bias = self.rng.normal(0.0, c.perception_sd_m, 2)
             return [self._msg("takeover", st.step), *self._correct(st, dx, dy, dz)]
         return [self._msg("watch", st.step)]
+
+    def _still(self, trigger: str, st: ActorState, dz: float, lateral: float) -> bool:
+        """Does the event the person noticed still call for a hand on the controls?"""
+        c = self.cfg
+        if trigger == "force_spike":
+            return st.force_n >= 0.5 * c.force_spike_n  # the handback rule: eased below half the threshold
+        if trigger == "misaligned":
+            return lateral > c.misalign_m and dz > -c.engage_depth_m
+        return st.step - self._best_at >= c.person_stall_steps  # a stall: still no depth progress
 
     def _notice(self, st: ActorState, dz: float, lateral: float) -> None:
         """Events as a person perceives them: onsets, attention, patience and trust."""

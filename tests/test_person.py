@@ -119,3 +119,15 @@ def test_the_intervention_trend_says_falling_flat_or_rising():
     assert intervention_trend(flat)["direction"] == "flat"
     assert intervention_trend([(i * 80, 1, i, 80, True) for i in range(1, 21)])["direction"] == "rising"
     assert intervention_trend(falling[:2])["slope"] is None
+
+
+def test_a_person_who_looks_again_lets_a_spike_that_has_passed_be():
+    spike = [_state(1, 0, force=50.0)] + [_state(1, t) for t in range(1, 10)]  # one step at 50 N
+    plain = _run(_person(patience_steps=30), spike)
+    assert any("takeover" in kinds for _, kinds, _ in plain)  # reacts 3 steps later to a spike long gone
+    person = _person(patience_steps=30, recheck_before_acting=True)
+    rows = _run(person, spike)
+    assert not any("takeover" in kinds for _, kinds, _ in rows) and person.missed == {"force_spike:passed": 1}
+    lasting = [_state(1, t, force=50.0) for t in range(10)]  # a spike that lasts is still taken over
+    assert next(step for step, kinds, _ in _run(_person(patience_steps=30, recheck_before_acting=True), lasting)
+                if "takeover" in kinds) == 3
