@@ -154,6 +154,7 @@ class BlockConfig:
     # How far an actor may run ahead of its meters, far from every limit (hil.budgets.lease);
     # near a limit the lease shrinks to one step. 1 = wait for every step to be metered.
     lease_max_steps: int = 64
+    arm_workers: int = 1  # the card's cheaper arms, this many at once in worker processes (≤ the cores)
     # A process that dies mid-block is started again in place, at most `restarts` times over the
     # block, after restart_backoff_s, doubling with each restart of the same process.
     restarts: int = 3
@@ -169,6 +170,8 @@ class BlockConfig:
     remote_lost_s: float = 120.0
 
     def __post_init__(self) -> None:
+        if self.arm_workers < 1:
+            raise ConfigError(f"block.arm_workers must be ≥ 1, got {self.arm_workers}")
         if self.lease_max_steps < 1:
             raise ConfigError(f"block.lease_max_steps must be ≥ 1, got {self.lease_max_steps}")
         if self.restarts < 0 or self.restart_backoff_s < 0:

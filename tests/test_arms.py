@@ -176,6 +176,29 @@ def test_a_failing_arm_is_recorded_and_the_others_still_run(tmp_path):
     assert json.loads((tmp_path / "arms" / "offline" / "arm.json").read_text())["status"] == "failed"
 
 
+def test_arms_in_worker_processes_write_the_same_records_as_in_series(tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from hil.actors.evaluate import evaluate
+    from hil.app.arms import EVAL_SEED0, run_arms
+
+    records = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        ctx = _ctx(out, episodes=2, run=("offline", "residual-zero"))
+        evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, EVAL_SEED0, out / "eval" / "baseline")
+        cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=workers))
+        lines = []
+        run_arms(SimpleNamespace(out=out, cfg=cfg, card=ctx.card, echo=lines.append))
+        records[workers] = {a: json.loads((out / "arms" / a / "arm.json").read_text()) for a in ("offline", "residual-zero")}
+        assert ("2 at a time" in lines[0]) == (workers == 2)
+    for arm in ("offline", "residual-zero"):
+        one, two = records[1][arm], records[2][arm]
+        assert (one["status"], one["reason"].replace("/w1", "")) == (two["status"], two["reason"].replace("/w2", "")), arm
+    assert records[2]["residual-zero"]["status"] == "ok" and records[2]["offline"]["status"] == "failed"
+
+
 def _row(arm, route, rate, cost, n=200, dv=0.0):
     return {"arm": arm, "route": route, "status": "ok", "rate": rate, "successes": round(rate * n), "episodes": n,
             "cost": cost, "delta_v": dv, "defect_class": {"calibration": "calibration", "tuning": "controller",

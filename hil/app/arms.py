@@ -253,13 +253,41 @@ def run_arm(ctx: ArmContext, route: str) -> list[dict]:
     return records
 
 
+def _arm_worker(run_dir: Path, cfg: HilConfig, card, seed: int, route: str) -> list[dict]:
+    """One arm in a worker process (one torch thread: the workers share the cores)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return run_arm(ArmContext(run_dir, run_dir, cfg, card, lambda m: print(m, flush=True), seed), route)
+
+
 def run_arms(s):
-    """The block stage: every arm the card pre-registers, after training, on the block's data."""
+    """The block stage: every arm the card pre-registers, after training, on the block's data.
+    Arms are independent (each writes its own folders), so `block.arm_workers` of them run at
+    once in worker processes; their records are the same as in series."""
     plan = s.card.arms
     if not plan.run:
         return s
-    ctx = ArmContext(s.out, s.out, s.cfg, s.card, s.echo, s.cfg.block.seed)
-    s.echo(f"arms: {', '.join(plan.run)} on {s.card.failure_slice} ({s.card.eval_episodes} evaluation episodes each)")
-    for route in plan.run:
-        run_arm(ctx, route)
+    workers = min(s.cfg.block.arm_workers, len(plan.run))
+    s.echo(f"arms: {', '.join(plan.run)} on {s.card.failure_slice} ({s.card.eval_episodes} evaluation episodes each"
+           + (f", {workers} at a time)" if workers > 1 else ")"))
+    if workers <= 1:
+        ctx = ArmContext(s.out, s.out, s.cfg, s.card, s.echo, s.cfg.block.seed)
+        for route in plan.run:
+            run_arm(ctx, route)
+        return s
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in plan.run}
+        for route, future in futures.items():
+            try:
+                future.result()
+            except Exception as exc:  # noqa: BLE001 - a worker that died: the arm failed, the block goes on
+                rec = _failed(route, route, exc, time.monotonic())
+                folder = s.out / ARMS_DIR / route
+                folder.mkdir(parents=True, exist_ok=True)
+                (folder / "arm.json").write_text(json.dumps(rec, indent=1, default=float))
+                s.echo(f"arm {route}: FAILED — {rec['reason']}")
     return s
