@@ -131,3 +131,43 @@ def test_a_person_who_looks_again_lets_a_spike_that_has_passed_be():
     lasting = [_state(1, t, force=50.0) for t in range(10)]  # a spike that lasts is still taken over
     assert next(step for step, kinds, _ in _run(_person(patience_steps=30, recheck_before_acting=True), lasting)
                 if "takeover" in kinds) == 3
+
+
+def test_reaction_delay_and_patience_show_at_the_takeovers_step_boundaries_in_mcap(tmp_path):
+    """A block with a deterministic person (3-step reaction, always attentive and willing, 10
+    steps of patience), read back from the actor's MCAP files. The person sees state k (after
+    MCAP step k) and its first command is due at state k + 3, so it is applied at step k + 4:
+    a spike-triggered takeover begins exactly 4 steps after the spike's step; any other begins
+    only after the person has seen 10 states where the policy acts (α > 0), then reacted."""
+    from inproc import run_in_process_block
+
+    from hil.records import read_episode
+
+    sets = ["cell.slice=tight-offset", "actor.mode=residual", "operator.mode=scripted", "learner.warmup_transitions=50",
+            "learner.hidden=[32, 32]", "learner.batch_size=32", "learner.utd=1",
+            "operator.supervisor.reaction_steps_sd=0.0", "operator.supervisor.attention=1.0",
+            "operator.supervisor.min_willingness=1.0", "operator.supervisor.patience_steps=10",
+            "operator.supervisor.fatigue_per_hour=0.0"]
+    cfg = load_config(overrides=sets)
+    run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 1200, 5)])
+    spike_n = cfg.operator.supervisor.force_spike_n
+    acting = ("descend", "insert", "search")  # the phases where α > 0 (actor.residual_alpha)
+    spikes = corrections = 0
+    for f in sorted((tmp_path / "a0" / "episodes").glob("ep-*.mcap")):
+        steps, _ = read_episode(f)
+        authority = [s["authority"] for s in steps]
+        for i, s in enumerate(steps):
+            if authority[i] not in ("operator", "hold") or (i and authority[i - 1] != "policy"):
+                continue  # not the first step of a takeover
+            before = steps[:i]
+            onset = [k for k in range(i) if before[k]["force_n"] > spike_n and (k == 0 or before[k - 1]["force_n"] <= spike_n)]
+            if i - 4 in onset:
+                spikes += 1  # a spike's onset (no patience), acted on after the reaction
+                continue
+            # MCAP steps 1..i are the states 0..i-1 the person saw: at least 10 acting ones by the
+            # state it noticed at, plus the 2 steps between that state and the command's step.
+            active = sum(b["phase"] in acting for b in before)
+            assert active >= 10 + 3 - 1, (f.name, s["step"], active)
+            corrections += 1
+        assert not any(a != "policy" for a in authority[:3]), f.name  # nobody reacts inside 3 steps of a reset
+    assert spikes > 0 and corrections > 0, (spikes, corrections)
