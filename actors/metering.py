@@ -119,7 +119,9 @@ class MeterLink(ActorHook):
     def _publish(self, rec: StepCharge) -> None:
         self.tick, self._last_record = rec.tick, rec
         self._pending.append(rec)
-        if len(self._pending) >= self.batch_steps or self.tick + 1 > self.lease:
+        # A quarter of the lease in hand at most, so that the keeper hears in time to extend it.
+        due = max(1, min(self.batch_steps, (self.lease - self.metered) // 4))
+        if len(self._pending) >= due or self.tick + 1 > self.lease:
             self.flush()
 
     def flush(self) -> None:

@@ -101,7 +101,8 @@ def main() -> None:
         limit = int(np.random.default_rng(i).integers(50, 300))
         _, status, _ = run(limit + 200, limit, f"kh{i}", args.lease)
         over.append(status["overshoot_steps"].get("a0", -1))
-    print(f"overshoot past the limit over {args.halts} halts with leases: {over} (max {max(over)}; goal ≤ 1 step)")
+    if over:
+        print(f"overshoot past the limit over {args.halts} halts with leases: {over} (max {max(over)}; goal ≤ 1 step)")
 
 
 if __name__ == "__main__":

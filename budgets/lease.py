@@ -45,28 +45,35 @@ def step_bounds(cfg: HilConfig) -> StepBounds:
     - force_impulse_ns: the arm's own force reflex × the control period (Π_C stops at its
       force limit; the hardware reflex bounds what one step can carry past it);
     - reset_minutes: the longest reset (a step can end an episode, every reset follows one);
-    - human_minutes: a supervised step's period, a takeover's overhead, the longest human reset
-      time, and in reserve one episode of takeover time (charged at the handback)."""
+    - each human role's budget: supervision a step's period; correction a step's period and a
+      takeover's overhead, with one episode of takeover time in reserve (charged at the
+      handback); reset the longest person time of a reset and its review; labeling the longest
+      adjudication and its review. human_minutes, the sum."""
     period = 1.0 / cfg.cell.control_hz
     r = cfg.resets
-    longest_human_s = max(r.manual_reset_s[1], r.jam_inspect_s[1], r.pstop_recovery_s[1],
-                          r.adjudication_s[1]) + r.review_s
+    reset_human_s = max(r.manual_reset_s[1], r.jam_inspect_s[1], r.pstop_recovery_s[1]) + r.review_s
+    labeling_s = r.adjudication_s[1] + r.review_s
     longest_reset_s = max(r.auto_reset_s + r.manual_reset_s[1], r.jam_inspect_s[1], r.pstop_recovery_s[1],
                           r.probe_s, r.adjudication_s[1]) + r.review_s
+    correction_s = period + cfg.operator.takeover_overhead_s
     ones = ("env_steps", "episodes", "contact_cycles", "peak_force_events", "takeovers", "protective_stops")
     per_step = {m: 1.0 for m in ones}
     per_step["force_impulse_ns"] = cfg.cell.hardware_force_limit_n * period
     per_step["reset_minutes"] = longest_reset_s / 60.0
-    per_step["human_minutes"] = (2 * period + cfg.operator.takeover_overhead_s + longest_human_s) / 60.0
-    episode_s = cfg.cell.max_episode_steps * period
-    return StepBounds(per_step, {"human_minutes": episode_s / 60.0})
+    # Each human role's budget by what that role can be charged in one step (a reset charges the
+    # reset role, never supervision); the total by the sum.
+    roles = {"supervision": period, "correction": correction_s, "reset": reset_human_s, "labeling": labeling_s}
+    per_step |= {f"human_minutes.{role}": s / 60.0 for role, s in roles.items()}
+    per_step["human_minutes"] = sum(roles.values()) / 60.0
+    episode_min = cfg.cell.max_episode_steps * period / 60.0  # a takeover's time, charged at its handback
+    return StepBounds(per_step, {"human_minutes": episode_min, "human_minutes.correction": episode_min})
 
 
 def lease_steps(meters: Iterable[tuple[str, float, float]], bounds: StepBounds, outstanding: int, actors: int,
                 max_steps: int, others_hold: bool | None = None) -> int:
     """Steps (0 … max_steps) one actor may now run ahead of its meters. `meters` holds
-    (meter, used, limit); a role's human budget ("human_minutes.reset") takes human_minutes'
-    bound. `outstanding` is the other actors' leased steps not yet charged (one for each that
+    (meter, used, limit); a role's human budget ("human_minutes.reset") has its own bound, or
+    else human_minutes'. `outstanding` is the other actors' leased steps not yet charged (one for each that
     has not charged yet); `actors` the block's planned actors; `others_hold` whether another
     actor holds granted steps (default: outstanding > 0).
 
@@ -76,11 +83,10 @@ def lease_steps(meters: Iterable[tuple[str, float, float]], bounds: StepBounds, 
     k = max_steps
     n = max(1, actors)
     for meter, used, limit in meters:
-        base = meter.split(".", 1)[0]
-        w = bounds.per_step.get(base, 0.0)
+        w = bounds.per_step.get(meter, bounds.per_step.get(meter.split(".", 1)[0], 0.0))
         if w <= 0:
             continue
-        room = limit - used - bounds.reserve.get(base, 0.0) * n - outstanding * w
+        room = limit - used - bounds.reserve.get(meter, 0.0) * n - outstanding * w
         k = min(k, int(room // (n * w)) if room > 0 else 0)
     if k >= 1:
         return min(k, max_steps)
