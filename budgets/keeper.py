@@ -2,11 +2,11 @@
 
 It subscribes to every actor's `events/<actor>` (step charges, takeovers, human time,
 resets), keeps the card's meters, and acknowledges each metered step on
-`hil/<block>/keeper`. Actors take step k only once step k−1 is metered, so when a meter
-reaches its limit the keeper halts the block (`halt`, with the reason) and no actor
-runs more than one control step past the limit. Far from every limit an actor runs ahead
-of its meters by a lease of up to `block.lease_max_steps` steps (`hil.budgets.lease`), so
-that metering costs it no round trip per step. Meters count cell time; the
+`hil/<block>/keeper` with each actor's lease: the last step it may take. Far from every
+limit a lease runs up to `block.lease_max_steps` steps ahead of the meters, so metering
+costs an actor no round trip per step; leases are sized (`hil.budgets.lease`) so that when
+a meter reaches its limit the keeper halts the block (`halt`, with the reason) and no actor
+runs more than one control step past the limit. Meters count cell time; the
 keeper's status.json has wall-clock beside it, and each actor's overshoot.
 """
 
