@@ -58,7 +58,6 @@ class MeterLink(ActorHook):
         self._heard_at = 0.0  # monotonic time of the last ack taken
         self.batch_steps = max(1, batch_steps)
         self._pending: list[StepCharge] = []  # charged, not yet sent
-        self.published = 0  # charge messages sent (a group counts once)
         self.budget_left = 1.0
         self.waited_s = 0.0
         self._touching = False
@@ -130,7 +129,6 @@ class MeterLink(ActorHook):
             return
         rows, self._pending = tuple(self._pending), []
         self._last_charge = encode_event(rows[0] if len(rows) == 1 else StepCharges(self.id, rows))
-        self.published += 1
         self.transport.publish(self.keys.events(self.id), self._last_charge)
 
     # -- as an actor hook -----------------------------------------------------------------------

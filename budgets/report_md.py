@@ -190,6 +190,7 @@ def _machinery(r: dict) -> str:
 
 def report_markdown(r: dict, plots: list[str]) -> str:
     card = r["card"]
+    machinery = _machinery(r)
     lines = [f"# Block report — {card['id']} v{card['version']}", "", f"**Verdict: {r['verdict']}**", ""]
     lines += [f"- {x}" for x in r["reasons"]]
     if r.get("revise"):
@@ -198,7 +199,7 @@ def report_markdown(r: dict, plots: list[str]) -> str:
         lines += ["", f"**Evidence changed since the block:** {', '.join(r['tampered'][:10])}"]
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
                   f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}."
-              + (f" {_machinery(r)[:1].upper()}{_machinery(r)[1:]}." if _machinery(r) else ""), "",
+              + (f" {machinery[:1].upper()}{machinery[1:]}." if machinery else ""), "",
               "## Baseline against candidate", ""] + _comparison(r)
     lines += ["", "## Attribution: every route on the same seeds", ""] + _attribution(r)
     lines += ["", "## Stages", ""] + _stages(r) + ["", "## ΔV ledger", ""] + _ledger(r)

@@ -131,11 +131,15 @@ class PersonSupervisor:
             return [self._msg("takeover", st.step), *self._correct(st, dx, dy, dz)]
         return [self._msg("watch", st.step)]
 
+    def _eased(self, st: ActorState) -> bool:
+        """A spike is over once the force is below half the spike threshold."""
+        return st.force_n < 0.5 * self.cfg.force_spike_n
+
     def _still(self, trigger: str, st: ActorState, dz: float, lateral: float) -> bool:
         """Does the event the person noticed still call for a hand on the controls?"""
         c = self.cfg
         if trigger == "force_spike":
-            return st.force_n >= 0.5 * c.force_spike_n  # the handback rule: eased below half the threshold
+            return not self._eased(st)
         if trigger == "misaligned":
             return lateral > c.misalign_m and dz > -c.engage_depth_m
         return st.step - self._best_at >= c.person_stall_steps  # a stall: still no depth progress
@@ -170,7 +174,7 @@ class PersonSupervisor:
         c = self.cfg
         held = st.step - self.start_step
         if self.trigger == "force_spike":  # back off until the force has eased, then hand back
-            done = held >= _MIN_BACKOFF_STEPS and st.force_n < 0.5 * c.force_spike_n
+            done = held >= _MIN_BACKOFF_STEPS and self._eased(st)
         else:
             done = dz < -c.engage_depth_m and math.hypot(dx, dy) < c.misalign_m  # engaged in the chamfer
         if done or held >= c.correction_steps:

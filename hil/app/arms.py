@@ -244,13 +244,17 @@ def run_arm(ctx: ArmContext, route: str) -> list[dict]:
         records = ROUTES[route](ctx)
     except (ValueError, RuntimeError, OSError, CodecError, ConfigError, KeyError) as exc:
         records = [_failed(route, route, exc, t0)]
+    _write_records(ctx.out, records, ctx.echo)
+    return records
+
+
+def _write_records(out: Path, records: list[dict], echo: Callable[[str], None]) -> None:
     for rec in records:
-        folder = ctx.out / ARMS_DIR / rec["name"]
+        folder = out / ARMS_DIR / rec["name"]
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "arm.json").write_text(json.dumps(rec, indent=1, default=float))
-        ctx.echo(f"arm {rec['name']}: " + (f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok"
-                                          else f"FAILED — {rec['reason']}"))
-    return records
+        echo(f"arm {rec['name']}: " + (f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok"
+                                      else f"FAILED — {rec['reason']}"))
 
 
 def _arm_worker(run_dir: Path, cfg: HilConfig, card, seed: int, route: str) -> list[dict]:
@@ -279,15 +283,12 @@ def run_arms(s):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    t0 = time.monotonic()
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in plan.run}
         for route, future in futures.items():
             try:
                 future.result()
             except Exception as exc:  # noqa: BLE001 - a worker that died: the arm failed, the block goes on
-                rec = _failed(route, route, exc, time.monotonic())
-                folder = s.out / ARMS_DIR / route
-                folder.mkdir(parents=True, exist_ok=True)
-                (folder / "arm.json").write_text(json.dumps(rec, indent=1, default=float))
-                s.echo(f"arm {route}: FAILED — {rec['reason']}")
+                _write_records(s.out, [_failed(route, route, exc, t0)], s.echo)
     return s
