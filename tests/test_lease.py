@@ -66,7 +66,7 @@ def test_no_actor_runs_more_than_one_step_past_a_halt(actors, max_lease, batch, 
     steps = {a: 0 for a in halted}
     names = sorted(halted)
     speed = [rng.choice((0.02, 0.2, 1.0)) for _ in names]  # some actors far slower than others
-    for turn in range(20_000):
+    for turn in range(400_000):  # ends at the halt; near a limit a slow actor paces the others
         a = rng.choices(names, speed)[0]
         link = links[a]
         link._read(0.0)
