@@ -127,6 +127,9 @@ class LearnerConfig:
     checkpoint_every_s: float = 10.0
     torch_threads: int = 1
     compile: bool = False  # torch.compile (inductor) the losses; eager with one warning where it cannot
+    # Keep the compiled losses only where their first forward-and-backward runs at least this
+    # many times as fast as eager's (timed at the first update); 0 keeps them regardless.
+    compile_min_speedup: float = 1.05
     replay_capacity: int = 200_000
     seed: int = 0
 
@@ -136,6 +139,8 @@ class LearnerConfig:
                 raise ConfigError(f"learner.{name} must be at least 1, got {getattr(self, name)}")
         if not 1 <= self.subset <= self.ensemble:
             raise ConfigError(f"learner.subset must be within 1..ensemble ({self.ensemble}), got {self.subset}")
+        if not self.compile_min_speedup >= 0.0:
+            raise ConfigError(f"learner.compile_min_speedup must be ≥ 0, got {self.compile_min_speedup}")
 
 
 @dataclass(frozen=True)

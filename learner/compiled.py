@@ -2,15 +2,25 @@
 
 `learner.compile = true` compiles the critic and actor losses (forward and backward) with
 inductor, which on the CPU writes and builds C++ kernels: a C++ compiler must be on the
-machine. Where none is, or compilation or its first forward-and-backward fails, the learner
-runs eager from then on and says so in one warning line. Compilation never fails a block.
+machine. The learner runs eager from then on, and says so in one warning line, where:
+- no compiler is on the machine;
+- compilation or the first forward-and-backward fails, also after one retry in a fresh
+  inductor cache (a shared cache left by another machine or torch build has been seen to
+  hold kernels that no longer build: "'at::vec' has not been declared");
+- the compiled forward-and-backward, timed against eager's on the first update's inputs,
+  is not `learner.compile_min_speedup` times as fast. Inductor's CPU kernels depend on the
+  processor: the same losses ran 1.7x eager on one host and 0.6x on another (NOTES.md).
+Compilation never fails a block.
 """
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import shutil
+import tempfile
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -18,6 +28,7 @@ import torch
 
 __all__ = ["CompiledLoss", "compiler_missing"]
 log = logging.getLogger("hil.learner")
+_TIMED_CALLS = 5  # forward-and-backward pairs per variant when deciding compiled or eager
 
 
 def compiler_missing() -> str:
@@ -39,18 +50,45 @@ def _reason(exc: BaseException) -> str:
     return f"{kind}: {head}" if head else kind
 
 
+def use_fresh_inductor_cache() -> str:
+    """Point inductor at a new, empty cache folder for the rest of this process (removed at
+    exit); returns its path."""
+    from torch._inductor.utils import clear_caches
+
+    folder = tempfile.mkdtemp(prefix="hil-inductor-")
+    atexit.register(shutil.rmtree, folder, True)
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
+    clear_caches()
+    return folder
+
+
+def _forward_backward(fn: Callable[..., Any], args: tuple, params: list[torch.nn.Parameter]) -> float:
+    """Seconds for one forward and backward of fn(*args); the gradients are cleared."""
+    t0 = time.perf_counter()
+    out = fn(*args)
+    (out[0] if isinstance(out, tuple) else out).backward()
+    seconds = time.perf_counter() - t0
+    for p in params:
+        p.grad = None
+    return seconds
+
+
 class CompiledLoss:
-    """`loss(*tensors)` through torch.compile when `enabled` and possible, else eager.
+    """`loss(*tensors)` through torch.compile when `enabled`, possible and faster, else eager.
 
     The first call runs the compiled function's forward and backward once (a probe on that
     call's inputs, gradients cleared afterwards) so that a failure in either shows up here,
-    where it can still fall back, rather than inside the caller's `backward()`."""
+    where it can still fall back, rather than inside the caller's `backward()`. It then times
+    compiled against eager on the same inputs and keeps compiled only if it is at least
+    `min_speedup` times as fast."""
 
     def __init__(self, fn: Callable[..., Any], name: str, enabled: bool,
-                 params: Callable[[], list[torch.nn.Parameter]]) -> None:
-        self.fn, self.name, self.params = fn, name, params
+                 params: Callable[[], list[torch.nn.Parameter]], min_speedup: float = 0.0) -> None:
+        self.fn, self.name, self.params, self.min_speedup = fn, name, params, min_speedup
         self.compiled: Callable[..., Any] | None = None
         self.fallback = ""  # why this loss runs eager ('' while compiled, or when never asked)
+        self.speedup = 0.0  # eager / compiled forward-and-backward time, once measured
+        self.fresh_cache = ""  # the fresh inductor cache a failed first compilation moved to
         self._probed = False
         if enabled:
             missing = compiler_missing()
@@ -72,20 +110,43 @@ class CompiledLoss:
         self.compiled, self.fallback = None, (why.splitlines() or ["failed"])[0][:240]
         log.warning("learner: torch.compile of the %s loss fell back to eager mode (%s)", self.name, self.fallback)
 
+    def _probe(self, args: tuple) -> None:
+        try:
+            _forward_backward(self.compiled, args, self.params())
+        except Exception:  # noqa: BLE001 - once more from an empty cache, then eager
+            try:
+                self.fresh_cache = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "") if _fresh_already() \
+                    else use_fresh_inductor_cache()
+                self.compiled = torch.compile(self.fn, dynamic=False)
+                _forward_backward(self.compiled, args, self.params())
+            except Exception as exc:  # noqa: BLE001
+                self._fall_back(exc)
+                return
+        if self.min_speedup <= 0.0:
+            return
+        params = self.params()
+        compiled_s = eager_s = float("inf")
+        for _ in range(_TIMED_CALLS):  # alternating, each variant's best: the machine is shared
+            compiled_s = min(compiled_s, _forward_backward(self.compiled, args, params))
+            eager_s = min(eager_s, _forward_backward(self.fn, args, params))
+        self.speedup = eager_s / compiled_s
+        if self.speedup < self.min_speedup:
+            self._fall_back(f"slower than needed on this machine: compiled {compiled_s * 1e3:.2f} ms, eager "
+                            f"{eager_s * 1e3:.2f} ms per forward-and-backward ({self.speedup:.2f}x, "
+                            f"learner.compile_min_speedup {self.min_speedup:g})")
+
     def __call__(self, *args: torch.Tensor) -> Any:
         if self.compiled is not None and not self._probed:
             self._probed = True
-            try:
-                out = self.compiled(*args)
-                first = out[0] if isinstance(out, tuple) else out
-                first.backward()
-                for p in self.params():
-                    p.grad = None
-            except Exception as exc:  # noqa: BLE001
-                self._fall_back(exc)
+            self._probe(args)
         if self.compiled is not None:
             try:
                 return self.compiled(*args)
             except Exception as exc:  # noqa: BLE001 - e.g. a recompilation that fails
                 self._fall_back(exc)
         return self.fn(*args)
+
+
+def _fresh_already() -> bool:
+    """Whether this process already moved inductor to a fresh cache (the other loss did)."""
+    return os.path.basename(os.environ.get("TORCHINDUCTOR_CACHE_DIR", "")).startswith("hil-inductor-")

@@ -90,8 +90,8 @@ class RLPDAgent:
         self._target_params = list(self.target.parameters())
         self.act_dim = act_dim
         params = lambda: [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]  # noqa: E731
-        self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params)
-        self.actor_loss = CompiledLoss(self._actor_loss, "actor", cfg.compile, params)
+        self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params, cfg.compile_min_speedup)
+        self.actor_loss = CompiledLoss(self._actor_loss, "actor", cfg.compile, params, cfg.compile_min_speedup)
         self.target_entropy = -act_dim / 2.0
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.critic_updates = 0

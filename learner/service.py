@@ -255,6 +255,7 @@ class LearnerService:
             "update_s": self.update_s, "resumed_updates": self.resumed_updates,  # time inside agent.update (this incarnation): updates/s is the learner's speed
             "compiled": self.agent.critic_loss.active and self.agent.actor_loss.active,
             "compile_fallback": self.agent.critic_loss.fallback or self.agent.actor_loss.fallback,
+            "compile_speedup": round(self.agent.critic_loss.speedup, 3),  # eager / compiled, critic loss
         }
 
     def beat(self) -> None:

@@ -178,10 +178,10 @@ def test_a_failing_arm_is_recorded_and_the_others_still_run(tmp_path):
 
 def test_arms_in_worker_processes_write_the_same_records_as_in_series(tmp_path):
     import json
-    from types import SimpleNamespace
 
     from hil.actors.evaluate import evaluate
     from hil.app.arms import EVAL_SEED0, run_arms
+    from hil.app.stages import BlockState
 
     records = {}
     for workers in (1, 2):
@@ -190,7 +190,8 @@ def test_arms_in_worker_processes_write_the_same_records_as_in_series(tmp_path):
         evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, EVAL_SEED0, out / "eval" / "baseline")
         cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=workers))
         lines = []
-        run_arms(SimpleNamespace(out=out, cfg=cfg, card=ctx.card, echo=lines.append))
+        after = run_arms(BlockState(cfg, out, out / "card.toml", lines.append, card=ctx.card))
+        assert after.arms_in_flight is None
         records[workers] = {a: json.loads((out / "arms" / a / "arm.json").read_text()) for a in ("offline", "residual-zero")}
         assert ("2 at a time" in lines[0]) == (workers == 2)
     for arm in ("offline", "residual-zero"):
@@ -259,3 +260,21 @@ def test_hil_arm_run_refuses_a_folder_that_is_not_a_block_and_never_writes_into_
     assert r.returncode == 2 and "sealed" in r.stderr and not (tmp_path / "arms").exists()
     r = hil_arm("magic", "--run", str(tmp_path))
     assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+def test_arms_still_running_when_a_block_fails_are_stopped_not_waited_for(tmp_path):
+    import time
+
+    from hil.app.arms import start_arms
+    from hil.app.stages import BlockState
+
+    ctx = _ctx(tmp_path, episodes=200, run=("residual-zero", "calibration"))  # minutes in series
+    cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=2))
+    flight = start_arms(BlockState(cfg, tmp_path, tmp_path / "card.toml", lambda m: None, card=ctx.card)).arms_in_flight
+    processes = list(flight.pool._processes.values()) if flight.pool._processes else []
+    t0 = time.monotonic()
+    flight.abort()
+    for p in processes:
+        p.join(10)
+    assert time.monotonic() - t0 < 10 and not any(p.is_alive() for p in processes)
+    assert not (tmp_path / "arms" / "calibration" / "arm.json").exists()  # stopped before it finished

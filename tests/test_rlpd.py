@@ -77,7 +77,7 @@ def test_the_critic_bootstraps_with_the_batch_discount():
 def _twins(cfg):
     """An eager and a compiled agent with the same weights."""
     eager = RLPDAgent(6, 2, replace(cfg, compile=False), seed=3)
-    compiled = RLPDAgent(6, 2, replace(cfg, compile=True), seed=3)
+    compiled = RLPDAgent(6, 2, replace(cfg, compile=True, compile_min_speedup=0.0), seed=3)  # kept even if slower
     tensors, meta = eager.state_tensors()
     compiled.load_state_tensors(tensors, meta)
     return eager, compiled
@@ -141,4 +141,65 @@ def test_a_compilation_that_fails_falls_back_to_eager_and_the_update_goes_on(mon
         out_c = compiled.update(lambda: b)
     assert not compiled.critic_loss.active and compiled.critic_loss.fallback == "RuntimeError: inductor exploded"
     assert abs(out_e["critic_loss"] - out_c["critic_loss"]) < 1e-6  # the probe left no trace in the update
+    assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2
+
+
+def test_a_first_compilation_that_fails_is_retried_once_in_a_fresh_inductor_cache(monkeypatch, tmp_path, caplog):
+    """A shared inductor cache can hold kernels that no longer build; the second try, from an
+    empty cache, compiles, and nothing is logged as a fallback."""
+    import logging
+    import os
+
+    real_compile, calls = torch.compile, []
+
+    def flaky(fn, **kwargs):
+        calls.append(os.environ.get("TORCHINDUCTOR_CACHE_DIR"))
+        if len(calls) == 1:
+            def fails(*a, **k):
+                raise RuntimeError("C++ compile error: 'at::vec' has not been declared")
+            return fails
+        return real_compile(fn, **kwargs)
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "poisoned"))
+    monkeypatch.setattr(torch, "compile", flaky)
+    cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=1, compile_min_speedup=0.0)
+    from hil.learner.compiled import compiler_missing
+
+    if compiler_missing():
+        import pytest
+        pytest.skip(compiler_missing())
+    agent = RLPDAgent(6, 2, replace(cfg, compile=True))
+    with caplog.at_level(logging.WARNING, logger="hil.learner"):
+        agent.critic_step(_batch())
+    assert agent.critic_loss.active, agent.critic_loss.fallback
+    fresh = os.environ["TORCHINDUCTOR_CACHE_DIR"]
+    assert agent.critic_loss.fresh_cache == fresh and os.path.basename(fresh).startswith("hil-inductor-")
+    assert calls[:3] == [str(tmp_path / "poisoned"), str(tmp_path / "poisoned"), fresh]  # critic, actor, retry
+    assert not [r for r in caplog.records if "fell back" in r.getMessage()]
+
+
+def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(monkeypatch, caplog):
+    import logging
+    import time
+
+    def slow(fn, **kwargs):  # a "compilation" that makes every call 20 ms slower
+        def slower(*a, **k):
+            time.sleep(0.02)
+            return fn(*a, **k)
+        return slower
+
+    monkeypatch.setattr(torch, "compile", slow)
+    cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=1)  # compile_min_speedup 1.05
+    eager = RLPDAgent(6, 2, cfg, seed=3)
+    compiled = RLPDAgent(6, 2, replace(cfg, compile=True), seed=3)  # the same weights (same seed)
+    b = _batch()
+    torch.manual_seed(7)
+    out_e = eager.update(lambda: b)
+    with caplog.at_level(logging.WARNING, logger="hil.learner"):
+        torch.manual_seed(7)
+        out_c = compiled.update(lambda: b)
+    reason = compiled.critic_loss.fallback
+    assert not compiled.critic_loss.active and reason.startswith("slower than needed on this machine"), reason
+    assert 0 < compiled.critic_loss.speedup < 1.05 and "compile_min_speedup 1.05" in reason
+    assert abs(out_e["critic_loss"] - out_c["critic_loss"]) < 1e-6  # the timing left no trace in the update
     assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2

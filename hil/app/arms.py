@@ -1,7 +1,8 @@
 """The cheaper arms of a block (`[arms]` in the card), run after training on the block's own
-data and scored like the RL candidate: evaluation on the baseline's seeds into
-DIR/eval/<arm>/ (blinded at the report), a record with its cost ledger in
-DIR/arms/<arm>/arm.json (`hil.budgets.attribution` reads both).
+data (in worker processes, beside the candidate's evaluations: `start_arms`, `finish_arms`)
+and scored like the RL candidate: evaluation on the baseline's seeds into DIR/eval/<arm>/
+(blinded at the report), a record with its cost ledger in DIR/arms/<arm>/arm.json
+(`hil.budgets.attribution` reads both).
 
     residual-zero  residual mode with δa = 0; its steps must equal the baseline's bit for bit
     calibration    touch probe per episode (`hil.resets.probe`); validated on training seeds
@@ -27,7 +28,8 @@ from hil.budgets.ledger import Costs
 from hil.codec import CodecError
 from hil.config import ConfigError, HilConfig, to_dict
 
-__all__ = ["ArmContext", "ROUTES", "run_arm", "run_arms", "EVAL_SEED0"]
+__all__ = ["ArmContext", "ArmsInFlight", "ROUTES", "run_arm", "run_arms", "start_arms", "finish_arms",
+           "EVAL_SEED0"]
 
 EVAL_SEED0 = 50_000  # the baseline's evaluation seeds (hil.actors.evaluate.evaluate's default)
 _PROBE_SEED0 = 90_000  # the probe's validation seeds: training seeds, disjoint from evaluation
@@ -265,30 +267,75 @@ def _arm_worker(run_dir: Path, cfg: HilConfig, card, seed: int, route: str) -> l
     return run_arm(ArmContext(run_dir, run_dir, cfg, card, lambda m: print(m, flush=True), seed), route)
 
 
-def run_arms(s):
-    """The block stage: every arm the card pre-registers, after training, on the block's data.
-    Arms are independent (each writes its own folders), so `block.arm_workers` of them run at
-    once in worker processes; their records are the same as in series."""
+# Submission order for the workers, longest first (bench/arms.py: offline's two fits and
+# evaluations ~95 s, tuning ~30, calibration ~26, dataset ~14, residual-zero ~10), so that the
+# last one to finish is a short one.
+_LONGEST_FIRST = ("offline", "tuning", "calibration", "dataset", "residual-zero")
+
+
+@dataclass
+class ArmsInFlight:
+    """Arms running in worker processes while the block's own evaluations go on (not frozen:
+    it owns the pool). `finish_arms` waits for them; `abort` stops them when the block fails."""
+
+    pool: object  # concurrent.futures.ProcessPoolExecutor
+    futures: dict  # route -> Future[list[dict]]
+    started: float
+
+    def abort(self) -> None:
+        for process in list(getattr(self.pool, "_processes", {}).values()):
+            process.terminate()  # a failed block must not wait minutes for arms nobody will read
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _announce(s, workers: int) -> None:
     plan = s.card.arms
-    if not plan.run:
-        return s
-    workers = min(s.cfg.block.arm_workers, len(plan.run))
     s.echo(f"arms: {', '.join(plan.run)} on {s.card.failure_slice} ({s.card.eval_episodes} evaluation episodes each"
-           + (f", {workers} at a time)" if workers > 1 else ")"))
+           + (f", {workers} at a time in worker processes, beside the candidate's evaluations)" if workers > 1 else ")"))
+
+
+def start_arms(s):
+    """The block stage after training: with `block.arm_workers` > 1, every arm the card
+    pre-registers starts in worker processes on the block's data, while the main process
+    selects, evaluates and stages the RL candidate; `finish_arms` collects them. Arms are
+    independent (each writes its own folders), so their records are the same as in series."""
+    plan = s.card.arms
+    workers = min(s.cfg.block.arm_workers, len(plan.run))
     if workers <= 1:
-        ctx = ArmContext(s.out, s.out, s.cfg, s.card, s.echo, s.cfg.block.seed)
-        for route in plan.run:
-            run_arm(ctx, route)
-        return s
+        return s  # finish_arms runs them in series
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    t0 = time.monotonic()
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in plan.run}
-        for route, future in futures.items():
+    _announce(s, workers)
+    order = sorted(plan.run, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in order}
+    return replace(s, arms_in_flight=ArmsInFlight(pool, futures, time.monotonic()))
+
+
+def finish_arms(s):
+    """Wait for the arms `start_arms` started (or, with one worker, run them here in series);
+    a worker that died leaves a failed record, and the block goes on."""
+    plan = s.card.arms
+    flight = getattr(s, "arms_in_flight", None)
+    if flight is None:
+        if plan.run:
+            _announce(s, 1)
+            ctx = ArmContext(s.out, s.out, s.cfg, s.card, s.echo, s.cfg.block.seed)
+            for route in plan.run:
+                run_arm(ctx, route)
+        return s
+    try:
+        for route, future in flight.futures.items():
             try:
                 future.result()
             except Exception as exc:  # noqa: BLE001 - a worker that died: the arm failed, the block goes on
-                _write_records(s.out, [_failed(route, route, exc, t0)], s.echo)
-    return s
+                _write_records(s.out, [_failed(route, route, exc, flight.started)], s.echo)
+    finally:
+        flight.pool.shutdown(wait=True)
+    return replace(s, arms_in_flight=None)
+
+
+def run_arms(s):
+    """Every arm the card pre-registers, on the block's data: `start_arms` then `finish_arms`."""
+    return finish_arms(start_arms(s))

@@ -28,11 +28,12 @@ STAGES = (
     stages.record_demos,
     stages.freeze_config,
     stages.train,  # processes, supervision, halt
+    arms.start_arms,  # the card's cheaper arms on the block's data, in workers beside the next four
     stages.select_candidate,  # evaluate
     stages.evaluate_candidate,
     stages.regression,  # Stage B
     stages.shadow,  # Stage C
-    arms.run_arms,  # the card's cheaper arms on the block's data (the attribution table)
+    arms.finish_arms,  # (the attribution table)
     stages.summarise,  # report
     stages.check_card_unchanged,
     stages.report,
@@ -54,12 +55,16 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
                                   echo, viz)
         todo = STAGES
     timings = {}
-    for stage in todo:
-        t0 = time.monotonic()
-        state = stage(state)
-        timings[stage.__name__] = round(time.monotonic() - t0, 1)
-        if state.finished:
-            break
+    try:
+        for stage in todo:
+            t0 = time.monotonic()
+            state = stage(state)
+            timings[stage.__name__] = round(time.monotonic() - t0, 1)
+            if state.finished:
+                break
+    finally:
+        if state.arms_in_flight is not None:  # a stage failed while arms ran: stop them
+            state.arms_in_flight.abort()
     name = "stage_timings-resumed.json" if resume else "stage_timings.json"
     (state.out / name).write_text(json.dumps(timings, indent=1))
     echo("stages (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v >= 1.0))

@@ -4,9 +4,10 @@
               even a perfect candidate cannot pay for the plan), admit_classifier (and the
               card's reward version), record_demos, freeze_config
     train     train: the processes, supervision, the halt
-    evaluate  select_candidate (validation seeds), evaluate_candidate (evaluation seeds),
-              regression (Stage B: stress and every other slice), shadow (Stage C), then the
-              card's cheaper arms (`hil.app.arms.run_arms`)
+    evaluate  the card's cheaper arms start in worker processes (`hil.app.arms.start_arms`)
+              while select_candidate (validation seeds), evaluate_candidate (evaluation
+              seeds), regression (Stage B: stress and every other slice) and shadow (Stage C)
+              run here; `hil.app.arms.finish_arms` collects them
     report    summarise, check_card_unchanged, report (Stage A, the support audit, the
               ledger, the verdict; Stage D's trial card on PROMOTE), visualise
 
@@ -55,6 +56,7 @@ class BlockState:
     report: dict | None = None
     report_path: Path | None = None
     finished: bool = False  # a stage ended the block (NO_RL before training)
+    arms_in_flight: object = None  # hil.app.arms.ArmsInFlight between start_arms and finish_arms
 
     def result(self) -> dict:
         """What `run_block` returns: the summary, the verdict and the report's path."""

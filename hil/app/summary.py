@@ -115,7 +115,8 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                     # updates/s over the last incarnation's time inside agent.update
                     "updates_per_s": (learner["updates"] - learner.get("resumed_updates", 0))
                     / max(learner.get("update_s", 0.0), 1e-9) if learner.get("update_s") else None,
-                    "compiled": learner.get("compiled", False), "compile_fallback": learner.get("compile_fallback", "")},
+                    "compiled": learner.get("compiled", False), "compile_fallback": learner.get("compile_fallback", ""),
+                    "compile_speedup": learner.get("compile_speedup", 0.0)},
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
                         "versions": [int(p.stem.split("-")[1]) for p in policies],
                         # a version an actor ran that the learner never wrote: a forged or foreign policy
