@@ -10,14 +10,16 @@ cd "$(dirname "$0")"
 # sys.path so it can never shadow the standard library's operator module.
 export PYTHONSAFEPATH=1
 
-pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6)
+# xvfb: the teleop window's screenshot test runs it under a real X server (SDL's offscreen
+# driver where it is missing).
+pkgs=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6 xvfb)
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    echo "setup: installing ${missing[*]} (offscreen rendering)"
+    echo "setup: installing ${missing[*]} (offscreen rendering, a virtual X server)"
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
   else

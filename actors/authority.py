@@ -50,6 +50,7 @@ class AuthorityGate:
         self._recovered = False
         self._silent = 0  # steps in a row the holding operator sent no fresh command
         self._takeover_step = 0
+        self._view_px, self._view_stamp = 0, 0.0  # the last view request (`wants_view`)
         self._records: list[AuthorityEvent | HumanCharge] = []
         self.episode, self.step, self.cell_time_s = 0, 0, 0.0
 
@@ -140,7 +141,14 @@ class AuthorityGate:
         self.rejections.add("operator", CodecError(reason, f"{msg.kind} seq {msg.seq} from {msg.sender} ({msg.role})"))
         self._event("rejected", msg.role, msg.sender, msg.seq, msg.stamp, f"{reason}: {msg.kind}")
 
+    def wants_view(self, within_s: float = 1.0) -> int:
+        """The camera size (px) an operator asked for within the last `within_s`, else 0: the
+        actor renders for people only while one is attached and looking."""
+        return self._view_px if self._view_px and self.clock() - self._view_stamp <= within_s else 0
+
     def _apply(self, msg: OperatorMessage) -> bool:
+        if msg.view:
+            self._view_px, self._view_stamp = msg.view, self.clock()
         k = msg.kind
         if k == "estop":
             if self.holder == "operator":

@@ -24,13 +24,14 @@ from hil.actors.recording import Recorder
 from hil.actors.reset_side import ResetSide
 from hil.actors.rewarding import ClassifierHook
 from hil.actors.supervision import OperatorLink
-from hil.cell.protocol import cell_of
+from hil.cell.protocol import cell_of, viewable_cell_of
 from hil.config import HilConfig
 from hil.events import HumanCharge
 from hil.inbox import HaltListener
 from hil.keys import Keys
 from hil.proc import process_main
 from hil.transport import Bus, Transport, bus_refusals, open_transport
+from hil.viewlog import ViewLog
 
 __all__ = ["run_actor", "build_actor", "main", "add_arguments", "merge_counters", "episode_counts"]
 
@@ -68,12 +69,21 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
         transport.subscribe(keys.operator(actor_id), gate.inbox)
         hooks.append(OperatorLink(actor_id, gate, cfg.operator, transport, keys, events, cell, period,
                                   halted=loop.halt_requested, service=link.service,
-                                  residual_alpha=cfg.actor.residual_alpha if cfg.actor.mode == "residual" else ()))
+                                  residual_alpha=cfg.actor.residual_alpha if cfg.actor.mode == "residual" else (),
+                                  viewable=viewable_cell_of(env), force_limit_n=cfg.cell.safety.force_limit_n))
     if cell is not None:
         hooks.append(ResetSide(actor_id, cfg, env, cell, events, transport, keys, seed))
     if cfg.reward.classifier:
         hooks.append(ClassifierHook(ClassifierReward(cfg.reward.classifier, cfg.reward, actor_id),
                                     cfg.cell.reward.success, events))
+    if cfg.viz.live:
+        from hil.actors.liveview import LiveView
+
+        view = ViewLog.live(cfg.viz.live, cfg.transport.block, f"actor {actor_id}")
+        if view is not None:
+            recorder = next(h for h in hooks if isinstance(h, Recorder))
+            operator = next((h for h in hooks if isinstance(h, OperatorLink)), None)
+            hooks.append(LiveView(actor_id, view, cfg.viz, recorder, events, viewable_cell_of(env), operator))
     if cfg.block.keeper:
         hooks.append(MeterLink(actor_id, transport, keys, period, cfg.operator.mode != "none",
                                halted=loop.halt_requested, rejections=slot.rejections,
@@ -158,6 +168,9 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     loop.stats.steps = int(prior.get("steps", 0))
     link.outbox.seq = max(link.outbox.seq, int(prior.get("sent_batches", 0)))
     link.status = lambda: merge_counters(prior, status(loop))  # heartbeats show the block's counts
+    live = next((h for h in loop.hooks.hooks if hasattr(h, "view") and isinstance(h.view, ViewLog)), None)
+    if live is not None:
+        live.tick = int(prior.get("steps", 0))  # the `step` timeline goes on across incarnations
     meter = loop.hooks.find(MeterLink)
     if meter is not None:
         meter.tick = meter.metered = int(prior.get("metered_ticks", 0))
@@ -193,6 +206,8 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
             time.sleep(0.2 if report_records else 0.0)
         return result
     finally:
+        if live is not None:
+            live.view.close()  # the live view: flushed before the process leaves
         loop.env.close()
         transport.close()
 

@@ -10,7 +10,22 @@ from pathlib import Path
 from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone
 from hil.records import EpisodeWriter, StepRecord
 
-__all__ = ["Recorder"]
+__all__ = ["Recorder", "step_record"]
+
+
+def step_record(actor_id: str, step: StepDone, reward_version: str) -> StepRecord:
+    """The record of one step, as it goes to MCAP (and to the live view)."""
+    p, rec = step.projection, step.record
+    return StepRecord(
+        actor=actor_id, episode=step.episode, step=step.t, cell_time_s=step.cell_time_s,
+        obs=step.state.tolist(), next_obs=step.obs["state"].tolist(), policy_action=step.policy_action.tolist(),
+        base_action=step.base.action.tolist(), proposal=step.proposal.tolist(), projected=p.sent.tolist(),
+        sent=(p.sent if step.sent is None else step.sent).tolist(), projection_delta=p.delta.tolist(),
+        projection_flags=list(p.flags.names()), phase=step.base.phase, intervened=step.authority == "operator",
+        authority=step.authority, reward=step.reward, reward_terms=asdict(rec.reward_terms), success=step.success,
+        terminated=step.terminated, truncated=step.truncated or step.quota_hit, verdict_reason=rec.verdict.reason,
+        force_n=rec.force_n, checkpoint_version=step.checkpoint_version, classifier_prob=step.classifier_prob,
+        reward_version=reward_version)
 
 
 class Recorder(ActorHook):
@@ -21,6 +36,7 @@ class Recorder(ActorHook):
         self.id, self.out_dir, self.events, self.frames_every = actor_id, Path(out_dir), events, frames_every
         self.reward_version = reward_version  # every step record carries it
         self.writer: EpisodeWriter | None = None
+        self.last: StepRecord | None = None  # the step just written (the live view shows it)
         self.steps = 0
 
     def begin(self, start: EpisodeStart) -> EpisodeStart:
@@ -29,17 +45,8 @@ class Recorder(ActorHook):
         return start
 
     def after(self, step: StepDone) -> StepDone:
-        p, rec = step.projection, step.record
-        self.writer.write_step(StepRecord(
-            actor=self.id, episode=step.episode, step=step.t, cell_time_s=step.cell_time_s,
-            obs=step.state.tolist(), next_obs=step.obs["state"].tolist(), policy_action=step.policy_action.tolist(),
-            base_action=step.base.action.tolist(), proposal=step.proposal.tolist(), projected=p.sent.tolist(),
-            sent=(p.sent if step.sent is None else step.sent).tolist(), projection_delta=p.delta.tolist(), projection_flags=list(p.flags.names()),
-            phase=step.base.phase, intervened=step.authority == "operator", authority=step.authority,
-            reward=step.reward, reward_terms=asdict(rec.reward_terms), success=step.success,
-            terminated=step.terminated, truncated=step.truncated or step.quota_hit,
-            verdict_reason=rec.verdict.reason, force_n=rec.force_n, checkpoint_version=step.checkpoint_version,
-            classifier_prob=step.classifier_prob, reward_version=self.reward_version))
+        self.last = step_record(self.id, step, self.reward_version)
+        self.writer.write_step(self.last)
         self.steps += 1
         if self.frames_every and step.t % self.frames_every == 0:
             for cam, image in step.frames.items():

@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from hil.actors.authority import AuthorityGate
-from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepStart
+from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone, StepStart
 from hil.cell.layout import STATE_DIM, wrist_force_n
 from hil.cell.protocol import Cell
 from hil.config import OperatorConfig
@@ -27,17 +27,32 @@ from hil.residual import alpha_at
 __all__ = ["OperatorLink"]
 
 
+VIEW_CAMERAS = ("front", "wrist")  # what the supervisor's window shows
+
+
 class OperatorLink(ActorHook):
-    RANK = {"begin": 10, "before": 30, "end": 20}  # the E-stop wait comes before the reset
+    """While an operator asks for a view (`OperatorMessage.view`), each state carries the
+    supervisor's cameras at that size, rendered here even when the policy uses none, with the
+    calibration estimate's place in them and the last step's proposal and sent action;
+    `view_s` is the rendering's cost (s, summed), paid only then."""
+
+    RANK = {"begin": 10, "before": 30, "after": 60, "end": 20}  # the E-stop wait comes before the reset
 
     def __init__(self, actor_id: str, gate: AuthorityGate, cfg: OperatorConfig, transport, keys: Keys,
                  events: Events, cell: Cell | None, period_s: float, halted: Callable[[], bool] = lambda: False,
                  clock: Callable[[], float] = time.monotonic, service: Callable[[], None] = lambda: None,
-                 residual_alpha: tuple[float, ...] = ()) -> None:
+                 residual_alpha: tuple[float, ...] = (), viewable=None, force_limit_n: float = 0.0) -> None:
         self.id, self.gate, self.cfg, self.transport, self.keys = actor_id, gate, cfg, transport, keys
         self.events, self.cell, self.period_s, self.halted, self.clock = events, cell, period_s, halted, clock
         self.service = service  # keeps acks and heartbeats flowing while the E-stop holds
         self.residual_alpha = residual_alpha  # the actor's α by phase in residual mode, () otherwise
+        self.viewable, self.force_limit_n = viewable, force_limit_n  # hil.cell.protocol.ViewableCell | None
+        self.last_proposal: tuple[float, ...] = ()
+        self.last_sent: tuple[float, ...] = ()
+        self.view_frames = self.view_s = 0  # rendered view states, and their rendering time (s)
+        self.view: dict[str, np.ndarray] = {}  # the last view rendered (the live view reuses it)
+        self.view_step: tuple[int, int] = (-1, -1)  # (episode, step) it shows
+        self.view_marks: dict = {}
 
     # -- as an actor hook -----------------------------------------------------------------------
     def begin(self, start: EpisodeStart) -> EpisodeStart:
@@ -49,7 +64,14 @@ class OperatorLink(ActorHook):
         authority, action = self._listen(step)
         return replace(step, authority=authority, operator_action=action)
 
+    def after(self, step: StepDone) -> StepDone:
+        sent = step.projection.sent if step.sent is None else step.sent
+        self.last_proposal = tuple(float(v) for v in step.proposal)
+        self.last_sent = tuple(float(v) for v in sent)
+        return step
+
     def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        self.last_proposal = self.last_sent = ()
         self.gate.at(end.episode, end.steps, end.cell_time_s)
         self.gate.end_episode()
         self.events.emit(self.gate.drain_records())
@@ -86,8 +108,20 @@ class OperatorLink(ActorHook):
         gate = self.gate
         true_state = self.cell.true_state() if self.cell is not None else state
         authority = "estop" if gate.estop else gate.holder
+        px = gate.wants_view() if self.viewable is not None and t >= 0 else 0
+        marks: dict = {}
+        if px:
+            if self.view_step != (episode, t) or next(iter(self.view.values())).shape[0] != px:
+                t0 = time.perf_counter()
+                self.view = self.viewable.render_views(VIEW_CAMERAS, px)
+                self.view_marks = self.viewable.view_marks(VIEW_CAMERAS, px)
+                self.view_s += time.perf_counter() - t0
+                self.view_frames += 1
+                self.view_step = (episode, t)
+            frames, marks = {**frames, **self.view}, self.view_marks
         msg = ActorState(self.id, episode, t, phase, authority, gate.estop, wrist_force_n(state), time.time(),
-                         state, true_state, frames, tuple(float(v) for v in base_action), float(alpha))
+                         state, true_state, frames, tuple(float(v) for v in base_action), float(alpha),
+                         self.last_proposal, self.last_sent, self.force_limit_n, marks)
         self.transport.publish(self.keys.state(self.id), msg.to_bytes())
 
     def _wait_estop_clear(self, episode: int) -> bool:
@@ -104,4 +138,5 @@ class OperatorLink(ActorHook):
         return not self.gate.estop
 
     def counters(self) -> dict:
-        return {"operator": dict(self.gate.counts), "operator_rejected": dict(self.gate.rejections.counts)}
+        return {"operator": dict(self.gate.counts), "operator_rejected": dict(self.gate.rejections.counts),
+                "supervisor_view": {"frames": self.view_frames, "render_s": self.view_s}}

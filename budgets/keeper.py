@@ -181,6 +181,11 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
     t0 = time.monotonic()
     last_beat = last_snapshot = 0.0
     done_at: float | None = None  # when the launcher halted the block
+    view = None
+    if cfg.viz.live:
+        from hil.viewlog import ViewLog
+
+        view = ViewLog.live(cfg.viz.live, cfg.transport.block, "keeper")
     last_charge = t0
     try:
         while not stop():
@@ -209,6 +214,7 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
             if out is not None and now - last_snapshot > _SNAPSHOT_S:
                 last_snapshot = now
                 _write_status(out, {**keeper.status(), "final": False})
+                _burn_row(out, keeper, view)
             if now - last_beat > 0.5:
                 last_beat = now
                 transport.publish(keys.health("keeper"), Heartbeat("keeper", "keeper", {
@@ -218,9 +224,23 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
                   "bus_refused": bus_refusals(transport), "restored": restored, "final": True}
         if out is not None:
             _write_status(out, status)
+            _burn_row(out, keeper, view)
+        if view is not None:
+            view.close()
         if own:
             transport.close()
     return status
+
+
+def _burn_row(out: Path, keeper: BudgetKeeper, view) -> None:
+    """One line of keeper/burn.jsonl: each meter's (and human role's) fraction left (the rerun
+    view's budget burn-down, live and afterwards)."""
+    left = {m: max(0.0, 1.0 - used / limit) if limit else 1.0 for m, used, limit, _ in keeper._limits()}
+    row = {"stamp": time.time(), "left": left}
+    with open(out / "burn.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
+    if view is not None:
+        view.budget(row)
 
 
 def _write_status(out: Path, status: dict) -> None:

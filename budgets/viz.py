@@ -1,38 +1,50 @@
-"""rerun view of a block (`hil block run --viz PATH.rrd|spawn`, `hil viz RUN_DIR`): per actor,
-the TCP trajectory, wrist force, reward beside the evaluator, and authority (0 policy,
-1 operator, 2 E-stop) on one `step` timeline; the report's verdict as a text log.
+"""The rerun view of a finished block (`hil block run --viz PATH.rrd|spawn`, `hil report --viz`),
+replayed from its records with the same `hil.viewlog.ViewLog` calls the live view makes
+(`--viz live`), so both hold the same entities: per actor the steps, frames and episodes from
+the MCAP files; for the block the learner's metrics.jsonl, the keeper's burn.jsonl and the
+report as a text document.
 
-It reads the run's MCAP files, so it works the same at block end and afterwards;
-camera frames are shown when the block's cell had cameras (they are then in the MCAP).
+Camera frames are shown when the block's MCAP files hold them (a cell with cameras).
 """
 
 from __future__ import annotations
 
+import base64
+import json
 from pathlib import Path
 
 import numpy as np
 
-import base64
-
 from hil.records import CAMERA_TOPIC, EPISODE_TOPIC, STEP_TOPIC, read_topics
+from hil.viewlog import ViewLog
 
-__all__ = ["write_rerun"]
-
-_AUTHORITY = {"policy": 0.0, "operator": 1.0, "hold": 1.5, "estop": 2.0}
+__all__ = ["write_rerun", "replay_into"]
 
 
-def write_rerun(run_dir: Path, target: str, max_episodes: int = 400) -> str:
-    """target: a path ending in .rrd (written) or "spawn" (a viewer). Returns what was written."""
-    import rerun as rr
+def _rows(path: Path) -> list[dict]:
+    """The JSON lines of `path` ([] when absent); a torn last line (a killed writer) is skipped."""
+    rows = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
 
-    run_dir = Path(run_dir)
-    rr.init(f"hil-{run_dir.name}", spawn=False)
-    if target == "spawn":
-        rr.spawn()
-        where = "a spawned rerun viewer"
-    else:
-        rr.save(target)
-        where = target
+
+def _recording_id(run_dir: Path) -> str:
+    """The block id (transport.block), as the live view's processes use it; else the folder name."""
+    try:
+        import tomllib
+
+        return tomllib.loads((run_dir / "config.toml").read_text())["transport"]["block"] or run_dir.name
+    except (OSError, KeyError, ValueError):
+        return run_dir.name
+
+
+def replay_into(view: ViewLog, run_dir: Path, max_episodes: int = 400) -> None:
+    """Log the block in `run_dir` into `view`."""
     for actor_dir in sorted(run_dir.glob("actors/*/episodes")):
         actor = actor_dir.parent.name
         tick = 0
@@ -41,29 +53,32 @@ def write_rerun(run_dir: Path, target: str, max_episodes: int = 400) -> str:
             steps = topics.get(STEP_TOPIC, [])
             if not steps:
                 continue
-            pts = np.array([s["next_obs"][:3] for s in steps], np.float32)
-            ep = (topics.get(EPISODE_TOPIC) or [{}])[-1]
-            color = (40, 180, 60) if ep.get("success") else (200, 60, 40)
-            rr.set_time("step", sequence=tick + len(steps))
-            rr.log(f"{actor}/trajectory/ep{steps[0]['episode']:05d}", rr.LineStrips3D([pts], colors=[color]))
-            frames = {}
+            frames: dict[int, dict[str, np.ndarray]] = {}
             for m in topics.get(CAMERA_TOPIC, []):
-                frames.setdefault(m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"], []).append(m)
+                img = np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"], 3)
+                frames.setdefault(m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"], {})[m["frame_id"]] = img
             for s in steps:
                 tick += 1
-                for m in frames.get(int(s["cell_time_s"] * 1e9), []):  # the writer's own stamp
-                    rr.set_time("step", sequence=tick)
-                    img = np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"], 3)
-                    rr.log(f"{actor}/camera/{m['frame_id']}", rr.Image(img))
-                rr.set_time("step", sequence=tick)
-                rr.log(f"{actor}/force_n", rr.Scalars(s["force_n"]))
-                rr.log(f"{actor}/reward", rr.Scalars(s["reward"]))
-                rr.log(f"{actor}/evaluator_success", rr.Scalars(float(s["success"])))
-                rr.log(f"{actor}/authority", rr.Scalars(_AUTHORITY.get(s.get("authority", "policy"), 0.0)))
-                if s.get("classifier_prob", -1.0) >= 0:
-                    rr.log(f"{actor}/classifier_prob", rr.Scalars(s["classifier_prob"]))
+                view.frames(actor, tick, frames.get(int(s["cell_time_s"] * 1e9), {}))  # the writer's own stamp
+                view.step(actor, tick, s)
+            ep = (topics.get(EPISODE_TOPIC) or [{}])[-1]
+            view.episode(actor, tick, steps[0]["episode"], [s["next_obs"][:3] for s in steps], bool(ep.get("success")))
+    for row in _rows(run_dir / "learner" / "metrics.jsonl"):
+        view.learner(row)
+    for row in _rows(run_dir / "keeper" / "burn.jsonl"):
+        view.budget(row)
     report = run_dir / "report" / "report.md"
     if report.is_file():
-        rr.log("report", rr.TextDocument(report.read_text(), media_type="text/markdown"), static=True)
-    rr.disconnect()
-    return where
+        view.text("report", report.read_text())
+
+
+def write_rerun(run_dir: Path, target: str, max_episodes: int = 400) -> str:
+    """target: a path ending in .rrd (written) or "spawn" (a viewer). Returns what was written."""
+    run_dir = Path(run_dir)
+    rid = _recording_id(run_dir)
+    view = ViewLog.spawn(rid) if target == "spawn" else ViewLog.to_file(target, rid)
+    try:
+        replay_into(view, run_dir, max_episodes)
+    finally:
+        view.close()
+    return view.where

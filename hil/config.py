@@ -35,6 +35,7 @@ __all__ = [
     "BlockConfig",
     "SupervisorConfig",
     "OperatorConfig",
+    "VizConfig",
     "ChallengeLimits",
     "RewardConfig",
     "FaultRates",
@@ -258,11 +259,34 @@ class OperatorConfig:
     silent_hold_steps: int = 10
     teleop_speed: float = 0.5  # normalized action per held key
     window: bool = True  # teleop: show the pygame window (SDL's dummy driver when headless)
+    window_size: tuple[int, int] = (1000, 600)  # the teleop window, px (width, height)
+    view_px: int = 224  # the supervisor's camera images (square, ≤ 256); 0 = the window asks for none
     takeover_overhead_s: float = 3.0  # human cell time per takeover beyond its duration
     label_s: float = 2.0  # human cell time per success/failure label
     estop_clear_s: float = 30.0  # human cell time to inspect and clear an E-stop
     estop_wait_s: float = 60.0  # an actor waits this long (wall) for an E-stop clear, then halts
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.view_px <= 256:
+            raise ConfigError(f"operator.view_px must be within 0..256 (the cell's offscreen buffer), got {self.view_px}")
+        if len(self.window_size) != 2 or self.window_size[0] < 480 or self.window_size[1] < 320:
+            raise ConfigError(f"operator.window_size must be [width, height] of at least [480, 320], got "
+                              f"{list(self.window_size)}")
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    """The live rerun view of a running block (`hil block run --viz live`); off while `live` is ""."""
+
+    live: str = ""  # a rerun viewer's gRPC address, rerun+http://HOST:PORT/proxy
+    camera_every: int = 10  # actors render the view cameras for it every N steps (0 = never)
+    camera_px: int = 96  # their size (square px, ≤ 256); they go to the MCAP record too, so --viz shows them
+
+    def __post_init__(self) -> None:
+        if self.camera_every < 0 or not 16 <= self.camera_px <= 256:
+            raise ConfigError(f"viz.camera_every must be ≥ 0 and viz.camera_px within 16..256, got "
+                              f"{self.camera_every} and {self.camera_px}")
 
 
 @dataclass(frozen=True)
@@ -337,6 +361,7 @@ class HilConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     resets: ResetConfig = field(default_factory=ResetConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
 
     def __post_init__(self) -> None:
         sup = self.operator.supervisor

@@ -257,6 +257,8 @@ ALLOWED_ROLES: dict[str, frozenset[str]] = {
     "estop_clear": frozenset({"safety_operator"}),
 }
 
+MAX_VIEW_PX = 256  # the cell's offscreen buffer, and the state spec's image limit
+
 _OPERATOR = MessageSpec("operator", {}, ("sender", "seq", "stamp", "role", "kind", "reply_to", "action", "label"))
 
 
@@ -270,12 +272,13 @@ class OperatorMessage:
     reply_to: int = -1  # the actor step whose state this answers (lockstep), -1 = unsolicited
     action: tuple[float, float, float, float] | None = None  # normalized (4,), kind "action"
     label: str = ""  # "success" | "failure", kind "label"
+    view: int = 0  # camera images of this size (px, square) wanted in the actor's states; 0 = none
 
     def to_bytes(self) -> bytes:
         return encode("operator", {"sender": self.sender, "seq": self.seq, "stamp": self.stamp, "role": self.role,
                                    "kind": self.kind, "reply_to": self.reply_to,
                                    "action": list(self.action) if self.action is not None else None,
-                                   "label": self.label})
+                                   "label": self.label, "view": self.view})
 
     @classmethod
     def from_bytes(cls, payload: bytes) -> "OperatorMessage":
@@ -301,8 +304,11 @@ class OperatorMessage:
         if kind == "label" and label not in ("success", "failure"):
             raise CodecError("bad_label", f"label must be success or failure, got {label!r}")
         try:
+            view = int(m.get("view", 0))
+            if not 0 <= view <= MAX_VIEW_PX:
+                raise ValueError(f"view {view} px is outside 0..{MAX_VIEW_PX}")
             return cls(str(m["sender"]), int(m["seq"]), float(m["stamp"]), role, kind, int(m["reply_to"]),
-                       action, label)  # type: ignore[arg-type]
+                       action, label, view)  # type: ignore[arg-type]
         except (TypeError, ValueError) as exc:
             raise CodecError("bad_meta", str(exc)) from exc
 
@@ -339,12 +345,24 @@ class ActorState:
     # express); alpha < 0 when the actor is not in residual mode (any action in [−1, 1]).
     base_action: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
     alpha: float = -1.0
+    # For the supervisor's window (filled while an operator asks for a view): the previous step's
+    # proposal (what the policy asked for) and the action sent after Π_C and authority, both
+    # normalized (4,); the wrist force that trips a protective stop (N); and per camera image,
+    # where the calibration's hole estimate and the tool point lie ({cam: {name: (u, v)}}, px).
+    proposal: tuple[float, ...] = ()
+    sent: tuple[float, ...] = ()
+    force_limit_n: float = 0.0
+    marks: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
 
     def to_bytes(self) -> bytes:
         return encode("actor_state", {"actor": self.actor, "episode": self.episode, "step": self.step,
                                       "phase": self.phase, "authority": self.authority, "estop": self.estop,
                                       "force_n": self.force_n, "stamp": self.stamp,
-                                      "base_action": [float(v) for v in self.base_action], "alpha": self.alpha},
+                                      "base_action": [float(v) for v in self.base_action], "alpha": self.alpha,
+                                      "proposal": [float(v) for v in self.proposal],
+                                      "sent": [float(v) for v in self.sent], "force_limit_n": self.force_limit_n,
+                                      "marks": {c: {k: [float(u), float(v)] for k, (u, v) in d.items()}
+                                                for c, d in self.marks.items()}},
                       {"state": self.state.astype(np.float32), "true_state": self.true_state.astype(np.float32),
                        **self.images})
 
@@ -360,6 +378,31 @@ class ActorState:
             raise CodecError("bad_meta", str(exc)) from exc
         if len(base) != 4 or not all(math.isfinite(v) for v in (*base, alpha)):
             raise CodecError("bad_meta", "base_action must be 4 finite numbers and alpha finite")
+        proposal, sent, limit, marks = _view_meta(m, cams)
         return cls(str(m["actor"]), int(m["episode"]), int(m["step"]), str(m["phase"]), str(m["authority"]),
                    bool(m["estop"]), float(m["force_n"]), float(m["stamp"]), msg.tensors["state"],
-                   msg.tensors["true_state"], {c: msg.tensors[c] for c in cams}, base, alpha)
+                   msg.tensors["true_state"], {c: msg.tensors[c] for c in cams}, base, alpha, proposal, sent, limit,
+                   marks)
+
+
+def _view_meta(m: dict, cams: tuple[str, ...]):
+    """The supervisor-view fields of a state's meta, checked: () or 4 finite numbers for each
+    action, a finite limit, and marks only for cameras the state carries (2 finite numbers each)."""
+    try:
+        proposal = tuple(float(v) for v in m.get("proposal", ()))
+        sent = tuple(float(v) for v in m.get("sent", ()))
+        limit = float(m.get("force_limit_n", 0.0))
+        raw = m.get("marks", {})
+        if not isinstance(raw, dict) or not set(raw) <= set(cams):
+            raise ValueError("marks must be keyed by cameras the state carries")
+        marks = {}
+        for cam, points in raw.items():
+            if not isinstance(points, dict) or len(points) > 8:
+                raise ValueError(f"marks[{cam!r}] must be a small table of points")
+            marks[cam] = {str(k): (float(uv[0]), float(uv[1])) for k, uv in points.items() if len(uv) == 2}
+    except (TypeError, ValueError, IndexError, KeyError) as exc:
+        raise CodecError("bad_meta", str(exc)) from exc
+    values = (*proposal, *sent, limit, *(c for d in marks.values() for uv in d.values() for c in uv))
+    if len(proposal) not in (0, 4) or len(sent) not in (0, 4) or not all(math.isfinite(v) for v in values):
+        raise CodecError("bad_meta", "proposal and sent must be 4 finite numbers (or absent), the rest finite")
+    return proposal, sent, limit, marks

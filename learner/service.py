@@ -78,6 +78,12 @@ class LearnerService:
         self._last_ckpt_t = clock()
         self._last_ckpt_updates = self.agent.critic_updates
         self._last_beat = 0.0
+        self.last_metrics: dict = {}  # the last update's losses (metrics.jsonl, the live view)
+        self.view = None  # hil.viewlog.ViewLog when the block streams a live view (viz.live)
+        if cfg.viz.live:
+            from hil.viewlog import ViewLog
+
+            self.view = ViewLog.live(cfg.viz.live, cfg.transport.block, "learner")
         self.stopping = False
 
     # -- resume ------------------------------------------------------------------------------
@@ -191,6 +197,7 @@ class LearnerService:
             metrics = self.agent.update(lambda: self.replay.sample(
                 self.lc.batch_size, self.lc.demo_ratio, self.rng, self.lc.n_step, self.lc.gamma))
             self.update_s += time.perf_counter() - t0
+            self.last_metrics = metrics
         now = self.clock()
         due_updates = self.agent.critic_updates - self._last_ckpt_updates >= self.lc.checkpoint_every_updates
         due_time = now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.agent.critic_updates > self._last_ckpt_updates
@@ -219,6 +226,19 @@ class LearnerService:
         self.transport.publish(self.keys.checkpoints, msg.to_bytes())
         self._last_ckpt_t = self.clock()
         self._last_ckpt_updates = self.agent.critic_updates
+        self._metrics_row()
+
+    def _metrics_row(self) -> None:
+        """One line of learner/metrics.jsonl per checkpoint (the rerun view's learner series,
+        live and afterwards): wall stamp, updates, transitions, UTD achieved, version, losses."""
+        received = self.replay.received
+        row = {"stamp": time.time(), "updates": self.agent.critic_updates, "received": received,
+               "utd_achieved": self.agent.critic_updates / max(1, received - self.lc.warmup_transitions),
+               "version": self.version, **{k: float(v) for k, v in self.last_metrics.items()}}
+        with open(self.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.view is not None:
+            self.view.learner(row)
 
     def persist(self) -> None:
         persisted = {a: self.replay.contiguous_seq(a) for a in self.replay.seqs}
@@ -271,4 +291,6 @@ class LearnerService:
         self.drain(max_items=1_000_000)
         self.checkpoint()
         self.beat()
+        if self.view is not None:
+            self.view.close()
         return self.counters()

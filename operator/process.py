@@ -74,24 +74,46 @@ def _supervisor(cfg: HilConfig, actor_id: str, mode: str, sender: str, script: s
 
     stub = None
     if mode == "stub":
-        os.environ["SDL_VIDEODRIVER"] = "dummy"  # the stub never needs a display
+        if not os.environ.get("DISPLAY"):
+            os.environ["SDL_VIDEODRIVER"] = "dummy"  # the stub needs no display (and shows its window where one is)
         script = script or oc.script
         if not script:
             raise ValueError("stub mode needs a script (operator.script or --script)")
         stub = StubScript(load_stub_script(script), time.time())
+    elif oc.window:
+        _display_or_headless()
     core = TeleopCore(sender, oc)
     log.info(core.joystick_note)
     window = None
     if oc.window:
         from hil.operator.window import TeleopWindow
 
-        window = TeleopWindow(actor_id)
+        window = TeleopWindow(actor_id, oc.window_size)
+        core.view_px = oc.view_px  # the actor renders the cameras for us from now on
     return _Supervisor(core=core, stub=stub, window=window)
+
+
+def _display_or_headless() -> None:
+    """Open the display for the teleop window, or fall back to the headless stub path (SDL's
+    dummy driver: the window is drawn offscreen, no key reaches it) with one clear line."""
+    import pygame
+
+    try:
+        pygame.display.init()
+        pygame.display.set_mode((1, 1))  # proves a window can open (the real one follows)
+        return
+    except pygame.error as exc:
+        reason = str(exc) or "no video device"
+    pygame.display.quit()
+    os.environ["SDL_VIDEODRIVER"] = "dummy"
+    print(f"hil operator: the teleop window cannot open ({reason}; DISPLAY={os.environ.get('DISPLAY', '')!r}): "
+          "falling back to the headless stub path, the window drawn offscreen and no keys read. "
+          "Run it where a display is, or use --mode stub --script FILE.", file=sys.stderr, flush=True)
 
 
 def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = None, bus: Bus | None = None,
                  transport: Transport | None = None, stop: Callable[[], bool] = lambda: False,
-                 script: str | None = None) -> dict:
+                 script: str | None = None, viz: str | None = None) -> dict:
     """Run until a halt, `stop()`, the window is closed, or (stub) the script is done and the
     actor is gone for 5 s. Returns (and writes to out/status.json) what it sent."""
     if mode not in MODES:
@@ -107,6 +129,7 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
     halts = HaltListener(transport, keys, rejections)
     budget = Inbox(KeeperAck.from_bytes, rejections).subscribe(transport, keys.keeper)
     sup = _supervisor(cfg, actor_id, mode, sender, script)
+    view = _live_view(viz, cfg, actor_id)
     period = 1.0 / cfg.cell.control_hz
     sent = replies = 0
     last_state: ActorState | None = None
@@ -134,10 +157,16 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
                     transport.publish(keys.operator(actor_id), m.to_bytes())
                 sent += len(msgs)
                 replies += st is not None
+            if view is not None and incoming and incoming[-1] is not None:
+                view.operator_state(incoming[-1])
             if sup.window is not None:
                 for ack in budget.drain():
                     sup.window.budget_line = f"budget left: {ack.budget_left:.0%}"
                 sup.window.draw(last_state, sup.core)
+                if sup.stub is not None and sup.stub.screenshots:
+                    for name in sup.stub.screenshots:
+                        sup.window.save((out or Path(".")) / "screens" / name)
+                    sup.stub.screenshots = []
             if (sup.core is not None and sup.core.quit) or (
                     sup.stub is not None and not sup.stub.pending and now - last_seen > 5.0):
                 break  # the window was closed, or the script is done and the actor gone
@@ -152,20 +181,38 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
             (out / "status.json").write_text(json.dumps(status, indent=2))
         if sup.window is not None:
             sup.window.close()
+        if view is not None:
+            view.close()
         if own_transport:
             transport.close()
     return status
+
+
+def _live_view(viz: str | None, cfg: HilConfig, actor_id: str):
+    """`--viz live[=URL]`: what this operator sees, streamed to a rerun viewer (`hil.viewlog`)."""
+    if not viz:
+        return None
+    if viz.split("=", 1)[0] != "live":
+        raise ValueError(f"--viz must be live or live=rerun+http://HOST:PORT/proxy, got {viz!r}")
+    from hil.viewlog import live_viewer
+    from hil.viewlog import ViewLog
+
+    url = live_viewer(viz, lambda line: print(f"hil operator: {line}", file=sys.stderr, flush=True))
+    return ViewLog.live(url, cfg.transport.block, f"operator {actor_id}") if url else None
 
 
 def _add_arguments(p) -> None:
     p.add_argument("--mode", choices=MODES, required=True)
     p.add_argument("--actor", required=True, help="actor id, e.g. a0")
     p.add_argument("--script", default=None, help="stub mode: JSON-lines event script")
-    p.add_argument("--out", type=Path, default=None, help="folder for status.json")
+    p.add_argument("--out", type=Path, default=None, help="folder for status.json (and stub screenshots)")
+    p.add_argument("--viz", default=None, metavar="live[=URL]",
+                   help="stream what this operator sees (cameras, force, authority, phase) to a rerun viewer: "
+                        "spawned, or at rerun+http://HOST:PORT/proxy")
 
 
 def _run(cfg: HilConfig, args, stop) -> int:
-    run_operator(cfg, args.actor, args.mode, args.out, stop=stop, script=args.script)
+    run_operator(cfg, args.actor, args.mode, args.out, stop=stop, script=args.script, viz=args.viz)
     return 0
 
 

@@ -15,7 +15,8 @@ Joystick (when connected): left stick x / y, right stick vertical z, buttons
 
 Stub script lines (JSON): {"step": 12, "key": "t"} fires when the actor's state reaches
 step 12 (of "episode", default 1); {"t": 1.5, "key": "t"} fires 1.5 s after start.
-"action": "press" (default) | "down" | "up". Tampering, for tests of the actor's checks:
+"action": "press" (default) | "down" | "up". {"step": 20, "screenshot": "name.png"} saves the
+window as drawn for that state into the operator's --out folder. Tampering, for tests of the actor's checks:
 "stamp_shift_s": -1.0 stamps the message it produces 1 s older; "seq_shift": -2 gives
 it a sequence number 2 below the last one (out of order).
 """
@@ -46,8 +47,9 @@ _BUTTONS = {0: "t", 1: "h", 2: "space", 3: "c"}
 
 @dataclass(frozen=True)
 class StubEvent:
-    key: str
+    key: str = ""
     action: str = "press"  # "press" | "down" | "up"
+    screenshot: str = ""  # instead of a key: save the window (a PNG file name) when due
     step: int | None = None
     episode: int = 1
     t: float | None = None
@@ -68,6 +70,10 @@ def load_stub_script(path: str | Path) -> list[StubEvent]:
             raise ValueError(f"{path}:{n}: not a stub event ({exc}): {line}") from exc
         if (ev.step is None) == (ev.t is None):
             raise ValueError(f"{path}:{n}: give exactly one of 'step' or 't'")
+        if bool(ev.key) == bool(ev.screenshot):
+            raise ValueError(f"{path}:{n}: give exactly one of 'key' or 'screenshot'")
+        if ev.screenshot and (Path(ev.screenshot).name != ev.screenshot or not ev.screenshot.endswith(".png")):
+            raise ValueError(f"{path}:{n}: a screenshot is a plain file name ending in .png, got {ev.screenshot!r}")
         if ev.action not in ("press", "down", "up"):
             raise ValueError(f"{path}:{n}: action must be press, down or up")
         events.append(ev)
@@ -81,6 +87,7 @@ class StubScript:
         self.pending = list(events)
         self.start = start
         self._release: list = []
+        self.screenshots: list[str] = []  # due, not yet saved (the operator saves after drawing)
 
     def post_due(self, state: ActorState | None, now: float) -> None:
         import pygame
@@ -95,6 +102,9 @@ class StubScript:
                 (state.episode, state.step) >= (ev.episode, ev.step))
             if not due:
                 keep.append(ev)
+                continue
+            if ev.screenshot:
+                self.screenshots.append(ev.screenshot)
                 continue
             code = pygame.key.key_code(ev.key)
             extra = {"hil_stamp_shift": ev.stamp_shift_s, "hil_seq_shift": ev.seq_shift}
@@ -126,12 +136,13 @@ class TeleopCore:
         self.quit = False
         self.sent: list[OperatorMessage] = []
         self.key_events: list[tuple[float, str]] = []  # (wall time of the pygame event, key) for latency
+        self.view_px = 0  # camera size asked of the actor in every message (the window sets it)
 
     def _msg(self, kind: str, role: str, reply_to: int, action=None, label: str = "",
              stamp_shift: float = 0.0, seq_shift: int = 0) -> OperatorMessage:
         self.seq += 1
         msg = OperatorMessage(self.sender, self.seq + seq_shift, self.clock() + stamp_shift, role, kind, reply_to,
-                              action, label)
+                              action, label, self.view_px)
         self.sent.append(msg)
         return msg
 

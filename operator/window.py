@@ -1,50 +1,193 @@
-"""The teleop window: cameras, who holds authority, wrist force, and the budget left."""
+"""The teleop window: what a supervisor needs to decide on a takeover and to steer once holding.
+
+Layout (scaled to `operator.window_size`, default 1000 × 600 px):
+
+    banner       who holds authority, by colour: green policy, blue operator (you), amber hold,
+                 red E-stop (and a red frame round the window while it is latched)
+    cameras      front and wrist at `operator.view_px`, scaled to fit, with the calibration's
+                 hole estimate (yellow cross) and the tool point (cyan ring) where they project
+    right column episode, step, phase; the wrist-force trace with the protective-stop limit
+                 (red line); the policy's proposed motion beside the sent one (arrows in x-y,
+                 bars for z and yaw); the budget left; the key map
+
+The actor renders the cameras only while an operator asks for them (`OperatorMessage.view`).
+Works offscreen under SDL's dummy driver; `save(path)` writes what is on screen as PNG.
+"""
 
 from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
 
 import numpy as np
 
 from hil.messages import ActorState
 
-__all__ = ["TeleopWindow"]
+__all__ = ["TeleopWindow", "AUTHORITY_COLORS"]
 
-_COLORS = {"policy": (40, 110, 40), "operator": (30, 80, 170), "estop": (170, 30, 30)}
+AUTHORITY_COLORS = {"policy": (40, 130, 50), "operator": (35, 90, 200), "hold": (200, 140, 20),
+                    "estop": (200, 30, 30), "waiting": (90, 90, 90)}
+_BANNER = {"policy": "POLICY ACTING", "operator": "OPERATOR HOLDS AUTHORITY", "hold": "OPERATOR HOLDS: NO COMMAND",
+           "estop": "E-STOP LATCHED", "waiting": "WAITING FOR THE ACTOR"}
+_BG, _PANEL, _TEXT, _DIM = (24, 26, 30), (40, 43, 50), (235, 235, 235), (150, 155, 165)
+_LIMIT, _TRACE, _PROPOSAL, _SENT = (230, 50, 50), (120, 200, 255), (255, 160, 40), (240, 240, 240)
+_ESTIMATE, _TCP = (255, 230, 0), (0, 230, 230)
+_KEYS = ("T take over   H hand back", "arrows x/y   PgUp/PgDn z   Q/E yaw", "Y / N label success / failure",
+         "SPACE E-stop   C clear E-stop", "ESC quit")
 
 
 class TeleopWindow:
-    """A small pygame window (320 × 200); works offscreen under SDL's dummy driver."""
-
-    def __init__(self, actor_id: str, size: tuple[int, int] = (320, 200)) -> None:
+    def __init__(self, actor_id: str, size: tuple[int, int] = (1000, 600), trace_steps: int = 150) -> None:
         import pygame
 
         self.pg = pygame
         pygame.font.init()
-        self.screen = pygame.display.set_mode(size)
+        self.size = (int(size[0]), int(size[1]))
+        self.screen = pygame.display.set_mode(self.size)
         pygame.display.set_caption(f"hil teleop — actor {actor_id}")
-        self.font = pygame.font.Font(None, 18)
+        unit = max(12, self.size[1] // 32)
+        self.font = pygame.font.Font(None, unit + 4)
+        self.small = pygame.font.Font(None, unit)
+        self.big = pygame.font.Font(None, 2 * unit + 4)
         self.budget_line = "budget: (no keeper yet)"
+        self.forces: deque[float] = deque(maxlen=trace_steps)
         self.frames = 0
+        self._episode = -1
 
+    # -- drawing --------------------------------------------------------------------------------
     def draw(self, state: ActorState | None, core) -> None:
         pg, screen = self.pg, self.screen
-        authority = state.authority if state is not None else "waiting for actor"
-        screen.fill(_COLORS.get(authority, (60, 60, 60)))
-        x = 4
+        w, h = self.size
+        authority = "waiting" if state is None else ("estop" if state.estop else state.authority)
+        if state is not None and state.step >= 0:
+            if state.episode != self._episode:
+                self.forces.clear()
+                self._episode = state.episode
+            self.forces.append(state.force_n)
+        screen.fill(_BG)
+        banner_h = max(40, h // 11)
+        color = AUTHORITY_COLORS.get(authority, AUTHORITY_COLORS["waiting"])
+        pg.draw.rect(screen, color, (0, 0, w, banner_h))
+        title = _BANNER.get(authority, authority.upper())
+        if authority == "operator" and core is not None and core.holding:
+            title += " (YOU)"
+        self._text(title, (12, banner_h // 2), self.big, _TEXT, anchor="midleft")
         if state is not None:
-            for name, img in state.images.items():
-                surf = pg.surfarray.make_surface(np.ascontiguousarray(img.swapaxes(0, 1)))
-                screen.blit(pg.transform.scale(surf, (96, 96)), (x, 4))
-                screen.blit(self.font.render(name, True, (255, 255, 255)), (x, 102))
-                x += 100
-        lines = [f"authority: {authority}" + ("  (you hold it)" if core is not None and core.holding else "")]
-        if state is not None:
-            lines += [f"episode {state.episode} step {state.step} phase {state.phase}",
-                      f"wrist force {state.force_n:5.1f} N" + ("   E-STOP LATCHED" if state.estop else "")]
-        lines += [self.budget_line, core.joystick_note if core is not None else ""]
-        for i, line in enumerate(lines):
-            screen.blit(self.font.render(line, True, (255, 255, 255)), (4, 118 + 16 * i))
+            self._text(f"actor {state.actor}   episode {state.episode}   step {state.step}", (w - 12, banner_h // 2),
+                       self.font, _TEXT, anchor="midright")
+        cams_w = int(w * 0.62)
+        side = min((cams_w - 36) // 2, h - banner_h - 70)
+        self._cameras(state, (12, banner_h + 12), side)
+        right = (cams_w + 8, banner_h + 12, w - cams_w - 20)
+        self._right_column(state, core, right, h)
+        if authority == "estop":
+            pg.draw.rect(screen, AUTHORITY_COLORS["estop"], (0, 0, w, h), 8)
         pg.display.flip()
         self.frames += 1
+
+    def _text(self, text: str, pos: tuple[int, int], font, color, anchor: str = "topleft") -> int:
+        surf = font.render(text, True, color)
+        rect = surf.get_rect(**{anchor: pos})
+        self.screen.blit(surf, rect)
+        return rect.bottom
+
+    def _cameras(self, state: ActorState | None, origin: tuple[int, int], side: int) -> None:
+        pg, screen = self.pg, self.screen
+        x, y = origin
+        images = state.images if state is not None else {}
+        for name in ("front", "wrist"):
+            rect = pg.Rect(x, y, side, side)
+            pg.draw.rect(screen, _PANEL, rect)
+            img = images.get(name)
+            if img is None:
+                self._text("no camera view yet" if state is None else "camera not rendered (no view asked, or no cell)",
+                           rect.center, self.small, _DIM, anchor="center")
+            else:
+                surf = pg.surfarray.make_surface(np.ascontiguousarray(img.swapaxes(0, 1)))
+                screen.blit(pg.transform.smoothscale(surf, (side, side)), rect)
+                scale = side / img.shape[0]
+                marks = state.marks.get(name, {})
+                if "estimate" in marks:
+                    u, v = (int(x + marks["estimate"][0] * scale), int(y + marks["estimate"][1] * scale))
+                    pg.draw.line(screen, _ESTIMATE, (u - 9, v), (u + 9, v), 2)
+                    pg.draw.line(screen, _ESTIMATE, (u, v - 9), (u, v + 9), 2)
+                if "tcp" in marks:
+                    u, v = (int(x + marks["tcp"][0] * scale), int(y + marks["tcp"][1] * scale))
+                    pg.draw.circle(screen, _TCP, (u, v), 7, 2)
+            self._text(name, (x + 6, y + side + 6), self.font, _TEXT)
+            x += side + 12
+        self._text("+ calibration's hole estimate    o tool point", (origin[0] + 6, y + side + 28), self.small, _DIM)
+
+    def _right_column(self, state: ActorState | None, core, box: tuple[int, int, int], h: int) -> None:
+        x, y, width = box
+        phase = state.phase if state is not None else "-"
+        force = state.force_n if state is not None else 0.0
+        limit = state.force_limit_n if state is not None and state.force_limit_n > 0 else 0.0
+        y = self._text(f"phase: {phase}", (x, y), self.font, _TEXT) + 4
+        y = self._text(f"wrist force {force:5.1f} N" + (f"   stop at {limit:.0f} N" if limit else ""),
+                       (x, y), self.font, _LIMIT if limit and force > 0.8 * limit else _TEXT) + 6
+        plot_h = max(60, h // 5)
+        trace = self.pg.Rect(x, y, width, plot_h)
+        self._force_trace(trace, limit)
+        y = trace.bottom + 8
+        arrows_h = max(70, h // 5)
+        self._arrows(state, self.pg.Rect(x, y, width, arrows_h))
+        y += arrows_h + 8
+        y = self._text(self.budget_line, (x, y), self.font, _TEXT) + 2
+        if core is not None:
+            y = self._text(core.joystick_note, (x, y), self.small, _DIM) + 6
+        for line in _KEYS:
+            y = self._text(line, (x, y), self.small, _DIM) + 1
+
+    def _force_trace(self, rect, limit: float) -> None:
+        pg, screen = self.pg, self.screen
+        pg.draw.rect(screen, _PANEL, rect)
+        top = max(limit * 1.25, max(self.forces, default=0.0) * 1.1, 10.0)
+        to_y = lambda f: rect.bottom - 2 - (rect.height - 4) * min(f, top) / top  # noqa: E731
+        if limit:
+            ly = int(to_y(limit))
+            pg.draw.line(screen, _LIMIT, (rect.left, ly), (rect.right, ly), 2)
+            self._text(f"{limit:.0f} N protective stop", (rect.right - 4, ly - 2), self.small, _LIMIT, anchor="bottomright")
+        if len(self.forces) >= 2:
+            n = self.forces.maxlen
+            pts = [(rect.left + rect.width * i / (n - 1), to_y(f)) for i, f in enumerate(self.forces)]
+            pg.draw.lines(screen, _TRACE, False, pts, 2)
+        self._text("wrist force, last steps", (rect.left + 4, rect.top + 3), self.small, _DIM)
+
+    def _arrows(self, state: ActorState | None, rect) -> None:
+        """The proposal (orange) and the sent action (white): x-y as arrows from the centre of a
+        square (x right, y up, full scale = 1), z and yaw as bars beside it."""
+        pg, screen = self.pg, self.screen
+        pg.draw.rect(screen, _PANEL, rect)
+        side = rect.height - 8
+        square = pg.Rect(rect.left + 4, rect.top + 4, side, side)
+        pg.draw.rect(screen, (70, 74, 82), square, 1)
+        c = square.center
+        if state is None or not state.proposal:
+            self._text("proposal / sent: after the first step", (square.right + 8, rect.top + 6), self.small, _DIM)
+            return
+        for action, color in ((state.proposal, _PROPOSAL), (state.sent, _SENT)):
+            if not action:
+                continue
+            end = (c[0] + action[0] * side / 2, c[1] - action[1] * side / 2)
+            pg.draw.line(screen, color, c, end, 3)
+            pg.draw.circle(screen, color, (int(end[0]), int(end[1])), 4)
+        bx = square.right + 10
+        for i, label in ((2, "z"), (3, "yaw")):
+            for j, (action, color) in enumerate(((state.proposal, _PROPOSAL), (state.sent, _SENT))):
+                if action:
+                    x = bx + j * 12
+                    mid = rect.centery
+                    pg.draw.line(screen, color, (x, mid), (x, mid - action[i] * (side / 2)), 8)
+            self._text(label, (bx + 6, rect.bottom - 4), self.small, _DIM, anchor="midbottom")
+            bx += 40
+        self._text("proposal", (bx + 4, rect.top + 6), self.small, _PROPOSAL)
+        self._text("sent", (bx + 4, rect.top + 24), self.small, _SENT)
+
+    def save(self, path: Path) -> Path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.pg.image.save(self.screen, str(path))
+        return Path(path)
 
     def close(self) -> None:
         self.pg.display.quit()

@@ -281,11 +281,21 @@ class ArmsInFlight:
     pool: object  # concurrent.futures.ProcessPoolExecutor
     futures: dict  # route -> Future[list[dict]]
     started: float
+    torch_threads: int  # this process's, restored when the arms are done
 
     def abort(self) -> None:
         for process in list(getattr(self.pool, "_processes", {}).values()):
             process.terminate()  # a failed block must not wait minutes for arms nobody will read
         self.pool.shutdown(wait=False, cancel_futures=True)
+        _set_torch_threads(self.torch_threads)
+
+
+def _set_torch_threads(n: int) -> int:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    return before
 
 
 def _announce(s, workers: int) -> None:
@@ -310,7 +320,9 @@ def start_arms(s):
     order = sorted(plan.run, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
     futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in order}
-    return replace(s, arms_in_flight=ArmsInFlight(pool, futures, time.monotonic()))
+    # One torch thread here while the workers run: with more busy threads than cores, a
+    # second OpenMP thread spins waiting for a descheduled peer (evaluation ran 2-4x slower).
+    return replace(s, arms_in_flight=ArmsInFlight(pool, futures, time.monotonic(), _set_torch_threads(1)))
 
 
 def finish_arms(s):
@@ -333,6 +345,7 @@ def finish_arms(s):
                 _write_records(s.out, [_failed(route, route, exc, flight.started)], s.echo)
     finally:
         flight.pool.shutdown(wait=True)
+        _set_torch_threads(flight.torch_threads)
     return replace(s, arms_in_flight=None)
 
 

@@ -113,9 +113,12 @@ def _add_block_command(sub) -> None:
                      help="override a config field, e.g. --set block.total_env_steps=2000")
     run.add_argument("--card", type=Path, default=None,
                      help="experiment card TOML (default: budgets/cards/default.toml); frozen and hashed at start")
-    run.add_argument("--viz", default=None, metavar="PATH.rrd|spawn",
-                     help="at the end, write the block to a rerun .rrd file (or spawn a viewer): trajectories, "
-                          "forces, reward vs evaluator, authority")
+    run.add_argument("--viz", default=None, metavar="PATH.rrd|spawn|live[=URL]",
+                     help="rerun view of the block: PATH.rrd or spawn write it at the end from its records; live "
+                          "streams it while it runs to a spawned viewer, live=rerun+http://HOST:PORT/proxy to a "
+                          "running one (cameras, TCP, force, reward terms beside evaluator and classifier, "
+                          "authority and phase, proposal/projected/sent; learner losses, UTD, checkpoints, "
+                          "budget burn-down). An unreachable viewer is one warning line; the block goes on")
     run.add_argument("--resume", type=Path, default=None, metavar="DIR",
                      help="continue a stopped block (Ctrl-C, SIGTERM, a crash) to its planned end: same block id, "
                           "config, card, baseline and demos; actors and learner carry on from their records")

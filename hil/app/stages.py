@@ -199,6 +199,10 @@ def freeze_config(s: BlockState) -> BlockState:
     write_users(keyring, principals)  # zenoh's own authentication and ACL (hil.zenoh_auth)
     cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id, keyring=str(keyring.resolve())),
                   block=replace(s.cfg.block, keeper=True))
+    if s.viz and s.viz.split("=", 1)[0] == "live":
+        from hil.viewlog import live_viewer
+
+        cfg = replace(cfg, viz=replace(cfg.viz, live=live_viewer(s.viz, s.echo)))
     frozen = s.out / "config.toml"
     frozen.write_text(to_toml(cfg))
     (s.out / "config.sha256").write_text(config_hash(cfg) + "\n")
@@ -380,7 +384,9 @@ def report(s: BlockState) -> BlockState:
 
 
 def visualise(s: BlockState) -> BlockState:
-    if s.viz:
+    if s.viz and s.viz.split("=", 1)[0] == "live":
+        s.echo(f"rerun: streamed live to {s.cfg.viz.live}" if s.cfg.viz.live else "rerun: no live view")
+    elif s.viz:
         from hil.budgets.viz import write_rerun
 
         s.echo(f"rerun: {write_rerun(s.out, s.viz)}")

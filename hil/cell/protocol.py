@@ -22,7 +22,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["SafetyContext", "SafetyCell", "Cell", "AdaptableCell", "cell_of", "adaptable_cell_of", "safety_cell_of"]
+__all__ = ["SafetyContext", "SafetyCell", "Cell", "AdaptableCell", "ViewableCell", "cell_of", "adaptable_cell_of",
+           "safety_cell_of", "viewable_cell_of"]
 
 
 @dataclass(frozen=True)
@@ -124,6 +125,25 @@ class AdaptableCell(Cell, Protocol):
     @property
     def gain_fallback(self) -> str:
         """Why the fallback restored the approved gains this episode ("" when it did not)."""
+
+
+@runtime_checkable
+class ViewableCell(Protocol):
+    """A cell that can show people what its cameras see, whatever the policy observes."""
+
+    def render_views(self, names: tuple[str, ...], size: int) -> dict[str, np.ndarray]:
+        """camera → (size, size, 3) uint8, from a renderer the policy's observation does not use."""
+
+    def view_marks(self, names: tuple[str, ...], size: int) -> dict[str, dict[str, tuple[float, float]]]:
+        """camera → {"estimate": (u, v), "tcp": (u, v)}: the calibration's hole estimate and the
+        tool point in that camera's image, pixels (u right, v down)."""
+
+
+def viewable_cell_of(env) -> ViewableCell | None:
+    for candidate in (env, getattr(env, "unwrapped", None)):
+        if candidate is not None and isinstance(candidate, ViewableCell):
+            return candidate
+    return None
 
 
 def cell_of(env) -> Cell | None:
