@@ -10,7 +10,6 @@ the live view showed.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
 
 from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone
 from hil.actors.recording import Recorder
@@ -42,17 +41,17 @@ class LiveView(ActorHook):
             return step.frames  # the cell's own cameras (the recorder writes them)
         op = self.operator
         due = self.cfg.camera_every and self.viewable is not None and step.t % self.cfg.camera_every == 0
+        if not due:
+            return {}
         if op is not None and op.view and op.view_step == (step.episode, step.t - 1):
             frames = op.view  # the supervisor's window rendered this state already: shown, not rendered again
-        elif due:
+        else:
             t0 = time.perf_counter()
             frames = self.viewable.render_views(VIEW_CAMERAS, self.cfg.camera_px)
             self.render_s += time.perf_counter() - t0
             self.rendered += 1
-        else:
-            return {}
         writer = self.events.writer
-        if due and writer is not None:
+        if writer is not None:
             for cam, image in frames.items():
                 writer.write_frame(cam, image, int(step.cell_time_s * 1e9))
         return frames
@@ -64,7 +63,7 @@ class LiveView(ActorHook):
         frames = self._frames(step)
         t0 = time.perf_counter()
         self.tick += 1
-        d = asdict(record)
+        d = vars(record)  # the record's fields (reward_terms is a dict already), no deep copy
         self.view.frames(self.id, self.tick, frames)
         self.view.step(self.id, self.tick, d)
         self.path.append(d["next_obs"][:3])

@@ -50,6 +50,7 @@ class OperatorLink(ActorHook):
         self.last_proposal: tuple[float, ...] = ()
         self.last_sent: tuple[float, ...] = ()
         self.view_frames = self.view_s = 0  # rendered view states, and their rendering time (s)
+        self.marks_s = self.publish_s = 0.0  # projecting the marks; encoding and publishing states (s)
         self.view: dict[str, np.ndarray] = {}  # the last view rendered (the live view reuses it)
         self.view_step: tuple[int, int] = (-1, -1)  # (episode, step) it shows
         self.view_marks: dict = {}
@@ -114,15 +115,19 @@ class OperatorLink(ActorHook):
             if self.view_step != (episode, t) or next(iter(self.view.values())).shape[0] != px:
                 t0 = time.perf_counter()
                 self.view = self.viewable.render_views(VIEW_CAMERAS, px)
+                t1 = time.perf_counter()
                 self.view_marks = self.viewable.view_marks(VIEW_CAMERAS, px)
-                self.view_s += time.perf_counter() - t0
+                self.view_s += t1 - t0
+                self.marks_s += time.perf_counter() - t1
                 self.view_frames += 1
                 self.view_step = (episode, t)
             frames, marks = {**frames, **self.view}, self.view_marks
+        t0 = time.perf_counter()
         msg = ActorState(self.id, episode, t, phase, authority, gate.estop, wrist_force_n(state), time.time(),
                          state, true_state, frames, tuple(float(v) for v in base_action), float(alpha),
                          self.last_proposal, self.last_sent, self.force_limit_n, marks)
         self.transport.publish(self.keys.state(self.id), msg.to_bytes())
+        self.publish_s += time.perf_counter() - t0
 
     def _wait_estop_clear(self, episode: int) -> bool:
         """Between episodes under a latched E-stop: keep showing the state until the safety
@@ -139,4 +144,5 @@ class OperatorLink(ActorHook):
 
     def counters(self) -> dict:
         return {"operator": dict(self.gate.counts), "operator_rejected": dict(self.gate.rejections.counts),
-                "supervisor_view": {"frames": self.view_frames, "render_s": self.view_s}}
+                "supervisor_view": {"frames": self.view_frames, "render_s": self.view_s, "marks_s": self.marks_s,
+                                    "state_publish_s": self.publish_s}}

@@ -27,6 +27,7 @@ and for the block (timeline `time`: wall clock):
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import time
 from collections.abc import Callable, Iterable
@@ -39,6 +40,7 @@ __all__ = ["ViewLog", "AUTHORITY_LEVEL", "live_address", "live_viewer", "viewer_
 log = logging.getLogger("hil.viz")
 AUTHORITY_LEVEL = {"policy": 0.0, "operator": 1.0, "hold": 1.5, "estop": 2.0}
 _PROBE_EVERY_S = 5.0  # a live viewer that went away is noticed within this
+_BATCH_STEPS, _BATCH_S = 128, 0.5  # step rows go out in batches of this many, or this old
 _REWARD_TERMS_SKIPPED = ("total",)  # the step's own reward is reward/total
 
 
@@ -108,10 +110,15 @@ class ViewLog:
         self.stream, self.where, self.live_url, self.who = stream, where, live_url, who
         self.enabled = True
         self._probed = time.monotonic()
+        self._pending: dict[str, list[tuple[int, dict]]] = {}  # actor → [(tick, step record)]
+        self._count, self._flushed = 0, time.monotonic()
 
     # -- opening ------------------------------------------------------------------------------
     @staticmethod
     def _new(recording_id: str):
+        # rerun's own (Rust) log lines would repeat a lost viewer on every write: this class says
+        # it once. Read when rerun first loads; a RUST_LOG of the user's own is kept.
+        os.environ.setdefault("RUST_LOG", "off")
         import rerun as rr
 
         return rr.RecordingStream("hil", recording_id=recording_id)
@@ -156,36 +163,70 @@ class ViewLog:
 
     def close(self) -> None:
         if self.enabled:
+            try:
+                self.flush_steps()
+            except RuntimeError:
+                pass
             self.enabled = False
             try:
-                self.stream.flush()
-            finally:
+                self.stream.flush(timeout_sec=5.0)
+            except RuntimeError:  # the viewer is gone ("gRPC connection severed"): nothing to flush to
+                pass
+            try:
                 self.stream.disconnect()
+            except RuntimeError:
+                pass
 
     # -- per actor ------------------------------------------------------------------------------
     def step(self, actor: str, tick: int, step: dict) -> None:
-        """One step record (`hil.records.StepRecord` as its dict) at the actor's tick."""
+        """One step record (`hil.records.StepRecord`'s fields as a dict, not changed afterwards)
+        at the actor's tick. Steps are buffered and sent as columns, one call per entity per
+        batch (a few µs a step against ~600 µs for one call per entity per step): every
+        `_BATCH_STEPS` steps, after `_BATCH_S`, at the episode's end and at `close`."""
+        if not self._alive():
+            return
+        self._pending.setdefault(actor, []).append((tick, step))
+        self._count += 1
+        if self._count >= _BATCH_STEPS or time.monotonic() - self._flushed > _BATCH_S:
+            self.flush_steps()
+
+    def flush_steps(self) -> None:
+        """Send every buffered step, one column batch per entity."""
         import rerun as rr
 
         from hil.residual import phase_index
 
-        if not self._alive():
+        pending, self._pending, self._count, self._flushed = self._pending, {}, 0, time.monotonic()
+        if not self.enabled:
             return
-        s = self.stream
-        s.set_time("step", sequence=tick)
-        s.log(f"{actor}/tcp", rr.Points3D([step["next_obs"][:3]]))
-        s.log(f"{actor}/force_n", rr.Scalars(step["force_n"]))
-        s.log(f"{actor}/reward/total", rr.Scalars(step["reward"]))
-        for term, value in (step.get("reward_terms") or {}).items():
-            if term not in _REWARD_TERMS_SKIPPED and isinstance(value, (int, float)):
-                s.log(f"{actor}/reward/{term}", rr.Scalars(float(value)))
-        s.log(f"{actor}/evaluator_success", rr.Scalars(float(step["success"])))
-        if step.get("classifier_prob", -1.0) >= 0:
-            s.log(f"{actor}/classifier_prob", rr.Scalars(step["classifier_prob"]))
-        s.log(f"{actor}/authority", rr.Scalars(AUTHORITY_LEVEL.get(step.get("authority", "policy"), 0.0)))
-        s.log(f"{actor}/phase", rr.Scalars(float(phase_index(step["phase"]))))
-        for name in ("proposal", "projected", "sent"):
-            s.log(f"{actor}/action/{name}", rr.Scalars(np.asarray(step[name], np.float64)))
+        send = self.stream.send_columns
+        for actor, rows in pending.items():
+            ticks = [t for t, _ in rows]
+            steps = [s for _, s in rows]
+            index = [rr.TimeColumn("step", sequence=ticks)]
+
+            def scalars(name: str, values, idx=index) -> None:
+                send(f"{actor}/{name}", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+
+            positions = np.asarray([s["next_obs"][:3] for s in steps], np.float32)
+            send(f"{actor}/tcp", indexes=index,
+                 columns=rr.Points3D.columns(positions=positions).partition([1] * len(ticks)))
+            scalars("force_n", [s["force_n"] for s in steps])
+            scalars("reward/total", [s["reward"] for s in steps])
+            terms = [k for k, v in (steps[0].get("reward_terms") or {}).items()
+                     if k not in _REWARD_TERMS_SKIPPED and isinstance(v, (int, float))]
+            for term in terms:
+                scalars(f"reward/{term}", [float(s["reward_terms"][term]) for s in steps])
+            scalars("evaluator_success", [float(s["success"]) for s in steps])
+            judged = [(t, s["classifier_prob"]) for t, s in rows if s.get("classifier_prob", -1.0) >= 0]
+            if judged:
+                scalars("classifier_prob", [p for _, p in judged], [rr.TimeColumn("step", sequence=[t for t, _ in judged])])
+            scalars("authority", [AUTHORITY_LEVEL.get(s.get("authority", "policy"), 0.0) for s in steps])
+            scalars("phase", [float(phase_index(s["phase"])) for s in steps])
+            for name in ("proposal", "projected", "sent"):
+                flat = np.asarray([s[name] for s in steps], np.float64)
+                send(f"{actor}/action/{name}", indexes=index,
+                     columns=rr.Scalars.columns(scalars=flat.reshape(-1)).partition([flat.shape[1]] * len(ticks)))
 
     def frames(self, actor: str, tick: int, frames: dict[str, np.ndarray]) -> None:
         import rerun as rr
@@ -202,6 +243,7 @@ class ViewLog:
         pts = np.asarray(list(tcp_path), np.float32).reshape(-1, 3)
         if len(pts) == 0 or not self._alive():
             return
+        self.flush_steps()
         self.stream.set_time("step", sequence=tick)
         color = (40, 180, 60) if success else (200, 60, 40)
         self.stream.log(f"{actor}/trajectory/ep{episode:05d}", rr.LineStrips3D([pts], colors=[color]))

@@ -272,9 +272,10 @@ def test_arms_still_running_when_a_block_fails_are_stopped_not_waited_for(tmp_pa
     cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=2))
     flight = start_arms(BlockState(cfg, tmp_path, tmp_path / "card.toml", lambda m: None, card=ctx.card)).arms_in_flight
     processes = list(flight.pool._processes.values()) if flight.pool._processes else []
+    assert processes
     t0 = time.monotonic()
     flight.abort()
-    for p in processes:
-        p.join(10)
-    assert time.monotonic() - t0 < 10 and not any(p.is_alive() for p in processes)
+    while any(p.is_alive() for p in processes) and time.monotonic() - t0 < 10:
+        time.sleep(0.05)  # (the pool's own thread joins them too: poll rather than join)
+    assert not any(p.is_alive() for p in processes), time.monotonic() - t0
     assert not (tmp_path / "arms" / "calibration" / "arm.json").exists()  # stopped before it finished

@@ -99,7 +99,8 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._light0 = m.light_diffuse.copy()
         self._renderer: mujoco.Renderer | None = None  # observation cameras
         self._view_renderer: mujoco.Renderer | None = None  # render() for people
-        self._people_renderer: mujoco.Renderer | None = None  # render_views(): the supervisor, the live view
+        self._people_renderers: dict[int, mujoco.Renderer] = {}  # render_views() by size: the supervisor, the live view
+        self._optics: dict[str, tuple[int, float]] = {}  # camera → (id, tan(fovy / 2)), for view_marks
         self._safety = cfg.safety
 
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
@@ -445,11 +446,9 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         """Camera images for people (the supervisor's window, the live view): {name: (size, size, 3)
         uint8}, from a renderer of their own, so the policy's cameras, if any, are untouched.
         `size` ≤ 256 (the model's offscreen buffer); shadows are off in the model."""
-        r = self._people_renderer
-        if r is None or r.height != size:
-            if r is not None:
-                r.close()
-            r = self._people_renderer = mujoco.Renderer(self.model, size, size)
+        r = self._people_renderers.get(size)
+        if r is None:
+            r = self._people_renderers[size] = mujoco.Renderer(self.model, size, size)
         out = {}
         for cam in names:
             r.update_scene(self.data, camera=cam)
@@ -461,22 +460,26 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         mouth and the tool point lie: {camera: {"estimate": (u, v), "tcp": (u, v)}} in pixels
         (u right, v down); a point behind the camera is left out."""
         ex, ey = self._estimate[0], self._estimate[1]
-        points = {"estimate": np.array([ex, ey, self._hole_mouth[2]]), "tcp": self.data.site_xpos[self._tcp].copy()}
+        points = np.array([[ex, ey, self._hole_mouth[2]], self.data.site_xpos[self._tcp]])  # (2, 3) world, m
         out: dict[str, dict[str, tuple[float, float]]] = {}
         for cam in names:
-            cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
-            pos, rot = self.data.cam_xpos[cid], self.data.cam_xmat[cid].reshape(3, 3)
-            focal = 0.5 * size / math.tan(math.radians(self.model.cam_fovy[cid]) / 2)
-            marks = {}
-            for name, world in points.items():
-                x, y, z = rot.T @ (world - pos)  # camera frame: it looks along −z, y up
-                if z < -1e-6:
-                    marks[name] = (float(size / 2 + focal * x / -z), float(size / 2 - focal * y / -z))
-            out[cam] = marks
+            cid, half_tan = self._camera_optics(cam)
+            focal = 0.5 * size / half_tan
+            cam_frame = (points - self.data.cam_xpos[cid]) @ self.data.cam_xmat[cid].reshape(3, 3)  # it looks along −z, y up
+            out[cam] = {name: (float(size / 2 + focal * x / -z), float(size / 2 - focal * y / -z))
+                        for name, (x, y, z) in zip(("estimate", "tcp"), cam_frame.tolist()) if z < -1e-6}
         return out
 
+    def _camera_optics(self, cam: str) -> tuple[int, float]:
+        """(camera id, tan of half its vertical field of view), looked up once per camera."""
+        if cam not in self._optics:
+            cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
+            self._optics[cam] = (cid, math.tan(math.radians(self.model.cam_fovy[cid]) / 2))
+        return self._optics[cam]
+
     def close(self) -> None:
-        for r in (self._renderer, self._view_renderer, self._people_renderer):
+        for r in (self._renderer, self._view_renderer, *self._people_renderers.values()):
             if r is not None:
                 r.close()
-        self._renderer = self._view_renderer = self._people_renderer = None
+        self._renderer = self._view_renderer = None
+        self._people_renderers = {}
