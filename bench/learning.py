@@ -79,8 +79,9 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
     card = out / "bench-card.toml"
     out.mkdir(parents=True, exist_ok=True)
     text = DEFAULT_CARD.read_text()
+    # No cheaper arms either: this bench measures learning, and they would add minutes a block.
     for key, value in (("eval_episodes", 20), ("kpi_success", 1.0), ("env_steps", 10 * steps),
-                       ("takeovers", 100000)):
+                       ("takeovers", 100000), ("run", "[]")):
         text = re.sub(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
     card.write_text(text)
     rows = []

@@ -236,7 +236,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "gain": gain, "feasibility": feas, "delta_v": ledger, "attribution": table, "deadline_misses": deadline_misses, "stages": stages,
         "gates": evidence.gates, "tampered": list(tampered), "wall_clock_s": summary.get("wall_clock_s"),
         "restarts": summary.get("restarts", {"count": 0, "by_process": {}, "events": []}),
-        "keeper": _keeper_status(run_dir), "learner": summary.get("learner", {}), "cell_time_s": train["env_steps"] * period_s,
+        "keeper": _keeper_status(run_dir), "learner": summary.get("learner", {}), "views": summary.get("views", {}), "cell_time_s": train["env_steps"] * period_s,
         "versions": versions(), "config_hash": config_hash(cfg) if cfg is not None else "",
         "rollback": rollback_of(card, config_hash(cfg) if cfg is not None else ""),
         "evidence": "simulation",

@@ -185,6 +185,14 @@ def _machinery(r: dict) -> str:
         over = max((k.get("overshoot_steps") or {}).values(), default=0)
         parts.append(f"metered by leases of up to {k.get('lease_max_steps', 1)} steps, overshoot {over} "
                      f"step{'s' if over != 1 else ''}")
+    v = r.get("views") or {}
+    if v.get("supervisor_view_frames"):
+        parts.append(f"the supervisor's cameras rendered for {v['supervisor_view_frames']} states, "
+                     f"{v['supervisor_render_ms_per_frame']:.1f} ms each, only while an operator looked")
+    if v.get("live"):
+        parts.append(f"streamed live to {v['live']} ({v.get('live_log_us_per_step', 0.0):.0f} µs a step in rerun "
+                     f"calls, {v.get('live_rendered_frames', 0)} frame pairs rendered for it"
+                     + ("" if v.get("live_streaming_at_end") else "; the viewer went away before the end") + ")")
     return "; ".join(parts)
 
 

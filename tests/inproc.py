@@ -1,7 +1,7 @@
 """Test helper: a whole block in one process over the in-process bus."""
 
 
-def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0, card=None):
+def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0, card=None, operator_viz=None):
     """A block in one process over the in-process bus: the learner in a thread, then each
     actor (id, out folder, steps, seed) in turn, with its operator in a thread when
     cfg.operator.mode names one, and the budget keeper in a thread when a card is given.
@@ -46,7 +46,8 @@ def run_in_process_block(cfg, tmp_path, actors, drain_timeout_s=30.0, card=None)
             op_thread, op_stop, op_result = None, {"v": False}, {}
             if cfg.operator.mode != "none":
                 op_thread = threading.Thread(target=lambda a=aid: op_result.setdefault("s", run_operator(
-                    cfg, a, cfg.operator.mode, tmp_path / "operators" / a, bus=bus, stop=lambda: op_stop["v"])))
+                    cfg, a, cfg.operator.mode, tmp_path / "operators" / a, bus=bus, stop=lambda: op_stop["v"],
+                    viz=operator_viz)))
                 op_thread.start()
                 time.sleep(0.2)
             try:

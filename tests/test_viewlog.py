@@ -4,6 +4,7 @@ vanishing viewer costs: one warning line, never the block."""
 
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -55,7 +56,7 @@ def _entities(rrd: Path) -> dict[str, set[str]]:
         if line.startswith("Chunk(") and " - /" in line:
             path, _, cols = line.split(" - ", 1)[1].partition(" - data columns: ")
             if not path.startswith("/__"):
-                found.setdefault(path, set()).update(c.strip() for c in cols.strip("[]").split(","))
+                found.setdefault(path, set()).update(c for c in re.split(r"[,\s]+", cols.strip().strip("[]")) if c)
     return found
 
 
@@ -75,6 +76,8 @@ def test_the_live_stream_holds_the_same_entities_as_the_offline_view(tmp_path):
                            capture_output=True, text=True, timeout=900, env=ENV)
         assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
         assert "live view: streaming to the rerun viewer" in r.stdout
+        report = (run / "report" / "report.md").read_text()
+        assert f"streamed live to rerun+http://127.0.0.1:{port}/proxy" in report  # and what it cost, in words
     finally:
         _stop(sink)
     from hil.budgets.viz import write_rerun
@@ -121,3 +124,29 @@ def test_a_viewer_that_goes_away_is_one_warning_line_and_logging_goes_on_as_a_no
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 1 and "went away" in lines[0]
     assert not view.enabled
+
+
+def test_an_operator_streams_what_it_sees_live(tmp_path):
+    """`hil operator --viz live=URL`: the states it receives (cameras, force, authority, phase)
+    under the actor's entities, in rerun's own sink."""
+    import json
+
+    from hil.config import load_config
+    from inproc import run_in_process_block
+
+    script = tmp_path / "s.jsonl"
+    script.write_text(json.dumps({"step": 5, "key": "t"}) + "\n" + json.dumps({"step": 12, "key": "h"}))
+    cfg = load_config(overrides=[
+        "cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50", "learner.utd=1",
+        "learner.batch_size=32", "learner.hidden=[32, 32]", "operator.mode=stub", f"operator.script={script}",
+        "operator.view_px=64"])
+    port, rrd = _free_port(), tmp_path / "operator.rrd"
+    sink = _sink(port, rrd)
+    try:
+        run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 30, 0)],
+                             operator_viz=f"live=rerun+http://127.0.0.1:{port}/proxy")
+    finally:
+        _stop(sink)
+    entities = _entities(rrd)
+    assert {"/a0/camera/front", "/a0/camera/wrist", "/a0/force_n", "/a0/authority", "/a0/phase"} <= set(entities)
+    assert entities["/a0/camera/front"] >= {"Image:buffer", "Image:format"}

@@ -28,7 +28,8 @@ _ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "hold_steps": ("hold_steps
                    "classifier_steps": ("classifier_steps", 0), "quarantined_steps": ("quarantined_steps", 0),
                    "faults_injected": ("faults_injected", {}), "reset_violations": ("reset_violations", 0),
                    "classifier_disagreement": ("classifier_disagreement", 0), "bus_refused": ("bus_refused", {}),
-               "intervention_labels": ("intervention_labels", 0), "saturated_labels": ("saturated_labels", 0)}
+               "intervention_labels": ("intervention_labels", 0), "saturated_labels": ("saturated_labels", 0),
+               "supervisor_view": ("supervisor_view", {}), "live_view": ("live_view", {})}
 
 
 def _actors(out: Path) -> tuple[dict, list, list]:
@@ -55,6 +56,21 @@ def _actors(out: Path) -> tuple[dict, list, list]:
                                                                          st.get("episode_success", [])):
             episodes.append((so_far, takeovers, op_steps, length, success))
     return actors, episodes, resets
+
+
+def _views(cfg: HilConfig, actors: dict) -> dict:
+    """What showing the cell to people cost: the supervisor's view (rendered only while an
+    operator asked for it) and the live rerun stream, summed over the actors."""
+    sv = [a["supervisor_view"] for a in actors.values() if a.get("supervisor_view")]
+    lv = [a["live_view"] for a in actors.values() if a.get("live_view")]
+    frames = sum(v.get("frames", 0) for v in sv)
+    steps = sum(a["mcap_steps"] for a in actors.values()) or 1
+    return {"supervisor_view_frames": frames,
+            "supervisor_render_ms_per_frame": 1e3 * sum(v.get("render_s", 0.0) for v in sv) / frames if frames else 0.0,
+            "supervisor_marks_ms_per_frame": 1e3 * sum(v.get("marks_s", 0.0) for v in sv) / frames if frames else 0.0,
+            "live": cfg.viz.live, "live_streaming_at_end": any(v.get("on") for v in lv),
+            "live_rendered_frames": sum(v.get("rendered", 0) for v in lv),
+            "live_log_us_per_step": 1e6 * sum(v.get("log_s", 0.0) for v in lv) / steps if lv else 0.0}
 
 
 def _episode_counts(folder: Path) -> tuple[int, int, int, int]:
@@ -123,6 +139,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                         "unknown_swapped": sorted({v for a in actors.values() for v in a["swapped_versions"]}
                                                   - {int(p.stem.split("-")[1]) for p in policies})},
         "actors": actors,
+        "views": _views(cfg, actors),
         "bus_refused": _bus_refused(out, actors, learner),
         "restarts": _restarts(out),
         "evaluation": {"candidate": asdict(candidate) | {"rate": candidate.rate} if candidate else None,
