@@ -18,6 +18,7 @@ from hil.actors.authority import AuthorityGate
 from hil.actors.build import make_components
 from hil.actors.delivery import LearnerLink
 from hil.actors.hooks import ActorHook, EpisodeEnd, Events
+from hil.actors.liveview import LiveView
 from hil.actors.loop import ActorLoop, NextFeatures
 from hil.actors.metering import MeterLink, charge_batch_steps
 from hil.actors.recording import Recorder
@@ -77,8 +78,6 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
         hooks.append(ClassifierHook(ClassifierReward(cfg.reward.classifier, cfg.reward, actor_id),
                                     cfg.cell.reward.success, events))
     if cfg.viz.live:
-        from hil.actors.liveview import LiveView
-
         view = ViewLog.live(cfg.viz.live, cfg.transport.block, f"actor {actor_id}")
         if view is not None:
             recorder = next(h for h in hooks if isinstance(h, Recorder))
@@ -168,7 +167,7 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     loop.stats.steps = int(prior.get("steps", 0))
     link.outbox.seq = max(link.outbox.seq, int(prior.get("sent_batches", 0)))
     link.status = lambda: merge_counters(prior, status(loop))  # heartbeats show the block's counts
-    live = next((h for h in loop.hooks.hooks if hasattr(h, "view") and isinstance(h.view, ViewLog)), None)
+    live = loop.hooks.find(LiveView)
     if live is not None:
         live.tick = int(prior.get("steps", 0))  # the `step` timeline goes on across incarnations
     meter = loop.hooks.find(MeterLink)

@@ -83,7 +83,7 @@ class BudgetKeeper:
             u["reset_minutes"] += rec.duration_s / 60.0
             u["protective_stops"] += rec.state == "protective_stop"
         if self.halt is None:
-            for meter, used, limit, unit in self._limits():
+            for meter, used, limit, unit in self.limits():
                 if used >= limit:
                     self.halt = Halt("keeper", f"meter {meter} reached its limit ({used:.1f} ≥ {limit} {unit})",
                                      meter, float(used), float(limit))
@@ -91,7 +91,7 @@ class BudgetKeeper:
                     return self.halt
         return None
 
-    def _limits(self):
+    def limits(self):
         """(meter, used, limit, unit) for every meter and every human role's budget."""
         for meter, unit in METER_UNITS.items():
             yield meter, self.used[meter], getattr(self.budget, meter), unit
@@ -106,7 +106,7 @@ class BudgetKeeper:
     def grant(self) -> dict[str, int]:
         """Extend each known actor's lease (`hil.budgets.lease`); none past a halt."""
         if self.halt is None and self.bounds is not None and self.max_lease > 1:
-            meters = [(m, used, limit) for m, used, limit, _ in self._limits()]
+            meters = [(m, used, limit) for m, used, limit, _ in self.limits()]
             for actor in sorted(self.last_tick):
                 ahead = {a: max(0, self.leases.get(a, self.last_tick[a] + 1) - self.last_tick[a])
                          for a in self.last_tick if a != actor}
@@ -235,7 +235,7 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
 def _burn_row(out: Path, keeper: BudgetKeeper, view) -> None:
     """One line of keeper/burn.jsonl: each meter's (and human role's) fraction left (the rerun
     view's budget burn-down, live and afterwards)."""
-    left = {m: max(0.0, 1.0 - used / limit) if limit else 1.0 for m, used, limit, _ in keeper._limits()}
+    left = {m: max(0.0, 1.0 - used / limit) if limit else 1.0 for m, used, limit, _ in keeper.limits()}
     row = {"stamp": time.time(), "left": left}
     with open(out / "burn.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")

@@ -194,8 +194,7 @@ def _live_view(viz: str | None, cfg: HilConfig, actor_id: str):
         return None
     if viz.split("=", 1)[0] != "live":
         raise ValueError(f"--viz must be live or live=rerun+http://HOST:PORT/proxy, got {viz!r}")
-    from hil.viewlog import live_viewer
-    from hil.viewlog import ViewLog
+    from hil.viewlog import ViewLog, live_viewer
 
     url = live_viewer(viz, lambda line: print(f"hil operator: {line}", file=sys.stderr, flush=True))
     return ViewLog.live(url, cfg.transport.block, f"operator {actor_id}") if url else None
