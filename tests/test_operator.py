@@ -127,6 +127,8 @@ def test_stub_takeover_and_handback_give_exact_boundaries_in_mcap_and_replay(tmp
     assert counters["intervened"] == 10 and counters["demo_size"] >= 10
     op = run_in_process_block.operators[0]
     assert op["joystick"] == "no joystick connected: keyboard only"  # teleop runs without a joystick
+    # the stub's window asked for the cameras: the actor rendered them for (nearly) every state
+    assert statuses[0]["supervisor_view"]["frames"] >= 50 and statuses[0]["supervisor_view"]["render_s"] > 0
 
 
 @pytest.mark.slow
@@ -162,6 +164,7 @@ def test_scripted_supervisor_takes_over_on_the_failure_slice_and_hands_back(tmp_
     op = run_in_process_block.operators[0]
     assert st["operator"]["takeovers"] == sum(op["triggers"].values()) > 0
     assert st["operator"].get("reply_timeouts", 0) == 0
+    assert st["supervisor_view"]["frames"] == 0 and st["supervisor_view"]["render_s"] == 0  # nobody looked
     # every takeover on the MCAP timeline is followed by its handback approval
     for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap")):
         kinds = [e["kind"] for e in read_topics(f).get(AUTHORITY_TOPIC, [])]

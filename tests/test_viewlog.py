@@ -104,6 +104,16 @@ def test_a_viewer_that_cannot_be_reached_is_one_warning_line(caplog):
     assert len(lines) == 1 and "no rerun viewer at" in lines[0] and "goes on without it" in lines[0]
 
 
+def test_a_block_given_an_unreachable_viewer_says_so_once_and_runs_without_it():
+    from hil.viewlog import live_viewer
+
+    lines = []
+    url = live_viewer(f"live=rerun+http://127.0.0.1:{_free_port()}/proxy", lines.append)
+    assert url == "" and len(lines) == 1 and "live view off" in lines[0] and "goes on without it" in lines[0]
+    lines.clear()
+    assert live_viewer("live=http://nowhere", lines.append) == "" and "not a rerun viewer address" in lines[0]
+
+
 def test_a_viewer_that_goes_away_is_one_warning_line_and_logging_goes_on_as_a_no_op(tmp_path, caplog, monkeypatch):
     import hil.viewlog as viewlog
     from hil.viewlog import ViewLog
