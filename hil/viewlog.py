@@ -29,7 +29,9 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 import time
+from pathlib import Path
 from collections.abc import Callable, Iterable
 from urllib.parse import urlparse
 
@@ -81,14 +83,18 @@ def live_viewer(option: str, echo: Callable[[str], None] = print, wait_s: float 
             return ""
         echo(f"live view: streaming to the rerun viewer at {url}")
         return url
+    os.environ.setdefault("RUST_LOG", "off")
     import rerun as rr
 
     port = _free_port()
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    try:
-        rr.spawn(port=port, connect=False, hide_welcome_screen=True)
+    beside = Path(sys.executable).with_name("rerun")  # the venv's viewer, when its bin/ is not on PATH
+    try:  # a stream of its own only to start the viewer: the block's processes connect to it
+        rr.spawn(port=port, connect=False, hide_welcome_screen=True, recording=rr.RecordingStream("hil-viewer"),
+                 executable_path=str(beside) if beside.is_file() else None)
     except Exception as exc:  # noqa: BLE001 - no viewer binary, or it cannot start
-        echo(f"live view off: the rerun viewer did not start ({type(exc).__name__}: {exc}); the block goes on")
+        first = next((line for line in str(exc).splitlines() if line.strip()), "")
+        echo(f"live view off: the rerun viewer did not start ({type(exc).__name__}: {first}); the block goes on")
         return ""
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
