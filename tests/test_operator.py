@@ -87,6 +87,26 @@ def test_operator_messages_are_validated_on_decode():
     assert back.images["front"].shape == (64, 64, 3) and np.all(back.true_state == 1)
 
 
+def test_the_supervisor_view_fields_are_checked_on_decode():
+    from dataclasses import replace
+
+    assert OperatorMessage.from_bytes(_m(1, "watch", view=224).to_bytes()).view == 224
+    for px in (-1, 257, 100_000):  # the cell's offscreen buffer is 256 px
+        with pytest.raises(CodecError):
+            OperatorMessage.from_bytes(_m(1, "watch", view=px).to_bytes())
+    st = ActorState("a0", 1, 3, "insert", "operator", False, 2.0, 0.0, np.zeros(25, np.float32),
+                    np.zeros(25, np.float32), {"front": np.zeros((32, 32, 3), np.uint8)},
+                    proposal=(0.1, 0.2, 0.3, 0.4), sent=(0.0, 0.0, 0.0, 0.0), force_limit_n=60.0,
+                    marks={"front": {"estimate": (10.0, 12.5)}})
+    back = ActorState.from_bytes(st.to_bytes())
+    assert back.proposal == st.proposal and back.marks == st.marks and back.force_limit_n == 60.0
+    for bad in (replace(st, proposal=(0.1, 0.2)), replace(st, sent=(float("nan"),) * 4),
+                replace(st, marks={"wrist": {"estimate": (1.0, 1.0)}}),  # a camera the state does not carry
+                replace(st, marks={"front": {"estimate": (float("inf"), 1.0)}}), replace(st, force_limit_n=float("nan"))):
+        with pytest.raises(CodecError):
+            ActorState.from_bytes(bad.to_bytes())
+
+
 def _stub_cfg(script: Path, *extra):
     return load_config(overrides=[
         "cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50", "learner.utd=1",
