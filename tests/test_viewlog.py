@@ -64,13 +64,20 @@ def _entities(rrd: Path) -> dict[str, set[str]]:
 def test_the_live_stream_holds_the_same_entities_as_the_offline_view(tmp_path):
     port = _free_port()
     live_rrd, offline_rrd, run = tmp_path / "live.rrd", tmp_path / "offline.rrd", tmp_path / "run"
+    from hil.budgets.card import DEFAULT_CARD
+
+    card = tmp_path / "card.toml"  # a small evaluation and no cheaper arms: this test is about the view
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
+                    .replace("regression_episodes = 60", "regression_episodes = 2")
+                    .replace("shadow_episodes = 20", "shadow_episodes = 2")
+                    .replace('run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
     sink = _sink(port, live_rrd)
     try:
         sets = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
                 "learner.checkpoint_every_updates=80", "learner.utd=1", "learner.batch_size=64",
                 "learner.hidden=[64, 64]", "block.eval_episodes=3", "block.actors=1", "block.total_env_steps=400",
                 "viz.camera_every=5", "operator.mode=scripted"]
-        r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(run),
+        r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(run), "--card", str(card),
                             "--viz", f"live=rerun+http://127.0.0.1:{port}/proxy",
                             *[x for s in sets for x in ("--set", s)]],
                            capture_output=True, text=True, timeout=900, env=ENV)
