@@ -124,6 +124,9 @@ class TeleopWindow:
         force = state.force_n if state is not None else 0.0
         limit = state.force_limit_n if state is not None and state.force_limit_n > 0 else 0.0
         y = self._text(f"phase: {phase}", (x, y), self.font, _TEXT) + 4
+        latched = state is not None and state.estop
+        y = self._text("E-stop: LATCHED (C clears, safety operator)" if latched else "E-stop: clear (SPACE latches)",
+                       (x, y), self.font, AUTHORITY_COLORS["estop"] if latched else _DIM) + 4
         y = self._text(f"wrist force {force:5.1f} N" + (f"   stop at {limit:.0f} N" if limit else ""),
                        (x, y), self.font, _LIMIT if limit and force > 0.8 * limit else _TEXT) + 6
         plot_h = max(60, h // 5)
