@@ -74,6 +74,8 @@ def replay_into(view: ViewLog, run_dir: Path, max_episodes: int = 400) -> None:
 
 def write_rerun(run_dir: Path, target: str, max_episodes: int = 400) -> str:
     """target: a path ending in .rrd (written) or "spawn" (a viewer). Returns what was written."""
+    if target != "spawn" and not target.endswith(".rrd"):
+        raise ValueError(f"--viz after the block takes PATH.rrd or spawn, got {target!r} (live is for a running block)")
     run_dir = Path(run_dir)
     rid = _recording_id(run_dir)
     view = ViewLog.spawn(rid) if target == "spawn" else ViewLog.to_file(target, rid)

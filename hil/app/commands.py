@@ -20,6 +20,10 @@ def _block_run(args) -> int:
         print("hil block run: --resume DIR takes no CONFIG, --set, --card or --out: a stopped block goes on "
               "under its own frozen config and card", file=sys.stderr)
         return 2
+    viz = args.viz or ""
+    if viz and not (viz == "spawn" or viz.endswith(".rrd") or viz.split("=", 1)[0] == "live"):
+        print(f"hil block run: --viz takes PATH.rrd, spawn, live or live=URL, got {viz!r}", file=sys.stderr)
+        return 2
     out = args.resume or args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")
     try:
         summary = run_block(args.config_file, out, args.overrides, card_path=args.card, viz=args.viz,
@@ -35,6 +39,10 @@ def _report(args) -> int:
     from hil.budgets.report import build_report, write_report
 
     run = Path(args.run_dir)
+    if args.viz and not (args.viz == "spawn" or args.viz.endswith(".rrd")):
+        print(f"hil report: --viz takes PATH.rrd or spawn (live is for a running block), got {args.viz!r}",
+              file=sys.stderr)
+        return 2
     if not (run / "card.toml").is_file():
         print(f"hil report: {run} holds no frozen card (card.toml): not a block folder", file=sys.stderr)
         return 2
