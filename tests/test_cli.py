@@ -89,3 +89,11 @@ def test_operator_help_lists_the_teleop_keys(capsys):
     out = capsys.readouterr().out
     for key in ("takeover", "handback", "E-stop", "clear E-stop", "scripted", "stub"):
         assert key in out
+
+
+def test_a_bad_viz_value_is_refused_before_anything_runs(tmp_path):
+    r = _hil("block", "run", "--out", str(tmp_path / "b"), "--viz", "somewhere")
+    assert r.returncode == 2 and "--viz takes PATH.rrd, spawn, live or live=URL" in r.stderr
+    assert not (tmp_path / "b").exists()  # no block folder, no baseline evaluated
+    r = _hil("report", str(tmp_path), "--viz", "live")
+    assert r.returncode == 2 and "live is for a running block" in r.stderr
