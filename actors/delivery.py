@@ -21,7 +21,7 @@ from hil.inbox import Inbox
 from hil.keys import Keys
 from hil.messages import Ack, Heartbeat, TransitionBatch
 
-__all__ = ["LearnerLink"]
+__all__ = ["LearnerLink", "EpisodeRelease"]
 
 
 class LearnerLink(ActorHook):
@@ -68,11 +68,11 @@ class LearnerLink(ActorHook):
         if end.quarantined:  # kept out of replay: never sent to the learner
             self.quarantined_steps += len(self.buffer)
             self.buffer.clear()
-        self.flush()
+        self.flush(hold=True)  # published by EpisodeRelease once the episode's record is closed
         return end
 
     # -- the link -------------------------------------------------------------------------------
-    def flush(self) -> None:
+    def flush(self, hold: bool = False) -> None:
         if not self.buffer:
             return
         rows, self.buffer = self.buffer, []
@@ -88,7 +88,10 @@ class LearnerLink(ActorHook):
                 episode=np.array(cols[8], np.int64), step=np.array(cols[9], np.int64), sent_at=time.time(),
                 reward_version=self.reward_version).to_bytes()
 
-        self.outbox.send(payload, len(rows))
+        if hold:
+            self.outbox.hold(payload, len(rows), int(cols[8][-1]))
+        else:
+            self.outbox.send(payload, len(rows))
 
     def service(self) -> None:
         """Read acks (forget persisted batches, re-send after a learner restart), time out old
@@ -117,6 +120,7 @@ class LearnerLink(ActorHook):
 
     def drain(self, timeout_s: float) -> bool:
         """After the last episode: wait until every batch is persisted by the learner."""
+        self.outbox.release()  # (every episode's record is closed by now)
         deadline = self.clock() + timeout_s
         while self.outbox.pending and self.clock() < deadline:
             self.service()
@@ -128,3 +132,16 @@ class LearnerLink(ActorHook):
         return {"sent_transitions": ob.sent_transitions, "sent_batches": ob.seq, "resent_batches": ob.resent_batches,
                 "unacked_transitions": ob.unacked, "quarantined_steps": self.quarantined_steps,
                 "restored_batches": ob.restored}
+
+
+class EpisodeRelease(ActorHook):
+    """Publishes the episode's held batch once the recorder has closed its record (`Outbox.hold`)."""
+
+    RANK = {"end": 92}  # after the recorder (90), before the status snapshot (95)
+
+    def __init__(self, link: LearnerLink) -> None:
+        self.link = link
+
+    def end(self, end: EpisodeEnd) -> EpisodeEnd:
+        self.link.outbox.release()
+        return end

@@ -11,6 +11,12 @@ persisted, and `high` holds the last sequence number used. A restarted actor's o
 takes the unpersisted batches back under their own numbers and goes on numbering after
 `high`, so the learner's per-actor sequence never has a gap or a number used twice
 (either would stall flow control, or drop data as already persisted).
+
+An episode's last batch is *held* (`hold`: spooled as held-<seq>-<n>-e<episode>.bin, not
+published) until the episode's MCAP record is closed, then `release`d. A process killed in
+between leaves a held batch whose episode has no closed record: the successor drops it and
+reuses its number (it was never published), or publishes it when the record did close
+(`settle_held`). So the learner never holds an episode the records do not, and vice versa.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ class Outbox:
     learner_covered: float = 0.0  # transitions the learner's updates pay for (its ack says)
     spool: Path | None = None
     restored: int = 0  # batches taken back from the spool at start
+    held: dict[int, tuple[_Entry, int]] = field(default_factory=dict)  # seq → (batch, episode), not yet published
 
     def __post_init__(self) -> None:
         if self.spool is None:
@@ -65,7 +72,11 @@ class Outbox:
             # sent_at 0: re-sent at the first tick unless the learner's ack says it arrived
             self.pending[int(seq)] = _Entry(f.read_bytes(), int(size), 0.0)
             self.seq = max(self.seq, int(seq))
-        self.restored = len(self.pending)
+        for f in sorted(self.spool.glob("held-*.bin")):
+            _, seq, size, episode = f.stem.split("-")
+            self.held[int(seq)] = (_Entry(f.read_bytes(), int(size), 0.0, sends=0), int(episode[1:]))
+            self.seq = max(self.seq, int(seq))
+        self.restored = len(self.pending) + len(self.held)
 
     def _spool_file(self, seq: int, size: int) -> Path:
         return self.spool / f"seq-{seq:09d}-{size}.bin"
@@ -85,6 +96,47 @@ class Outbox:
         self.sent_transitions += n
         self.publish(payload)
         return self.seq
+
+    def _held_file(self, seq: int, size: int, episode: int) -> Path:
+        return self.spool / f"held-{seq:09d}-{size}-e{episode}.bin"
+
+    def hold(self, payload_for_seq: Callable[[int], bytes], n: int, episode: int) -> int:
+        """Number and spool an episode's batch without publishing it (see the module's doc)."""
+        self.seq += 1
+        payload = payload_for_seq(self.seq)
+        if self.spool is not None:
+            self._write(self._held_file(self.seq, n, episode), payload)
+            self._write(self.spool / "high", str(self.seq).encode())
+        self.held[self.seq] = (_Entry(payload, n, 0.0, sends=0), episode)
+        return self.seq
+
+    def release(self) -> None:
+        """Publish every held batch (its episode's record is closed)."""
+        for seq in sorted(self.held):
+            entry, episode = self.held.pop(seq)
+            if self.spool is not None:
+                os.replace(self._held_file(seq, entry.size, episode), self._spool_file(seq, entry.size))
+            entry.sent_at, entry.sends = self.clock(), 1
+            self.pending[seq] = entry
+            self.sent_transitions += entry.size
+            self.publish(entry.payload)
+
+    def settle_held(self, unrecorded: Callable[[int], bool]) -> int:
+        """At a restart: drop the held batches whose episode has no closed record (`unrecorded`),
+        newest first, reusing their numbers (never published: no gap, no number used twice);
+        publish the others. Returns how many were dropped."""
+        dropped = 0
+        for seq in sorted(self.held, reverse=True):
+            entry, episode = self.held[seq]
+            if seq != self.seq or not unrecorded(episode):
+                break
+            del self.held[seq]
+            if self.spool is not None:
+                self._held_file(seq, entry.size, episode).unlink(missing_ok=True)
+                self._write(self.spool / "high", str(seq - 1).encode())
+            self.seq, dropped = seq - 1, dropped + 1
+        self.release()
+        return dropped
 
     def on_ack(self, ack: Ack) -> None:
         persisted = ack.persisted.get(self.actor, 0)

@@ -16,7 +16,7 @@ import torch
 
 from hil.actors.authority import AuthorityGate
 from hil.actors.build import make_components
-from hil.actors.delivery import LearnerLink
+from hil.actors.delivery import EpisodeRelease, LearnerLink
 from hil.actors.hooks import ActorHook, EpisodeEnd, Events
 from hil.actors.liveview import LiveView
 from hil.actors.loop import ActorLoop, NextFeatures
@@ -31,6 +31,7 @@ from hil.events import HumanCharge
 from hil.inbox import HaltListener
 from hil.keys import Keys
 from hil.proc import process_main
+from hil.records import read_episode
 from hil.transport import Bus, Transport, bus_refusals, open_transport
 from hil.viewlog import ViewLog
 
@@ -63,7 +64,7 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
                        hold_episodes=cell is not None, flow_control=cfg.actor.mode != "nominal",
                        reward_version=loop.reward_version, halted=loop.halt_requested, spool=out / "outbox")
     transport.subscribe(keys.checkpoints, slot.inbox)
-    hooks = [NextFeatures(loop), link,
+    hooks = [NextFeatures(loop), link, EpisodeRelease(link),
              Recorder(actor_id, out / "episodes", events, cfg.actor.record_frames_every, loop.reward_version)]
     if cfg.operator.mode != "none":
         gate = AuthorityGate(actor_id, cfg.operator)
@@ -164,6 +165,11 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     loop = build_actor(cfg, actor_id, out, seed, transport)
     prior = {k: v for k, v in _prior_status(out).items() if k not in ("final", "records")}  # recounted at the end
     link = loop.hooks.find(LearnerLink)
+    # A predecessor killed between holding its episode's batch and closing the episode's record:
+    # that batch was never published; dropped (its number reused) unless the record is closed.
+    last = max((Path(out) / "episodes").glob("ep-*.mcap"), default=None)
+    unrecorded = last is not None and read_episode(last)[1] is None
+    link.outbox.settle_held(lambda ep: unrecorded and last is not None and ep == int(last.stem.split("-")[1]))
     loop.stats.steps = int(prior.get("steps", 0))
     link.outbox.seq = max(link.outbox.seq, int(prior.get("sent_batches", 0)))
     link.status = lambda: merge_counters(prior, status(loop))  # heartbeats show the block's counts
@@ -213,8 +219,6 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
 
 def episode_counts(folder: Path) -> dict:
     """This actor's records: steps of closed episodes, steps of files cut short, files, closed files."""
-    from hil.records import read_episode
-
     counts = {"steps": 0, "partial_steps": 0, "episodes": 0, "closed": 0}
     for f in sorted(Path(folder).glob("ep-*.mcap")):
         rows, record = read_episode(f)

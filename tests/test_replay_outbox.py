@@ -178,3 +178,30 @@ def test_a_spooled_outbox_survives_its_process_and_never_reuses_a_number(tmp_pat
     assert not second.pending and not list((tmp_path / "outbox").glob("seq-*"))
     third = Outbox("a0", sent.append, spool=tmp_path / "outbox")  # all persisted: nothing back, no reuse
     assert not third.pending and third.send(lambda seq: b"x", 1) == 6
+
+
+def test_a_held_episode_batch_is_published_only_once_its_record_closed_even_across_a_kill(tmp_path):
+    """An episode's batch is spooled and numbered, but published only after the recorder closed
+    the episode's record. A successor of a process killed in between drops it and reuses its
+    number when the record never closed, and publishes it when it did: the learner and the
+    records always agree, and the sequence has no gap."""
+    from hil.actors.outbox import Outbox
+
+    for closed in (False, True):
+        spool, sent = tmp_path / f"outbox-{closed}", []
+        first = Outbox("a0", sent.append, spool=spool)
+        first.send(lambda seq: b"mid-%d" % seq, 5)  # an earlier, published batch
+        first.hold(lambda seq: b"end-%d" % seq, 7, episode=3)
+        assert sent == [b"mid-1"] and first.seq == 2  # held: numbered and on disk, not published
+        # (killed here) the successor reads the spool back
+        sent.clear()
+        second = Outbox("a0", sent.append, spool=spool)
+        dropped = second.settle_held(lambda episode: not closed and episode == 3)
+        if closed:
+            assert dropped == 0 and sent == [b"end-2"] and second.seq == 2 and 2 in second.pending
+        else:
+            assert dropped == 1 and sent == [] and second.seq == 1 and not list(spool.glob("held-*"))
+            assert (spool / "high").read_text() == "1"
+            second.send(lambda seq: b"next-%d" % seq, 4)
+            assert sent == [b"next-2"]  # the dropped number, reused: no gap for the learner
+        assert second.restored == 2

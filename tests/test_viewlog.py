@@ -135,9 +135,14 @@ def test_a_viewer_that_goes_away_is_one_warning_line_and_logging_goes_on_as_a_no
     view.step("a0", 1, step)
     _stop(sink)
     with caplog.at_level(logging.WARNING, logger="hil.viz"):
-        for tick in range(2, 40):
+        deadline, tick = time.monotonic() + 15, 1
+        while view.enabled and time.monotonic() < deadline:  # the sink's port may close a moment late
+            tick += 1
             view.step("a0", tick, step)
-            time.sleep(0.01)
+            time.sleep(0.02)
+        for _ in range(20):  # and after it went away: nothing more is said
+            tick += 1
+            view.step("a0", tick, step)
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 1 and "went away" in lines[0]
     assert not view.enabled
