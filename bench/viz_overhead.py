@@ -31,6 +31,7 @@ every N steps without rendering them again.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import socket
 import subprocess
@@ -95,7 +96,7 @@ def _sink(path: Path) -> tuple[subprocess.Popen, str]:
         port = s.getsockname()[1]
     rerun = str(Path(sys.executable).with_name("rerun"))
     proc = subprocess.Popen([rerun, "--bind", "127.0.0.1", "--port", str(port), "--save", str(path)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     for _ in range(100):
         try:
@@ -158,8 +159,8 @@ def main() -> None:
                            "publish": per(link.publish_s), "log": per(live.log_s) if live is not None else 0.0}
                     if setting not in best or row["ms"] - row["render"] < best[setting]["ms"] - best[setting]["render"]:
                         best[setting] = row
-        finally:
-            sink.send_signal(signal.SIGINT)
+        finally:  # the wrapper and the binary it starts: the whole group
+            os.killpg(sink.pid, signal.SIGINT)
             sink.wait(20)
     env.close()
     base = best["base"]

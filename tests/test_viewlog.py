@@ -26,8 +26,10 @@ def _free_port() -> int:
 
 def _sink(port: int, path: Path) -> subprocess.Popen:
     """rerun's CLI as a headless viewer: it listens on `port` and saves what arrives to `path`."""
+    # Its own session: `rerun` is a Python wrapper that starts the real binary as a child, and a
+    # signal must reach both (signalled alone, the wrapper left the binary listening).
     proc = subprocess.Popen([RERUN, "--bind", "127.0.0.1", "--port", str(port), "--save", str(path)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV, start_new_session=True)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         try:
@@ -40,11 +42,17 @@ def _sink(port: int, path: Path) -> subprocess.Popen:
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGINT)  # it finishes the file on Ctrl-C
+    """Ctrl-C to the sink's whole process group (it finishes the file), then make sure it is gone."""
+    os.killpg(proc.pid, signal.SIGINT)
     try:
         proc.wait(20)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        pass
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # the binary, should it outlive the wrapper
+    except ProcessLookupError:
+        pass
+    proc.wait(5)
 
 
 def _entities(rrd: Path) -> dict[str, set[str]]:
