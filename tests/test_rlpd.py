@@ -83,6 +83,19 @@ def _twins(cfg):
     return eager, compiled
 
 
+def _one_update_each(eager, compiled, caplog):
+    """One update of each agent on the same batch and noise; the compiled one's log captured."""
+    import logging
+
+    b = _batch()
+    torch.manual_seed(7)
+    out_e = eager.update(lambda: b)
+    with caplog.at_level(logging.WARNING, logger="hil.learner"):
+        torch.manual_seed(7)
+        out_c = compiled.update(lambda: b)
+    return out_e, out_c
+
+
 def test_compiled_and_eager_updates_give_the_same_numbers_on_a_fixed_batch():
     import pytest
 
@@ -123,7 +136,6 @@ def test_without_a_compiler_the_learner_runs_eager_with_one_warning(monkeypatch,
 
 
 def test_a_compilation_that_fails_falls_back_to_eager_and_the_update_goes_on(monkeypatch, caplog):
-    import logging
 
     def broken(*args, **kwargs):
         def fails(*a, **k):
@@ -133,12 +145,7 @@ def test_a_compilation_that_fails_falls_back_to_eager_and_the_update_goes_on(mon
     monkeypatch.setattr(torch, "compile", broken)
     cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=1)
     eager, compiled = _twins(cfg)
-    b = _batch()
-    torch.manual_seed(7)
-    out_e = eager.update(lambda: b)
-    with caplog.at_level(logging.WARNING, logger="hil.learner"):
-        torch.manual_seed(7)
-        out_c = compiled.update(lambda: b)
+    out_e, out_c = _one_update_each(eager, compiled, caplog)
     assert not compiled.critic_loss.active and compiled.critic_loss.fallback == "RuntimeError: inductor exploded"
     assert abs(out_e["critic_loss"] - out_c["critic_loss"]) < 1e-6  # the probe left no trace in the update
     assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2
@@ -179,7 +186,6 @@ def test_a_first_compilation_that_fails_is_retried_once_in_a_fresh_inductor_cach
 
 
 def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(monkeypatch, caplog):
-    import logging
     import time
 
     def slow(fn, **kwargs):  # a "compilation" that makes every call 20 ms slower
@@ -192,12 +198,7 @@ def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(
     cfg = replace(LearnerConfig(), hidden=(16, 16), batch_size=32, utd=1)  # compile_min_speedup 1.05
     eager = RLPDAgent(6, 2, cfg, seed=3)
     compiled = RLPDAgent(6, 2, replace(cfg, compile=True), seed=3)  # the same weights (same seed)
-    b = _batch()
-    torch.manual_seed(7)
-    out_e = eager.update(lambda: b)
-    with caplog.at_level(logging.WARNING, logger="hil.learner"):
-        torch.manual_seed(7)
-        out_c = compiled.update(lambda: b)
+    out_e, out_c = _one_update_each(eager, compiled, caplog)
     reason = compiled.critic_loss.fallback
     assert not compiled.critic_loss.active and reason.startswith("slower than needed on this machine"), reason
     assert 0 < compiled.critic_loss.speedup < 1.05 and "compile_min_speedup 1.05" in reason
