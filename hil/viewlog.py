@@ -37,13 +37,18 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-__all__ = ["ViewLog", "AUTHORITY_LEVEL", "live_address", "live_viewer", "viewer_reachable"]
+__all__ = ["ViewLog", "AUTHORITY_LEVEL", "is_live", "live_address", "live_viewer", "viewer_reachable"]
 
 log = logging.getLogger("hil.viz")
 AUTHORITY_LEVEL = {"policy": 0.0, "operator": 1.0, "hold": 1.5, "estop": 2.0}
 _PROBE_EVERY_S = 5.0  # a live viewer that went away is noticed within this
 _BATCH_STEPS, _BATCH_S = 128, 0.5  # step rows go out in batches of this many, or this old
 _REWARD_TERMS_SKIPPED = ("total",)  # the step's own reward is reward/total
+
+
+def is_live(option: str | None) -> bool:
+    """Whether a --viz value asks for the live view ("live" or "live=URL")."""
+    return bool(option) and option.split("=", 1)[0] == "live"
 
 
 def live_address(url: str) -> tuple[str, int]:

@@ -24,6 +24,7 @@ from hil.keys import Keys
 from hil.messages import ActorState, Heartbeat, KeeperAck
 from hil.proc import process_main
 from hil.transport import Bus, Transport, bus_refusals, open_transport
+from hil.viewlog import ViewLog, is_live, live_viewer
 
 __all__ = ["run_operator", "main", "MODES"]
 log = logging.getLogger("hil.operator")
@@ -192,9 +193,8 @@ def _live_view(viz: str | None, cfg: HilConfig, actor_id: str):
     """`--viz live[=URL]`: what this operator sees, streamed to a rerun viewer (`hil.viewlog`)."""
     if not viz:
         return None
-    if viz.split("=", 1)[0] != "live":
+    if not is_live(viz):
         raise ValueError(f"--viz must be live or live=rerun+http://HOST:PORT/proxy, got {viz!r}")
-    from hil.viewlog import ViewLog, live_viewer
 
     url = live_viewer(viz, lambda line: print(f"hil operator: {line}", file=sys.stderr, flush=True))
     return ViewLog.live(url, cfg.transport.block, f"operator {actor_id}") if url else None

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from hil.app.console import progress
+from hil.viewlog import is_live
 
 __all__ = ["add_commands"]
 
@@ -21,7 +22,7 @@ def _block_run(args) -> int:
               "under its own frozen config and card", file=sys.stderr)
         return 2
     viz = args.viz or ""
-    if viz and not (viz == "spawn" or viz.endswith(".rrd") or viz.split("=", 1)[0] == "live"):
+    if viz and not (viz == "spawn" or viz.endswith(".rrd") or is_live(viz)):
         print(f"hil block run: --viz takes PATH.rrd, spawn, live or live=URL, got {viz!r}", file=sys.stderr)
         return 2
     out = args.resume or args.out or Path("runs") / time.strftime("block-%Y%m%d-%H%M%S")

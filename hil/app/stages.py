@@ -26,6 +26,7 @@ from typing import Callable
 
 from hil.app.processes import BlockError, BlockProcesses
 from hil.config import ConfigError, HilConfig, config_hash, to_toml
+from hil.viewlog import is_live
 
 __all__ = ["BlockState", "freeze_card", "evaluate_baseline", "check_feasibility", "admit_classifier",
            "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate", "regression", "shadow",
@@ -199,7 +200,7 @@ def freeze_config(s: BlockState) -> BlockState:
     write_users(keyring, principals)  # zenoh's own authentication and ACL (hil.zenoh_auth)
     cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id, keyring=str(keyring.resolve())),
                   block=replace(s.cfg.block, keeper=True))
-    if s.viz and s.viz.split("=", 1)[0] == "live":
+    if is_live(s.viz):
         from hil.viewlog import live_viewer
 
         cfg = replace(cfg, viz=replace(cfg.viz, live=live_viewer(s.viz, s.echo)))
@@ -384,7 +385,7 @@ def report(s: BlockState) -> BlockState:
 
 
 def visualise(s: BlockState) -> BlockState:
-    if s.viz and s.viz.split("=", 1)[0] == "live":
+    if is_live(s.viz):
         s.echo(f"rerun: streamed live to {s.cfg.viz.live}" if s.cfg.viz.live else "rerun: no live view")
     elif s.viz:
         from hil.budgets.viz import write_rerun
