@@ -6,6 +6,7 @@ and returns the evaluator's success with a 95 % Wilson interval.
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from hil.actors.loop import ActorLoop
 from hil.actors.recording import Recorder
 from hil import ENV_ID
 from hil.config import HilConfig
+from hil.seeds import seed_range
 from hil.policy import load_policy
 from hil.stats import SuccessRow, wilson_interval
 
@@ -59,7 +61,7 @@ def run_episodes(run_cfg: HilConfig, policy_file: str, slice_name: str, episodes
     return records, loop
 
 
-def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = 50_000,
+def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = seed_range("evaluation").start,
              out_dir: Path | None = None, progress=None, hooks=None, run_cfg: HilConfig | None = None) -> SuccessRow:
     """Success with its Wilson interval; the actor mode comes from the policy file unless `run_cfg` is given."""
     records, loop = run_episodes(run_cfg or config_for_policy(cfg, policy_file), policy_file, slice_name, episodes,
@@ -97,12 +99,13 @@ def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = 
     run_cfg = replace(cfg, actor=replace(cfg.actor, mode="nominal"))
     env, safety, base, slot = make_components(run_cfg)
     loop = recording_loop("demo", env, run_cfg, safety, base, slot, Path(out), seed)
-    kept, attempt = 0, 0
+    kept, attempt, steps = 0, 0, 0
     limit = max_attempts or episodes * 50
     try:
         while kept < episodes and attempt < limit:
             attempt += 1
             ep = loop.run_episode(attempt, seed + attempt)
+            steps += ep.steps
             path = Path(out) / f"ep-{attempt:06d}.mcap"
             if only_success and not ep.success:
                 path.unlink(missing_ok=True)
@@ -112,6 +115,10 @@ def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = 
                 progress(kept, episodes, attempt)
     finally:
         env.close()
+    # What the demos cost to collect, discarded attempts included (hil.budgets.arms.sources).
+    (Path(out) / "collection.json").write_text(json.dumps(
+        {"attempts": attempt, "kept": kept, "steps": steps, "slice": cfg.cell.slice, "first_seed": seed + 1,
+         "period_s": 1.0 / cfg.cell.control_hz}, indent=1))
     if kept < episodes:
         raise RuntimeError(f"only {kept} successful demos in {attempt} attempts on slice {cfg.cell.slice}")
     return kept

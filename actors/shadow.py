@@ -35,6 +35,7 @@ from hil.config import HilConfig
 from hil.messages import CheckpointMessage, OperatorMessage
 from hil.policy import PolicyNet, load_policy
 from hil.safety import SafetyLayer
+from hil.seeds import seed_range
 
 __all__ = ["run_shadow", "ShadowProposer"]
 
@@ -84,7 +85,7 @@ class ShadowProposer(ActorHook):
 
 
 def run_shadow(cfg: HilConfig, baseline_file: str, candidate_file: str, slice_name: str, episodes: int,
-               out_dir: Path, seed0: int = 90_000) -> dict:
+               out_dir: Path, seed0: int = seed_range("shadow").start) -> dict:
     """Shadow episodes and the four tests; returns (and writes) the tests' results. The rollback
     checkpoint is the approved baseline (`baseline_file`; "" = the nominal skill, residual zero)."""
     out_dir = Path(out_dir)

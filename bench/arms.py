@@ -19,10 +19,10 @@ from pathlib import Path
 
 import hil  # noqa: F401
 
-from hil.app.arms import ArmContext, run_arm
-from hil.budgets.attribution import route_cost
+from hil.budgets.arms.runners import ArmContext, run_arm
+from hil.budgets.arms.table import route_cost
 from hil.budgets.card import load_card
-from hil.budgets.ledger import Costs, delta_v
+from hil.budgets.ledger import costs_of, delta_v
 from hil.budgets.report import arm_stats
 from hil.config import load_config
 
@@ -54,7 +54,7 @@ def main() -> None:
                     continue
                 st = arm_stats(sorted((ctx.out / rec["eval"]).glob("*.mcap")), peak, period)
                 st = {**st, "mean_episode_s": st["mean_episode_s"] + rec.get("extra_cycle_s", 0.0)}
-                ledger = delta_v(card, base, st, Costs(**rec["costs"]))
+                ledger = delta_v(card, base, st, costs_of(rec["costs"]))
                 rows.append((rec["name"], seed, st["rate"], route_cost(ledger), ledger["total"], rec["wall_s"], ""))
                 print(f"  {rec['name']:<14} seed {seed}: success {st['rate']:.3f}, cost {route_cost(ledger):8.1f}, "
                       f"ΔV {ledger['total']:+8.0f}, {rec['wall_s']:6.1f} s", flush=True)

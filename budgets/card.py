@@ -5,7 +5,7 @@ budget per human role), and the bounded-trial envelope a PROMOTE would propose.
 
 `load_card` refuses, with one line, a card that could not support a decision: unsigned
 weights, a missing owner, an unknown slice or bin, thresholds out of range, an arm plan that
-cannot run (`hil.budgets.arms_card`).
+cannot run (`hil.budgets.arms.plan`).
 
 Written in TOML before a block (`budgets/cards/*.toml`), frozen and hashed when the
 block starts (DIR/card.toml, DIR/card.sha256); a block refuses a card whose file
@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hil import ENV_ID
-from hil.budgets.arms_card import ArmsPlan, validate_arms
+from hil.budgets.arms.plan import ArmsPlan, validate_arms
 from hil.config import ConfigError, from_dict, read_toml, to_dict
 
 __all__ = ["Thresholds", "DeltaVWeights", "Budget", "HumanBudget", "Owners", "TrialEnvelope", "METER_UNITS",

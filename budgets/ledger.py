@@ -10,17 +10,18 @@ spent: C_human is skilled human time without overlap — the supervision shift (
 training cell time when a supervisor watches), corrections only where they fall outside
 that shift, and labelling; C_reset is the reset ledger's minutes, counted once (the reset
 role's minutes are not in C_human); C_exposure the training force impulse; C_maint the
-parts replaced; C_compute the route's compute wall-clock. Every arm of the attribution
-table (`hil.budgets.attribution`) gets the same ledger against the same baseline.
+parts replaced plus the route's recurring upkeep (card `arms.maintenance`, engineer-minutes
+per quarter at the human weight); C_compute the route's compute wall-clock. Every arm of the attribution
+table (`hil.budgets.arms.table`) gets the same ledger against the same baseline.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 from hil.budgets.card import ExperimentCard, minutes_by_budget_role
 
-__all__ = ["Costs", "arm_events", "delta_v", "feasibility", "break_even", "block_costs"]
+__all__ = ["Costs", "costs_of", "sum_costs", "arm_events", "delta_v", "feasibility", "break_even", "block_costs"]
 
 @dataclass(frozen=True)
 class Costs:
@@ -32,12 +33,27 @@ class Costs:
     reset_min: float  # the reset ledger's minutes (cell time), once
     impulse_ns: float  # training force impulse, N·s
     replaced_parts: int
-    probe_min: float = 0.0  # cell time outside training (calibration probes), charged at the reset weight
+    cell_min: float = 0.0  # cell time outside training (probes, demo recording), charged at the reset weight
     compute_min: float = 0.0  # compute wall-clock of the route (training, search, offline fitting)
+    maintenance_min: float = 0.0  # recurring upkeep of the route's fix, engineer-minutes per quarter
 
     @property
     def human_min(self) -> float:
         return self.supervision_min + self.correction_min + self.labelling_min
+
+
+def costs_of(d: dict) -> Costs:
+    """A Costs from its dict (an arm record); the older name `probe_min` reads as `cell_min`."""
+    d = dict(d)
+    if "probe_min" in d:
+        d["cell_min"] = d.get("cell_min", 0.0) + d.pop("probe_min")
+    known = {f.name for f in fields(Costs)}
+    return Costs(**{k: v for k, v in d.items() if k in known})
+
+
+def sum_costs(*parts: Costs) -> Costs:
+    """Term by term: a route's own costs plus the collection costs of the data it used."""
+    return Costs(*(sum(getattr(p, f.name) for p in parts) for f in fields(Costs)))
 
 
 def block_costs(human_s_by_role: dict[str, float], supervised: bool, train_steps: int, period_s: float,
@@ -84,13 +100,14 @@ def delta_v(card: ExperimentCard, base: dict, cand: dict, costs: Costs) -> dict:
         _term("human time", "C_human", w.human, f"{u} per min", costs.human_min, "min", -1,
               f"supervision {costs.supervision_min:.1f} + corrections outside it {costs.correction_min:.1f} "
               f"+ labelling {costs.labelling_min:.1f}"),
-        _term("reset labour", "C_reset", w.reset, f"{u} per min", costs.reset_min + costs.probe_min, "min (cell time)",
-              -1, "the reset ledger's minutes, once" + (f", + probe cell time {costs.probe_min:.1f}"
-                                                       if costs.probe_min else "")),
+        _term("reset labour", "C_reset", w.reset, f"{u} per min", costs.reset_min + costs.cell_min, "min (cell time)",
+              -1, "the reset ledger's minutes, once" + (f", + cell time outside training {costs.cell_min:.1f}"
+                                                       if costs.cell_min else "")),
         _term("hardware exposure", "C_exposure", w.exposure, f"{u} per N·s", costs.impulse_ns, "N·s", -1,
               "training force impulse"),
-        _term("maintenance", "C_maint", w.maintenance, f"{u} per part", costs.replaced_parts, "parts", -1,
-              "parts replaced in resets"),
+        _term("maintenance", "C_maint", 1.0, u, w.maintenance * costs.replaced_parts + w.human * costs.maintenance_min,
+              u, -1, f"{costs.replaced_parts} parts replaced × {w.maintenance:g} + the route's upkeep "
+                     f"{costs.maintenance_min:.0f} min per quarter × {w.human:g}"),
         _term("compute", "C_compute", w.compute, f"{u} per min", costs.compute_min, "min (wall-clock)", -1,
               "training, search or fitting wall-clock"),
     ]

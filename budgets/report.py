@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from hil import ENV_ID
-from hil.budgets.attribution import attribution
+from hil.budgets.arms.sources import source_costs
+from hil.budgets.arms.table import attribution, charged_costs, mark_deciding
+from hil.budgets.arms.watched import SUPERVISED_DIR, takeovers_per_episode
 from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
 from hil.budgets.checklist import computed_checklist
 from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, regression_stage, replay_stage,
@@ -32,7 +34,7 @@ from hil.budgets.ledger import block_costs, delta_v, feasibility
 from hil.budgets.support import support_audit
 from hil.budgets.timeline import episode_topics, forget_topics, training_timeline
 from hil.budgets.trial import rollback_of, write_trial_card
-from hil.budgets.verdict import Evidence, decide
+from hil.budgets.verdict import Evidence, decide_with_cause
 from hil.config import config_hash, load_config
 from hil.records import EPISODE_TOPIC, STEP_TOPIC
 from hil.resets.ledger import reset_ledger
@@ -75,6 +77,17 @@ def blinded_evaluation(eval_dir: Path, peak_force_n: float, period_s: float, see
     scored = {code: arm_stats(sorted((Path(eval_dir) / sealed[code]).glob("*.mcap")), peak_force_n, period_s)
               for code in codes}
     return {sealed[code]: {**stats, "blind_code": code} for code, stats in scored.items()}
+
+
+def _watched(run_dir: Path) -> dict[str, dict]:
+    """Each arm's supervised evaluation (DIR/eval-supervised/<arm>/): takeovers per episode."""
+    folder = Path(run_dir) / SUPERVISED_DIR
+    out = {}
+    for d in sorted(folder.iterdir()) if folder.is_dir() else []:
+        stats = takeovers_per_episode(sorted(d.glob("*.mcap")), episode_topics) if d.is_dir() else None
+        if stats is not None:
+            out[d.name] = stats
+    return out
 
 
 def _training_meters(run_dir: Path, card: ExperimentCard, period_s: float) -> tuple[dict, list[dict], int]:
@@ -179,6 +192,10 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     cfg = load_config(run_dir / "config.toml") if (run_dir / "config.toml").is_file() else None
     supervised = cfg is not None and cfg.operator.mode != "none"
     arms = blinded_evaluation(run_dir / "eval", card.thresholds.peak_force_n, period_s)
+    watched = _watched(run_dir)
+    for name, stats in arms.items():  # ΔI counts the person's takeovers where a supervised evaluation ran
+        if name in watched:
+            stats["interventions_per_episode"] = watched[name]["takeovers_per_episode"]
     base, cand = arms.get("baseline"), arms.get("candidate")
     train, reset_rows, n_eps = _training_meters(run_dir, card, period_s)
     resets = reset_ledger(reset_rows, n_eps)
@@ -197,10 +214,15 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
                         resets["reset_minutes"], train["force_impulse_ns"], resets["replaced_parts"],
                         compute_min=float(summary.get("wall_clock_s") or 0.0) / 60.0,
                         rest_min=float(iv.get("fatigue_rest_s", 0.0)) / 60.0)
-    ledger = delta_v(card, base, cand, costs) if base and cand else None
+    timeline = training_timeline(run_dir, card.thresholds.peak_force_n, period_s)
+    price = (lambda name: source_costs(name, run_dir, cfg, period_s, timeline, costs, card.arms.prior)) if cfg else None
+    # The candidate is charged like every arm: the block, the demos it learned from, its upkeep.
+    rl_costs = charged_costs(card, "online", costs, ("demos",), price) if price else costs
+    ledger = delta_v(card, base, cand, rl_costs) if base and cand else None
+    score = lambda folder: blinded_evaluation(run_dir / folder, card.thresholds.peak_force_n, period_s)  # noqa: E731
     table = attribution(card, run_dir, arms, base, costs if cand else None,
                         {"env_steps": train["env_steps"], "interventions_used": iv["intervention_steps"],
-                         "wall_s": summary.get("wall_clock_s")} if cand else None)
+                         "wall_s": summary.get("wall_clock_s")} if cand else None, price, watched, score)
     weights = (cfg or load_config()).cell.reward
     stages = _stages(run_dir, card, period_s, weights) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
     tampered = changed_evidence(run_dir) + tuple(
@@ -208,7 +230,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         for v in summary.get("checkpoints", {}).get("unknown_swapped", []))
     gates = _gates(card, base, cand, stages, table) if base and cand else {}
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
-    verdict, reasons, changes = decide(card, evidence)
+    verdict, reasons, changes, deciding = decide_with_cause(card, evidence)
+    mark_deciding(table, deciding)
     trend = iv.get("trend") or {}
     if iv.get("takeovers") and trend.get("direction") in ("flat", "rising"):
         lo, hi = trend["ci95"]
@@ -233,7 +256,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
         "meters": meters, "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
         "human_budget_by_role": human_budget, "interventions": iv, "reset_ledger": resets,
-        "gain": gain, "feasibility": feas, "delta_v": ledger, "attribution": table, "deadline_misses": deadline_misses, "stages": stages,
+        "gain": gain, "feasibility": feas, "delta_v": ledger, "attribution": table, "supervised_evaluation": watched, "deadline_misses": deadline_misses, "stages": stages,
         "gates": evidence.gates, "tampered": list(tampered), "wall_clock_s": summary.get("wall_clock_s"),
         "restarts": summary.get("restarts", {"count": 0, "by_process": {}, "events": []}),
         "keeper": _keeper_status(run_dir), "learner": summary.get("learner", {}), "views": summary.get("views", {}), "cell_time_s": train["env_steps"] * period_s,

@@ -70,14 +70,30 @@ def _arm_note(row: dict) -> str:
                     f"{k.split('.', 1)[1]} {v:.4g}" for k, v in d["tuned"].items()))
     if row["route"] == "dataset":
         return f"{d['demo_transitions']} demo + {d['correction_transitions']} correction transitions"
-    if row["route"] == "offline":
+    if row["route"].startswith("offline"):
         sup = row.get("support") or {}
         gate = {True: "support pass", False: "**support FAIL: not credited**", None: "support not audited"}[sup.get("pass")]
-        return f"{d['steps']} steps on {d['transitions']} fixed transitions; {d['charged']}; {gate} ({sup.get('detail', '')})"
+        return (f"{d['steps']} steps on {d['transitions']} fixed transitions"
+                + ("; **RL-dependent: trained on the online block's replay, never a cheaper alternative**"
+                   if row.get("rl_dependent") else "") + f"; {gate} ({sup.get('detail', '')})")
     if row["route"] == "residual-zero":
         return ("reproduces the baseline bit for bit" if d.get("identical_to_baseline")
                 else f"**differs from the baseline** in {d.get('differing_episodes')}") + f" ({d.get('episodes_compared')} episodes)"
     return f"{row['env_steps']} training steps, {row['interventions_used']} operator steps"
+
+
+def _takeovers(row: dict) -> str:
+    w = row.get("supervised")
+    if not w:
+        return "not measured"
+    return f"{w['takeovers_per_episode']:.2f} [{w['ci95'][0]:.2f}, {w['ci95'][1]:.2f}] (n={w['episodes']})"
+
+
+def _competence(row: dict) -> str:
+    c = row.get("competence")
+    if c is None:
+        return "—" if row["route"] != "online" else "coverage and gates"
+    return "competent" if c["pass"] else f"**incompetent: {c['figure']}**"
 
 
 def _attribution(r: dict) -> list[str]:
@@ -85,20 +101,35 @@ def _attribution(r: dict) -> list[str]:
     if not t:
         return ["No attribution table: no baseline."]
     terms = ("C_human", "C_reset", "C_exposure", "C_maint", "C_compute")
+    deciding = t.get("deciding")
     out = [f"Every route on the baseline's evaluation seeds, scored blinded; ΔV against the baseline; "
-           f"{t['cost_note']}. ★ = the highest ΔV. Non-inferiority margin {t['non_inferiority_margin']:.2f}.", "",
-           "| arm | route (defect class) | success [95 %] | force ev. / ep. | stops / ep. | cycle s | "
-           + " | ".join(terms) + " | cost | ΔV | notes |", "|---" * (10 + len(terms)) + "|"]
+           f"{t['cost_note']}. ★ = the row the verdict rests on" + (f" ({deciding})" if deciding else " (none here)")
+           + f"; among several cheaper arms that meet the KPI the card's rule is {t.get('pick', 'lowest-cost')}. "
+           f"Non-inferiority margin {t['non_inferiority_margin']:.2f}. Takeovers: the seeded person watching the "
+           "first evaluation seeds (ΔI counts them).", "",
+           "| arm | route (defect class) | success [95 %] | takeovers / ep. | force ev. / ep. | stops / ep. | cycle s | "
+           + " | ".join(terms) + " | cost | ΔV | competence | notes |", "|---" * (13 + len(terms)) + "|"]
     for row in t["rows"]:
-        name = f"{'★ ' if row.get('best') else ''}{row['arm']}"
+        name = f"{'★ ' if row.get('best') else ''}{row['arm']}" + (" (RL-dependent)" if row.get("rl_dependent")
+                                                                   and row["route"] != "online" else "")
         head = f"| {name} | {row['route']} ({row['defect_class']}) |"
         if row["status"] != "ok":
-            out.append(head + " — |" * (5 + len(terms)) + f" {_arm_note(row)} |")
+            out.append(head + " — |" * (7 + len(terms)) + f" — | {_arm_note(row)} |")
             continue
-        out.append(head + f" {_arm(row)} | {row['peak_force_events_per_episode']:.2f} | "
+        out.append(head + f" {_arm(row)} | {_takeovers(row)} | {row['peak_force_events_per_episode']:.2f} | "
                    f"{row['protective_stops_per_episode']:.2f} | {row['cycle_s']:.2f} | "
                    + " | ".join(f"{row['cost_terms'].get(k, 0.0):.1f}" for k in terms)
-                   + f" | {row['cost']:.1f} | {row['delta_v']:+.0f} | {_arm_note(row)} |")
+                   + f" | {row['cost']:.1f} | {row['delta_v']:+.0f} | {_competence(row)} | {_arm_note(row)} |")
+    out += ["", "Data each arm used and what collecting it cost (charged to the arm):", ""]
+    for row in t["rows"]:
+        for src in row.get("sources", []):
+            out.append(f"- {row['arm']}: **{src['name']}** ({src.get('transitions') or '—'} transitions): "
+                       f"{src['human_min']:.1f} human min, {src['cell_min']:.1f} cell min — {src['how']}")
+    checks = [(row["arm"], c) for row in t["rows"] for c in (row.get("competence") or {}).get("checks", [])]
+    if checks:
+        out += ["", "Competence checks:", ""] + [
+            f"- {arm}: {c['name']}: {'pass' if c['pass'] else '**FAIL**'} — {c['figure']} ({c['bound']})"
+            for arm, c in checks]
     return out
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from hil.cell.layout import FORCE, STATE_DIM, TCP_IN_FIXTURE
 from hil.budgets.timeline import episode_topics
-from hil.learner.dataset import replay_segments
+from hil.budgets.arms.sources import replay_segments
 from hil.records import EPISODE_TOPIC, STEP_TOPIC
 from hil.residual import PHASES, phase_index
 

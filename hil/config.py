@@ -178,6 +178,8 @@ class BlockConfig:
     def __post_init__(self) -> None:
         if self.arm_workers < 1:
             raise ConfigError(f"block.arm_workers must be ≥ 1, got {self.arm_workers}")
+        if not 0 <= self.seed <= 999:  # hil.seeds.MAX_BLOCK_SEED: each block seed owns its training and demo seeds
+            raise ConfigError(f"block.seed must be within 0..999, got {self.seed}")
         if self.lease_max_steps < 1:
             raise ConfigError(f"block.lease_max_steps must be ≥ 1, got {self.lease_max_steps}")
         if self.restarts < 0 or self.restart_backoff_s < 0:

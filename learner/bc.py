@@ -29,17 +29,22 @@ class BCConfig:
     seed: int = 0
 
 
-def fit_bc(obs: np.ndarray, act: np.ndarray, cfg: BCConfig = BCConfig(), progress=None) -> tuple[PolicyNet, dict]:
-    """Fit a policy's mean to (N, D) observations and (N, A) actions in [-1, 1] (MSE through tanh)."""
+def fit_bc(obs: np.ndarray, act: np.ndarray, cfg: BCConfig = BCConfig(), progress=None,
+           split: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[PolicyNet, dict]:
+    """Fit a policy's mean to (N, D) observations and (N, A) actions in [-1, 1] (MSE through tanh);
+    `split` = (train rows, held-out rows) to share a split with another learner, else a seeded one."""
     act = np.clip(act, -0.999, 0.999)
     n = len(obs)
     if n < 10:
         raise ValueError(f"only {n} transitions to clone: record more demos")
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
-    idx = rng.permutation(n)
-    n_val = max(1, int(n * cfg.val_fraction))
-    val, train = idx[:n_val], idx[n_val:]
+    if split is not None:
+        train, val = (np.asarray(rows, np.int64) for rows in split)
+    else:
+        idx = rng.permutation(n)
+        n_val = max(1, int(n * cfg.val_fraction))
+        val, train = idx[:n_val], idx[n_val:]
     net = PolicyNet(obs.shape[1], act.shape[1], cfg.hidden)
     net.set_normalization(obs[train].mean(0), obs[train].std(0) + 1e-3)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.records import read_episode
-from hil.residual import PHASES, alpha_at, residual_equivalent, residual_features
+from hil.residual import alpha_at, phase_index, residual_equivalent, residual_features
 
 __all__ = ["demo_files", "load_demo_transitions", "data_hash"]
 
@@ -35,7 +35,9 @@ def data_hash(files: list[Path]) -> str:
 
 
 def _phase_index(phase: str) -> int:
-    return PHASES.index(phase) if phase in PHASES else -1
+    """The actor's phase index for a recorded phase name: the skill's spiral search is part of
+    insert, as the actor's one-hot has it (hil.residual.phase_index)."""
+    return phase_index(phase)
 
 
 def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.ndarray:

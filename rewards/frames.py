@@ -33,6 +33,7 @@ from hil.cell.protocol import cell_of
 from hil.codec import safetensors_metadata
 from hil.config import HilConfig
 from hil.policy import atomic_write_bytes
+from hil.seeds import seed_range
 
 __all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "LABEL_POLICY", "CAMERAS"]
 
@@ -122,7 +123,7 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
         skill = NominalSkill(cfg.cell.action, cfg.cell.skill)
         for e in range(episodes_per_slice):
             ep_id += 1
-            obs, info = env.reset(seed=seed * 100_000 + s_i * 10_000 + e)
+            obs, info = env.reset(seed=seed_range("reward-frames").seed(s_i * 10_000 + e, seed))
             if variant is not None:
                 obs = variant(env, rng, obs)
             skill.reset()

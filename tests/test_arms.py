@@ -10,18 +10,19 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import hil
-from hil.budgets.arms_card import ArmsPlan, TunableParam, TuningPlan, validate_arms
+from hil.seeds import seed_range
+from hil.budgets.arms.plan import ArmsPlan, TunableParam, TuningPlan, validate_arms
 from hil.budgets.card import DEFAULT_CARD, load_card
 from hil.cell.protocol import adaptable_cell_of
 from hil.config import CellConfig, ConfigError, ControllerConfig, load_config
-from hil.learner.tuning import Admissible, tune
+from hil.budgets.arms.tuning import Admissible, tune
 from hil.safety import SafetyLayer
 
 PARAMS = load_card(DEFAULT_CARD).arms.tuning.params
 
 
 def _ctx(tmp_path, episodes=4, **arms):
-    from hil.app.arms import ArmContext
+    from hil.app.arms import arm_context as ArmContext
 
     card = load_card(DEFAULT_CARD)
     card = replace(card, eval_episodes=episodes, arms=replace(card.arms, **arms))
@@ -31,10 +32,10 @@ def _ctx(tmp_path, episodes=4, **arms):
 
 def test_residual_zero_reproduces_the_baseline_bit_for_bit(tmp_path):
     from hil.actors.evaluate import evaluate
-    from hil.app.arms import EVAL_SEED0, arm_residual_zero
+    from hil.budgets.arms.runners import arm_residual_zero
 
     ctx = _ctx(tmp_path, episodes=4)
-    evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, EVAL_SEED0, tmp_path / "eval" / "baseline")
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, seed_range("evaluation").start, tmp_path / "eval" / "baseline")
     [rec] = arm_residual_zero(ctx)
     d = rec["details"]
     assert d["episodes_compared"] == 4 and d["identical_to_baseline"], d
@@ -44,7 +45,7 @@ def test_residual_zero_reproduces_the_baseline_bit_for_bit(tmp_path):
     assert zero and all(s["policy_action"] == [0.0, 0.0, 0.0, 0.0] for s in zero)  # it did run as a residual
     # the comparison can fail: a baseline recorded on other seeds is told apart
     other = tmp_path / "other"
-    evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, EVAL_SEED0 + 1, other / "eval" / "baseline")
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 4, seed_range("evaluation").start + 1, other / "eval" / "baseline")
     [rec] = arm_residual_zero(replace(ctx, run_dir=other, out=other))
     assert not rec["details"]["identical_to_baseline"] and rec["details"]["differing_episodes"]
 
@@ -96,7 +97,7 @@ def test_the_instability_fallback_restores_approved_gains_in_the_same_step():
 
 
 def test_the_touch_probe_recovers_a_known_calibration_offset():
-    from hil.resets.probe import touch_probe
+    from hil.budgets.arms.probe import touch_probe
 
     env = gym.make(hil.ENV_ID, config=CellConfig(slice="tight-offset"), disable_env_checker=True)
     cell = adaptable_cell_of(env)
@@ -129,7 +130,7 @@ def test_offline_refinement_beats_bc_on_a_dataset_with_a_known_answer(method):
     import torch
 
     from hil.learner.bc import BCConfig, fit_bc
-    from hil.learner.offline import train_offline
+    from hil.budgets.arms.offline import train_offline
 
     data = _bandit()
     probe = torch.from_numpy(_bandit(200, seed=1)["obs"])
@@ -165,12 +166,12 @@ def test_a_failing_arm_is_recorded_and_the_others_still_run(tmp_path):
     import json
 
     from hil.actors.evaluate import evaluate
-    from hil.app.arms import EVAL_SEED0, run_arm
+    from hil.budgets.arms.runners import run_arm
 
     ctx = _ctx(tmp_path, episodes=2)
-    evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, EVAL_SEED0, tmp_path / "eval" / "baseline")
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, seed_range("evaluation").start, tmp_path / "eval" / "baseline")
     [offline] = run_arm(ctx, "offline")  # the folder holds no demos and no replay
-    assert offline["status"] == "failed" and "no demos and no persisted replay" in offline["reason"]
+    assert offline["status"] == "failed" and "no rows in the data sources demos, interventions" in offline["reason"]
     [zero] = run_arm(ctx, "residual-zero")
     assert zero["status"] == "ok"
     assert json.loads((tmp_path / "arms" / "offline" / "arm.json").read_text())["status"] == "failed"
@@ -180,14 +181,14 @@ def test_arms_in_worker_processes_write_the_same_records_as_in_series(tmp_path):
     import json
 
     from hil.actors.evaluate import evaluate
-    from hil.app.arms import EVAL_SEED0, run_arms
+    from hil.app.arms import run_arms
     from hil.app.stages import BlockState
 
     records = {}
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
         ctx = _ctx(out, episodes=2, run=("offline", "residual-zero"))
-        evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, EVAL_SEED0, out / "eval" / "baseline")
+        evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, seed_range("evaluation").start, out / "eval" / "baseline")
         cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=workers))
         lines = []
         after = run_arms(BlockState(cfg, out, out / "card.toml", lines.append, card=ctx.card))

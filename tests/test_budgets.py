@@ -16,7 +16,7 @@ REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "
 
 # The card's arms at test size: one CMA-ES generation of two, a one-probe validation, short fits.
 _SMALL_ARMS = {"population": 4, "generations": 1, "rollout_episodes": 2, "stability_episodes": 1,
-               "validation_probes": 1, "epochs": 2, "steps": 30, "min_transitions": 100}
+               "validation_probes": 1, "epochs": 2, "steps": 30, "min_transitions": 100, "batch_size": 64}
 
 
 def _write_card(path: Path, **changes) -> Path:
@@ -61,9 +61,10 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     from hil.app.block import run_block
     from hil.app.cli import main
 
-    card = _write_card(tmp_path / "card.toml", eval_episodes=4)
+    card = _write_card(tmp_path / "card.toml", eval_episodes=4, supervised_episodes=3, competence_episodes=3,
+                       run='["residual-zero", "calibration", "tuning", "dataset", "offline", "offline-replay"]')
     # residual on the skill: on tight-offset the supervisor takes over in about half the episodes
-    overrides = ["block.total_env_steps=900", "block.actors=1", "learner.warmup_transitions=50",
+    overrides = ["block.total_env_steps=900", "block.actors=1", "learner.warmup_transitions=50", "block.demo_episodes=3",
                  "learner.hidden=[32, 32]", "learner.batch_size=32", "operator.mode=scripted", "actor.mode=residual"]
     result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
     first = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
@@ -75,9 +76,24 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
                                                                  "C_exposure", "C_maint", "C_compute"]
     rows = {row["arm"]: row for row in first["attribution"]["rows"]}  # the card's arms beside the RL candidate
     assert rows["dataset"]["status"] == "ok" and rows["dataset"]["details"]["correction_transitions"] > 0
-    assert rows["dataset"]["cost_terms"]["C_human"] > 0  # charged in the correction minutes it used
-    assert rows["offline-iql"]["cost_terms"]["C_human"] == 0 == rows["offline-iql"]["cost_terms"]["C_exposure"]
-    assert sum(row["best"] for row in rows.values()) == 1 and "arms" in first["gates"]
+    assert rows["dataset"]["cost_terms"]["C_human"] > 0  # charged the supervision its corrections came from
+    # the data contract: the offline arm learns from demos and corrections, and pays for both ...
+    assert [s["name"] for s in rows["offline-iql"]["sources"]] == ["demos", "interventions"]
+    assert rows["offline-iql"]["cost_terms"]["C_human"] == rows["dataset"]["cost_terms"]["C_human"] > 0
+    assert not rows["offline-iql"]["rl_dependent"] and rows["offline-iql"]["competence"]["checks"]
+    # ... while the arm on the online replay pays the online block's costs and is RL-dependent
+    replay, rl = rows["offline-replay-iql"], rows["online-rl"]
+    assert replay["rl_dependent"] and [s["name"] for s in replay["sources"]] == ["demos", "online-replay"]
+    for term in ("C_human", "C_exposure"):
+        assert replay["cost_terms"][term] == pytest.approx(rl["cost_terms"][term]) and rl["cost_terms"]["C_human"] > 0
+    assert first["verdict"] != "NO_RL" or "offline-replay" not in first["reasons"][0]
+    # interventions measured: the person watched baseline, candidate and the arms
+    assert {"baseline", "candidate", "dataset"} <= set(first["supervised_evaluation"])
+    assert rows["dataset"]["supervised"]["episodes"] == 3
+    # the ★ is the row the verdict rests on, and only it
+    marked = [name for name, row in rows.items() if row["best"]]
+    deciding = first["attribution"]["deciding"]
+    assert marked == ([deciding] if deciding else []) and "arms" in first["gates"]
     assert set(first["stages"]) == {"A", "B", "support", "C"} and first["stages"]["A"]["masking_mismatches"] == 0
     assert len(first["checklist"]) == 10
     for png in ("success", "interventions", "force_events", "budget"):

@@ -15,11 +15,12 @@ __all__ = ["add_arm_commands"]
 
 
 def _arm_run(args) -> int:
-    from hil.app.arms import ROUTES, ArmContext, run_arm
-    from hil.budgets.attribution import route_cost
+    from hil.app.arms import arm_context
+    from hil.budgets.arms.runners import run_arm
+    from hil.budgets.arms.table import route_cost
     from hil.budgets.card import load_card
     from hil.budgets.evidence import MANIFEST
-    from hil.budgets.ledger import Costs, delta_v
+    from hil.budgets.ledger import costs_of, delta_v
     from hil.budgets.report import arm_stats
     from hil.config import load_config
 
@@ -34,11 +35,10 @@ def _arm_run(args) -> int:
         return 2
     cfg = load_config(run / "config.toml", args.overrides)
     card = load_card(args.card or run / "card.toml")
-    ctx = ArmContext(run, out, cfg, card, print, args.seed)
+    ctx = arm_context(run, out, cfg, card, print, args.seed)
     period = 1.0 / cfg.cell.control_hz
     base_files = sorted((run / "eval" / "baseline").glob("*.mcap"))
     base = arm_stats(base_files, card.thresholds.peak_force_n, period) if base_files else None
-    assert args.route in ROUTES
     status = 0
     for rec in run_arm(ctx, args.route):
         if rec["status"] != "ok":
@@ -48,7 +48,7 @@ def _arm_run(args) -> int:
         line = f"{rec['name']}: success {stats['rate']:.2f} [{stats['ci95'][0]:.2f}, {stats['ci95'][1]:.2f}] (n={stats['episodes']})"
         if base is not None:
             stats = {**stats, "mean_episode_s": stats["mean_episode_s"] + rec.get("extra_cycle_s", 0.0)}
-            ledger = delta_v(card, base, stats, Costs(**rec["costs"]))
+            ledger = delta_v(card, base, stats, costs_of(rec["costs"]))
             line += (f"; baseline {base['rate']:.2f}; cost {route_cost(ledger):.1f}, ΔV {ledger['total']:+.0f} "
                      f"{card.delta_v.unit}")
         print(line)
@@ -57,7 +57,7 @@ def _arm_run(args) -> int:
 
 
 def add_arm_commands(sub, add_config_args) -> None:
-    from hil.app.arms import ROUTES
+    from hil.budgets.arms.routes import ROUTE_NAMES, ROUTES
 
     arm = sub.add_parser("arm", help="the cheaper arms: calibration, tuning, dataset correction, offline",
                          description="Run the cheaper routes the verdict compares with RL.")
@@ -67,13 +67,15 @@ def add_arm_commands(sub, add_config_args) -> None:
         description="Run one route from the approved starting point on a block's data — residual-zero (δa = 0 "
                     "must reproduce the baseline), calibration (a bounded touch probe re-identifies the fixture "
                     "pose), tuning (CMA-ES over the card's admissible controller and skill parameters), dataset "
-                    "(BC residual on the demos plus the block's corrections) or offline (IQL and CQL on the "
-                    "block's fixed replay) — evaluate it on the baseline's evaluation seeds, and print its "
+                    "(BC residual on the demos plus the block's corrections), offline (IQL and CQL on the demos "
+                    "and corrections) or offline-replay (the same on the online block's replay: RL-dependent, never a "
+                    "cheaper alternative) — evaluate it on the baseline's evaluation seeds, and print its "
                     "success, cost and ΔV against the block's baseline. Writes OUT/arms/<arm>/arm.json and "
                     "OUT/eval/<arm>/*.mcap; `hil report` puts every arm in the attribution table.")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a value of RUN_DIR's frozen config, e.g. --set block.eval_episodes=50")
-    run.add_argument("route", choices=sorted(ROUTES), help="the route to run")
+    run.add_argument("route", choices=ROUTE_NAMES, help="the route to run: " + "; ".join(
+        f"{n}: {ROUTES[n].changes}" for n in ROUTE_NAMES))
     run.add_argument("--run", type=Path, required=True, metavar="RUN_DIR", help="a block folder (config, card, data)")
     run.add_argument("--out", type=Path, default=None,
                      help="where the arm's records go (default: RUN_DIR, refused once its evidence is sealed)")

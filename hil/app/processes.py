@@ -31,6 +31,7 @@ from hil.config import HilConfig
 from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
+from hil.seeds import seed_range
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses"]
@@ -162,7 +163,7 @@ class BlockProcesses:
         quota = -(-cfg.block.total_env_steps // (len(self.actors) + len(self.remote)))
         for i, aid in enumerate(self.actors):
             self._spawn(aid, ["hil.actors", "--id", aid, "--out", str(out / "actors" / aid), "--steps", str(quota),
-                              "--seed", str(cfg.block.seed * 1000 + i)])
+                              "--seed", str(seed_range("training").seed(i, cfg.block.seed))])
         self._invite(quota)
         self.echo(f"block {cfg.transport.block}: learner + {len(self.actors)} actors"
                   + (f" + {len(self.remote)} joining from other hosts" if self.remote else "")
@@ -182,7 +183,7 @@ class BlockProcesses:
                   f"listens on {cfg.block.router_listen}. On each actor host, with its join file copied there:")
         for j, rid in enumerate(self.remote):
             path = write_credentials(self.out / "join" / f"{rid}.json", Path(cfg.transport.keyring), cfg.transport.block,
-                                     rid, quota, cfg.block.seed * 1000 + len(self.actors) + j, frozen)
+                                     rid, quota, seed_range("training").seed(len(self.actors) + j, cfg.block.seed), frozen)
             self.echo(f"  hil actor --join {cfg.block.router_listen.replace('0.0.0.0', '<this host>')} "
                       f"--credentials {path.name} --out runs/{rid}")
 

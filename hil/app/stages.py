@@ -26,13 +26,14 @@ from typing import Callable
 
 from hil.app.processes import BlockError, BlockProcesses
 from hil.config import ConfigError, HilConfig, config_hash, to_toml
+from hil.seeds import seed_range
 from hil.viewlog import is_live
 
 __all__ = ["BlockState", "freeze_card", "evaluate_baseline", "check_feasibility", "admit_classifier",
            "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate", "regression", "shadow",
            "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0", "resume"]
 
-VALIDATION_SEED0 = 70_000  # selection seeds: disjoint from the evaluation seeds (50 000 + i)
+VALIDATION_SEED0 = seed_range("validation").start  # selection: disjoint from the evaluation seeds (hil.seeds)
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,7 @@ def evaluate_baseline(s: BlockState) -> BlockState:
            f"(KPI {card.thresholds.kpi_success:.2f})")
     s = replace(s, baseline=baseline)
     if baseline.rate < card.thresholds.kpi_success:
+        _watched(s, "baseline", card.baseline)
         return s
     s.echo("the baseline meets the card's KPI: NO_RL, no interaction budget spent on training")
     return _early_report(s, "no_rl: the baseline meets the KPI before training")
@@ -183,7 +185,8 @@ def record_demos(s: BlockState) -> BlockState:
     from hil.actors.evaluate import record_demos as record
 
     s.echo(f"recording {cfg.block.demo_episodes} successful nominal-skill demos on {cfg.cell.slice} ...")
-    record(cfg, s.out / "demos", cfg.block.demo_episodes, only_success=True, seed=cfg.block.seed + 777)
+    record(cfg, s.out / "demos", cfg.block.demo_episodes, only_success=True, seed=seed_range("demos").seed(0, cfg.block.seed),
+           max_attempts=seed_range("demos").stride - 1)
     return replace(s, cfg=replace(cfg, block=replace(cfg.block, demos=str(s.out / "demos"))))
 
 
@@ -299,8 +302,24 @@ def evaluate_candidate(s: BlockState) -> BlockState:
     if not s.candidate_file:
         return s
     cfg = s.cfg
-    return replace(s, candidate=evaluate(cfg, s.candidate_file, cfg.cell.slice, cfg.block.eval_episodes,
-                                         out_dir=s.out / "eval" / "candidate"))
+    s = replace(s, candidate=evaluate(cfg, s.candidate_file, cfg.cell.slice, cfg.block.eval_episodes,
+                                      out_dir=s.out / "eval" / "candidate"))
+    _watched(s, "candidate", s.candidate_file)
+    return s
+
+
+def _watched(s: BlockState, name: str, policy: str) -> None:
+    """The supervised evaluation beside the unassisted one: the seeded person watches the first
+    evaluation seeds; its takeovers per episode enter ΔI (DIR/eval-supervised/<name>/)."""
+    from hil import ENV_ID
+    from hil.actors.evaluate import config_for_policy
+    from hil.budgets.arms.watched import SUPERVISED_DIR, watched_evaluation
+
+    if s.card.env_id != ENV_ID or s.card.arms.supervised_episodes <= 0:
+        return  # the person model watches the insertion cell only
+    n = watched_evaluation(s.cfg, config_for_policy(s.cfg, policy), policy, s.card.failure_slice,
+                           s.card.arms.supervised_episodes, s.out / SUPERVISED_DIR / name, seed=s.cfg.block.seed)
+    s.echo(f"{name} watched by the person model: {n} takeovers in {s.card.arms.supervised_episodes} episodes")
 
 
 def regression(s: BlockState) -> BlockState:
@@ -320,7 +339,7 @@ def regression(s: BlockState) -> BlockState:
     for folder, slice_name, sampling in runs:
         run_cfg = replace(cfg, cell=replace(cfg.cell, sampling=sampling))
         for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)):
-            evaluate(run_cfg, policy, slice_name, th.regression_episodes, seed0=60_000,
+            evaluate(run_cfg, policy, slice_name, th.regression_episodes, seed0=seed_range("regression").start,
                      out_dir=s.out / STAGE_B_DIR / folder / arm)
     return s
 
@@ -377,9 +396,12 @@ def report(s: BlockState) -> BlockState:
     rep = build_report(s.out, s.card, s.summary, s.halt_reason, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
     path = write_report(s.out, rep)
     for row in (rep.get("attribution") or {}).get("rows", []):
-        s.echo(f"  {'★' if row.get('best') else ' '} {row['arm']:<14} " + (
+        comp = row.get("competence") or {}
+        s.echo(f"  {'★' if row.get('best') else ' '} {row['arm']:<16} " + (
             f"success {row['rate']:.2f} [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  cost {row['cost']:8.1f}  "
-            f"ΔV {row['delta_v']:+7.0f}" if row["status"] == "ok" else f"{row['status']}: {row['reason']}"))
+            f"ΔV {row['delta_v']:+7.0f}" + (f"  incompetent: {comp['figure']}" if comp.get("pass") is False else "")
+            + ("  (RL-dependent)" if row.get("rl_dependent") and row["route"] != "online" else "")
+            if row["status"] == "ok" else f"{row['status']}: {row['reason']}"))
     s.echo(f"verdict {rep['verdict']}: " + "; ".join(rep["reasons"]))
     return replace(s, report=rep, report_path=path)
 

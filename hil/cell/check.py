@@ -20,6 +20,7 @@ from hil.cell.rollout import run_slice
 from hil.cell.skill import NominalSkill
 from hil.config import CameraConfig, CellConfig
 from hil.safety import SafetyLayer
+from hil.seeds import seed_range
 from hil.stats import SuccessRow
 
 __all__ = ["CheckResult", "check_api", "check_determinism", "check_tracking", "success_table", "snapshot"]
@@ -108,7 +109,7 @@ def check_tracking(cfg: CellConfig, tolerance_m: float = 0.001, tolerance_rad: f
         env.close()
 
 
-def success_table(cfg: CellConfig, slices: list[str], episodes: int, seed0: int = 10_000,
+def success_table(cfg: CellConfig, slices: list[str], episodes: int, seed0: int = seed_range("cell-check").start,
                   progress=None) -> list[SuccessRow]:
     """The nominal skill (through Π_C) on each slice, over `episodes` seeded episodes."""
     results = []

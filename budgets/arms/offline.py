@@ -6,7 +6,7 @@ actor is hil's own `PolicyNet` behind TorchRL's tanh-normal head, so the result 
 ordinary hil policy file the actors and the support audit read like any checkpoint.
 
 Data: (N, D) observations in the learner's space, (N, A) actions in [-1, 1], rewards
-(N,), terminal flags (N,); see `hil.learner.dataset.block_replay`.
+(N,), terminal flags (N,); see `hil.budgets.arms.sources.block_replay`.
 """
 
 from __future__ import annotations
@@ -63,6 +63,9 @@ class OfflineResult:
     transitions: int
     final_losses: dict
     wall_s: float
+    # The critic's loss (Q, plus V for IQL or the conservative penalty for CQL), mean per twentieth of the steps: the curve the
+    # competence check reads to see that the step budget sufficed.
+    loss_curve: tuple[float, ...] = ()
 
 
 def _modules(obs_dim: int, act_dim: int, hidden: tuple[int, ...], mean: np.ndarray, std: np.ndarray):
@@ -99,10 +102,13 @@ def _loss(method: str, actor, q, v, gamma: float, act_dim: int):
 
 def train_offline(method: str, data: dict[str, np.ndarray], steps: int, batch_size: int = 256,
                   hidden: tuple[int, ...] = (128, 128), gamma: float = 0.99, lr: float = 3e-4, seed: int = 0,
-                  progress=None) -> OfflineResult:
-    """`steps` gradient steps of IQL or CQL on fixed arrays; raises ValueError on a dataset smaller than a batch."""
+                  progress=None, train_rows: np.ndarray | None = None) -> OfflineResult:
+    """`steps` gradient steps of IQL or CQL on fixed arrays (only `train_rows` of them when given,
+    so that a matched BC can share the split); raises ValueError on a dataset smaller than a batch."""
     from torchrl.objectives import SoftUpdate
 
+    if train_rows is not None:
+        data = {k: v[train_rows] for k, v in data.items()}
     obs, act = data["obs"].astype(np.float32), np.clip(data["action"], -0.999, 0.999).astype(np.float32)
     n = len(obs)
     if n < batch_size:
@@ -122,6 +128,7 @@ def train_offline(method: str, data: dict[str, np.ndarray], steps: int, batch_si
                                  "done": done, "terminated": done}}, batch_size=[n])
     t0 = time.perf_counter()
     last: dict = {}
+    window, curve, critic = max(1, steps // 20), [], []
     for step in range(steps):
         batch = table[torch.from_numpy(rng.integers(0, n, batch_size))]
         out = loss(batch)
@@ -133,8 +140,12 @@ def train_offline(method: str, data: dict[str, np.ndarray], steps: int, batch_si
         total.backward()
         opt.step()
         target.step()
+        critic.append(sum(float(val.detach()) for key, val in out.items() if key in ("loss_qvalue", "loss_value", "loss_cql")))
+        if len(critic) == window:
+            curve.append(float(np.mean(critic)))
+            critic = []
         if progress and (step + 1) % max(1, steps // 10) == 0:
             last = {k: float(val.detach()) for k, val in out.items() if k.startswith("loss_")}
             progress(step + 1, steps, last)
     net.eval()
-    return OfflineResult(method, net, steps, n, last, time.perf_counter() - t0)
+    return OfflineResult(method, net, steps, n, last, time.perf_counter() - t0, tuple(curve))

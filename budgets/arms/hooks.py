@@ -1,7 +1,7 @@
 """Two hooks for the cheaper arms, each changing the cell outside the policy:
 
     CalibrationProbe  before each episode, the calibration owner's touch probe
-                      (`hil.resets.probe`) on the same seed, then the episode with the
+                      (`hil.budgets.arms.probe`) on the same seed, then the episode with the
                       measured calibration error subtracted from its estimate
     GainSchedule      the tuned controller gains, only in the phases the card allows,
                       ramped at most `max_rate` per control step; the cell's instability
@@ -15,10 +15,10 @@ from __future__ import annotations
 from dataclasses import replace
 
 from hil.actors.hooks import ActorHook, EpisodeStart, Events, StepDone, StepStart
-from hil.budgets.arms_card import TunableParam
+from hil.budgets.arms.plan import TunableParam
 from hil.cell.protocol import AdaptableCell
 from hil.events import ControlEvent
-from hil.resets.probe import ProbeResult, touch_probe
+from hil.budgets.arms.probe import ProbeResult, touch_probe
 from hil.residual import PHASES
 from hil.safety import SafetyLayer
 

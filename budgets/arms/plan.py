@@ -2,13 +2,12 @@
 online RL candidate, each route's bounded settings, and the engineering owner's
 admissible set for controller and skill tuning.
 
-An arm is a candidate made by one named route from the approved starting point:
-
-    residual-zero  the residual with δa = 0: must reproduce the baseline bit for bit
-    calibration    a bounded touch probe re-identifies the fixture pose (system identification)
-    tuning         CMA-ES over the admissible controller and skill parameters (parameter adaptation)
-    dataset        BC residual on the demos plus the block's corrections (HG-DAgger style)
-    offline        IQL / CQL on the block's fixed replay, no new interaction (offline refinement)
+An arm is a candidate made by one named route from the approved starting point (the
+routes: `hil.budgets.arms.routes.ROUTES`). Besides each route's settings the plan holds the
+data each learning route may use (`sources`), the competence checks' sizes and tolerances,
+the supervised evaluation's size, each route's recurring maintenance (engineer-minutes per
+quarter, charged in C_maint beside replaced parts) and the rule that picks among several
+cheaper arms that meet the KPI (`pick`: lowest cost).
 
 `validate_arms` refuses, before any work, a plan with an unknown arm, a tunable parameter
 the cell does not have, missing or inverted bounds, a nominal value outside them, or a
@@ -19,16 +18,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from hil.budgets.arms.routes import ROUTE_NAMES, SOURCES
 from hil.config import ConfigError, ControllerConfig, SkillConfig
 from hil.residual import PHASES
 
-__all__ = ["ARM_ROUTES", "DEFECT_CLASS", "TunableParam", "TuningPlan", "CalibrationPlan", "DatasetPlan",
-           "OfflinePlan", "ArmsPlan", "SKILL_PARAM_PHASES", "nominal_value", "validate_arms"]
+__all__ = ["TunableParam", "TuningPlan", "CalibrationPlan", "DatasetPlan", "OfflinePlan", "PriorDataset",
+           "Maintenance", "ArmsPlan", "SKILL_PARAM_PHASES", "PICK_RULES", "nominal_value", "validate_arms"]
 
-ARM_ROUTES = ("residual-zero", "calibration", "tuning", "dataset", "offline")
-# The defect class a winning cheaper arm points to (the report and the NO_RL reason name it).
-DEFECT_CLASS = {"calibration": "calibration", "tuning": "controller", "dataset": "data", "offline": "data",
-                "residual-zero": "none (the baseline itself)"}
+PICK_RULES = ("lowest-cost",)  # among several cheaper arms that meet the KPI, the one the verdict names
 # Where the skill reads each tunable skill parameter: it can only change there.
 SKILL_PARAM_PHASES = {"search_pitch_m": ("insert",), "search_step_m": ("insert",), "search_force_n": ("insert",),
                       "push_force_n": ("insert",), "insert_speed_m": ("insert",), "hover_m": ("approach", "align"),
@@ -59,6 +56,9 @@ class TuningPlan:
     max_force_swing_n: float = 25.0  # contact-force oscillation bound: |ΔF| with alternating sign, N per step
     reward_weight: float = 0.01  # score = success rate + reward_weight × mean return
     seed: int = 0
+    # Competence: the search budget is enough when the best score gained at most this much in
+    # its last generation (the curve of the best score by generation has flattened).
+    flat_tolerance: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -66,12 +66,16 @@ class CalibrationPlan:
     max_force_n: float = 4.0  # a touch ends at this wrist force
     max_speed_m_s: float = 0.01  # probe speed towards a face
     validation_probes: int = 10  # probes on training seeds that validate the routine (its one-time cost)
+    max_validation_error_mm: float = 0.25  # competence: the probe's mean residual error on those seeds
 
 
 @dataclass(frozen=True)
 class DatasetPlan:
     epochs: int = 60
     include_corrections: bool = True  # the block's operator steps, relabelled as residuals
+    # Competence: BC on the demos alone, on this many episodes per slice (the failure slice and
+    # nominal, on competence seeds), must reach the baseline's success less the card's margin.
+    competence_episodes: int = 50
 
 
 @dataclass(frozen=True)
@@ -79,7 +83,38 @@ class OfflinePlan:
     methods: tuple[str, ...] = ("iql", "cql")
     steps: int = 3000  # gradient steps per method
     batch_size: int = 256
-    min_transitions: int = 1000  # a smaller replay is refused as too small for the batch
+    min_transitions: int = 1000  # a smaller dataset is refused as too small for the batch
+    # The data it learns from (hil.budgets.arms.sources). The "offline" route may not use the
+    # online replay; "offline-replay" does, and is labelled RL-dependent.
+    sources: tuple[str, ...] = ("demos", "interventions")
+    # Competence: the critic's loss over the last fifth of the steps differs from the fifth
+    # before by at most this fraction (the loss curve has flattened).
+    flat_tolerance: float = 0.25
+
+
+@dataclass(frozen=True)
+class PriorDataset:
+    """A pre-registered dataset (demo-format MCAP episodes) and what its collection cost."""
+
+    path: str = ""  # "" = none
+    human_min: float = 0.0  # skilled human minutes it took to collect
+    cell_min: float = 0.0  # cell time it took (charged at the reset weight)
+
+
+@dataclass(frozen=True)
+class Maintenance:
+    """Recurring maintenance per route, engineer-minutes per quarter: what keeps its fix working
+    (charged in C_maint at the human weight, beside replaced parts)."""
+
+    online: float = 0.0  # the reward classifier, its challenge set, the randomization manifest
+    calibration: float = 0.0  # the probe's upkeep and re-runs
+    tuning: float = 0.0  # re-validating the gains
+    dataset: float = 0.0  # more labelling
+    offline: float = 0.0  # re-fitting on new data
+    residual_zero: float = 0.0
+
+    def of(self, route: str) -> float:
+        return float(getattr(self, route.removesuffix("-replay").replace("-", "_"), 0.0))
 
 
 @dataclass(frozen=True)
@@ -87,10 +122,17 @@ class ArmsPlan:
     run: tuple[str, ...] = ()  # the arms this card pre-registers, besides the RL candidate
     # A cheaper arm within this much success of the RL candidate, at a lower cost, makes it NO_RL.
     non_inferiority_margin: float = 0.05
+    pick: str = "lowest-cost"  # which of several cheaper arms that meet the KPI decides (PICK_RULES)
+    # The supervised evaluation: this many episodes of each arm on the first evaluation seeds,
+    # with the seeded person model watching; its takeovers per episode enter ΔI.
+    supervised_episodes: int = 40
+    prior: PriorDataset = field(default_factory=PriorDataset)
+    maintenance: Maintenance = field(default_factory=Maintenance)
     calibration: CalibrationPlan = field(default_factory=CalibrationPlan)
     tuning: TuningPlan = field(default_factory=TuningPlan)
     dataset: DatasetPlan = field(default_factory=DatasetPlan)
     offline: OfflinePlan = field(default_factory=OfflinePlan)
+    offline_replay: OfflinePlan = field(default_factory=lambda: OfflinePlan(sources=("demos", "online-replay")))
 
 
 def nominal_value(name: str) -> float:
@@ -128,7 +170,19 @@ def _check_param(p: TunableParam) -> str:
 
 def validate_arms(plan: ArmsPlan) -> list[str]:
     """Every reason the plan cannot run (empty: it can)."""
-    bad = [f"arms.run: unknown arm {a!r} (known: {', '.join(ARM_ROUTES)})" for a in plan.run if a not in ARM_ROUTES]
+    bad = [f"arms.run: unknown arm {a!r} (known: {', '.join(ROUTE_NAMES)})" for a in plan.run if a not in ROUTE_NAMES]
+    if plan.pick not in PICK_RULES:
+        bad.append(f"arms.pick = {plan.pick!r} (known: {', '.join(PICK_RULES)})")
+    for key, offline in (("offline", plan.offline), ("offline_replay", plan.offline_replay)):
+        unknown = [x for x in offline.sources if x not in SOURCES]
+        if unknown or not offline.sources:
+            bad.append(f"arms.{key}.sources: {list(offline.sources)} (known: {', '.join(SOURCES)})")
+    if "online-replay" in plan.offline.sources:
+        bad.append("arms.offline.sources: the online replay exists only because the online block ran; "
+                   "run the offline-replay arm for it (labelled RL-dependent, never a cheaper alternative)")
+    if "prior" in plan.offline.sources + plan.offline_replay.sources and not plan.prior.path:
+        bad.append("arms.prior.path: a source 'prior' needs the pre-registered dataset's folder")
+    bad += [f"arms.maintenance.{k} = {v} (< 0)" for k, v in vars(plan.maintenance).items() if v < 0]
     if len(set(plan.run)) != len(plan.run):
         bad.append("arms.run lists an arm twice")
     if not 0.0 <= plan.non_inferiority_margin <= 1.0:
@@ -143,7 +197,10 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
     counts = {"tuning.population": t.population, "tuning.generations": t.generations, "tuning.rollout_episodes": t.rollout_episodes,
               "tuning.stability_episodes": t.stability_episodes, "dataset.epochs": plan.dataset.epochs,
               "offline.steps": plan.offline.steps, "offline.batch_size": plan.offline.batch_size,
-              "calibration.validation_probes": plan.calibration.validation_probes}
+              "calibration.validation_probes": plan.calibration.validation_probes,
+              "dataset.competence_episodes": plan.dataset.competence_episodes}
+    if plan.supervised_episodes < 0:
+        bad.append(f"arms.supervised_episodes = {plan.supervised_episodes} (< 0; 0 = no supervised evaluation)")
     bad += [f"arms.{k} = {v} (< 1)" for k, v in counts.items() if v < 1]
     if t.population < 4:  # below 4 CMA-ES's rank-μ weights degenerate (a division by zero in `cmaes`)
         bad.append(f"arms.tuning.population = {t.population}: CMA-ES needs at least 4")

@@ -23,19 +23,20 @@ from dataclasses import dataclass, replace
 import numpy as np
 from cmaes import CMA
 
-from hil.actors.adapting import GainSchedule
+from hil.budgets.arms.hooks import GainSchedule
 from hil.actors.evaluate import run_episodes
 from hil.actors.hooks import ActorHook, EpisodeEnd, StepDone
-from hil.budgets.arms_card import TunableParam, TuningPlan, nominal_value
+from hil.budgets.arms.plan import TunableParam, TuningPlan, nominal_value
 from hil.cell.protocol import adaptable_cell_of
 from hil.config import HilConfig
+from hil.seeds import seed_range
 
 __all__ = ["Admissible", "Rollouts", "Trial", "TuningResult", "tuned_config", "rollout", "tune",
            "TRAIN_SEED0", "STABILITY_SEED0"]
 log = logging.getLogger("hil.tuning")
 
-TRAIN_SEED0 = 90_000  # training-slice rollouts (evaluation 50 000+, validation 70 000+, Stage B 60 000+)
-STABILITY_SEED0 = 95_000
+TRAIN_SEED0 = seed_range("tuning").start  # training-slice rollouts, disjoint from every evaluation (hil.seeds)
+STABILITY_SEED0 = seed_range("tuning-stability").start
 _UNSTABLE = 10.0  # CMA-ES minimizes −score; any real score is ≥ −1 − reward_weight × |return|
 
 
@@ -143,6 +144,7 @@ class TuningResult:
     unstable: int  # candidates refused by the stability test
     clipped: int  # asked points clipped into the admissible set
     wall_s: float
+    best_by_generation: tuple[float, ...] = ()  # the best score so far after each generation (the approved first)
 
 
 def tune(cfg: HilConfig, plan: TuningPlan, slice_name: str, nominal_bins: tuple[str, ...], progress=None,
@@ -178,6 +180,7 @@ def tune(cfg: HilConfig, plan: TuningPlan, slice_name: str, nominal_bins: tuple[
     opt = CMA(mean=np.clip(space.to_unit(space.nominal()), 0.0, 1.0), sigma=0.25,
               bounds=np.array([[0.0, 1.0]] * len(plan.params)), seed=plan.seed, population_size=plan.population)
     trials, clipped, unstable = [], 0, 0
+    curve = [best_score]
     for gen in range(plan.generations):
         told = []
         for _ in range(plan.population):
@@ -191,7 +194,8 @@ def tune(cfg: HilConfig, plan: TuningPlan, slice_name: str, nominal_bins: tuple[
             if score is not None and score > best_score:
                 best, best_score = values, score
         opt.tell(told)
+        curve.append(best_score)
         if progress:
             progress(gen + 1, plan.generations, best_score)
     return TuningResult(best, best_score, nominal_score, tuple(trials), totals["steps"], totals["impulse"], unstable,
-                        clipped, time.monotonic() - t0)
+                        clipped, time.monotonic() - t0, tuple(curve))

@@ -1,0 +1,354 @@
+"""How each route of `hil.budgets.arms.routes.ROUTES` runs on a block's data, evaluated like
+the RL candidate: unassisted on the baseline's evaluation seeds into OUT/eval/<arm>/ (scored
+blinded at the report), watched by the seeded person on the first of them into
+OUT/eval-supervised/<arm>/, with its record in OUT/arms/<arm>/arm.json: route, status, its
+own costs, the data sources it used, and the inputs of its competence check
+(`hil.budgets.arms.competence`), whose own evaluations go under OUT/arms/<arm>/.
+
+An arm that cannot run is recorded as failed with its reason; the others still run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from hil.budgets.arms.routes import ROUTES
+from hil.budgets.arms.sources import load_sources
+from hil.budgets.arms.watched import SUPERVISED_DIR, watched_evaluation
+from hil.budgets.ledger import Costs
+from hil.codec import CodecError
+from hil.config import ConfigError, HilConfig, to_dict
+from hil.seeds import seed_range
+
+__all__ = ["ArmContext", "RUNNERS", "ARMS_DIR", "run_arm", "failed_record", "write_records", "observation_agreement"]
+
+ARMS_DIR = "arms"
+
+
+def _quiet(label: str, extra=None):
+    return lambda *a: None
+
+
+@dataclass(frozen=True)
+class ArmContext:
+    run_dir: Path  # the block's folder: config, card, demos, replay
+    out: Path  # where the arm's records go (the block's folder, or another for an ad-hoc run)
+    cfg: HilConfig
+    card: object  # ExperimentCard
+    echo: Callable[[str], None] = print
+    seed: int = 0  # the route's own randomness (CMA-ES, network init)
+    progress: Callable = _quiet  # progress(label, extra) -> callback(i, n, *values)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.cfg.cell.control_hz
+
+    def evaluate(self, name: str, run_cfg: HilConfig, policy: str = "", hooks=None):
+        """Unassisted on the evaluation seeds (the primary figure), then watched by the person."""
+        from hil.actors.evaluate import evaluate
+
+        n = self.card.eval_episodes
+        row = evaluate(self.cfg, policy, self.card.failure_slice, n, seed_range("evaluation").start,
+                       self.out / "eval" / name, self.progress(f"{name}: evaluating", lambda v: f" (successes {v[0]})"),
+                       hooks, run_cfg)
+        if self.card.arms.supervised_episodes > 0:
+            watched_evaluation(self.cfg, run_cfg, policy, self.card.failure_slice, self.card.arms.supervised_episodes,
+                               self.out / SUPERVISED_DIR / name, hooks, self.cfg.block.seed)
+        return row
+
+    def record(self, name: str, route: str, costs: Costs, started: float, **fields) -> dict:
+        return {"name": name, "route": route, "status": "ok", "reason": "", "eval": f"eval/{name}",
+                "rl_dependent": ROUTES[route].rl_dependent, "cheaper": ROUTES[route].cheaper,
+                "costs": asdict(replace(costs, compute_min=(time.monotonic() - started) / 60.0)),
+                "wall_s": time.monotonic() - started, **fields}
+
+
+def _zero_costs() -> Costs:
+    return Costs(0.0, 0.0, 0.0, 0.0, 0.0, 0)
+
+
+def arm_residual_zero(ctx: ArmContext) -> list[dict]:
+    from hil.records import STEP_TOPIC, read_topics
+
+    t0 = time.monotonic()
+    run_cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="residual", residual_base="nominal"))
+    ctx.evaluate("residual-zero", run_cfg)
+    base_dir, zero_dir = ctx.run_dir / "eval" / "baseline", ctx.out / "eval" / "residual-zero"
+    compared, differ = 0, []
+    for f in sorted(zero_dir.glob("*.mcap")):
+        b = base_dir / f.name
+        if not b.is_file():
+            continue
+        mine = [(s["sent"], s["next_obs"], s["success"]) for s in read_topics(f).get(STEP_TOPIC, [])]
+        theirs = [(s["sent"], s["next_obs"], s["success"]) for s in read_topics(b).get(STEP_TOPIC, [])]
+        compared += 1
+        if mine != theirs:
+            differ.append(f.name)
+    details = {"episodes_compared": compared, "differing_episodes": differ[:10],
+               "identical_to_baseline": compared > 0 and not differ}
+    return [ctx.record("residual-zero", "residual-zero", _zero_costs(), t0, details=details, sources=[])]
+
+
+def arm_calibration(ctx: ArmContext) -> list[dict]:
+    import gymnasium as gym
+
+    from hil import ENV_ID
+    from hil.budgets.arms.hooks import CalibrationProbe
+    from hil.budgets.arms.probe import touch_probe
+    from hil.cell.protocol import adaptable_cell_of
+    from hil.safety import SafetyLayer
+
+    t0 = time.monotonic()
+    plan = ctx.card.arms.calibration
+    cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="nominal"))
+    env = gym.make(ENV_ID, config=replace(cfg.cell, slice=ctx.card.failure_slice), disable_env_checker=True)
+    cell, safety = adaptable_cell_of(env), SafetyLayer(cfg.cell.safety, act_dim=4)
+    show = ctx.progress("calibration: validating the probe on training seeds")
+    validation = []
+    try:
+        for i in range(plan.validation_probes):
+            obs = env.reset(seed=seed_range("probe").seed(i))[0]
+            validation.append(touch_probe(env, cell, safety, obs, plan.max_force_n, plan.max_speed_m_s))
+            show(i + 1, plan.validation_probes)
+    finally:
+        env.close()
+    failed = [r.reason for r in validation if not r.ok]
+    if failed:
+        raise RuntimeError(f"the probe failed {len(failed)} of {len(validation)} validation runs: {failed[0]}")
+    probes: list = []
+
+    def hooks(env, loop):
+        probes.append(CalibrationProbe(loop.id, env, adaptable_cell_of(env), loop.safety, loop.events,
+                                       plan.max_force_n, plan.max_speed_m_s))
+        return [probes[-1]]
+
+    ctx.evaluate("calibration", cfg, "", hooks)
+    results = probes[0].results
+    mean = lambda xs: float(np.mean(xs)) if xs else 0.0  # noqa: E731
+    probe_s = mean([r.cell_s for r in results])
+    epoch = max(1, ctx.cfg.cell.calibration_epoch_episodes)
+    costs = replace(_zero_costs(), impulse_ns=sum(r.impulse_ns for r in validation),
+                    cell_min=sum(r.cell_s for r in validation) / 60.0)
+    details = {"error_before_mm": mean([r.error_before_mm for r in results]),
+               "error_after_mm": mean([r.error_after_mm for r in results]),
+               "yaw_error_before_rad": mean([r.yaw_error_before_rad for r in results]),
+               "yaw_error_after_rad": mean([r.yaw_error_after_rad for r in results]),
+               "probe_failures": sum(not r.ok for r in results), "probe_cell_s": probe_s,
+               "probe_contacts": mean([r.contacts for r in results]), "probe_impulse_ns": mean([r.impulse_ns for r in results]),
+               "probe_peak_force_n": max((r.peak_force_n for r in results), default=0.0),
+               "validation_probes": len(validation), "calibration_epoch_episodes": epoch,
+               "validation_error_after_mm": mean([r.error_after_mm for r in validation])}
+    return [ctx.record("calibration", "calibration", costs, t0, details=details, extra_cycle_s=probe_s / epoch,
+                       env_steps=sum(r.steps for r in validation), sources=[])]
+
+
+def arm_tuning(ctx: ArmContext) -> list[dict]:
+    from hil.budgets.arms.hooks import GainSchedule
+    from hil.budgets.arms.tuning import tune, tuned_config
+    from hil.cell.protocol import adaptable_cell_of
+    from hil.cell.randomization import load_manifest
+
+    t0 = time.monotonic()
+    plan = replace(ctx.card.arms.tuning, seed=ctx.card.arms.tuning.seed + ctx.seed)
+    manifest = load_manifest(ctx.cfg.cell.manifest or None)
+    bins = tuple(b for b in manifest.clearance_bins if b in manifest.slices)
+    cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="nominal"))
+    result = tune(cfg, plan, ctx.card.failure_slice, bins,
+                  ctx.progress("tuning: CMA-ES generations", lambda v: f" (best score {v[0]:.3f})"))
+    schedules: list = []
+
+    def hooks(env, loop):
+        schedules.append(GainSchedule(loop.id, adaptable_cell_of(env), loop.events, result.best, plan.params))
+        return [schedules[-1]]
+
+    ctx.evaluate("tuning", tuned_config(cfg, result.best, plan.max_force_swing_n), "", hooks)
+    details = {"tuned": result.best, "best_training_score": result.best_score,
+               "approved_training_score": result.nominal_score, "candidates": len(result.trials),
+               "unstable_candidates": result.unstable, "clipped_candidates": result.clipped,
+               "evaluation_gain_fallbacks": schedules[0].fallbacks, "search_s": result.wall_s,
+               "nominal_bins": list(bins), "best_by_generation": list(result.best_by_generation)}
+    costs = replace(_zero_costs(), impulse_ns=result.impulse_ns)
+    return [ctx.record("tuning", "tuning", costs, t0, details=details, env_steps=result.env_steps, sources=[])]
+
+
+def _losses(values: tuple) -> str:
+    return " (" + ", ".join(f"{k.removeprefix('loss_')} {v:.3g}" for k, v in values[0].items()) + ")"
+
+
+def _save(ctx: ArmContext, name: str, net, kind: str, metrics: dict) -> str:
+    from hil.policy import save_policy
+
+    path = ctx.out / ARMS_DIR / name / "policy.safetensors"
+    save_policy(path, net, 0, {"kind": kind, "actor": to_dict(ctx.cfg.actor), "metrics": metrics})
+    return str(path)
+
+
+def observation_agreement(run_dir: Path, cfg: HilConfig, episodes: int = 5) -> dict:
+    """Demo rows as the loader builds them against the features the actor computes from the same
+    recorded states (a fresh skill walks each episode): mismatched rows per field. The two must
+    agree in every field, or a policy trained on demos sees at run time what it never saw."""
+    from hil.actors.compose import BaseSource, policy_obs
+    from hil.cell import NominalSkill
+    from hil.learner.demos import demo_files, load_demo_transitions
+    from hil.records import read_episode
+    from hil.residual import alpha_at, residual_equivalent
+
+    folder = Path(cfg.block.demos) if cfg.block.demos else Path(run_dir) / "demos"
+    files = demo_files(folder)[:episodes]
+    horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
+    residual = cfg.actor.mode == "residual"
+    rows = load_demo_transitions(files, cfg.actor.mode, cfg.actor.residual_alpha, horizon)
+    s_dim = len(read_episode(files[0])[0][0]["obs"])
+    fields = {"state": slice(0, s_dim)}
+    if residual:
+        fields |= {"base action": slice(s_dim, s_dim + 4), "phase one-hot": slice(s_dim + 4, s_dim + 8)}
+    if horizon:
+        fields["episode clock"] = slice(-1, None)
+    mismatched = {k: 0 for k in (*fields, "action label")}
+    i = 0
+    for f in files:
+        base = BaseSource("nominal", NominalSkill(cfg.cell.action, cfg.cell.skill))
+        base.reset()
+        for t, s in enumerate(read_episode(f)[0]):
+            b = base(np.asarray(s["obs"], np.float32))
+            mine = policy_obs(np.asarray(s["obs"], np.float32), b, residual, t / horizon if horizon else None)
+            for k, cut in fields.items():
+                mismatched[k] += not np.allclose(mine[cut], rows["obs"][i][cut], atol=1e-5)
+            label = (residual_equivalent(np.asarray(s["sent"]), b.action, alpha_at(cfg.actor.residual_alpha, b.phase_index))
+                     if residual else np.asarray(s["sent"], np.float32))
+            mismatched["action label"] += not np.allclose(label, rows["action"][i], atol=1e-5)
+            i += 1
+    return {"rows": i, "episodes": len(files), "mismatched_rows": mismatched,
+            "agree": i > 0 and not any(mismatched.values())}
+
+
+def _competence_evals(ctx: ArmContext, name: str, policy: str) -> dict:
+    """The demos-only policy and its source on the competence seeds: the failure slice and nominal."""
+    from hil.actors.evaluate import evaluate
+
+    n, seed0, out = ctx.card.arms.dataset.competence_episodes, seed_range("competence").start, {}
+    for slice_name in dict.fromkeys((ctx.card.failure_slice, "nominal")):
+        folder = ctx.out / ARMS_DIR / name / "competence" / slice_name
+        src = evaluate(ctx.cfg, ctx.card.baseline, slice_name, n, seed0, folder / "source")
+        bc = evaluate(ctx.cfg, policy, slice_name, n, seed0, folder / "demos-only")
+        out[slice_name] = {"source": src.rate, "demos_only": bc.rate, "episodes": n,
+                           "folder": str(folder.relative_to(ctx.out))}
+    return out
+
+
+def arm_dataset(ctx: ArmContext) -> list[dict]:
+    from hil.learner.bc import BCConfig, fit_bc
+
+    t0 = time.monotonic()
+    plan = ctx.card.arms.dataset
+    sources = ("demos", "interventions") if plan.include_corrections else ("demos",)
+    data, uses = load_sources(ctx.run_dir, ctx.cfg, sources)
+    bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=plan.epochs, seed=ctx.seed)
+    demo = data["demo"]
+    if demo.sum() >= 10:  # the competence check's policy: BC on the demos alone
+        solo, solo_metrics = fit_bc(data["obs"][demo], data["action"][demo], bc_cfg)
+        solo_policy = _save(ctx, "dataset/demos-only", solo, "bc-residual", solo_metrics)
+        demos_only = {"policy": str(Path(solo_policy).relative_to(ctx.out)), **solo_metrics,
+                      "evaluations": _competence_evals(ctx, "dataset", solo_policy)}
+        agreement = observation_agreement(ctx.run_dir, ctx.cfg)
+    else:
+        demos_only = {"skipped": f"{int(demo.sum())} demo transitions: nothing to reproduce the source from"}
+        agreement = {"agree": False, "rows": 0, "episodes": 0, "mismatched_rows": {}, "skipped": "no demos"}
+    net, metrics = fit_bc(data["obs"], data["action"], bc_cfg,
+                          ctx.progress("dataset: BC residual epochs", lambda v: f" (validation MSE {v[0]:.4f})"))
+    n_corr = int(data["intervened"].sum())
+    policy = _save(ctx, "dataset", net, "bc-residual", {**metrics, "corrections": n_corr})
+    ctx.evaluate("dataset", ctx.cfg, policy)
+    details = {"demo_transitions": int(demo.sum()), "correction_transitions": n_corr, **metrics,
+               "observation_agreement": agreement, "demos_only": demos_only}
+    return [ctx.record("dataset", "dataset", _zero_costs(), t0, policy=policy, details=details,
+                       interventions_used=n_corr, sources=uses)]
+
+
+def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
+    from hil.budgets.arms.offline import train_offline
+    from hil.learner.bc import BCConfig, fit_bc
+
+    data, uses = load_sources(ctx.run_dir, ctx.cfg, plan.sources, ctx.card.arms.prior.path)
+    if len(data["obs"]) < plan.min_transitions:
+        raise ValueError(f"the sources {', '.join(plan.sources)} hold {len(data['obs'])} transitions, fewer than "
+                         f"the card's arms.{route.replace('-', '_')}.min_transitions {plan.min_transitions}")
+    rng = np.random.default_rng(ctx.seed)
+    order = rng.permutation(len(data["obs"]))
+    held = order[: max(1, len(order) // 10)]
+    train = np.sort(order[len(held):])
+    t_bc = time.monotonic()
+    bc, bc_metrics = fit_bc(data["obs"], data["action"], BCConfig(hidden=ctx.cfg.learner.hidden, seed=ctx.seed),
+                            split=(train, held))
+    matched = f"{route}-matched-bc"
+    bc_policy = _save(ctx, matched, bc, "bc-residual", bc_metrics)
+    from hil.actors.evaluate import evaluate
+
+    bc_row = evaluate(ctx.cfg, bc_policy, ctx.card.failure_slice, ctx.card.eval_episodes,
+                      seed_range("evaluation").start, ctx.out / ARMS_DIR / matched / "eval")
+    bc_s = time.monotonic() - t_bc
+    records = []
+    for method in plan.methods:
+        t0, name = time.monotonic(), f"{route}-{method}"
+        try:
+            r = train_offline(method, data, plan.steps, plan.batch_size, ctx.cfg.learner.hidden, ctx.cfg.learner.gamma,
+                              seed=ctx.seed, progress=ctx.progress(f"{name}: gradient steps", _losses), train_rows=train)
+            policy = _save(ctx, name, r.net, method, {"steps": r.steps, "transitions": r.transitions,
+                                                      "final_losses": r.final_losses})
+            ctx.evaluate(name, ctx.cfg, policy)
+        except (ValueError, RuntimeError) as exc:
+            records.append(failed_record(name, route, exc, t0))
+            continue
+        details = {"method": method, "steps": r.steps, "transitions": r.transitions, "held_out": len(held),
+                   "intervened_transitions": int(data["intervened"].sum()), "demo_transitions": int(data["demo"].sum()),
+                   "final_losses": r.final_losses, "fit_s": r.wall_s, "loss_curve": list(r.loss_curve),
+                   "matched_bc": {"eval": f"{ARMS_DIR}/{matched}/eval", "rate_at_fit": bc_row.rate, "fit_s": bc_s,
+                                  **bc_metrics}}
+        records.append(ctx.record(name, route, _zero_costs(), t0, policy=policy, details=details, sources=uses))
+    return records
+
+
+def arm_offline(ctx: ArmContext) -> list[dict]:
+    return _offline(ctx, "offline", ctx.card.arms.offline)
+
+
+def arm_offline_replay(ctx: ArmContext) -> list[dict]:
+    return _offline(ctx, "offline-replay", ctx.card.arms.offline_replay)
+
+
+RUNNERS: dict[str, Callable[[ArmContext], list[dict]]] = {
+    "residual-zero": arm_residual_zero, "calibration": arm_calibration, "tuning": arm_tuning,
+    "dataset": arm_dataset, "offline": arm_offline, "offline-replay": arm_offline_replay}
+assert set(RUNNERS) == {n for n in ROUTES if n != "online"}, "every route of the table has a runner"
+
+
+def failed_record(name: str, route: str, exc: BaseException, t0: float) -> dict:
+    return {"name": name, "route": route, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
+            "eval": "", "costs": None, "wall_s": time.monotonic() - t0}
+
+
+def run_arm(ctx: ArmContext, route: str) -> list[dict]:
+    """Run one route; its records are written whether it ran or failed."""
+    t0 = time.monotonic()
+    ctx.echo(f"arm {route}: running ...")
+    try:
+        records = RUNNERS[route](ctx)
+    except (ValueError, RuntimeError, OSError, CodecError, ConfigError, KeyError, IndexError) as exc:
+        records = [failed_record(route, route, exc, t0)]
+    write_records(ctx.out, records, ctx.echo)
+    return records
+
+
+def write_records(out: Path, records: list[dict], echo: Callable[[str], None]) -> None:
+    for rec in records:
+        folder = out / ARMS_DIR / rec["name"]
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "arm.json").write_text(json.dumps(rec, indent=1, default=float))
+        echo(f"arm {rec['name']}: " + (f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok"
+                                      else f"FAILED — {rec['reason']}"))
