@@ -1,8 +1,9 @@
 """Demo episodes (MCAP) → transition arrays in the learner's action space.
 
 Policy mode: obs = state, action = the sent action. Residual mode: obs = state ⊕
-base action ⊕ phase one-hot and action = δa = (sent − base) / α(phase), clipped, so
-demos of the nominal skill teach the residual to stay near zero where the skill is right.
+base action ⊕ phase one-hot (the skill's search is insert, as the actor has it) and
+action = δa = (proposal − base) / α(phase), clipped: the actor's own label for a step, so
+demos of the nominal skill teach the residual to stay at zero where the skill is right.
 """
 
 from __future__ import annotations
@@ -57,7 +58,10 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
                 nxt = steps[i + 1] if i + 1 < len(steps) else s
                 obs = _features(s, "obs", s["base_action"], s["phase"])
                 next_obs = _features(s, "next_obs", nxt["base_action"], nxt["phase"])
-                action = residual_equivalent(np.asarray(s["sent"]), np.asarray(s["base_action"]),
+                # The label is what the skill proposed, before Π_C, as the actor labels its own
+                # steps: from `sent` it would carry the projection's clipping, which the residual
+                # then adds on top of the base and Π_C clips once more.
+                action = residual_equivalent(np.asarray(s["proposal"]), np.asarray(s["base_action"]),
                                              alpha_at(alpha, _phase_index(s["phase"])))
             else:
                 obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)

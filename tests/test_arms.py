@@ -280,3 +280,108 @@ def test_arms_still_running_when_a_block_fails_are_stopped_not_waited_for(tmp_pa
         time.sleep(0.05)  # (the pool's own thread joins them too: poll rather than join)
     assert not any(p.is_alive() for p in processes), time.monotonic() - t0
     assert not (tmp_path / "arms" / "calibration" / "arm.json").exists()  # stopped before it finished
+
+
+# -- issue 29: the data contract, competence, one cause --------------------------------------------
+
+def _dataset_block(tmp_path, zero_obs=False):
+    """A folder with 8 recorded demos (their observations zeroed for a broken arm) and a baseline."""
+    from hil.actors.evaluate import evaluate, record_demos
+    from hil.records import EpisodeRecord, EpisodeWriter, StepRecord, read_episode
+
+    ctx = _ctx(tmp_path, episodes=20, supervised_episodes=0,
+               dataset=replace(load_card(DEFAULT_CARD).arms.dataset, epochs=30, competence_episodes=20))
+    ctx = replace(ctx, cfg=replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="residual", residual_base="nominal")))
+    record_demos(ctx.cfg, tmp_path / "recorded", 8, seed=seed_range("demos").seed(0, 0))
+    for f in sorted((tmp_path / "recorded").glob("*.mcap")):
+        steps, ep = read_episode(f)
+        w = EpisodeWriter(tmp_path / "demos" / f.name)
+        for s in steps:
+            if zero_obs:
+                s = {**s, "obs": [0.0] * len(s["obs"]), "next_obs": [0.0] * len(s["next_obs"])}
+            w.write_step(StepRecord(**s))
+        w.close(EpisodeRecord(**ep))
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 20, seed_range("evaluation").start, tmp_path / "eval" / "baseline")
+    return ctx
+
+
+def _table(ctx):
+    from hil.budgets.arms.table import attribution
+    from hil.budgets.report import arm_stats, blinded_evaluation
+
+    peak, period = ctx.card.thresholds.peak_force_n, ctx.period
+    scored = blinded_evaluation(ctx.out / "eval", peak, period)
+    score = lambda folder: blinded_evaluation(ctx.out / folder, peak, period)  # noqa: E731
+    base = arm_stats(sorted((ctx.out / "eval" / "baseline").glob("*.mcap")), peak, period)
+    return attribution(ctx.card, ctx.out, scored, base, None, score=score), base
+
+
+@pytest.mark.slow
+def test_the_dataset_arm_on_demos_alone_reproduces_its_source_and_demo_features_match_the_actor(tmp_path):
+    from hil.budgets.arms.runners import arm_dataset
+
+    ctx = _dataset_block(tmp_path)
+    [rec] = arm_dataset(ctx)
+    agree = rec["details"]["observation_agreement"]
+    assert agree["agree"] and agree["rows"] > 100, agree  # every field, the phase one-hot in search included
+    import json
+
+    (tmp_path / "arms" / "dataset" / "arm.json").write_text(json.dumps(rec, default=float))
+    table, _ = _table(replace(ctx, card=replace(ctx.card, arms=replace(ctx.card.arms, run=("dataset",)))))
+    row = next(r for r in table["rows"] if r["arm"] == "dataset")
+    checks = {c["name"]: c for c in row["competence"]["checks"]}
+    reproduce = [c for name, c in checks.items() if name.startswith("demos-only BC reproduces")]
+    assert len(reproduce) == 2 and all(c["pass"] for c in reproduce), reproduce  # failure slice and nominal
+    assert row["competence"]["pass"]
+
+
+@pytest.mark.slow
+def test_a_dataset_arm_on_zeroed_observations_is_incompetent_and_the_verdict_names_it(tmp_path):
+    import json
+
+    from hil.budgets.arms.runners import arm_dataset
+    from hil.budgets.verdict import decide_with_cause
+
+    ctx = _dataset_block(tmp_path, zero_obs=True)
+    [rec] = arm_dataset(ctx)
+    (tmp_path / "arms" / "dataset").mkdir(parents=True, exist_ok=True)
+    (tmp_path / "arms" / "dataset" / "arm.json").write_text(json.dumps(rec, default=float))
+    ctx = replace(ctx, card=replace(ctx.card, eval_episodes=20, arms=replace(ctx.card.arms, run=("dataset",))))
+    table, base = _table(ctx)
+    row = next(r for r in table["rows"] if r["arm"] == "dataset")
+    assert row["competence"]["pass"] is False
+    mism = rec["details"]["observation_agreement"]["mismatched_rows"]
+    assert mism["base action"] > 0  # the skill on these states would not have proposed the recorded actions
+    # an RL candidate that clears every gate would otherwise be credited over this arm
+    better = {**base, "rate": 1.0, "successes": base["episodes"]}
+    ev = _evidence(1.0, [_row("online-rl", "online", 1.0, 200.0), row], base_rate=base["rate"])
+    ev = replace(ev, base={**base}, cand=better)
+    verdict, reasons, changes, cause = decide_with_cause(ctx.card, ev)
+    assert verdict == "REVISE" and cause == "dataset" and "incompetent" in reasons[0] and "dataset" in changes[0]
+
+
+def test_an_rl_dependent_arm_never_yields_no_rl_and_an_incompetent_one_blocks_promotion():
+    from hil.budgets.verdict import decide_with_cause
+
+    card = load_card(DEFAULT_CARD)
+    rl = _row("online-rl", "online", 0.97, 200.0)
+    replay = {**_row("offline-replay-iql", "offline-replay", 0.99, 0.0), "rl_dependent": True, "cheaper": False}
+    verdict, reasons, _, cause = decide_with_cause(card, _evidence(0.97, [rl, replay]))
+    assert verdict == "PROMOTE" and cause == "online-rl"  # the replay arm is shown, never the cheaper alternative
+    broken = {**_row("tuning", "tuning", 0.60, 10.0), "competence": {"pass": False, "figure": "not flattened"}}
+    verdict, reasons, _, cause = decide_with_cause(card, _evidence(0.97, [rl, broken]))
+    assert verdict == "REVISE" and cause == "tuning" and "not flattened" in reasons[0]
+    # an incompetent arm cannot make it NO_RL either, even above the KPI; a competent one can
+    high = {**_row("calibration", "calibration", 0.99, 2.0), "competence": {"pass": False, "figure": "probe off"}}
+    assert decide_with_cause(card, _evidence(0.97, [rl, high]))[0] == "REVISE"
+    two = [rl, _row("calibration", "calibration", 0.99, 30.0), _row("tuning", "tuning", 0.95, 20.0)]
+    verdict, reasons, _, cause = decide_with_cause(card, _evidence(0.97, two))
+    assert verdict == "NO_RL" and cause == "tuning" and "2 cheaper arms meet it" in reasons[0]  # lowest cost
+
+
+def test_an_offline_arm_claims_a_data_defect_only_on_the_approved_dataset():
+    from hil.budgets.arms.routes import defect_class
+
+    assert defect_class("offline", ["prior"]) == "data"
+    assert defect_class("offline", ["demos", "interventions"]).startswith("none claimed")
+    assert defect_class("calibration") == "calibration" and defect_class("dataset", ["demos"]) == "data"

@@ -220,7 +220,9 @@ def observation_agreement(run_dir: Path, cfg: HilConfig, episodes: int = 5) -> d
             mine = policy_obs(np.asarray(s["obs"], np.float32), b, residual, t / horizon if horizon else None)
             for k, cut in fields.items():
                 mismatched[k] += not np.allclose(mine[cut], rows["obs"][i][cut], atol=1e-5)
-            label = (residual_equivalent(np.asarray(s["sent"]), b.action, alpha_at(cfg.actor.residual_alpha, b.phase_index))
+            # the actor labels a step with the proposal before Π_C (hil.actors.loop)
+            label = (residual_equivalent(np.asarray(s["proposal"]), b.action,
+                                         alpha_at(cfg.actor.residual_alpha, b.phase_index))
                      if residual else np.asarray(s["sent"], np.float32))
             mismatched["action label"] += not np.allclose(label, rows["action"][i], atol=1e-5)
             i += 1
