@@ -105,8 +105,8 @@ def delta_v(card: ExperimentCard, base: dict, cand: dict, costs: Costs) -> dict:
                                                        if costs.cell_min else "")),
         _term("hardware exposure", "C_exposure", w.exposure, f"{u} per N·s", costs.impulse_ns, "N·s", -1,
               "training force impulse"),
-        _term("maintenance", "C_maint", 1.0, u, w.maintenance * costs.replaced_parts + w.human * costs.maintenance_min,
-              u, -1, f"{costs.replaced_parts} parts replaced × {w.maintenance:g} + the route's upkeep "
+        _term("maintenance", "C_maint", 1.0, f"(w_m {w.maintenance:g} per part, w_h {w.human:g} per upkeep min)",
+              w.maintenance * costs.replaced_parts + w.human * costs.maintenance_min, u, -1, f"{costs.replaced_parts} parts replaced × {w.maintenance:g} + the route's upkeep "
                      f"{costs.maintenance_min:.0f} min per quarter × {w.human:g}"),
         _term("compute", "C_compute", w.compute, f"{u} per min", costs.compute_min, "min (wall-clock)", -1,
               "training, search or fitting wall-clock"),

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from hil import ENV_ID
-from hil.budgets.arms.sources import source_costs
+from hil.budgets.arms.sources import load_sources, source_costs
 from hil.budgets.arms.table import attribution, charged_costs, mark_deciding
 from hil.budgets.arms.watched import SUPERVISED_DIR, takeovers_per_episode
 from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
@@ -77,6 +77,14 @@ def blinded_evaluation(eval_dir: Path, peak_force_n: float, period_s: float, see
     scored = {code: arm_stats(sorted((Path(eval_dir) / sealed[code]).glob("*.mcap")), peak_force_n, period_s)
               for code in codes}
     return {sealed[code]: {**stats, "blind_code": code} for code, stats in scored.items()}
+
+
+def _learned_rows(run_dir: Path, cfg, sources: tuple[str, ...], card: ExperimentCard) -> dict | None:
+    """The rows an arm learned from (its support audit's reference); None where they cannot be read."""
+    try:
+        return load_sources(run_dir, cfg, sources, card.arms.prior.path)[0]
+    except (ValueError, OSError):
+        return None
 
 
 def _watched(run_dir: Path) -> dict[str, dict]:
@@ -222,7 +230,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     score = lambda folder: blinded_evaluation(run_dir / folder, card.thresholds.peak_force_n, period_s)  # noqa: E731
     table = attribution(card, run_dir, arms, base, costs if cand else None,
                         {"env_steps": train["env_steps"], "interventions_used": iv["intervention_steps"],
-                         "wall_s": summary.get("wall_clock_s")} if cand else None, price, watched, score)
+                         "wall_s": summary.get("wall_clock_s")} if cand else None, price, watched, score,
+                        (lambda srcs: _learned_rows(run_dir, cfg, srcs, card)) if cfg else None)
     weights = (cfg or load_config()).cell.reward
     stages = _stages(run_dir, card, period_s, weights) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
     tampered = changed_evidence(run_dir) + tuple(

@@ -84,10 +84,11 @@ def _nearest(cand: np.ndarray, replay: np.ndarray, radius: np.ndarray) -> np.nda
 
 
 def support_audit(run_dir: Path, radius_mm: float, radius_rad: float, radius_n: float, max_outside: float,
-                  arm: str = "candidate") -> dict:
+                  arm: str = "candidate", replay: dict | None = None) -> dict:
     """The audit table and its gate for an evaluated arm (DIR/eval/<arm>/, the RL candidate by
-    default; the offline arms too); `pass` is None when there is no replay or no evaluation."""
-    replay, cand = replay_segments(run_dir), _candidate(run_dir, arm)
+    default; the offline arms too, against `replay`: the rows they learned from, in
+    `hil.budgets.arms.sources` arrays); `pass` is None when there is no replay or no evaluation."""
+    replay, cand = (replay_segments(run_dir) if replay is None else replay), _candidate(run_dir, arm)
     if not replay or not cand["state"]:
         return {"pass": None, "detail": "no replay segments or no candidate evaluation to audit"}
     radius = np.array([radius_mm, radius_mm, radius_mm, radius_rad, radius_n])

@@ -16,7 +16,7 @@ import torch
 from hil.policy import PolicyNet, save_policy
 from hil.learner.demos import data_hash, demo_files, load_demo_transitions
 
-__all__ = ["BCConfig", "fit_bc", "train_bc"]
+__all__ = ["BCConfig", "bc_split", "fit_bc", "train_bc"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,13 @@ class BCConfig:
     seed: int = 0
 
 
+def bc_split(n: int, cfg: BCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(train rows, held-out rows) of a seeded split: `fit_bc`'s own, for a learner that must share it."""
+    idx = np.random.default_rng(cfg.seed).permutation(n)
+    n_val = max(1, int(n * cfg.val_fraction))
+    return idx[n_val:], idx[:n_val]
+
+
 def fit_bc(obs: np.ndarray, act: np.ndarray, cfg: BCConfig = BCConfig(), progress=None,
            split: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[PolicyNet, dict]:
     """Fit a policy's mean to (N, D) observations and (N, A) actions in [-1, 1] (MSE through tanh);
@@ -39,12 +46,9 @@ def fit_bc(obs: np.ndarray, act: np.ndarray, cfg: BCConfig = BCConfig(), progres
         raise ValueError(f"only {n} transitions to clone: record more demos")
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
-    if split is not None:
-        train, val = (np.asarray(rows, np.int64) for rows in split)
-    else:
-        idx = rng.permutation(n)
-        n_val = max(1, int(n * cfg.val_fraction))
-        val, train = idx[:n_val], idx[n_val:]
+    own = rng.permutation(n)  # drawn either way, so a shared bc_split gives the very same fit
+    n_val = max(1, int(n * cfg.val_fraction))
+    train, val = (np.asarray(rows, np.int64) for rows in (split or (own[n_val:], own[:n_val])))
     net = PolicyNet(obs.shape[1], act.shape[1], cfg.hidden)
     net.set_normalization(obs[train].mean(0), obs[train].std(0) + 1e-3)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -35,9 +35,11 @@ def test_block_run_two_actors_and_learner(tmp_path):
     out = tmp_path / "block"
     card = tmp_path / "card.toml"  # the card rules the slice and the evaluation size
     card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
+                    .replace("supervised_episodes = 40", "supervised_episodes = 2")
+                    .replace("competence_episodes = 50", "competence_episodes = 2")
                     .replace("regression_episodes = 60", "regression_episodes = 2")
                     .replace("shadow_episodes = 20", "shadow_episodes = 2")
-                    .replace("generations = 4", "generations = 1").replace("population = 6", "population = 4")
+                    .replace("generations = 6", "generations = 1").replace("population = 6", "population = 4")
                     .replace("rollout_episodes = 16", "rollout_episodes = 2")
                     .replace("stability_episodes = 6", "stability_episodes = 1")
                     .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 2000", "steps = 30")

@@ -21,7 +21,8 @@ _SMALL_ARMS = {"population": 4, "generations": 1, "rollout_episodes": 2, "stabil
 
 def _write_card(path: Path, **changes) -> Path:
     """The default card with `changes`; Stage B and C sized for a test unless asked otherwise."""
-    changes = {"regression_episodes": 3, "shadow_episodes": 2, **_SMALL_ARMS, **changes}
+    changes = {"regression_episodes": 3, "shadow_episodes": 2, "supervised_episodes": 2, "competence_episodes": 2,
+               **_SMALL_ARMS, **changes}
     text = DEFAULT_CARD.read_text()
     for key, value in changes.items():
         text = "\n".join(f"{key} = {value}" if line.startswith(f"{key} =") else line for line in text.splitlines())

@@ -76,6 +76,8 @@ def test_the_live_stream_holds_the_same_entities_as_the_offline_view(tmp_path):
 
     card = tmp_path / "card.toml"  # a small evaluation and no cheaper arms: this test is about the view
     card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
+                    .replace("supervised_episodes = 40", "supervised_episodes = 2")
+                    .replace("competence_episodes = 50", "competence_episodes = 2")
                     .replace("regression_episodes = 60", "regression_episodes = 2")
                     .replace("shadow_episodes = 20", "shadow_episodes = 2")
                     .replace('run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -44,6 +44,7 @@ class ArmContext:
     echo: Callable[[str], None] = print
     seed: int = 0  # the route's own randomness (CMA-ES, network init)
     progress: Callable = _quiet  # progress(label, extra) -> callback(i, n, *values)
+    timings: dict = field(default_factory=dict)  # s spent on what the verdict's rules added (watching, competence)
 
     @property
     def period(self) -> float:
@@ -58,15 +59,17 @@ class ArmContext:
                        self.out / "eval" / name, self.progress(f"{name}: evaluating", lambda v: f" (successes {v[0]})"),
                        hooks, run_cfg)
         if self.card.arms.supervised_episodes > 0:
+            t0 = time.monotonic()
             watched_evaluation(self.cfg, run_cfg, policy, self.card.failure_slice, self.card.arms.supervised_episodes,
                                self.out / SUPERVISED_DIR / name, hooks, self.cfg.block.seed)
+            self.timings[f"watched {name}"] = time.monotonic() - t0
         return row
 
     def record(self, name: str, route: str, costs: Costs, started: float, **fields) -> dict:
         return {"name": name, "route": route, "status": "ok", "reason": "", "eval": f"eval/{name}",
                 "rl_dependent": ROUTES[route].rl_dependent, "cheaper": ROUTES[route].cheaper,
                 "costs": asdict(replace(costs, compute_min=(time.monotonic() - started) / 60.0)),
-                "wall_s": time.monotonic() - started, **fields}
+                "wall_s": time.monotonic() - started, "timings": dict(self.timings), **fields}
 
 
 def _zero_costs() -> Costs:
@@ -234,13 +237,14 @@ def _competence_evals(ctx: ArmContext, name: str, policy: str) -> dict:
     """The demos-only policy and its source on the competence seeds: the failure slice and nominal."""
     from hil.actors.evaluate import evaluate
 
-    n, seed0, out = ctx.card.arms.dataset.competence_episodes, seed_range("competence").start, {}
+    n, seed0, out, t0 = ctx.card.arms.dataset.competence_episodes, seed_range("competence").start, {}, time.monotonic()
     for slice_name in dict.fromkeys((ctx.card.failure_slice, "nominal")):
         folder = ctx.out / ARMS_DIR / name / "competence" / slice_name
         src = evaluate(ctx.cfg, ctx.card.baseline, slice_name, n, seed0, folder / "source")
         bc = evaluate(ctx.cfg, policy, slice_name, n, seed0, folder / "demos-only")
         out[slice_name] = {"source": src.rate, "demos_only": bc.rate, "episodes": n,
                            "folder": str(folder.relative_to(ctx.out))}
+    ctx.timings["competence evaluations"] = time.monotonic() - t0
     return out
 
 
@@ -275,32 +279,38 @@ def arm_dataset(ctx: ArmContext) -> list[dict]:
 
 def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
     from hil.budgets.arms.offline import train_offline
-    from hil.learner.bc import BCConfig, fit_bc
+    from hil.learner.bc import BCConfig, bc_split, fit_bc
 
     data, uses = load_sources(ctx.run_dir, ctx.cfg, plan.sources, ctx.card.arms.prior.path)
     if len(data["obs"]) < plan.min_transitions:
         raise ValueError(f"the sources {', '.join(plan.sources)} hold {len(data['obs'])} transitions, fewer than "
                          f"the card's arms.{route.replace('-', '_')}.min_transitions {plan.min_transitions}")
-    rng = np.random.default_rng(ctx.seed)
-    order = rng.permutation(len(data["obs"]))
-    held = order[: max(1, len(order) // 10)]
-    train = np.sort(order[len(held):])
+    # Matched BC: the same rows, the same split. The dataset arm is that very fit when it runs on
+    # the same sources with the same settings (fit_bc is deterministic), so its evaluation serves.
+    bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=ctx.card.arms.dataset.epochs, seed=ctx.seed)
+    train, held = bc_split(len(data["obs"]), bc_cfg)
+    dataset_sources = ("demos", "interventions") if ctx.card.arms.dataset.include_corrections else ("demos",)
     t_bc = time.monotonic()
-    bc, bc_metrics = fit_bc(data["obs"], data["action"], BCConfig(hidden=ctx.cfg.learner.hidden, seed=ctx.seed),
-                            split=(train, held))
-    matched = f"{route}-matched-bc"
-    bc_policy = _save(ctx, matched, bc, "bc-residual", bc_metrics)
-    from hil.actors.evaluate import evaluate
+    if "dataset" in ctx.card.arms.run and tuple(plan.sources) == dataset_sources:
+        matched, bc_metrics = "dataset", {"shared_with": "the dataset arm (the same rows, split and settings)"}
+        matched_eval = "eval/dataset"
+    else:
+        from hil.actors.evaluate import evaluate
 
-    bc_row = evaluate(ctx.cfg, bc_policy, ctx.card.failure_slice, ctx.card.eval_episodes,
-                      seed_range("evaluation").start, ctx.out / ARMS_DIR / matched / "eval")
-    bc_s = time.monotonic() - t_bc
+        bc, bc_metrics = fit_bc(data["obs"], data["action"], bc_cfg, split=(train, held))
+        matched = f"{route}-matched-bc"
+        bc_policy = _save(ctx, matched, bc, "bc-residual", bc_metrics)
+        evaluate(ctx.cfg, bc_policy, ctx.card.failure_slice, ctx.card.eval_episodes, seed_range("evaluation").start,
+                 ctx.out / ARMS_DIR / matched / "eval")
+        matched_eval = f"{ARMS_DIR}/{matched}/eval"
+    bc_s = ctx.timings["matched BC"] = time.monotonic() - t_bc
     records = []
     for method in plan.methods:
         t0, name = time.monotonic(), f"{route}-{method}"
         try:
             r = train_offline(method, data, plan.steps, plan.batch_size, ctx.cfg.learner.hidden, ctx.cfg.learner.gamma,
-                              seed=ctx.seed, progress=ctx.progress(f"{name}: gradient steps", _losses), train_rows=train)
+                              seed=ctx.seed, progress=ctx.progress(f"{name}: gradient steps", _losses),
+                              train_rows=np.sort(train))
             policy = _save(ctx, name, r.net, method, {"steps": r.steps, "transitions": r.transitions,
                                                       "final_losses": r.final_losses})
             ctx.evaluate(name, ctx.cfg, policy)
@@ -310,8 +320,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
         details = {"method": method, "steps": r.steps, "transitions": r.transitions, "held_out": len(held),
                    "intervened_transitions": int(data["intervened"].sum()), "demo_transitions": int(data["demo"].sum()),
                    "final_losses": r.final_losses, "fit_s": r.wall_s, "loss_curve": list(r.loss_curve),
-                   "matched_bc": {"eval": f"{ARMS_DIR}/{matched}/eval", "rate_at_fit": bc_row.rate, "fit_s": bc_s,
-                                  **bc_metrics}}
+                   "matched_bc": {"eval": matched_eval, "fit_s": bc_s, **bc_metrics}}
         records.append(ctx.record(name, route, _zero_costs(), t0, policy=policy, details=details, sources=uses))
     return records
 

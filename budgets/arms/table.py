@@ -23,7 +23,6 @@ from pathlib import Path
 from hil.budgets.arms.competence import competence
 from hil.budgets.arms.routes import ONLINE, ROUTES, defect_class
 from hil.budgets.arms.runners import ARMS_DIR
-from hil.budgets.arms.sources import source_costs
 from hil.budgets.card import ExperimentCard
 from hil.budgets.ledger import Costs, arm_events, costs_of, delta_v, sum_costs
 from hil.budgets.support import support_audit
@@ -101,11 +100,13 @@ def _row(card: ExperimentCard, name: str, route: str, base: dict, stats: dict | 
 
 
 def attribution(card: ExperimentCard, run_dir: Path, scored: dict, base: dict | None, rl_costs: Costs | None,
-                rl_record: dict | None = None, price=None, supervised: dict | None = None, score=None) -> dict | None:
+                rl_record: dict | None = None, price=None, supervised: dict | None = None, score=None,
+                rows_of=None) -> dict | None:
     """Rows for the RL candidate and every pre-registered arm; None without a baseline.
     `price(source) -> (Costs, how)` prices a data source; `supervised` maps an arm to its
     supervised evaluation (`hil.budgets.arms.watched.takeovers_per_episode`); `score(folder)`
-    scores the competence evaluations under DIR/folder."""
+    scores the competence evaluations under DIR/folder; `rows_of(sources)` loads the rows an
+    offline arm learned from, for its support audit (the whole replay without it)."""
     if base is None:
         return None
     price = price or (lambda name: (Costs(0.0, 0.0, 0.0, 0.0, 0.0, 0), "not priced"))
@@ -126,8 +127,9 @@ def attribution(card: ExperimentCard, run_dir: Path, scored: dict, base: dict | 
         if row["status"] == "ok":
             row["competence"] = competence(card, rec, row.get("rate"), run_dir, score)
         if row["route"].startswith("offline") and row["status"] == "ok":  # seed §3: no credit outside its data's support
+            learned = rows_of(tuple(u["name"] for u in rec.get("sources", []))) if rows_of else None
             audit = support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
-                                  th.support_max_outside, arm=name)
+                                  th.support_max_outside, arm=name, replay=learned)
             row["support"] = {"pass": audit["pass"], "detail": audit["detail"]}
         rows.append(row)
     ran = {r["route"] for r in rows}

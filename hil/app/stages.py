@@ -317,9 +317,11 @@ def _watched(s: BlockState, name: str, policy: str) -> None:
 
     if s.card.env_id != ENV_ID or s.card.arms.supervised_episodes <= 0:
         return  # the person model watches the insertion cell only
+    t0 = time.monotonic()
     n = watched_evaluation(s.cfg, config_for_policy(s.cfg, policy), policy, s.card.failure_slice,
                            s.card.arms.supervised_episodes, s.out / SUPERVISED_DIR / name, seed=s.cfg.block.seed)
-    s.echo(f"{name} watched by the person model: {n} takeovers in {s.card.arms.supervised_episodes} episodes")
+    s.echo(f"{name} watched by the person model: {n} takeovers in {s.card.arms.supervised_episodes} episodes "
+           f"({time.monotonic() - t0:.0f} s)")
 
 
 def regression(s: BlockState) -> BlockState:
