@@ -32,9 +32,11 @@ def _zero_ok(r: dict) -> bool | None:
 def _arms_shown(r: dict) -> str:
     t = r.get("attribution") or {}
     ran = [x["arm"] for x in t.get("rows", []) if x["status"] == "ok" and x["route"] != "online"]
+    broken = [x["arm"] for x in t.get("rows", []) if (x.get("competence") or {}).get("pass") is False]
     zero = {None: "residual zero not run", True: "residual zero reproduces the baseline",
             False: "residual zero DIFFERS from the baseline"}[_zero_ok(r)]
-    return (f"cheaper arms beside RL (BC-sufficient exit among them): {', '.join(ran) or 'none'}; {zero}")
+    return (f"cheaper arms beside RL (BC-sufficient exit among them): {', '.join(ran) or 'none'}; {zero}"
+            + (f"; incompetent (not credited either way): {', '.join(broken)}" if broken else ""))
 
 
 def computed_checklist(r: dict) -> list[dict]:

@@ -5,7 +5,7 @@
     interventions.png intervention rate (operator steps / steps) against env steps
     force_events.png  peak-force events per episode against env steps
     budget.png        burn-down: fraction of each meter's limit used against env steps
-    attribution.png   every arm's success (95 %) against its cost in ΔV units (the best marked)
+    attribution.png   every arm's success (95 %) against its cost in ΔV units (★: the row the verdict rests on)
 """
 
 from __future__ import annotations

@@ -49,8 +49,8 @@ def _arm_run(args) -> int:
         if base is not None:
             stats = {**stats, "mean_episode_s": stats["mean_episode_s"] + rec.get("extra_cycle_s", 0.0)}
             ledger = delta_v(card, base, stats, costs_of(rec["costs"]))
-            line += (f"; baseline {base['rate']:.2f}; cost {route_cost(ledger):.1f}, ΔV {ledger['total']:+.0f} "
-                     f"{card.delta_v.unit}")
+            line += (f"; baseline {base['rate']:.2f}; own cost {route_cost(ledger):.1f}, ΔV {ledger['total']:+.0f} "
+                     f"{card.delta_v.unit} (`hil report` adds its data's collection and its upkeep)")
         print(line)
     print(f"records: {out / 'arms'}")
     return status

@@ -31,10 +31,11 @@ def _arm_worker(run_dir: Path, cfg: HilConfig, card, seed: int, route: str) -> l
     return run_arm(arm_context(run_dir, run_dir, cfg, card, lambda m: print(m, flush=True), seed), route)
 
 
-# Submission order for the workers, longest first (bench/arms.py: offline's two fits and
-# evaluations ~95 s, tuning ~30, calibration ~26, dataset ~14, residual-zero ~10), so that the
-# last one to finish is a short one.
-_LONGEST_FIRST = ("offline-replay", "offline", "tuning", "calibration", "dataset", "residual-zero")
+# Submission order for the workers, longest first (the fifteenth session's main job, in workers
+# beside the candidate's evaluations, AVX2 host: tuning ~120 s at 4 generations, offline's two
+# fits and evaluations ~155, calibration ~85, dataset ~73, residual-zero ~32), so that the last
+# one to finish is a short one.
+_LONGEST_FIRST = ("tuning", "offline-replay", "offline", "calibration", "dataset", "residual-zero")
 
 
 @dataclass
