@@ -385,3 +385,19 @@ def test_an_offline_arm_claims_a_data_defect_only_on_the_approved_dataset():
     assert defect_class("offline", ["prior"]) == "data"
     assert defect_class("offline", ["demos", "interventions"]).startswith("none claimed")
     assert defect_class("calibration") == "calibration" and defect_class("dataset", ["demos"]) == "data"
+
+
+@pytest.mark.slow
+def test_the_watched_residual_zero_draws_the_baselines_takeovers(tmp_path):
+    from hil.budgets.arms.watched import takeovers_per_episode, watched_evaluation
+    from hil.records import read_topics
+
+    ctx = _ctx(tmp_path, episodes=4)
+    nominal = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="nominal"))
+    zero = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="residual", residual_base="nominal"))
+    n_base = watched_evaluation(ctx.cfg, nominal, "", "tight-offset", 12, tmp_path / "base")
+    n_zero = watched_evaluation(ctx.cfg, zero, "", "tight-offset", 12, tmp_path / "zero")
+    assert n_base == n_zero > 0  # the person took over, and identically for the same episodes
+    a = takeovers_per_episode(sorted((tmp_path / "base").glob("*.mcap")), read_topics)
+    b = takeovers_per_episode(sorted((tmp_path / "zero").glob("*.mcap")), read_topics)
+    assert a == b and a["takeovers_per_episode"] == n_base / 12

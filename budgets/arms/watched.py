@@ -4,8 +4,11 @@ the ΔI term the seed's hypothesis is about. The unassisted evaluation stays the
 success figure; this one runs beside it on the first evaluation seeds.
 
 `WatchingPerson` is an actor hook: before each step it shows the person what a person at
-the cell sees (the policy's state, the true fixture frame, the base action and α) and, while
-the person holds authority, sends the person's command in place of the policy's. The steps
+the cell sees (the policy's state, the true fixture frame, the base action) and, while the
+person holds authority, sends the person's command in place of the policy's. The person
+commands the cell directly (α shown as −1, whatever the arm's actor mode): a takeover at a
+real cell is not a residual label, and the same episodes must draw the same takeovers
+whichever route produced them (residual-zero's equal the baseline's). The steps
 it commanded are recorded as intervened, so the report counts takeovers from the MCAP files
 (`takeovers_per_episode`), and `hil report` regenerates them.
 """
@@ -23,7 +26,6 @@ from hil.config import HilConfig
 from hil.messages import ActorState
 from hil.operator.person import PersonSupervisor
 from hil.records import STEP_TOPIC
-from hil.residual import alpha_at
 from hil.seeds import seed_range
 from hil.stats import wilson_interval
 
@@ -40,14 +42,12 @@ class WatchingPerson(ActorHook):
         self.id, self.cell = actor_id, cell
         self.person = PersonSupervisor("person", cfg.operator.supervisor, cfg.cell.action, period, seed,
                                        clock=lambda: 0.0)
-        self.alpha = cfg.actor.residual_alpha if cfg.actor.mode == "residual" else ()
         self.holding, self.takeovers = False, 0
 
     def before(self, step: StepStart) -> StepStart:
-        alpha = alpha_at(self.alpha, step.base.phase_index) if self.alpha else -1.0
         seen = ActorState(self.id, step.episode, step.t, step.base.phase, "operator" if self.holding else "policy",
                           False, wrist_force_n(step.state), 0.0, step.state, self.cell.true_state(), {},
-                          tuple(float(v) for v in step.base.action), float(alpha))
+                          tuple(float(v) for v in step.base.action), -1.0)
         command = None
         for msg in self.person.on_state(seen):
             if msg.kind == "takeover":
