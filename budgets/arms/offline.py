@@ -1,4 +1,4 @@
-"""Offline refinement (seed §3): IQL and CQL on a block's fixed replay, no new interaction.
+"""Offline refinement (seed §3): IQL and CQL on fixed data (an arm's sources), no new interaction.
 
 The losses are TorchRL's (`IQLLoss`, `CQLLoss`, `SoftUpdate`), maintained beside torch 2.13
 and gymnasium 1.4 (d3rlpy pins gymnasium 1.0, so it cannot share the environment). The
@@ -6,7 +6,7 @@ actor is hil's own `PolicyNet` behind TorchRL's tanh-normal head, so the result 
 ordinary hil policy file the actors and the support audit read like any checkpoint.
 
 Data: (N, D) observations in the learner's space, (N, A) actions in [-1, 1], rewards
-(N,), terminal flags (N,); see `hil.budgets.arms.sources.block_replay`.
+(N,), terminal flags (N,); see `hil.budgets.arms.sources.load_sources`.
 """
 
 from __future__ import annotations
