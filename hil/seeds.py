@@ -37,12 +37,17 @@ class SeedRange:
     stride: int = 0  # per block seed; 0: shared by every block
     what: str = ""
 
+    @property
+    def keys(self) -> int:
+        """How many block (or classifier) seeds the range holds."""
+        return self.size // self.stride if self.stride else 1
+
     def seed(self, i: int, block_seed: int = 0) -> int:
         """The i-th seed of this range for a block; IndexError past the range's capacity."""
         per_block = self.stride or self.size
-        if not 0 <= i < per_block or not 0 <= block_seed <= MAX_BLOCK_SEED:
+        if not 0 <= i < per_block or not 0 <= block_seed < max(self.keys, MAX_BLOCK_SEED + 1):
             raise IndexError(f"seed {i} of block {block_seed} is outside the {self.name} range "
-                             f"({per_block} per block, block seeds 0–{MAX_BLOCK_SEED})")
+                             f"({per_block} per seed, seeds 0–{max(self.keys, MAX_BLOCK_SEED + 1) - 1})")
         return self.start + (block_seed * self.stride if self.stride else 0) + i
 
     @property
@@ -66,7 +71,8 @@ SEEDS: dict[str, SeedRange] = {r.name: r for r in (
     SeedRange("cell-check", "check", 120_000, 10_000, what="`hil cell check`'s success table"),
     SeedRange("training", "fit", 1_000_000, 1_000 * _BLOCKS, 1_000, "each actor's first training episode"),
     SeedRange("demos", "fit", 2_000_000, 10_000 * _BLOCKS, 10_000, "demo recording attempts"),
-    SeedRange("reward-frames", "fit", 20_000_000, 100_000 * _BLOCKS, 100_000,
+    # keyed by the collection's own seed (training frames and the challenge set's, 0–9 999)
+    SeedRange("reward-frames", "fit", 20_000_000, 100_000 * 10_000, 100_000,
               "the reward classifier's frame collection (slice × 10 000 + episode)"),
 )}
 

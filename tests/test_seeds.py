@@ -26,12 +26,12 @@ def test_the_ranges_are_pairwise_disjoint():
 def test_per_block_ranges_keep_blocks_apart_and_refuse_what_they_cannot_hold():
     for name in ("training", "demos", "reward-frames"):
         r = seed_range(name)
-        first, last = r.seed(0, 0), r.seed(r.stride - 1, MAX_BLOCK_SEED)
+        first, last = r.seed(0, 0), r.seed(r.stride - 1, r.keys - 1)
         assert first in r and last in r and r.seed(r.stride - 1, 0) < r.seed(0, 1)
         with pytest.raises(IndexError):
             r.seed(r.stride, 0)
         with pytest.raises(IndexError):
-            r.seed(0, MAX_BLOCK_SEED + 1)
+            r.seed(0, r.keys)
     from hil.config import BlockConfig, ConfigError
 
     with pytest.raises(ConfigError, match="block.seed"):

@@ -52,7 +52,10 @@ def test_shadow_puts_the_candidate_beside_the_sent_baseline_and_its_tests_pass(t
     steps, _ = read_episode(sorted((tmp_path / "shadow").glob("*.mcap"))[0])
     # the candidate proposes +x at full scale; the baseline's own action is what was sent
     assert all(s["proposal"][0] - s["base_action"][0] > 0.9 for s in steps)  # a + 1·δa with δa_x ≈ 1
-    assert all(abs(s["sent"][0] - s["base_action"][0]) < 0.2 for s in steps)  # what moved the arm: the skill
+    # what moved the arm: the skill, through Π_C (which may only shrink it, e.g. a rate clip at the first step)
+    for s in steps:
+        sent, base = s["sent"][0], s["base_action"][0]
+        assert abs(sent - base) < 0.2 or (s["projection_flags"] and abs(sent) <= abs(base) and sent * base >= 0), s
     c = shadow_stage(tmp_path, 0.10)
     assert c["steps"] == sum(len(read_episode(f)[0]) for f in (tmp_path / "shadow").glob("*.mcap"))
     assert c["stale_proposals"] == 0 and set(c["tests"]) == {"stale", "reorder", "handoff", "rollback"}
