@@ -1,1 +1,1 @@
-"""hil.actors — see DESIGN.md §2; filled in by the issue that builds it."""
+"""hil.actors: the actor loop, its hooks, evaluation, demos and Stage C shadow (README, Layout)."""

@@ -1,4 +1,4 @@
-"""Stage C, shadow (seed §7): the approved baseline acts while the candidate only proposes.
+"""Stage C, shadow: the approved baseline acts while the candidate only proposes.
 
 Each step's record holds the candidate's proposal, what Π_C would have made of it, and
 the baseline action actually sent, beside reward, evaluator, deadline and authority —

@@ -1,1 +1,1 @@
-"""hil.budgets — see DESIGN.md §2; filled in by the issue that builds it."""
+"""hil.budgets: the card, meters, keeper, ledger, verdict and report; the arms in budgets/arms/ (README)."""

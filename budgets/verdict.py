@@ -143,6 +143,12 @@ def _decide(card: ExperimentCard, ev: Evidence) -> tuple:
         return (*_no_rl(f"success gain {gain:+.2f} (95 % lower bound {lo:+.2f}) misses the pre-registered "
                         f"{th.min_success_gain:+.2f} with lower bound > {th.gain_lower_bound:+.2f}: keep the baseline"),
                 RL_ROW)
+    return _against_the_arms(card, ev, cheaper, gain, lo)
+
+
+def _against_the_arms(card: ExperimentCard, ev: Evidence, cheaper: list[dict], gain: float, lo: float) -> tuple:
+    """Once RL beats the baseline: every cheaper arm competent, RL beating the best of them, ΔV, the gates."""
+    th = card.thresholds
     broken = _incompetent(ev.arms)
     if broken:
         r = broken[0]

@@ -1,4 +1,4 @@
-"""Offline refinement (seed §3): IQL and CQL on fixed data (an arm's sources), no new interaction.
+"""Offline refinement: IQL and CQL on fixed data (an arm's sources), no new interaction.
 
 The losses are TorchRL's (`IQLLoss`, `CQLLoss`, `SoftUpdate`), maintained beside torch 2.13
 and gymnasium 1.4 (d3rlpy pins gymnasium 1.0, so it cannot share the environment). The

@@ -126,7 +126,7 @@ def attribution(card: ExperimentCard, run_dir: Path, scored: dict, base: dict | 
         row = _row(card, name, rec.get("route", name), base, scored.get(name), costs, rec, price, supervised)
         if row["status"] == "ok":
             row["competence"] = competence(card, rec, row.get("rate"), run_dir, score)
-        if row["route"].startswith("offline") and row["status"] == "ok":  # seed §3: no credit outside its data's support
+        if row["route"].startswith("offline") and row["status"] == "ok":  # no credit outside its data's support
             learned = rows_of(tuple(u["name"] for u in rec.get("sources", []))) if rows_of else None
             audit = support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
                                   th.support_max_outside, arm=name, replay=learned)
