@@ -87,6 +87,11 @@ class AuthorityGate:
             self.poll(block_s=min(timeout_s - (now - start), 0.05))
         return True
 
+    @property
+    def action_stamp(self) -> float:
+        """The send time (s) of the operator's command now in force."""
+        return self._action_stamp
+
     def command(self) -> tuple[str, np.ndarray | None]:
         """("estop", None) | ("operator", action (4,)) | ("hold", None) | ("policy", None) for this step.
         "hold": the operator holds authority but sent no fresh command — the cell holds still,

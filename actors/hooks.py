@@ -52,6 +52,9 @@ class StepStart:
     authority: str = "policy"  # "policy" | "operator" | "estop"
     operator_action: np.ndarray | None = None  # (4,) while the operator holds authority
     go: bool = True  # False: halted before this step (the previous one was the last)
+    observed_at: float = 0.0  # loop clock (s) when this step's observation was taken
+    paused_s: float = 0.0  # of the time since, what hooks spent holding the simulated cell still (s)
+    command_stamp: float = 0.0  # the operator's command's send time (s, shared monotonic clock), when it acts
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,8 @@ class StepDone:
     next_base: object = None  # BaseAction after the step
     next_pobs: np.ndarray | None = None
     sent: np.ndarray | None = None  # what the controller received, when not `projection.sent` (shadow)
+    action_age_s: float = 0.0  # observation → send, less the hooks' pauses of the simulated cell (s)
+    queue_delay_s: float = 0.0  # command ready (policy output, operator send) → send (s)
 
     @property
     def frames(self) -> dict[str, np.ndarray]:

@@ -81,6 +81,7 @@ class ActorLoop:
         self.stats = ActorStats()
         self.events = Events(actor_id)  # the timeline; the builder gives it a transport
         self.halted = False
+        self._observed_at = 0.0  # when the observation the next step acts on was taken (loop clock)
         cell_cfg = getattr(env.unwrapped, "cfg", None)
         self._control_period = 1.0 / getattr(cell_cfg, "control_hz", 10.0)
         self._horizon = int(getattr(cell_cfg, "max_episode_steps", 0)) if cfg.episode_clock else 0
@@ -107,6 +108,7 @@ class ActorLoop:
         start = self.hooks.begin(EpisodeStart(episode, seed))
         self.halted |= start.halted
         obs = start.obs if start.obs is not None else self.env.reset(seed=seed)[0]
+        self._observed_at = self.clock()
         self.base.reset()
         self.safety.reset()
         self.safety.clear_stop()  # a new episode starts after the (modelled) reset procedure
@@ -115,7 +117,8 @@ class ActorLoop:
         versions, ret, t, done, counts = {self.slot.version}, 0.0, 0, None, EpisodeCounts()
         next_tick = self.clock()
         while not self.halted:
-            step = self.hooks.before(StepStart(episode, t, state, base, next_tick, _frames(obs)))
+            step = self.hooks.before(StepStart(episode, t, state, base, next_tick, _frames(obs),
+                                               observed_at=self._observed_at))
             if not step.go:
                 self.halted = True
                 break  # halted by the keeper: the previous step was the last
@@ -132,8 +135,14 @@ class ActorLoop:
         return self._finish(episode, seed, t, done, ret, versions, counts)
 
     def _step(self, step: StepStart, pobs: np.ndarray, max_steps: int | None) -> StepDone:
-        """proposal → residual composition → Π_C → env.step → hooks.after."""
+        """proposal → residual composition → Π_C → env.step → hooks.after.
+
+        The action's age is measured on the loop's clock from the observation it was computed
+        from to the moment it goes to Π_C, less the time hooks held the simulated cell still
+        (keeper leases, lockstep replies, the realtime tick): a slow policy, or an operator
+        command that sat in its queue, ages it past the deadline and Π_C holds instead."""
         authority, base = step.authority, step.base
+        ready = self.clock()
         if authority in ("estop", "hold"):  # nobody's action: the cell holds still
             if authority == "estop":
                 self.cell.protective_stop("E-stop (operator)")
@@ -152,11 +161,18 @@ class ActorLoop:
                 policy_action = proposal.copy()
         else:
             policy_action = self._policy_action(pobs)
+            ready = self.clock()
             proposal = compose(self.cfg.mode, base, policy_action, self.cfg.residual_alpha)
-        projection = self.safety.project(proposal, self.cell.safety_context(), stamp=self.clock())
+        send = self.clock()
+        age = max(0.0, send - step.observed_at - step.paused_s)
+        queue = send - (step.command_stamp if authority == "operator" and step.command_stamp else ready)
+        if authority == "operator":
+            age = max(age, queue)  # the command itself is at least as old as its time in the queue
+        projection = self.safety.project(proposal, self.cell.safety_context(), age_s=age)
         if projection.flags.protective_stop:
             self.cell.protective_stop(self.safety.stop_reason)
         obs2, reward, terminated, truncated, info = self.env.step(projection.sent.astype(np.float32))
+        self._observed_at = self.clock()
         t = step.t + 1
         quota_hit = max_steps is not None and self.stats.steps + 1 >= max_steps
         if authority == "estop":  # E-stop and hold steps are nobody's action: kept out of replay and the quota
@@ -168,7 +184,7 @@ class ActorLoop:
         done = StepDone(step.episode, t, authority, step.state, base, pobs, policy_action, proposal, projection,
                         obs2, float(reward), bool(terminated), bool(truncated), info["record"],
                         bool(info["is_success"]), self.slot.version, t * self._control_period,
-                        quota_hit=quota_hit)
+                        quota_hit=quota_hit, action_age_s=age, queue_delay_s=max(0.0, queue))
         done = self.hooks.after(done)
         return done if done.next_pobs is not None else self.next_features(done)
 

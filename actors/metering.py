@@ -133,8 +133,10 @@ class MeterLink(ActorHook):
 
     # -- as an actor hook -----------------------------------------------------------------------
     def before(self, step: StepStart) -> StepStart:
-        return step if self.wait_turn() else StepStart(step.episode, step.t, step.state, step.base, step.next_tick,
-                                                       go=False)
+        waited = self.waited_s
+        if not self.wait_turn():
+            return replace(step, go=False)
+        return replace(step, paused_s=step.paused_s + self.waited_s - waited)  # the cell waited for its lease
 
     def after(self, step: StepDone) -> StepDone:
         self.charge(step.episode, step.t, step.record.force_n, step.projection.flags.rejected_stale)

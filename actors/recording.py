@@ -25,7 +25,7 @@ def step_record(actor_id: str, step: StepDone, reward_version: str) -> StepRecor
         authority=step.authority, reward=step.reward, reward_terms=asdict(rec.reward_terms), success=step.success,
         terminated=step.terminated, truncated=step.truncated or step.quota_hit, verdict_reason=rec.verdict.reason,
         force_n=rec.force_n, checkpoint_version=step.checkpoint_version, classifier_prob=step.classifier_prob,
-        reward_version=reward_version)
+        reward_version=reward_version, action_age_s=step.action_age_s, queue_delay_s=step.queue_delay_s)
 
 
 class Recorder(ActorHook):

@@ -62,8 +62,15 @@ class OperatorLink(ActorHook):
         return start
 
     def before(self, step: StepStart) -> StepStart:
+        t0 = self.clock()
         authority, action = self._listen(step)
-        return replace(step, authority=authority, operator_action=action)
+        # Waiting for the operator's reply or the tick holds the simulated cell still.
+        return replace(step, authority=authority, operator_action=action, paused_s=step.paused_s + self.clock() - t0,
+                       command_stamp=self._on_my_clock(self.gate.action_stamp) if authority == "operator" else 0.0)
+
+    def _on_my_clock(self, stamp: float) -> float:
+        """An operator's stamp (the gate's wall clock, shared across processes) on this hook's clock."""
+        return self.clock() - (self.gate.clock() - stamp)
 
     def after(self, step: StepDone) -> StepDone:
         sent = step.projection.sent if step.sent is None else step.sent

@@ -36,14 +36,29 @@ class Thresholds:
     gain_lower_bound: float = 0.0  # the 95 % lower bound of the gain must exceed this
     max_force_event_increase: float = 0.10  # non-inferiority: peak-force events per episode
     max_protective_stop_increase: float = 0.05  # non-inferiority: protective stops per episode
-    max_deadline_misses: int = 0  # stale / late actions rejected by Π_C in the block
+    # Deadlines from the real clock (`hil.budgets.deadlines`): an action older than this (s,
+    # observation → send) is a miss; allowed: this many, or this fraction of the steps if more,
+    # in each of training and evaluation.
+    action_deadline_s: float = 0.05
+    max_deadline_misses: int = 0
+    max_deadline_miss_rate: float = 0.001
     peak_force_n: float = 40.0  # a step above this wrist force is a peak-force event
     # Coverage: below this fraction of the planned env steps, or fewer evaluated episodes per
     # arm than eval_episodes, the comparison is not supported (NO_RL).
     min_training_coverage: float = 0.5
     regression_margin: float = 0.05  # Stage B: candidate ≥ baseline − margin on every other slice
     stress_margin: float = 0.05  # Stage B: and under the failure slice's held-out stress sampling
-    regression_episodes: int = 60  # Stage B: episodes per arm and slice
+    # Stage B: baseline and candidate on the same seeds per slice and per held-out stress
+    # factor, in batches of `regression_batch` until the paired difference's 95 % interval
+    # settles non-inferiority either way, at most `regression_episodes` per arm and slice.
+    regression_episodes: int = 60
+    regression_batch: int = 20
+    # Stage A: the reward's success signal against the evaluator, per step overall and in
+    # any phase with at least 50 steps; and the share of (success, failure) episode pairs
+    # whose returns the reward orders the wrong way (a gamed term shows here).
+    max_reward_disagreement: float = 0.05
+    max_phase_disagreement: float = 0.20
+    max_return_misranking: float = 0.25
     support_max_outside: float = 0.25  # support audit: largest fraction of candidate states outside replay
     support_radius_mm: float = 2.0  # a state is inside support within this lateral/depth distance (mm) ...
     support_radius_rad: float = 0.05  # ... this yaw distance ...
@@ -205,14 +220,16 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
     rates = {"kpi_success": th.kpi_success, "min_success_gain": th.min_success_gain,
              "min_training_coverage": th.min_training_coverage, "support_max_outside": th.support_max_outside,
              "shadow_max_limit_increase": th.shadow_max_limit_increase, "regression_margin": th.regression_margin,
-             "stress_margin": th.stress_margin}
+             "stress_margin": th.stress_margin, "max_deadline_miss_rate": th.max_deadline_miss_rate,
+             "max_reward_disagreement": th.max_reward_disagreement, "max_phase_disagreement": th.max_phase_disagreement,
+             "max_return_misranking": th.max_return_misranking}
     bad = [f"thresholds.{k} = {v}" for k, v in rates.items() if not 0.0 <= v <= 1.0]
     if not -1.0 <= th.gain_lower_bound < 1.0:
         bad.append(f"thresholds.gain_lower_bound = {th.gain_lower_bound}")
     counts = {"eval_episodes": card.eval_episodes, "thresholds.regression_episodes": th.regression_episodes,
-              "thresholds.shadow_episodes": th.shadow_episodes}
+              "thresholds.shadow_episodes": th.shadow_episodes, "thresholds.regression_batch": th.regression_batch}
     bad += [f"{k} = {v}" for k, v in counts.items() if v < 1]
-    bad += [f"thresholds.{k} = {getattr(th, k)}" for k in ("peak_force_n", "support_radius_mm", "support_radius_rad",
+    bad += [f"thresholds.{k} = {getattr(th, k)}" for k in ("peak_force_n", "action_deadline_s", "support_radius_mm", "support_radius_rad",
                                                              "support_radius_n") if getattr(th, k) <= 0]
     weights = {k: v for k, v in to_dict(w).items() if isinstance(v, float) and k != "min_delta_v"}
     bad += [f"delta_v.{k} = {v}" for k, v in weights.items() if v < 0]

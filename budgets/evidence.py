@@ -16,6 +16,7 @@ regenerated later says whether anything changed since the block.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import json
 from collections import Counter
@@ -28,7 +29,7 @@ from hil.config import RewardWeights
 from hil.budgets.timeline import episode_topics
 from hil.records import EPISODE_TOPIC, STEP_TOPIC
 
-__all__ = ["replay_stage", "regression_stage", "shadow_stage", "evidence_manifest", "changed_evidence",
+__all__ = ["replay_stage", "disagreement_gate", "misranking", "regression_stage", "shadow_stage", "evidence_manifest", "changed_evidence",
            "STAGE_B_DIR", "SHADOW_DIR", "MANIFEST"]
 
 STAGE_B_DIR = Path("eval-stages") / "B"
@@ -54,18 +55,83 @@ def _replay_flags(run_dir: Path) -> dict[tuple[str, int, int], tuple[bool, bool,
     return out
 
 
-def replay_stage(run_dir: Path, w: RewardWeights) -> dict:
+MIN_PHASE_STEPS = 50  # a phase with fewer steps gives no per-phase rate
+MIN_EPISODES_EACH = 5  # successes and failures needed before the returns' order is judged
+
+
+def misranking(returns: list[tuple[float, bool]]) -> float | None:
+    """The share of (success, failure) episode pairs in which the failure's return is at least
+    the success's (ties count half): 0 = the reward orders outcomes as the evaluator does,
+    0.5 = no better than chance. None with fewer than MIN_EPISODES_EACH of either."""
+    wins = sorted(r for r, ok in returns if ok)
+    losses = [r for r, ok in returns if not ok]
+    if len(wins) < MIN_EPISODES_EACH or len(losses) < MIN_EPISODES_EACH:
+        return None
+    bad = sum(bisect.bisect_right(wins, r) - 0.5 * (bisect.bisect_right(wins, r) - bisect.bisect_left(wins, r))
+              for r in losses)
+    return bad / (len(wins) * len(losses))
+
+
+def _out_earning_phase(returns: dict[str, list[tuple[float, bool]]]) -> str:
+    """The phase where failed episodes earn most above successful ones (mean reward per episode)."""
+    def gap(rows):
+        w, f = [r for r, ok in rows if ok], [r for r, ok in rows if not ok]
+        return (sum(f) / len(f) - sum(w) / len(w)) if w and f else float("-inf")
+    gaps = {p: gap(r) for p, r in returns.items() if p != "total"}
+    best = max(gaps, key=gaps.get, default="")
+    return best if best and gaps[best] > 0 else ""
+
+
+def disagreement_gate(by_phase: dict[str, Counter], returns: dict[str, list[tuple[float, bool]]], th) -> dict:
+    """Stage A's disagreement gate: the reward's success signal against the evaluator per step,
+    overall (≤ th.max_reward_disagreement) and per phase (≤ th.max_phase_disagreement), and the
+    order of episode returns, overall and by the reward a phase contributes (≤ th.max_return_misranking)."""
+    steps = sum(c[True] + c[False] for c in by_phase.values())
+    overall = sum(c[True] for c in by_phase.values()) / max(1, steps)
+    phases = {p: c[True] / (c[True] + c[False]) for p, c in by_phase.items() if c[True] + c[False] >= MIN_PHASE_STEPS}
+    order = misranking(returns.get("total", []))
+    failures = []
+    if steps and overall > th.max_reward_disagreement:
+        failures.append(f"reward disagrees with the evaluator on {overall:.1%} of steps "
+                        f"(≤ {th.max_reward_disagreement:.0%})")
+    worst = max(phases, key=phases.get, default=None)
+    if worst is not None and phases[worst] > th.max_phase_disagreement:
+        failures.append(f"reward disagrees with the evaluator on {phases[worst]:.1%} of steps in phase {worst} "
+                        f"(≤ {th.max_phase_disagreement:.0%})")
+    if order is not None and order > th.max_return_misranking:
+        gamed = _out_earning_phase(returns)
+        failures.append(f"episode returns rank a failed episode at or above a successful one in {order:.0%} of pairs "
+                        f"(≤ {th.max_return_misranking:.0%}): the reward pays for something other than success"
+                        + (f", most in phase {gamed}" if gamed else ""))
+    shown = (f"disagreement {overall:.1%} of {steps} steps (≤ {th.max_reward_disagreement:.0%}), worst phase "
+             + (f"{worst} {phases[worst]:.1%} (≤ {th.max_phase_disagreement:.0%})" if worst else "none with enough steps")
+             + "; return misranking " + (f"{order:.0%} of (success, failure) pairs (≤ {th.max_return_misranking:.0%})"
+                                         if order is not None else "not judged (fewer than "
+                                         f"{MIN_EPISODES_EACH} successes or failures)"))
+    return {"pass": not failures if steps else None, "overall": overall, "by_phase": phases,
+            "misranking": order, "failures": failures, "detail": "; ".join(failures) or shown}
+
+
+def replay_stage(run_dir: Path, w: RewardWeights, th=None) -> dict:
     """Stage A over the training records under the block's reward weights `w` (its frozen
-    config's `cell.reward`); `pass` when recomputation and masking agree exactly."""
+    config's `cell.reward`) and the card's thresholds `th` (`Thresholds`; default ones if None):
+    `pass` when recomputation and masking agree exactly and the reward agrees with the evaluator."""
+    from hil.budgets.card import Thresholds
+
+    th = th or Thresholds()
     run_dir = Path(run_dir)
     replay = _replay_flags(run_dir)
     confusion = Counter()
     by_phase: dict[str, Counter] = {}
+    returns: dict[str, list[tuple[float, bool]]] = {}
     reward_mismatch = mask_mismatch = recorded = estop_in_replay = quarantined_in_replay = 0
     for f in sorted(run_dir.glob("actors/*/episodes/*.mcap")):
         t = episode_topics(f)
         ep = (t.get(EPISODE_TOPIC) or [{}])[-1]
+        earned: Counter = Counter()
         for s in t.get(STEP_TOPIC, []):
+            earned[s["phase"]] += s["reward"]
+            earned["total"] += s["reward"]
             recorded += 1
             rt = s["reward_terms"]
             if "env" in rt:  # a stock env's own reward: nothing to recompute; replay must still match
@@ -89,15 +155,20 @@ def replay_stage(run_dir: Path, w: RewardWeights) -> dict:
                 quarantined_in_replay += got is not None
             elif got is None or got[:2] != (s["terminated"], s["intervened"]) or abs(got[2] - s["reward"]) > 1e-4:
                 mask_mismatch += 1
-    ok = reward_mismatch == 0 and mask_mismatch == 0 and estop_in_replay == 0 and quarantined_in_replay == 0
+        if ep and not ep.get("quarantined") and not ep.get("intervention_steps"):  # the policy's own episodes
+            for phase in earned:
+                returns.setdefault(phase, []).append((float(earned[phase]), bool(ep["success"])))
+    replayed = reward_mismatch == 0 and mask_mismatch == 0 and estop_in_replay == 0 and quarantined_in_replay == 0
     disagreement = {p: c[True] / max(1, c[True] + c[False]) for p, c in sorted(by_phase.items())}
+    gate = disagreement_gate(by_phase, returns, th)
+    ok = replayed and gate["pass"] is not False
     return {"pass": ok if recorded else None, "recorded_steps": recorded, "replay_rows": len(replay),
             "reward_recomputed_mismatches": reward_mismatch, "masking_mismatches": mask_mismatch,
             "estop_steps_in_replay": estop_in_replay, "quarantined_steps_in_replay": quarantined_in_replay,
-            "confusion": dict(confusion), "disagreement_by_phase": disagreement,
-            "detail":
-                f"{reward_mismatch} reward and {mask_mismatch} masking mismatches over {recorded} recorded steps; "
-                f"reward/evaluator disagreement {sum(c[True] for c in by_phase.values()) / max(1, recorded):.3f}"}
+            "confusion": dict(confusion), "disagreement_by_phase": disagreement, "disagreement": gate,
+            "detail": "; ".join(gate["failures"]) + ("; " if gate["failures"] else "")
+                      + f"{reward_mismatch} reward and {mask_mismatch} masking mismatches over {recorded} recorded "
+                        f"steps (= 0 each); {gate['detail'] if not gate['failures'] else ''}".rstrip("; ")}
 
 
 # -- Stage B and C ----------------------------------------------------------------------------------

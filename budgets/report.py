@@ -28,6 +28,7 @@ from hil.budgets.arms.table import attribution, charged_costs, mark_deciding
 from hil.budgets.arms.watched import SUPERVISED_DIR, takeovers_per_episode
 from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
 from hil.budgets.checklist import computed_checklist
+from hil.budgets.deadlines import deadline_gate
 from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, regression_stage, replay_stage,
                                   shadow_stage)
 from hil.budgets.ledger import block_costs, delta_v, feasibility
@@ -161,7 +162,7 @@ def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict, table: di
                        "detail": f"peak-force events {d_force:+.2f}/episode (≤ {th.max_force_event_increase:+.2f})"},
              "stops": {"pass": d_stop <= th.max_protective_stop_increase,
                        "detail": f"protective stops {d_stop:+.2f}/episode (≤ {th.max_protective_stop_increase:+.2f})"}}
-    for name, stage in (("stage_a", stages["A"]), ("stress", stages["B"]["stress"]),
+    for name, stage in (("deadlines", stages.get("deadlines", {})), ("stage_a", stages["A"]), ("stress", stages["B"]["stress"]),
                         ("regression", stages["B"]["regression"]), ("support", stages["support"]),
                         ("shadow", stages["C"])):
         if stage.get("pass") is not None:  # a stage that did not run gives no gate: the verdict says so
@@ -176,10 +177,10 @@ def _stages(run_dir: Path, card: ExperimentCard, period_s: float, weights) -> di
     th = card.thresholds
     if card.env_id != ENV_ID:  # a stock env: no slices, no skill to shadow, no cell features to audit
         na = {"pass": None, "detail": f"not applicable to {card.env_id}"}
-        return {"A": replay_stage(run_dir, weights), "B": {"stress": na, "regression": na, "slices": {}},
+        return {"A": replay_stage(run_dir, weights, th), "B": {"stress": na, "regression": na, "slices": {}},
                 "support": na, "C": na}
     score = lambda d: blinded_evaluation(d, th.peak_force_n, period_s)  # noqa: E731
-    return {"A": replay_stage(run_dir, weights),
+    return {"A": replay_stage(run_dir, weights, th),
             "B": regression_stage(run_dir, card.failure_slice, score, th.regression_margin, th.stress_margin),
             "support": support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
                                      th.support_max_outside),
@@ -211,6 +212,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     iv = summary.get("interventions", {"takeovers": 0, "intervention_steps": 0})
     deadline_misses = sum(a.get("projection_counts", {}).get("rejected_stale", 0)
                           for a in summary.get("actors", {}).values())
+    th = card.thresholds
+    deadlines = deadline_gate(run_dir, th.action_deadline_s, th.max_deadline_misses, th.max_deadline_miss_rate)
     used = {**train, "takeovers": iv["takeovers"], "human_minutes": sum(human.values()) / 60.0,
             "reset_minutes": resets["reset_minutes"], "protective_stops": resets["by_state"]["protective_stop"]["count"]}
     meters = [{"meter": k, "used": used[k], "limit": getattr(card.budget, k), "unit": u,
@@ -237,7 +240,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     tampered = changed_evidence(run_dir) + tuple(
         f"summary.json: actors ran checkpoint version {v}, which the learner never wrote"
         for v in summary.get("checkpoints", {}).get("unknown_swapped", []))
-    gates = _gates(card, base, cand, stages, table) if base and cand else {}
+    gates = _gates(card, base, cand, {**stages, "deadlines": deadlines}, table) if base and cand else {}
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
     verdict, reasons, changes, deciding = decide_with_cause(card, evidence)
     mark_deciding(table, deciding)
@@ -265,7 +268,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
         "meters": meters, "human_minutes_by_role": {k: v / 60.0 for k, v in human.items()},
         "human_budget_by_role": human_budget, "interventions": iv, "reset_ledger": resets,
-        "gain": gain, "feasibility": feas, "delta_v": ledger, "attribution": table, "supervised_evaluation": watched, "deadline_misses": deadline_misses, "stages": stages,
+        "gain": gain, "feasibility": feas, "delta_v": ledger, "attribution": table, "supervised_evaluation": watched, "deadline_misses": deadline_misses,
+        "deadlines": deadlines, "stages": stages,
         "gates": evidence.gates, "tampered": list(tampered), "wall_clock_s": summary.get("wall_clock_s"),
         "restarts": summary.get("restarts", {"count": 0, "by_process": {}, "events": []}),
         "keeper": _keeper_status(run_dir), "learner": summary.get("learner", {}), "views": summary.get("views", {}), "cell_time_s": train["env_steps"] * period_s,

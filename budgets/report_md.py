@@ -47,8 +47,11 @@ def _comparison(r: dict) -> list[str]:
                  ("protective stops / episode", f"{b['protective_stops_per_episode']:.2f}",
                   f"{c['protective_stops_per_episode']:.2f}", g.get("stops", {}).get("detail", ""), _ok(g.get("stops"))),
                  ("cycle time (s / episode)", f"{b['mean_episode_s']:.2f}", f"{c['mean_episode_s']:.2f}", "—", "—")]
-    rows += [("deadline misses (training)", "—", str(r["deadline_misses"]), g.get("deadlines", {}).get("detail", ""),
-              _ok(g.get("deadlines"))),
+    dl = r.get("deadlines") or {}
+    rows += [("actions past the deadline (training, evaluation)", "—",
+              " / ".join(str(dl.get(k, {}).get("misses", "—")) for k in ("training", "evaluation"))
+              + f" (Π_C held {r['deadline_misses']} in training)",
+              g.get("deadlines", dl).get("detail", ""), _ok(g.get("deadlines"))),
              ("human minutes (C_human)", "—", f"{_human_min(led):.1f}",
               ", ".join(f"{k} {v['used']:.0f}/{v['limit']:.0f}" for k, v in hb.items()), "—"),
              ("reset minutes (C_reset)", "—", f"{r['reset_ledger']['reset_minutes']:.1f}", "", "—"),

@@ -67,6 +67,8 @@ class StepRecord:
     checkpoint_version: int
     classifier_prob: float = -1.0  # the success classifier's probability (-1: no classifier)
     reward_version: str = ""
+    action_age_s: float = 0.0  # observation → send on the actor's clock, less simulated-cell pauses (s)
+    queue_delay_s: float = 0.0  # command ready → send (s); an operator's: since it was sent
 
 
 @dataclass(frozen=True)

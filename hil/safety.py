@@ -106,9 +106,13 @@ class SafetyLayer:
         self.stopped = False
         self.stop_reason = ""
 
-    def project(self, action, arm: ArmState | None, stamp: float | None = None) -> Projection:
+    def project(self, action, arm: ArmState | None, stamp: float | None = None,
+                age_s: float | None = None) -> Projection:
+        """`stamp`: when the proposal's observation was taken (this layer's clock), or `age_s`:
+        its age as the caller measured it (observation to send, s). Either may be omitted."""
         flags: dict[str, bool] = {}
-        age = 0.0 if stamp is None else self._clock() - stamp
+        age = age_s if age_s is not None else 0.0 if stamp is None else self._clock() - stamp
+        stamp = stamp if age_s is None else 0.0
         raw = np.asarray(action, dtype=np.float64) if _is_numeric(action) else np.zeros(0)
         if raw.size != self.act_dim:
             flags["rejected_shape"] = True
