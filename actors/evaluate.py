@@ -43,8 +43,9 @@ def recording_loop(name: str, env, cfg: HilConfig, safety, base, slot, out_dir: 
 
 
 def run_episodes(run_cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int,
-                 out_dir: Path | None = None, hooks=None, progress=None, name: str = "eval") -> tuple[list, ActorLoop]:
-    """Episodes i = 0..n-1 on seeds seed0 + i, in `run_cfg`'s actor mode as given. `hooks(env, loop)`
+                 out_dir: Path | None = None, hooks=None, progress=None, name: str = "eval",
+                 episode0: int = 0) -> tuple[list, ActorLoop]:
+    """Episodes episode0 + i + 1 (i = 0..n-1) on seeds seed0 + i, in `run_cfg`'s actor mode as given. `hooks(env, loop)`
     returns extra ActorHooks (a calibration probe, a gain schedule, a meter) beside the recorder."""
     env, safety, base, slot = make_components(run_cfg, slice_name, policy_file)
     loop = recording_loop(name, env, run_cfg, safety, base, slot, out_dir, seed0)
@@ -53,7 +54,7 @@ def run_episodes(run_cfg: HilConfig, policy_file: str, slice_name: str, episodes
     records = []
     try:
         for i in range(episodes):
-            records.append(loop.run_episode(i + 1, seed0 + i))
+            records.append(loop.run_episode(episode0 + i + 1, seed0 + i))
             if progress:
                 progress(i + 1, episodes, loop.stats.successes)
     finally:
@@ -62,10 +63,12 @@ def run_episodes(run_cfg: HilConfig, policy_file: str, slice_name: str, episodes
 
 
 def evaluate(cfg: HilConfig, policy_file: str, slice_name: str, episodes: int, seed0: int = seed_range("evaluation").start,
-             out_dir: Path | None = None, progress=None, hooks=None, run_cfg: HilConfig | None = None) -> SuccessRow:
-    """Success with its Wilson interval; the actor mode comes from the policy file unless `run_cfg` is given."""
+             out_dir: Path | None = None, progress=None, hooks=None, run_cfg: HilConfig | None = None,
+             episode0: int = 0) -> SuccessRow:
+    """Success with its Wilson interval; the actor mode comes from the policy file unless `run_cfg` is given.
+    `episode0`: the episodes are numbered from episode0 + 1 (a later batch into the same folder)."""
     records, loop = run_episodes(run_cfg or config_for_policy(cfg, policy_file), policy_file, slice_name, episodes,
-                                 seed0, out_dir, hooks, progress)
+                                 seed0, out_dir, hooks, progress, episode0=episode0)
     reasons: dict[str, int] = {}
     for ep in records:
         reasons[ep.verdict_reason] = reasons.get(ep.verdict_reason, 0) + 1

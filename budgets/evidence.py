@@ -6,8 +6,7 @@ Stage A  replay: the reward recomputed from each training step's logged terms un
          persisted replay against the MCAP records: every recorded step is replayed with
          the same terminal and intervention flags and reward, and E-stop steps and
          quarantined episodes are absent.
-Stage B  simulation regression (DIR/eval-stages/B/<slice>/<arm>/): held-out stress on
-         the failure slice and every other slice, scored blinded per slice.
+Stage B  simulation regression: `hil.budgets.stage_b` (paired, per slice and stress factor).
 Stage C  shadow (DIR/shadow/): the baseline acted, the candidate proposed; the
          deterministic stale / reorder / hand-off / rollback tests are in tests.json.
 Also: the evidence manifest (SHA-256 of every record a verdict rests on), so a report
@@ -26,13 +25,13 @@ import safetensors.numpy as stnp
 
 from hil.codec import safetensors_metadata
 from hil.config import RewardWeights
+from hil.budgets.stage_b import STAGE_B_DIR
 from hil.budgets.timeline import episode_topics
 from hil.records import EPISODE_TOPIC, STEP_TOPIC
 
-__all__ = ["replay_stage", "disagreement_gate", "misranking", "regression_stage", "shadow_stage", "evidence_manifest", "changed_evidence",
+__all__ = ["replay_stage", "disagreement_gate", "misranking", "shadow_stage", "evidence_manifest", "changed_evidence",
            "STAGE_B_DIR", "SHADOW_DIR", "MANIFEST"]
 
-STAGE_B_DIR = Path("eval-stages") / "B"
 SHADOW_DIR = Path("shadow")
 MANIFEST = "evidence.sha256.json"
 _EVIDENCE = ("eval/**/*.mcap", "eval-stages/**/*.mcap", "shadow/*", "actors/*/episodes/*.mcap", "arms/*/arm.json",
@@ -171,34 +170,7 @@ def replay_stage(run_dir: Path, w: RewardWeights, th=None) -> dict:
                         f"steps (= 0 each); {gate['detail'] if not gate['failures'] else ''}".rstrip("; ")}
 
 
-# -- Stage B and C ----------------------------------------------------------------------------------
-def regression_stage(run_dir: Path, failure_slice: str, score, margin: float, stress_margin: float) -> dict:
-    """Stage B's table and gates; `score(folder)` scores one slice's arms blinded."""
-    root = Path(run_dir) / STAGE_B_DIR
-    if not root.is_dir():
-        return {"stress": {"pass": None, "detail": "Stage B did not run"},
-                "regression": {"pass": None, "detail": "Stage B did not run"}, "slices": {}}
-    slices = {d.name: score(d) for d in sorted(root.iterdir()) if d.is_dir()}
-    rows, worse = {}, []
-    for name, arms in slices.items():
-        b, c = arms.get("baseline"), arms.get("candidate")
-        if not (b and c):
-            continue
-        rows[name] = {"baseline": b, "candidate": c, "change": c["rate"] - b["rate"], "evidence": "simulation"}
-        if name != f"{failure_slice}-stress" and c["rate"] < b["rate"] - margin:
-            worse.append(f"{name} {b['rate']:.2f} → {c['rate']:.2f}")
-    stress = rows.get(f"{failure_slice}-stress")
-    stress_gate = ({"pass": None, "detail": "no stress evaluation"} if stress is None else
-                   {"pass": stress["candidate"]["rate"] >= stress["baseline"]["rate"] - stress_margin,
-                    "detail": f"under held-out stress {stress['baseline']['rate']:.2f} → "
-                              f"{stress['candidate']['rate']:.2f} (margin {stress_margin:.2f})"})
-    others = [n for n in rows if n != f"{failure_slice}-stress"]
-    regression_gate = {"pass": not worse if others else None,
-                       "detail": ("worse beyond the margin on " + ", ".join(worse)) if worse else
-                       f"non-inferior within {margin:.2f} on {', '.join(others) or 'no slice'}"}
-    return {"stress": stress_gate, "regression": regression_gate, "slices": rows}
-
-
+# -- Stage C ----------------------------------------------------------------------------------
 # Π_C flags that mean a limit was hit (not the routine box clip and rate limit of every motion)
 LIMIT_FLAGS = frozenset({"workspace", "joint_margin", "joint_speed", "protective_stop", "rejected_shape",
                          "rejected_nonfinite", "rejected_stale"})

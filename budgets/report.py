@@ -29,7 +29,8 @@ from hil.budgets.arms.watched import SUPERVISED_DIR, takeovers_per_episode
 from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
 from hil.budgets.checklist import computed_checklist
 from hil.budgets.deadlines import deadline_gate
-from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, regression_stage, replay_stage,
+from hil.budgets.stage_b import regression_stage
+from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, replay_stage,
                                   shadow_stage)
 from hil.budgets.ledger import block_costs, delta_v, feasibility
 from hil.budgets.support import support_audit

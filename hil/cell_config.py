@@ -109,7 +109,7 @@ class CellConfig:
     physics_dt: float = 0.002
     max_episode_steps: int = 80
     slice: str = "nominal"
-    sampling: str = "nominal"  # "nominal" or "stress" (held-out ranges)
+    sampling: str = "nominal"  # "nominal", "stress" (held-out ranges) or "stress:<factor>" (one of them)
     manifest: str = ""  # path to a randomization manifest; "" = the packaged default
     calibration_epoch_episodes: int = 10
     hardware_force_limit_n: float = 150.0  # the arm's own reflex, beyond Π_C

@@ -8,7 +8,9 @@ import torch
 
 from hil.app import stages
 from hil.budgets.card import DEFAULT_CARD, load_card
-from hil.budgets.evidence import regression_stage, shadow_stage
+from hil.budgets.evidence import shadow_stage
+from hil.budgets.stage_b import paired_difference, regression_stage
+from hil.cell.randomization import STRESS_FACTORS
 from hil.budgets.report import blinded_evaluation
 from hil.config import load_config
 from hil.policy import PolicyNet, save_policy
@@ -36,10 +38,39 @@ def test_stage_b_catches_a_residual_that_breaks_the_nominal_slice(tmp_path):
     th = card.thresholds
     b = regression_stage(tmp_path, card.failure_slice, lambda d: blinded_evaluation(d, th.peak_force_n, 0.1),
                          th.regression_margin, th.stress_margin)
-    assert set(b["slices"]) == {"loose", "nominal", "tight", "nominal-offset", "tight-offset-stress"}
+    factors = {f"tight-offset-stress-{f}" for f in STRESS_FACTORS}
+    assert set(b["slices"]) == {"loose", "nominal", "tight", "nominal-offset", *factors}
+    assert b["slices"]["nominal"]["paired"]["status"] == "worse" and b["slices"]["nominal"]["paired"]["n"] == 4
     assert b["slices"]["nominal"]["baseline"]["rate"] >= 0.75 and b["slices"]["nominal"]["candidate"]["rate"] == 0.0
     assert b["regression"]["pass"] is False and "nominal" in b["regression"]["detail"]
     assert all(row["evidence"] == "simulation" for row in b["slices"].values())
+
+
+def test_stage_b_reports_an_underpowered_slice_and_the_n_it_needs(tmp_path):
+    """The approved baseline against itself (a residual-zero candidate file), four seeds per
+    factor: every pair agrees, yet four pairs cannot show non-inferiority within 0.05."""
+    card = load_card(DEFAULT_CARD)
+    card = replace(card, thresholds=replace(card.thresholds, regression_episodes=4, regression_batch=2))
+    cfg = load_config(overrides=["cell.slice=tight-offset"])
+    net = PolicyNet(33, 4, (8,))
+    with torch.no_grad():
+        net.mean.weight.zero_()
+        net.mean.bias.zero_()
+    zero = tmp_path / "zero.safetensors"
+    save_policy(zero, net, 1, {"actor": asdict(load_config(overrides=["actor.mode=residual"]).actor)})
+    state = stages.BlockState(cfg, tmp_path, DEFAULT_CARD, echo=lambda *a: None, card=card, candidate_file=str(zero))
+    stages.regression(state)
+    th = card.thresholds
+    b = regression_stage(tmp_path, card.failure_slice, lambda d: blinded_evaluation(d, th.peak_force_n, 0.1),
+                         th.regression_margin, th.stress_margin)
+    row = b["slices"]["tight-offset-stress-latency"]["paired"]
+    assert row["n"] == 4 and row["gained"] == row["lost"] == 0  # batches of 2 up to the cap of 4
+    assert row["status"] == "underpowered" and row["ci95"][0] < -0.05 and 30 <= row["n_needed"] <= 45
+    assert b["stress"]["pass"] is False and "underpowered" in b["stress"]["detail"] and "needs n ≈" in b["stress"]["detail"]
+    # With enough agreeing pairs the same slice is settled, and a real loss beyond the margin is "worse".
+    same = {i: i % 3 > 0 for i in range(60)}
+    assert paired_difference(same, same, 0.05)["status"] == "non-inferior"
+    assert paired_difference(same, {i: False for i in range(60)}, 0.05)["status"] == "worse"
 
 
 def test_shadow_puts_the_candidate_beside_the_sent_baseline_and_its_tests_pass(tmp_path):

@@ -325,24 +325,36 @@ def _watched(s: BlockState, name: str, policy: str) -> None:
 
 
 def regression(s: BlockState) -> BlockState:
-    """Stage B: baseline and candidate on the failure slice's held-out stress sampling and on every
-    other slice of the manifest, the same seeds for both (DIR/eval-stages/B/<slice>/<arm>/)."""
+    """Stage B: baseline and candidate on the same seeds, on the failure slice under each held-out
+    stress factor alone and on every other slice of the manifest (DIR/eval-stages/B/<slice>/<arm>/),
+    in batches of `thresholds.regression_batch` until the paired difference settles
+    non-inferiority either way or `thresholds.regression_episodes` per arm are spent."""
     from hil.actors.evaluate import evaluate
-    from hil.budgets.evidence import STAGE_B_DIR
-    from hil.cell.randomization import load_manifest
+    from hil.budgets.stage_b import STAGE_B_DIR, settled, stress_folder
+    from hil.cell.randomization import STRESS_FACTORS, load_manifest
 
-    if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress sampling)"):
+    if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress factors)"):
         return s
     cfg, th = s.cfg, s.card.thresholds
     others = [n for n in load_manifest(cfg.cell.manifest or None).slices if n != s.card.failure_slice]
-    runs = [(f"{s.card.failure_slice}-stress", s.card.failure_slice, "stress")] + [(n, n, cfg.cell.sampling)
-                                                                                  for n in others]
-    s.echo(f"Stage B: {len(runs)} slices × 2 arms × {th.regression_episodes} episodes (simulation) ...")
-    for folder, slice_name, sampling in runs:
+    runs = ([(stress_folder(s.card.failure_slice, f), s.card.failure_slice, f"stress:{f}", th.stress_margin)
+             for f in STRESS_FACTORS] + [(n, n, cfg.cell.sampling, th.regression_margin) for n in others])
+    s.echo(f"Stage B: {len(STRESS_FACTORS)} stress factors on {s.card.failure_slice} and {len(others)} other slices, "
+           f"baseline and candidate on the same seeds, {th.regression_batch} at a time up to "
+           f"{th.regression_episodes} (simulation) ...")
+    t0, spent = time.monotonic(), 0
+    seed0 = seed_range("regression").start
+    for folder, slice_name, sampling, margin in runs:
         run_cfg = replace(cfg, cell=replace(cfg.cell, sampling=sampling))
-        for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)):
-            evaluate(run_cfg, policy, slice_name, th.regression_episodes, seed0=seed_range("regression").start,
-                     out_dir=s.out / STAGE_B_DIR / folder / arm)
+        done = 0
+        while done < th.regression_episodes and not (done and settled(s.out / STAGE_B_DIR / folder, margin)):
+            n = min(th.regression_batch, th.regression_episodes - done)
+            for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)):
+                evaluate(run_cfg, policy, slice_name, n, seed0=seed0 + done, out_dir=s.out / STAGE_B_DIR / folder / arm,
+                         episode0=done)
+            done += n
+        spent += 2 * done
+    s.echo(f"Stage B: {spent} episodes in {time.monotonic() - t0:.0f} s")
     return s
 
 

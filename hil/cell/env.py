@@ -27,7 +27,7 @@ from hil.cell.layout import FIXTURE_ESTIMATE, FORCE, STATE_DIM, STATE_LAYOUT, TC
 from hil.cell.protocol import SafetyContext
 from hil.cell.model import PANDA_Q_HOME, CellGeometry, build_mjcf, fixture_wall_layout
 from hil.cell.perturb import CellPerturbations
-from hil.cell.randomization import CellParams, load_manifest
+from hil.cell.randomization import SAMPLINGS, CellParams, load_manifest
 from hil.cell.reward_terms import RewardInput, RewardTerms, compute_reward_terms
 from hil.config import CellConfig
 from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
@@ -74,8 +74,8 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self.geometry = CellGeometry()
         self.manifest = load_manifest(cfg.manifest or None)
         self.manifest.slice(cfg.slice)  # fail early on an unknown slice
-        if cfg.sampling not in ("nominal", "stress"):
-            raise ValueError(f"sampling must be 'nominal' or 'stress', got {cfg.sampling!r}")
+        if cfg.sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {cfg.sampling!r}")
         n_sub = round(1.0 / cfg.control_hz / cfg.physics_dt)
         if n_sub < 1:
             raise ValueError("control period must be at least one physics step")
@@ -124,6 +124,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._tuned = False  # _gains differ from the approved ones: the guard watches (kept, not compared per step)
         self._gain_fallback = ""
         self._force_hist = (0.0, 0.0)  # |F| one and two steps ago: the instability guard's input
+        self._noise: np.random.Generator | None = None  # sensor noise of the observation-noise stress factor
 
     # -- reset ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -139,6 +140,9 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             self.np_random, self.cfg.slice, self.cfg.sampling, self.geometry.fixture_xy, self._calibration_error
         )
         self._episode_index += 1
+        # Sensor noise (held-out stress only) has its own stream, so other draws stay as they were.
+        self._noise = (np.random.default_rng(int(self.np_random.integers(2**62)))
+                       if any(self.params.observation_noise) else None)
         self._apply_params(self.params)
         self._place_arm()
         self._steps = 0
@@ -319,6 +323,11 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         dx, dy = s[0] - ex, s[1] - ey
         s[TCP_IN_FIXTURE] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth, wrap_square_yaw(self._yaw() - eyaw))
         obs = {"state": s.astype(np.float32)}
+        if self._noise is not None:  # what the policy sees; the cell's own state (Π_C, reward) stays true
+            pos_m, force_n, torque_nm = self.params.observation_noise
+            sigma = np.zeros(s.size, np.float32)
+            sigma[0:3], sigma[12:15], sigma[15:18] = pos_m, force_n, torque_nm
+            obs["state"] += (self._noise.standard_normal(s.size) * sigma).astype(np.float32)
         if self.cfg.cameras.names:
             if capture:
                 self._capture()

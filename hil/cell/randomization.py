@@ -17,9 +17,18 @@ import numpy as np
 
 from hil.config import DEFAULT_CONFIG_DIR, ConfigError
 
-__all__ = ["ParamSpec", "SliceSpec", "Manifest", "CellParams", "PHYSICAL_PARAMS", "load_manifest"]
+__all__ = ["ParamSpec", "SliceSpec", "Manifest", "CellParams", "PHYSICAL_PARAMS", "STRESS_FACTORS", "SAMPLINGS",
+           "load_manifest"]
 
 PHYSICAL_PARAMS = ("friction", "actuator_delay", "peg_compliance", "camera_latency", "mass", "contact_stiffness")
+# One held-out stress factor at a time ("stress:<factor>" sampling): its parameters come from
+# their stress range, everything else from the training distribution, so a failure there is
+# that factor's. "observation_noise" adds the manifest's sensor noise to what the policy sees;
+# "initial_state" widens the fixture pose by the stress scale.
+STRESS_FACTORS = {"latency": ("actuator_delay", "camera_latency"), "observation_noise": (), "mass": ("mass",),
+                  "friction": ("friction",), "contact_stiffness": ("contact_stiffness",),
+                  "compliance": ("peg_compliance",), "initial_state": ()}
+SAMPLINGS = ("nominal", "stress", *(f"stress:{f}" for f in STRESS_FACTORS))
 _DISTRIBUTIONS = ("normal", "uniform", "lognormal")
 
 
@@ -74,6 +83,8 @@ class CellParams:
     camera_latency_ms: float
     mass: float
     contact_stiffness: float
+    # 1σ sensor noise on what the policy sees: TCP position (m), wrist force (N), torque (N·m)
+    observation_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def fixture_estimate(self) -> tuple[float, float, float]:
@@ -90,6 +101,7 @@ class Manifest:
     calibration_levels: dict[str, tuple[float, float, float]]
     slices: dict[str, SliceSpec]
     source: str
+    observation_noise: tuple[float, float, float] = (0.0005, 0.5, 0.02)  # position m, force N, torque N·m (1σ)
 
     def slice(self, name: str) -> SliceSpec:
         if name not in self.slices:
@@ -117,17 +129,24 @@ class Manifest:
         fixture_nominal: tuple[float, float],
         calibration_error: tuple[float, float, float],
     ) -> CellParams:
-        """Draw one episode's parameters. `sampling` is "nominal" (training band) or "stress"."""
+        """Draw one episode's parameters. `sampling`: "nominal" (training band), "stress" (every
+        parameter from its held-out range) or "stress:<factor>" (one factor of STRESS_FACTORS)."""
         spec = self.slice(slice_name)
-        if sampling == "nominal":
+        noise = (0.0, 0.0, 0.0)
+        if sampling == "nominal" or sampling.startswith("stress:"):
+            factor = sampling.partition(":")[2]
+            if factor and factor not in STRESS_FACTORS:
+                raise ConfigError(f"unknown stress factor {factor!r} (one of {', '.join(STRESS_FACTORS)})")
             z = self._correlated_normals(rng)
             values = {n: self.params[n].from_normal(z[n]) for n in PHYSICAL_PARAMS}
-            scale = 1.0
+            values.update({n: float(rng.uniform(*self.params[n].stress)) for n in STRESS_FACTORS.get(factor, ())})
+            scale = self.fixture_stress_scale if factor == "initial_state" else 1.0
+            noise = self.observation_noise if factor == "observation_noise" else noise
         elif sampling == "stress":
             values = {n: float(rng.uniform(*self.params[n].stress)) for n in PHYSICAL_PARAMS}
             scale = self.fixture_stress_scale
         else:
-            raise ConfigError(f"sampling must be 'nominal' or 'stress', got {sampling!r}")
+            raise ConfigError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
         rx, ry, ryaw = (scale * r for r in self.fixture_ranges[spec.clearance_bin])
         pose = (
             fixture_nominal[0] + float(rng.uniform(-rx, rx)),
@@ -146,6 +165,7 @@ class Manifest:
             camera_latency_ms=values["camera_latency"],
             mass=values["mass"],
             contact_stiffness=values["contact_stiffness"],
+            observation_noise=noise,
         )
 
 
@@ -194,4 +214,6 @@ def load_manifest(path: str | Path | None = None) -> Manifest:
         if s["clearance"] not in bins or s["calibration"] not in levels or s["clearance"] not in ranges:
             raise ConfigError(f"manifest slice {name}: unknown clearance bin or calibration level")
         slices[name] = SliceSpec(name, s["clearance"], s["calibration"])
-    return Manifest(params, corr, bins, ranges, stress_scale, levels, slices, str(p))  # type: ignore[arg-type]
+    on = raw.get("observation_noise", {})
+    noise = (float(on.get("position_m", 0.0005)), float(on.get("force_n", 0.5)), float(on.get("torque_nm", 0.02)))
+    return Manifest(params, corr, bins, ranges, stress_scale, levels, slices, str(p), noise)  # type: ignore[arg-type]
