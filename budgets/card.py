@@ -21,9 +21,10 @@ from pathlib import Path
 
 from hil import ENV_ID
 from hil.budgets.arms.plan import ArmsPlan, validate_arms
+from hil.budgets.owners import OWNER_ROLES, OwnerSignature, check_signature, owner_key, sign_digest
 from hil.config import ConfigError, from_dict, read_toml, to_dict
 
-__all__ = ["Thresholds", "DeltaVWeights", "Budget", "HumanBudget", "Owners", "TrialEnvelope", "METER_UNITS",
+__all__ = ["CardChange", "signature_problems", "sign_card_file", "CARD_PURPOSE", "Thresholds", "DeltaVWeights", "Budget", "HumanBudget", "Owners", "TrialEnvelope", "METER_UNITS",
            "HUMAN_ROLE_OF", "minutes_by_budget_role", "ExperimentCard", "load_card", "validate_card", "card_hash", "DEFAULT_CARD"]
 
 DEFAULT_CARD = Path(__file__).parent / "cards" / "default.toml"
@@ -154,12 +155,31 @@ class TrialEnvelope:
     abort_protective_stops: int = 3
     abort_peak_force_events: int = 10
     rollback_checkpoint: str = ""  # "" = the approved baseline
+    # Incident logging on the trial: who logs, where, and what counts as an incident.
+    incident_logger: str = ""
+    incident_log: str = ""
+    incidents: tuple[str, ...] = ("protective stop", "peak-force event", "E-stop", "manual reset",
+                                  "any contact outside the envelope", "a deadline miss")
+    reviewer: str = "safety"  # the owner role whose `hil trial review` signature the trial card needs
 
 
 # Every meter of a Budget with its unit, in report order (the keeper meters exactly these).
 METER_UNITS = {"env_steps": "steps", "episodes": "episodes", "takeovers": "takeovers", "human_minutes": "min",
                "reset_minutes": "min (cell time)", "contact_cycles": "cycles", "force_impulse_ns": "N·s",
                "peak_force_events": "events", "protective_stops": "stops"}
+
+
+@dataclass(frozen=True)
+class CardChange:
+    """One earlier edit of the card, as its owners recorded it: what changed, and whether it was
+    made after a block's results under the earlier version had been seen."""
+
+    version: int = 0  # the version the change produced
+    change: str = ""
+    after_results: bool = False
+
+
+CARD_PURPOSE = "experiment-card"  # what a card signature signs (bound into the signed message)
 
 
 @dataclass(frozen=True)
@@ -183,6 +203,10 @@ class ExperimentCard:
     delta_v: DeltaVWeights = field(default_factory=DeltaVWeights)
     budget: Budget = field(default_factory=Budget)
     arms: ArmsPlan = field(default_factory=ArmsPlan)  # the cheaper routes run beside the RL candidate
+    history: tuple[CardChange, ...] = ()  # earlier edits: shown in every report
+    # Every owner's signature over `card_hash` (which leaves this list out). Written by
+    # `hil card sign`, always last in the file; a block starts only when all are valid.
+    signatures: tuple[OwnerSignature, ...] = ()
 
 
 def load_card(path: str | Path, manifest=None) -> ExperimentCard:
@@ -200,11 +224,13 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
         raise ConfigError(f"{where}: {why}")
 
     w, th = card.delta_v, card.thresholds
-    if len([s for s in w.signed_by if s.strip()]) < 3:
-        refuse("the ΔV weights need the task, safety and learning owners' signatures (delta_v.signed_by)")
     missing = [k for k, v in to_dict(card.owners).items() if not str(v).strip()]
     if missing:
         refuse(f"missing owner(s): {', '.join('owners.' + m for m in missing)}")
+    if card.trial.reviewer not in OWNER_ROLES:
+        refuse(f"trial.reviewer must be an owner role ({', '.join(OWNER_ROLES)}), got {card.trial.reviewer!r}")
+    if not (card.trial.incident_logger.strip() and card.trial.incident_log.strip() and card.trial.incidents):
+        refuse("the trial envelope needs incident logging: trial.incident_logger, trial.incident_log, trial.incidents")
     manifest = manifest or load_manifest(None)
     if card.env_id != ENV_ID:
         if card.env_success not in ("is_success", "return"):
@@ -241,5 +267,43 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
 
 
 def card_hash(card: ExperimentCard) -> str:
-    blob = json.dumps(to_dict(card), sort_keys=True, separators=(",", ":")).encode()
+    """SHA-256 of the card's content: everything but its signatures."""
+    content = {k: v for k, v in to_dict(card).items() if k != "signatures"}
+    blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()
+
+
+def signature_problems(card: ExperimentCard) -> list[str]:
+    """One line per owner role without a valid signature over this card's content; [] when
+    every owner the card names has signed this version with a key trusted for their role."""
+    digest, out = card_hash(card), []
+    for role in OWNER_ROLES:
+        name = getattr(card.owners, role)
+        mine = [s for s in card.signatures if s.role == role]
+        why = [check_signature(CARD_PURPOSE, digest, s, role, name) for s in mine]
+        if not mine:
+            out.append(f"owners.{role} ({name}) has not signed")
+        elif all(why):
+            out.append(f"owners.{role} ({name}): {why[-1]}")
+    return out
+
+
+def sign_card_file(path: Path, role: str, key_file: Path | None = None, demo: bool = False) -> OwnerSignature:
+    """Sign the card at `path` as its `role` owner and rewrite its signatures (the file's last
+    section): that role's earlier signature is replaced, the others kept."""
+    path = Path(path)
+    card = load_card(path)
+    if role not in OWNER_ROLES:
+        raise ConfigError(f"unknown owner role {role!r} (one of {', '.join(OWNER_ROLES)})")
+    sig = sign_digest(CARD_PURPOSE, card_hash(card), role, getattr(card.owners, role), owner_key(role, key_file, demo))
+    kept = [s for s in card.signatures if s.role != role] + [sig]
+    text = path.read_text()
+    cut = text.find(_SIGNATURES_MARK)
+    cut = cut if cut >= 0 else text.find("[[signatures]]")
+    body = (text if cut < 0 else text[:cut]).rstrip("\n") + "\n\n"
+    blocks = ["[[signatures]]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in to_dict(s).items()) for s in kept]
+    path.write_text(body + _SIGNATURES_MARK + "\n".join(blocks))
+    return sig
+
+
+_SIGNATURES_MARK = "# -- owners' signatures (hil card sign): over the card's content hash; keep this section last --\n"

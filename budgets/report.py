@@ -26,8 +26,10 @@ from hil import ENV_ID
 from hil.budgets.arms.sources import load_sources, source_costs
 from hil.budgets.arms.table import attribution, charged_costs, mark_deciding
 from hil.budgets.arms.watched import SUPERVISED_DIR, takeovers_per_episode
-from hil.budgets.card import METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role
-from hil.budgets.checklist import computed_checklist
+from hil.budgets.card import (CARD_PURPOSE, METER_UNITS, ExperimentCard, card_hash, minutes_by_budget_role,
+                               signature_problems)
+from hil.budgets.owners import check_signature, describe, earlier_versions
+from hil.budgets.checklist import computed_checklist, safety_evidence
 from hil.budgets.deadlines import deadline_gate
 from hil.budgets.stage_b import regression_stage
 from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest, replay_stage,
@@ -35,7 +37,7 @@ from hil.budgets.evidence import (MANIFEST, changed_evidence, evidence_manifest,
 from hil.budgets.ledger import block_costs, delta_v, feasibility
 from hil.budgets.support import support_audit
 from hil.budgets.timeline import episode_topics, forget_topics, training_timeline
-from hil.budgets.trial import rollback_of, write_trial_card
+from hil.budgets.trial import rollback_of, trial_review_status, write_trial_card
 from hil.budgets.verdict import Evidence, decide_with_cause
 from hil.config import config_hash, load_config
 from hil.records import EPISODE_TOPIC, STEP_TOPIC
@@ -188,6 +190,18 @@ def _stages(run_dir: Path, card: ExperimentCard, period_s: float, weights) -> di
             "C": shadow_stage(run_dir, th.shadow_max_limit_increase)}
 
 
+def card_provenance(card: ExperimentCard) -> dict:
+    """Who signed this version and when, what changed in earlier versions (and whether after
+    results), and the earlier versions of the same card that already had blocks here."""
+    return {"signatures": [{"signer": describe(g), "valid": not check_signature(CARD_PURPOSE, card_hash(card), g, g.role,
+                                                                                getattr(card.owners, g.role, ""))}
+                           for g in card.signatures],
+            "unsigned": signature_problems(card),
+            "history": [{"version": h.version, "change": h.change, "after_results": h.after_results}
+                        for h in card.history],
+            "earlier_versions": earlier_versions(card.id, card_hash(card))}
+
+
 def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,
                  period_s: float = 0.1, frozen_card_hash: str = "") -> dict:
     """The report's dict, from the run's records (parsed once, dropped when it is built)."""
@@ -261,7 +275,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     report = {
         "card": {"id": card.id, "version": card.version, "hash": card_hash(card), "frozen_hash": frozen_card_hash,
                  "hypothesis": card.hypothesis, "failure_slice": card.failure_slice,
-                 "owners": {k: getattr(card.owners, k) for k in ("task", "safety", "learning", "reset", "stop")}},
+                 "owners": {k: getattr(card.owners, k) for k in ("task", "safety", "learning", "reset", "stop")},
+                 **card_provenance(card)},
         "verdict": verdict, "reasons": reasons, "revise": changes,
         "reward_version": summary.get("reward", {}).get("version", ""), "halt_reason": halt_reason,
         "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
@@ -275,10 +290,11 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "restarts": summary.get("restarts", {"count": 0, "by_process": {}, "events": []}),
         "keeper": _keeper_status(run_dir), "learner": summary.get("learner", {}), "views": summary.get("views", {}), "cell_time_s": train["env_steps"] * period_s,
         "versions": versions(), "config_hash": config_hash(cfg) if cfg is not None else "",
-        "rollback": rollback_of(card, config_hash(cfg) if cfg is not None else ""),
+        "rollback": rollback_of(run_dir),
         "evidence": "simulation",
     }
-    report["checklist"] = computed_checklist(report)
+    report["safety_outside_policy"] = safety_evidence(run_dir, cfg.transport.block if cfg is not None else "")
+    report["checklist"] = computed_checklist(report, run_dir)
     return report
 
 
@@ -306,6 +322,7 @@ def write_report(run_dir: Path, report: dict) -> Path:
         report["trial_card"] = str(write_trial_card(run_dir, card, (cfg.cell.safety.workspace_lo,
                                                                     cfg.cell.safety.workspace_hi),
                                                     report["candidate_checkpoint"], report["rollback"], sha))
+        report["trial_card_review"] = trial_review_status(Path(report["trial_card"]))
     (out / "report.json").write_text(json.dumps(report, indent=2))
     pngs = write_plots(run_dir, card, report)
     (out / "report.md").write_text(report_markdown(report, [p.name for p in pngs]))

@@ -230,6 +230,26 @@ def _machinery(r: dict) -> str:
     return "; ".join(parts)
 
 
+def _provenance(r: dict) -> list[str]:
+    card = r["card"]
+    out = [f"Card {card['id']} v{card['version']}, content sha256 {card['hash'][:16]}… signed by:"]
+    out += [f"- {g['signer']}" + ("" if g["valid"] else " — **does not verify for this version**")
+            for g in card.get("signatures", [])] or ["- **nobody**"]
+    out += [f"- **unsigned**: {u}" for u in card.get("unsigned", [])]
+    if card.get("history"):
+        out += ["", "Earlier changes, as the card records them:"]
+        out += [f"- v{h['version']}: {h['change']}" + (" — **made after results under the version before were seen**"
+                                                      if h["after_results"] else "") for h in card["history"]]
+    earlier = card.get("earlier_versions", [])
+    out += ["", "Earlier versions of this card with blocks on this machine (card registry): "
+            + ("none" if not earlier else "")]
+    out += [f"- v{v['version']} ({v['sha256'][:12]}): " + ", ".join(f"{Path(b['block_dir']).name} {b['verdict']}"
+                                                                    for b in v["blocks"]) for v in earlier]
+    if r.get("trial_card"):
+        out += ["", f"Trial card {r['trial_card']}: {r.get('trial_card_review', 'awaiting review')}."]
+    return out
+
+
 def report_markdown(r: dict, plots: list[str]) -> str:
     card = r["card"]
     machinery = _machinery(r)
@@ -245,6 +265,7 @@ def report_markdown(r: dict, plots: list[str]) -> str:
               "## Baseline against candidate", ""] + _comparison(r)
     lines += ["", "## Attribution: every route on the same seeds", ""] + _attribution(r)
     lines += ["", "## Stages", ""] + _stages(r) + ["", "## ΔV ledger", ""] + _ledger(r)
+    lines += ["", "## The card: signatures and history", ""] + _provenance(r)
     lines += ["", "## Promotion checklist", ""] + [f"- [{'x' if c['status'] == 'pass' else ' '}] {c['item']} "
                                                    f"({c['status']}) — {c['this_block']}" for c in r["checklist"]]
     s = r["success"][card["failure_slice"]]

@@ -17,6 +17,8 @@ from hil.keys import Keys
 from hil.messages import Halt
 from hil.transport import ZenohTransport
 
+from conftest import demo_signed
+
 SMALL = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
          "learner.checkpoint_every_updates=80", "learner.utd=1", "learner.batch_size=64",
          "learner.hidden=[64, 64]", "block.eval_episodes=3", "block.actors=2"]
@@ -45,6 +47,7 @@ def test_block_run_two_actors_and_learner(tmp_path):
                     .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 2000", "steps = 30")
                     .replace("min_transitions = 1000", "min_transitions = 100")
                     .replace("min_transitions = 500", "min_transitions = 100").replace("batch_size = 256", "batch_size = 32"))
+    demo_signed(card)
     # a few demos: the offline and dataset arms learn from demos and corrections (no operator here)
     sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4"] for x in ("--set", s)]
     r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import demo_signed
 from hil.budgets.card import DEFAULT_CARD, load_card
 
 REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "interventions", "reset_ledger",
@@ -27,7 +28,7 @@ def _write_card(path: Path, **changes) -> Path:
     for key, value in changes.items():
         text = "\n".join(f"{key} = {value}" if line.startswith(f"{key} =") else line for line in text.splitlines())
     path.write_text(text + "\n")
-    return path
+    return demo_signed(path)
 
 
 @pytest.mark.slow
@@ -149,6 +150,7 @@ def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
         while not (tmp_path / "run" / "actors").exists():
             time.sleep(0.1)
         card.write_text(card.read_text().replace("min_success_gain = 0.10", "min_success_gain = 0.01"))
+        demo_signed(card)
 
     editor = threading.Thread(target=edit_when_running, daemon=True)
     editor.start()

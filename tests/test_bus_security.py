@@ -104,6 +104,7 @@ def test_a_peer_outside_the_block_cannot_steer_it(tmp_path: Path):
                     .replace("regression_episodes = 60", "regression_episodes = 1")
                     .replace("shadow_episodes = 20", "shadow_episodes = 1").replace(
                         'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+    demo_signed(card)
     sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
             "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=2500", "operator.mode=scripted"]
     block = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card", str(card),
@@ -161,6 +162,8 @@ def test_an_episode_file_survives_sigkill_up_to_its_last_second(tmp_path):
     script = f"""
 import sys, time
 from hil.records import EpisodeWriter, StepRecord
+
+from conftest import demo_signed
 w = EpisodeWriter(__import__("pathlib").Path({str(tmp_path / "ep-000001.mcap")!r}), flush_every_s=0.5)
 for i in range(100000):
     w.write_step(StepRecord("a0", 1, i, i * 0.1, [0.0] * 25, [0.0] * 25, [], [], [], [], [], [], [], "insert", False,

@@ -83,3 +83,156 @@ def test_stage_a_catches_a_policy_that_games_one_reward_term(tmp_path):
     assert ok["pass"] is True and ok["misranking"] < 0.25
     assert bad["pass"] is False and bad["misranking"] > 0.4
     assert "rank a failed episode at or above a successful one" in bad["detail"] and "most in phase" in bad["detail"]
+
+
+def _passing_report(tmp_path: Path) -> dict:
+    """The parts of a block's report the checklist reads, as a block that passes every item writes them."""
+    from hil.budgets.checklist import safety_evidence
+    from hil.budgets.trial import freeze_rollback, rollback_of
+    from hil.budgets.card import DEFAULT_CARD, load_card
+
+    card = load_card(DEFAULT_CARD)
+    cfg = load_config(None)
+    freeze_rollback(tmp_path, card, cfg)
+    (tmp_path / "keys").mkdir()
+    (tmp_path / "keys" / "issued.json").write_text('{"learner": ["learner"], "actor a0": ["actor:a0"], '
+                                                   '"operator a0": ["operator:a0"]}')
+    arm = {"rate": 0.6, "peak_force_events_per_episode": 0.1}
+    owners = {"task": "t", "safety": "s", "learning": "l", "reset": "r", "stop": "s"}
+    return {"card": {"id": "c", "version": 1, "hash": "ab" * 32, "frozen_hash": "ab" * 32, "owners": owners,
+                     "failure_slice": "tight-offset"},
+            "success": {"tight-offset": {"baseline": arm, "candidate": {**arm, "rate": 0.9}}},
+            "stages": {"A": {"pass": True, "detail": "ok"}, "support": {"pass": True, "detail": "ok"},
+                       "B": {"stress": {"pass": True}, "regression": {"pass": True},
+                             "slices": {"nominal": {"evidence": "simulation"}}},
+                       "C": {"pass": True, "detail": "ok", "tests": {k: {"pass": True} for k in
+                                                                    ("stale", "reorder", "handoff")}}},
+            "reset_ledger": {"resets": 10, "reset_minutes": 1.0, "manual_contacts": 0, "initial_state_shifts": 0},
+            "human_budget_by_role": {"supervision": {"used": 1.0, "limit": 60.0}},
+            "attribution": {"rows": [{"arm": "residual-zero", "route": "residual-zero", "status": "ok",
+                                      "details": {"identical_to_baseline": True}}]},
+            "rollback": rollback_of(tmp_path), "interventions": {"takeovers": 3},
+            "deadlines": {"training": {"steps": 100, "age_p99_ms": 0.4}},
+            "meters": [{"meter": "force_impulse_ns"}], "evidence": "simulation",
+            "safety_outside_policy": safety_evidence(tmp_path, "b1")}
+
+
+def test_every_checklist_item_can_fail(tmp_path):
+    """Each of the ten items passes on a good block and fails on one piece of contrary evidence."""
+    import copy
+
+    from hil.budgets.checklist import computed_checklist
+
+    good = _passing_report(tmp_path)
+    assert [c["status"] for c in computed_checklist(good, tmp_path)] == ["pass"] * 10
+
+    def breaks(item: int, edit) -> None:
+        r = copy.deepcopy(good)
+        edit(r)
+        status = [c["status"] for c in computed_checklist(r, tmp_path)]
+        assert status[item - 1] == "fail", (item, status)
+        assert status.count("fail") == 1, (item, status)
+
+    breaks(1, lambda r: r["card"].update(frozen_hash="cd" * 32))  # the card changed after its freeze
+    def swap_rollback(r):  # the frozen rollback file no longer matches its hash
+        from hil.budgets.trial import rollback_of
+
+        (tmp_path / r["rollback"]["checkpoint"]).write_text("{}")
+        r["rollback"] = rollback_of(tmp_path)
+
+    breaks(2, swap_rollback)
+    good = _passing_report(tmp_path / "again")  # item 2's edit changed the frozen file: a fresh block
+    breaks(3, lambda r: r["stages"]["A"].update({"pass": False}))
+    breaks(4, lambda r: r["card"]["owners"].update(reset=""))  # nobody owns the resets
+    breaks(5, lambda r: r["human_budget_by_role"]["supervision"].update(limit=0.0))
+    breaks(6, lambda r: r["stages"]["support"].update({"pass": False}))
+    breaks(7, lambda r: r["stages"]["B"]["slices"]["nominal"].update(evidence="real"))
+    breaks(8, lambda r: r["stages"]["C"].update({"pass": False}))
+    breaks(9, lambda r: r["card"]["owners"].update(safety="l", stop="l"))
+    breaks(9, lambda r: r["safety_outside_policy"]["issued"].update({"learner": ["learner", "safety:a0"]}))
+    breaks(10, lambda r: r.update(deadlines={"training": {"steps": 0}}))
+    # A real figure with its hardware record is allowed.
+    (tmp_path / "again" / "hardware").mkdir()
+    (tmp_path / "again" / "hardware" / "cell-7.json").write_text("{}")
+    r = copy.deepcopy(good)
+    r["stages"]["B"]["slices"]["nominal"]["evidence"] = "real"
+    assert computed_checklist(r, tmp_path / "again")[6]["status"] == "pass"
+
+
+def _hil(*args: str, env: dict | None = None):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "hil.app.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, timeout=120)
+
+
+def test_an_unsigned_or_re_edited_card_is_refused_and_the_registry_shows_earlier_versions(tmp_path):
+    from conftest import demo_signed
+    from hil.app import stages
+    from hil.app.processes import BlockError
+    from hil.budgets.card import DEFAULT_CARD, card_hash, load_card
+    from hil.budgets.report import card_provenance
+    import pytest
+
+    cfg = load_config(None)
+    v1 = tmp_path / "v1.toml"
+    v1.write_text(DEFAULT_CARD.read_text().replace("version = 7", "version = 70").replace("id = \"tight-offset-residual\"",
+                                                                                          "id = \"registry-test\""))
+    with pytest.raises(BlockError, match="signs an earlier version"):  # edited: the old signatures no longer hold
+        stages.freeze_card(stages.BlockState(cfg, tmp_path / "r0", v1, echo=lambda *a: None))
+    bare = tmp_path / "bare.toml"
+    bare.write_text(v1.read_text().split("# -- owners' signatures")[0])
+    with pytest.raises(BlockError, match="owners.task .* has not signed"):
+        stages.freeze_card(stages.BlockState(cfg, tmp_path / "r0", bare, echo=lambda *a: None))
+    demo_signed(v1)
+    first = stages.freeze_card(stages.BlockState(cfg, tmp_path / "r1", v1, echo=lambda *a: None))
+    from hil.budgets.owners import registry_append
+
+    registry_append({"event": "verdict", "card_id": "registry-test", "version": 70,
+                     "sha256": card_hash(first.card), "block_dir": str((tmp_path / "r1").resolve()), "verdict": "NO_RL"})
+    # The weights change after that result: a new version, signed again, shows the earlier one and its verdict.
+    v2 = tmp_path / "v2.toml"
+    v2.write_text(v1.read_text().replace("version = 70", "version = 71").replace("success = 5000.0", "success = 9000.0"))
+    demo_signed(v2)
+    second = stages.freeze_card(stages.BlockState(cfg, tmp_path / "r2", v2, echo=lambda *a: None))
+    prov = card_provenance(second.card)
+    assert prov["unsigned"] == [] and len(prov["signatures"]) == 5 and all(g["valid"] for g in prov["signatures"])
+    assert [(v["version"], [b["verdict"] for b in v["blocks"]]) for v in prov["earlier_versions"]] == [(70, ["NO_RL"])]
+    assert "demo key" in prov["signatures"][0]["signer"]
+    assert any(h["after_results"] and "5 000" in h["change"] for h in prov["history"])
+    assert load_card(v2).signatures[0].signs == card_hash(load_card(v2))
+
+
+def test_owners_sign_with_their_own_keys_and_a_trial_card_awaits_review(tmp_path):
+    from hil.budgets.card import DEFAULT_CARD
+    from hil.budgets.trial import trial_review_status, write_trial_card
+    from hil.budgets.card import load_card
+
+    env = {"HIL_DATA_DIR": str(tmp_path / "data"), "HIL_TRUST_DEMO_KEYS": "0"}
+    card = tmp_path / "card.toml"
+    card.write_text(DEFAULT_CARD.read_text())
+    r = _hil("card", "verify", str(card), env=env)  # the demo keys are not trusted here
+    assert r.returncode == 1 and "not trusted" in r.stdout and "a block would refuse this card" in r.stdout
+    for role in ("task", "safety", "learning", "reset", "stop"):
+        assert _hil("card", "keygen", "--owner", role, "--name", f"{role} person", env=env).returncode == 0
+        r = _hil("card", "sign", str(card), "--owner", role, env=env)
+        assert r.returncode == 0, r.stderr
+    assert "every owner has signed this version" in r.stdout
+    r = _hil("card", "verify", str(card), env=env)
+    assert r.returncode == 0 and r.stdout.count("ok ") == 5 and "demo key" not in r.stdout
+    # The trial card: awaiting review until its reviewer (the safety owner) signs; an edit voids the review.
+    trial = write_trial_card(tmp_path, load_card(card), ((0, 0, 0), (1, 1, 1)), "", {"checkpoint": "x", "sha256": "y"}, "z")
+    assert trial_review_status(trial) == "awaiting review" and "[incident_log]" in trial.read_text()
+    assert _hil("trial", "review", str(trial), "--owner", "task", env=env).returncode == 2  # not its reviewer
+    r = _hil("trial", "review", str(trial), "--owner", "safety", env=env)
+    assert r.returncode == 0 and "reviewed by safety" in r.stdout
+    trial.write_text(trial.read_text().replace("max_force_n = 40.0", "max_force_n = 80.0"))
+    import os
+
+    os.environ["HIL_DATA_DIR"], old = str(tmp_path / "data"), os.environ["HIL_DATA_DIR"]
+    try:
+        assert trial_review_status(trial).startswith("review INVALID")
+    finally:
+        os.environ["HIL_DATA_DIR"] = old

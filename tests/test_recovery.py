@@ -14,6 +14,8 @@ import pytest
 from hil.budgets.card import DEFAULT_CARD
 from hil.records import read_episode
 
+from conftest import demo_signed
+
 ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 # The learner's updates pace the actors (flow control), so an episode lasts seconds and an
 # open episode file has reached the disk when the test kills its writer.
@@ -31,6 +33,7 @@ def _card(tmp_path: Path) -> Path:
                     .replace("regression_episodes = 60", "regression_episodes = 1")
                     .replace("shadow_episodes = 20", "shadow_episodes = 1").replace(
                         'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+    demo_signed(card)
     return card
 
 

@@ -14,6 +14,8 @@ import pytest
 from hil.budgets.card import DEFAULT_CARD
 from hil.transport import free_ports
 
+from conftest import demo_signed
+
 ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 
 
@@ -53,6 +55,7 @@ def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp
                     .replace("regression_episodes = 60", "regression_episodes = 1")
                     .replace("shadow_episodes = 20", "shadow_episodes = 1").replace(
                         'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+    demo_signed(card)
     sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
             "learner.hidden=[64, 64]", "block.actors=0", "block.remote_actors=2", "block.total_env_steps=800",
             "block.select_checkpoints=2", "block.select_episodes=2", f'block.router_listen="{router}"']

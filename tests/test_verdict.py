@@ -89,7 +89,7 @@ def test_feasibility_says_no_before_spending_when_even_a_perfect_candidate_canno
 
 
 @pytest.mark.parametrize("edit, needle", [
-    (('signed_by = ["task owner (sim)", "safety owner (sim)", "learning owner (sim)"]', "signed_by = []"), "signatures"),
+    (('incident_logger = "cell safety owner (sim)"', 'incident_logger = ""'), "incident logging"),
     (('stop = "cell safety owner (sim)"', 'stop = ""'), "owners.stop"),
     (('failure_slice = "tight-offset"', 'failure_slice = "nope"'), "unknown failure_slice"),
     (('bins = ["tight"]', 'bins = ["huge"]'), "unknown bin"),

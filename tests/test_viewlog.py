@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import demo_signed
+
 RERUN = str(Path(sys.executable).with_name("rerun"))
 ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 
@@ -81,6 +83,7 @@ def test_the_live_stream_holds_the_same_entities_as_the_offline_view(tmp_path):
                     .replace("regression_episodes = 60", "regression_episodes = 2")
                     .replace("shadow_episodes = 20", "shadow_episodes = 2")
                     .replace('run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+    demo_signed(card)
     sink = _sink(port, live_rrd)
     try:
         sets = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",

@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  actor         one actor process (the launcher starts these)\n"
                "  learner       the learner process (the launcher starts it)\n"
                "  report        regenerate a block's report (verdict, budget, ΔV) from its MCAP files\n"
+               "  card sign     sign an experiment card as one of its owners (verify, keygen, history)\n"
+               "  trial review  sign a bounded-trial card as its reviewer\n"
                "  arm run       one cheaper arm (residual-zero, calibration, tuning, dataset, offline) on a block\n"
                "  reward collect    labeled front/wrist frames for the success classifier\n"
                "  reward train      train the classifier; threshold for the target false-positive rate\n"

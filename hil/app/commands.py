@@ -186,10 +186,12 @@ def add_commands(sub, add_config_args) -> None:
     learner.set_defaults(handler=lambda a: __import__("hil.learner.process", fromlist=["main"]).main(a.rest))
     learner.add_argument("rest", nargs=argparse.REMAINDER)
     from hil.app.arm_commands import add_arm_commands
+    from hil.app.card_commands import add_card_commands
     from hil.app.reward_commands import add_reward_commands
 
     add_reward_commands(sub, add_config_args)
     add_arm_commands(sub, add_config_args)
+    add_card_commands(sub)
     op = sub.add_parser("operator", help="attach a supervisor (scripted, teleop, stub) to an actor", add_help=False)
     op.set_defaults(handler=lambda a: __import__("hil.operator.process", fromlist=["main"]).main(a.rest))
     op.add_argument("rest", nargs=argparse.REMAINDER)

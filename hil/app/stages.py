@@ -18,6 +18,7 @@ stage that ends the block early sets `finished`. `hil.app.block.STAGES` lists th
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 from dataclasses import dataclass, replace
@@ -72,18 +73,26 @@ def _file_sha(path: Path) -> str:
 # -- prepare --------------------------------------------------------------------------------------
 def freeze_card(s: BlockState) -> BlockState:
     """Refuse a finished --out; freeze the card (copy + hash); the card rules slice, baseline, size."""
-    from hil.budgets.card import card_hash, load_card
+    from hil.budgets.card import card_hash, load_card, signature_problems
+    from hil.budgets.owners import registry_append
 
     try:
         card = load_card(s.card_path)
     except ConfigError as exc:
         raise BlockError(str(exc)) from exc
+    unsigned = signature_problems(card)
+    if unsigned:
+        raise BlockError(f"card {s.card_path} (v{card.version}, {card_hash(card)[:12]}) is not signed by every owner "
+                         f"it names: {'; '.join(unsigned)}. Each owner signs this version before any block: "
+                         f"`hil card sign {s.card_path} --owner ROLE`")
     if (s.out / "summary.json").exists() or (s.out / "report").exists():
         raise BlockError(f"{s.out} already holds a finished block; choose another --out (runs are never overwritten)")
     s.out.mkdir(parents=True, exist_ok=True)
     sha = _file_sha(s.card_path)
     (s.out / "card.toml").write_bytes(s.card_path.read_bytes())
     (s.out / "card.sha256").write_text(card_hash(card) + "\n")
+    registry_append({"event": "block", "card_id": card.id, "version": card.version, "sha256": card_hash(card),
+                     "block_dir": str(s.out.resolve()), "signers": [(g.role, g.name, g.key[:16]) for g in card.signatures]})
     cfg = s.cfg
     for field_name, mine, theirs in (("actor.env_id", cfg.actor.env_id, card.env_id),
                                      ("cell.slice", cfg.cell.slice, card.failure_slice),
@@ -95,6 +104,9 @@ def freeze_card(s: BlockState) -> BlockState:
                   actor=replace(cfg.actor, env_id=card.env_id, success_from=card.env_success,
                                 success_return=card.success_return),
                   block=replace(cfg.block, baseline=card.baseline, eval_episodes=card.eval_episodes))
+    from hil.budgets.trial import freeze_rollback
+
+    freeze_rollback(s.out, card, cfg)  # what a trial would fall back to, hashed before any result
     return replace(s, cfg=cfg, card=card, card_file_sha=sha)
 
 
@@ -126,6 +138,10 @@ def _early_report(s: BlockState, why: str) -> BlockState:
     (s.out / "config.toml").write_text(to_toml(s.cfg))
     rep = build_report(s.out, s.card, None, why, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
     path = write_report(s.out, rep)
+    from hil.budgets.owners import registry_append
+
+    registry_append({"event": "verdict", "card_id": s.card.id, "version": s.card.version, "sha256": card_hash(s.card),
+                     "block_dir": str(s.out.resolve()), "verdict": rep["verdict"]})
     s.echo(f"verdict {rep['verdict']}: " + "; ".join(rep["reasons"]) + f"\nreport: {path}")
     return replace(s, report=rep, report_path=path, finished=True)
 
@@ -200,6 +216,13 @@ def freeze_config(s: BlockState) -> BlockState:
     actors = [f"a{i}" for i in range(s.cfg.block.actors)] + [f"r{i}" for i in range(s.cfg.block.remote_actors)]
     principals = block_principals(actors, s.cfg.operator.mode != "none")
     keyring = generate_block_keys(s.out / "keys", principals)
+    # Which process is handed which credential: the checklist reads it (the policy's processes
+    # hold no safety key; only the safety operator's credential clears an E-stop).
+    operator = "safety" if s.cfg.operator.safety_credential else "operator"
+    issued = {"launcher": ["launcher"], "learner": ["learner"], "keeper": ["keeper"],
+              **{f"actor {a}": [f"actor:{a}"] for a in actors},
+              **({f"operator {a}": [f"{operator}:{a}"] for a in actors} if s.cfg.operator.mode != "none" else {})}
+    (keyring / "issued.json").write_text(json.dumps(issued, indent=1))
     write_users(keyring, principals)  # zenoh's own authentication and ACL (hil.zenoh_auth)
     cfg = replace(s.cfg, transport=replace(s.cfg.transport, block=block_id, keyring=str(keyring.resolve())),
                   block=replace(s.cfg.block, keeper=True))
@@ -406,9 +429,13 @@ def report(s: BlockState) -> BlockState:
     from hil.budgets.card import card_hash
     from hil.budgets.report import build_report, seal_evidence, write_report
 
+    from hil.budgets.owners import registry_append
+
     seal_evidence(s.out)  # the hashes later reports check the records against
     rep = build_report(s.out, s.card, s.summary, s.halt_reason, 1.0 / s.cfg.cell.control_hz, card_hash(s.card))
     path = write_report(s.out, rep)
+    registry_append({"event": "verdict", "card_id": s.card.id, "version": s.card.version, "sha256": card_hash(s.card),
+                     "block_dir": str(s.out.resolve()), "verdict": rep["verdict"]})
     for row in (rep.get("attribution") or {}).get("rows", []):
         comp = row.get("competence") or {}
         s.echo(f"  {'★' if row.get('best') else ' '} {row['arm']:<16} " + (
