@@ -23,6 +23,8 @@ from hil.policy import PolicyNet, policy_dims
 from hil.signing import block_principals, generate_block_keys, load_signer
 from hil.transport import Bus, ZenohTransport, open_transport
 
+from conftest import demo_signed
+
 ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 
 
@@ -162,8 +164,6 @@ def test_an_episode_file_survives_sigkill_up_to_its_last_second(tmp_path):
     script = f"""
 import sys, time
 from hil.records import EpisodeWriter, StepRecord
-
-from conftest import demo_signed
 w = EpisodeWriter(__import__("pathlib").Path({str(tmp_path / "ep-000001.mcap")!r}), flush_every_s=0.5)
 for i in range(100000):
     w.write_step(StepRecord("a0", 1, i, i * 0.1, [0.0] * 25, [0.0] * 25, [], [], [], [], [], [], [], "insert", False,
