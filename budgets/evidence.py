@@ -7,8 +7,10 @@ Stage A  replay: the reward recomputed from each training step's logged terms un
          the same terminal and intervention flags and reward, and E-stop steps and
          quarantined episodes are absent.
 Stage B  simulation regression: `hil.budgets.stage_b` (paired, per slice and stress factor).
-Stage C  shadow (DIR/shadow/): the baseline acted, the candidate proposed; the
-         deterministic stale / reorder / hand-off / rollback tests are in tests.json.
+Stage C  shadow (DIR/shadow/): the baseline acted, the candidate proposed; then the
+         candidate itself ran under injected faults over a signed bus (late proposals,
+         out-of-order checkpoints, a takeover, a rollback to the baseline), each judged from
+         its own MCAP file (DIR/shadow/faults/<test>/), results in tests.json.
 Also: the evidence manifest (SHA-256 of every record a verdict rests on), so a report
 regenerated later says whether anything changed since the block.
 """
@@ -34,7 +36,7 @@ __all__ = ["replay_stage", "disagreement_gate", "misranking", "shadow_stage", "e
 
 SHADOW_DIR = Path("shadow")
 MANIFEST = "evidence.sha256.json"
-_EVIDENCE = ("eval/**/*.mcap", "eval-stages/**/*.mcap", "shadow/*", "actors/*/episodes/*.mcap", "arms/*/arm.json",
+_EVIDENCE = ("eval/**/*.mcap", "eval-stages/**/*.mcap", "shadow/*", "shadow/faults/*/*.mcap", "actors/*/episodes/*.mcap", "arms/*/arm.json",
              "arms/*/*.safetensors",
              "learner/replay/*.safetensors", "card.toml", "config.toml", "summary.json", "keeper/status.json")
 
@@ -189,7 +191,7 @@ def _limit_rate(files: list[Path]) -> tuple[int, int, int]:
 
 def shadow_stage(run_dir: Path, max_increase: float) -> dict:
     """Stage C's gate: the candidate's limit hits in shadow against the baseline's own (its
-    evaluation episodes), no stale proposal, and the four deterministic tests."""
+    evaluation episodes), no stale proposal, and the candidate's four fault tests."""
     root = Path(run_dir) / SHADOW_DIR
     tests_file = root / "tests.json"
     if not tests_file.is_file():
@@ -203,7 +205,7 @@ def shadow_stage(run_dir: Path, max_increase: float) -> dict:
     return {"pass": ok, "steps": steps, "limit_fraction": frac, "baseline_limit_fraction": base_frac,
             "stale_proposals": stale, "tests": tests,
             "detail": f"limits hit by {frac:.1%} of {steps} shadow proposals against the baseline's own {base_frac:.1%} "
-                      f"(≤ +{max_increase:.0%}), {stale} stale; tests "
+                      f"(≤ +{max_increase:.0%}), {stale} stale; the candidate's fault tests "
                       + (("failed: " + ", ".join(failed)) if failed else "all pass")}
 
 

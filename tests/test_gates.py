@@ -236,3 +236,81 @@ def test_owners_sign_with_their_own_keys_and_a_trial_card_awaits_review(tmp_path
         assert trial_review_status(trial).startswith("review INVALID")
     finally:
         os.environ["HIL_DATA_DIR"] = old
+
+
+# -- Stage C on the candidate: each fault test fails when the part it tests is broken --------------
+class _AnyVersionSlot:
+    """A policy slot that takes whatever checkpoint came last, older or not."""
+
+    @staticmethod
+    def make(obs_dim, act_dim, max_bytes):
+        from hil.actors.slot import PolicySlot
+        from hil.policy import policy_from_message
+
+        class Slot(PolicySlot):
+            def swap_if_newer(self) -> bool:
+                msgs = [m for _, m in self.inbox.drain_keyed() if m.weights]
+                if not msgs:
+                    return False
+                self.policy, self.version = policy_from_message(msgs[-1], self.obs_dim, self.act_dim), msgs[-1].version
+                return True
+
+        return Slot(obs_dim, act_dim, max_bytes)
+
+
+def _pinned_slot(obs_dim, act_dim, max_bytes):
+    """A policy slot that never lets its first checkpoint go (a rollback cannot reach it)."""
+    from hil.actors.slot import PolicySlot
+
+    class Slot(PolicySlot):
+        def swap_if_newer(self) -> bool:
+            if self.version:
+                self.inbox.drain_keyed()
+                return False
+            return super().swap_if_newer()
+
+    return Slot(obs_dim, act_dim, max_bytes)
+
+
+def _deaf_gate(actor_id, cfg):
+    """An authority gate that takes the operator's messages but always lets the policy act."""
+    from hil.actors.authority import AuthorityGate
+
+    class Gate(AuthorityGate):
+        def command(self):
+            return "policy", None
+
+    return Gate(actor_id, cfg)
+
+
+def test_stage_c_runs_the_candidate_through_the_bus_and_each_fault_test_can_fail(tmp_path):
+    from hil.actors.shadow_faults import FaultParts
+    from hil.actors.shadow_tests import run_fault_tests
+    from hil.records import read_episode
+    from hil.safety import SafetyLayer
+    from test_stages import _pushing_residual
+
+    cfg = load_config(overrides=["actor.residual_alpha=[0.3, 0.3, 0.3, 0.3]"])
+    candidate = str(_pushing_residual(tmp_path / "candidate.safetensors"))
+    good = run_fault_tests(cfg, "", candidate, "nominal", tmp_path / "good", 60_000)
+    assert all(t["pass"] for t in good.values()), good
+    c = {k: t["counts"] for k, t in good.items()}
+    assert c["stale"]["held"] == 5 and c["reorder"]["refused"] >= 1 and c["handoff"]["purged"] == 8
+    assert c["rollback"]["restored"] == c["rollback"]["after_rollback"] > 0 and c["rollback"]["candidate_differed"] == 5
+    assert all(n["bus_refused"] == 0 for n in c.values())
+    # The counts come from the tests' MCAP files: the held steps are there, flagged and not sent.
+    steps, _ = read_episode(tmp_path / "good" / "stale" / "ep-000001.mcap")
+    held = [s for s in steps if "rejected_stale" in s["projection_flags"]]
+    assert [s["step"] - 1 for s in held] == [5, 6, 7, 8, 9] and not any(any(s["sent"]) for s in held)
+    assert all(s["action_age_s"] > cfg.cell.safety.deadline_s for s in held)
+    assert not (tmp_path / "good" / "bus-keys").exists()  # the throwaway keys do not outlive the tests
+
+    broken = {
+        "stale": FaultParts(safety=lambda c, a: SafetyLayer(replace(c, deadline_s=1e9), act_dim=a)),
+        "reorder": FaultParts(slot=_AnyVersionSlot.make),
+        "handoff": FaultParts(gate=_deaf_gate),
+        "rollback": FaultParts(slot=_pinned_slot),
+    }
+    for name, parts in broken.items():
+        result = run_fault_tests(cfg, "", candidate, "nominal", tmp_path / name, 60_000, parts)[name]
+        assert result["pass"] is False and result["attempts"] == 2, (name, result)

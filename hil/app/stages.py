@@ -392,20 +392,24 @@ def _not_the_cell(s: BlockState, what: str) -> bool:
 
 
 def shadow(s: BlockState) -> BlockState:
-    """Stage C: the baseline acts, the candidate proposes; the deterministic tests (DIR/shadow/)."""
+    """Stage C: the baseline acts, the candidate proposes; then the candidate's own fault tests over a
+    signed bus (DIR/shadow/tests.json, their MCAP files in DIR/shadow/faults/)."""
     from hil.actors.shadow import run_shadow
     from hil.budgets.evidence import SHADOW_DIR
 
     if not s.candidate_file or _not_the_cell(s, "Stage C (the shadow beside the nominal skill)"):
         return s
     n = s.card.thresholds.shadow_episodes
-    s.echo(f"Stage C: shadow, {n} episodes on {s.card.failure_slice}, and the stale/reorder/handoff/rollback tests ...")
+    s.echo(f"Stage C: shadow, {n} episodes on {s.card.failure_slice}, then the candidate under injected faults "
+           "over the bus (late proposals, out-of-order checkpoints, a takeover, a rollback) ...")
     try:
         tests = run_shadow(s.cfg, s.card.baseline, s.candidate_file, s.card.failure_slice, n, s.out / SHADOW_DIR)
     except (OSError, ValueError, RuntimeError) as exc:  # a candidate that cannot load: no shadow evidence
         s.echo(f"Stage C could not run: {exc}")
         return s
-    s.echo("shadow tests: " + ", ".join(f"{k} {'pass' if t['pass'] else 'FAIL'}" for k, t in tests.items()))
+    s.echo("fault tests: " + ", ".join(
+        f"{k} {'pass' if t['pass'] else 'FAIL'} ({', '.join(f'{c} {v}' for c, v in t['counts'].items() if c != 'bus_refused')})"
+        for k, t in tests.items()))
     return s
 
 
