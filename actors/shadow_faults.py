@@ -12,10 +12,12 @@ users and ACL), and one injected fault:
     handoff   a supervisor takes over at step 5, commands steps 5–12 and hands back at 13:
               the candidate's proposals must be purged for exactly those steps, and it must
               act again after the handback
-    rollback  the candidate acts, then at step 5 the rollback checkpoint (the approved
-              baseline in the candidate's action space) arrives over the bus: every step
-              from 5 on must equal, action for action and state for state, a reference run
-              on the same seed in which the approved baseline took over at step 5
+    rollback  the candidate acts, and two steps after its proposals first differ from the
+              baseline's the rollback checkpoint (the approved baseline in the candidate's
+              action space) arrives over the bus: every later step must equal, action for
+              action and state for state, a reference run on the same seed in which the
+              approved baseline took over there, and the candidate left alone must have
+              differed from that reference (else the test could not fail)
 
 What the actor did is counted from each test's MCAP file (DIR/shadow/faults/<test>/):
 held, refused, purged, restored. `FaultParts` builds the components; a test passes only

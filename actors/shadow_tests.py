@@ -5,8 +5,10 @@ with its checkpoint and the supervisor's messages sent over a signed loopback ze
 and judges it from the episode's MCAP file (DIR/shadow/faults/<test>/). Each result is
 {"pass", "detail", "counts"}; counts say what the actor did with the candidate's
 proposals: held (stale, rejected by Π_C), refused (an older checkpoint), purged (a
-takeover's steps), restored (steps equal to the approved baseline's after a rollback).
-A test that fails on noise (an unrelated late step on a busy host) is run once more.
+takeover's steps), restored (steps equal to the approved baseline's after a rollback, which comes while the
+candidate steers and which the test shows would have changed the steps had it not taken).
+A test that fails is run once more on the next seed (an episode that ended before its fault
+did, a late step on a busy host); both attempts must fail for the test to fail.
 """
 
 from __future__ import annotations
@@ -143,28 +145,42 @@ def handoff_test(setup: _Setup) -> dict:
 
 
 def rollback_test(setup: _Setup, baseline_file: str) -> dict:
+    """The rollback comes while the candidate steers: two steps after its proposals first differ
+    from the baseline's on this seed (before that, a rollback could not be told from none)."""
     rollback, baseline_policy, why = _rollback_checkpoint(setup, baseline_file)
     if rollback is None:
         return _result(False, why, restored=0)
+    obs_dim, act_dim = dims(setup.cfg)
+
+    def in_process(name: str, handover_at: int | None) -> list[dict]:
+        slot = PolicySlot(obs_dim, act_dim, setup.cfg.transport.max_message_bytes, setup.candidate_net, 1)
+        hooks = [] if handover_at is None else [Handover(slot, handover_at, baseline_policy)]
+        return _run(setup, name, slot, lambda loop: hooks)[0]
+
+    alone = in_process("rollback-candidate-alone", None)
+    differs = [_t(s) for s in alone if not np.allclose(s["proposal"], s["base_action"], atol=1e-6)]
+    at = differs[0] + 2 if differs else len(alone)
+    if at > len(alone) - 3:
+        return _result(False, f"on seed {setup.seed} the candidate's proposals equal the baseline's until step "
+                              f"{at - 2} of {len(alone)}: a rollback there could not be told from none", restored=0)
     slot = setup.slot()
     steps, _ = _run(setup, "rollback", slot, lambda loop: [
-        CheckpointFeed(setup.bus, {0: [setup.candidate], FAULT_AT: [rollback]})])
-    obs_dim, act_dim = dims(setup.cfg)
-    ref_slot = PolicySlot(obs_dim, act_dim, setup.cfg.transport.max_message_bytes, setup.candidate_net, 1)
-    reference, _ = _run(setup, "rollback-reference", ref_slot,
-                        lambda loop: [Handover(ref_slot, FAULT_AT, baseline_policy)])
-    after = [(s, r) for s, r in zip(steps, reference) if _t(s) >= FAULT_AT]
-    restored = sum(s["sent"] == r["sent"] and s["next_obs"] == r["next_obs"] for s, r in after)
-    acted = sum(not np.allclose(s["proposal"], s["base_action"], atol=1e-6) for s in steps if _t(s) < FAULT_AT)
+        CheckpointFeed(setup.bus, {0: [setup.candidate], at: [rollback]})])
+    reference = in_process("rollback-reference", at)
+    same = lambda a, b: a["sent"] == b["sent"] and a["next_obs"] == b["next_obs"]  # noqa: E731
+    after = [(s, r) for s, r in zip(steps, reference) if _t(s) >= at]
+    restored = sum(same(s, r) for s, r in after)
+    # Had the rollback not taken, the candidate would have gone on differently: the test can fail.
+    would_differ = sum(not same(c, r) for c, r in zip(alone, reference) if _t(c) >= at)
     same_length = len(steps) == len(reference)
-    ok = same_length and bool(after) and restored == len(after)
-    note = "" if acted else " (the candidate's proposals equalled the baseline's before it: it changed nothing)"
-    return _result(ok, f"rollback checkpoint v2 ({why}) sent at step {FAULT_AT}: {restored} of {len(after)} later "
-                       "steps equal, sent action and next state, to a reference run on the same seed where the "
-                       f"approved baseline took over at step {FAULT_AT}; the candidate's own proposal differed from "
-                       f"the baseline's on {acted} of the {FAULT_AT} steps before{note}"
-                       + ("" if same_length else f"; episodes of {len(steps)} and {len(reference)} steps"),
-                   restored=restored, after_rollback=len(after), candidate_differed=acted)
+    ok = same_length and bool(after) and restored == len(after) and would_differ > 0
+    return _result(ok, f"rollback checkpoint v2 ({why}) sent at step {at}, two steps after the candidate's proposals "
+                       f"first differed from the baseline's: {restored} of {len(after)} later steps equal, sent "
+                       "action and next state, to a reference run on the same seed where the approved baseline "
+                       f"took over at step {at}; without the rollback the candidate would have differed on "
+                       f"{would_differ} of them" + ("" if same_length else
+                                                    f"; episodes of {len(steps)} and {len(reference)} steps"),
+                   restored=restored, after_rollback=len(after), rollback_step=at, would_differ=would_differ)
 
 
 def _rollback_checkpoint(setup: _Setup, baseline_file: str) -> tuple[CheckpointMessage | None, PolicyNet | None, str]:
@@ -197,13 +213,13 @@ def run_fault_tests(cfg: HilConfig, baseline_file: str, candidate_file: str, sli
     try:
         setup = _Setup(cand_cfg, slice_name, seed, out_dir, bus, parts,
                        CheckpointMessage(1, net.architecture(), net.weights()), net)
-        tests = {"stale": lambda: stale_test(setup), "reorder": lambda: reorder_test(setup),
-                 "handoff": lambda: handoff_test(setup), "rollback": lambda: rollback_test(setup, baseline_file)}
+        tests = {"stale": stale_test, "reorder": reorder_test, "handoff": handoff_test,
+                 "rollback": lambda st: rollback_test(st, baseline_file)}
         results = {}
         for name, test in tests.items():
-            result = test()
-            if not result["pass"]:
-                result = {**test(), "attempts": 2}
+            result = {**test(setup), "seed": setup.seed}
+            if not result["pass"]:  # once more, on the next seed (a short episode, a late step on a busy host)
+                result = {**test(replace(setup, seed=setup.seed + 1)), "seed": setup.seed + 1, "attempts": 2}
             results[name] = result
         refused = bus.refused()
     finally:

@@ -296,7 +296,7 @@ def test_stage_c_runs_the_candidate_through_the_bus_and_each_fault_test_can_fail
     assert all(t["pass"] for t in good.values()), good
     c = {k: t["counts"] for k, t in good.items()}
     assert c["stale"]["held"] == 5 and c["reorder"]["refused"] >= 1 and c["handoff"]["purged"] == 8
-    assert c["rollback"]["restored"] == c["rollback"]["after_rollback"] > 0 and c["rollback"]["candidate_differed"] == 5
+    assert c["rollback"]["restored"] == c["rollback"]["after_rollback"] > 0 and c["rollback"]["would_differ"] > 0
     assert all(n["bus_refused"] == 0 for n in c.values())
     # The counts come from the tests' MCAP files: the held steps are there, flagged and not sent.
     steps, _ = read_episode(tmp_path / "good" / "stale" / "ep-000001.mcap")
