@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -45,12 +46,17 @@ class LearnerLink(ActorHook):
         self.version = 0
         self.reward_version = reward_version  # every batch carries it; the learner refuses any other
         self.quarantined_steps = 0
+        self.flow_wait_s = 0.0  # summed time the cell held still waiting for the learner (s)
+        self._unclaimed_wait = 0.0  # of it, what the next step's action age must not count (s)
         self._last_beat = 0.0
 
     # -- as an actor hook -----------------------------------------------------------------------
     def before(self, step: StepStart) -> StepStart:
         self.service()
-        return step
+        # The flow-control wait after the last step held the simulated cell still: it is no part
+        # of the next action's age (as the keeper's lease waits are not).
+        paused, self._unclaimed_wait = self._unclaimed_wait, 0.0
+        return replace(step, paused_s=step.paused_s + paused) if paused else step
 
     def after(self, step: StepDone) -> StepDone:
         self.version = step.checkpoint_version
@@ -112,11 +118,15 @@ class LearnerLink(ActorHook):
         """Flow control: pause while this actor is ahead of what the learner's updates cover."""
         if not self.flow_control:
             return
+        start = time.monotonic()
         while self.outbox.lead() > self.max_lead_steps:
             if self.halted():
-                return
+                break
             time.sleep(0.005)
             self.service()
+        waited = time.monotonic() - start
+        self.flow_wait_s += waited
+        self._unclaimed_wait += waited
 
     def drain(self, timeout_s: float) -> bool:
         """After the last episode: wait until every batch is persisted by the learner."""
@@ -131,7 +141,7 @@ class LearnerLink(ActorHook):
         ob = self.outbox
         return {"sent_transitions": ob.sent_transitions, "sent_batches": ob.seq, "resent_batches": ob.resent_batches,
                 "unacked_transitions": ob.unacked, "quarantined_steps": self.quarantined_steps,
-                "restored_batches": ob.restored}
+                "restored_batches": ob.restored, "flow_wait_s": round(self.flow_wait_s, 3)}
 
 
 class EpisodeRelease(ActorHook):

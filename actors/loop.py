@@ -220,7 +220,7 @@ class ActorLoop:
             "mcap_steps": 0, "checkpoint_version": self.slot.version,
             "swapped_versions": [v for v, _ in self.slot.swaps], "stale_checkpoints": self.slot.stale,
             "rejected": dict(self.slot.rejections.counts), "sent_transitions": 0, "sent_batches": 0,
-            "resent_batches": 0, "unacked_transitions": 0, "restored_batches": 0,
+            "resent_batches": 0, "unacked_transitions": 0, "restored_batches": 0, "flow_wait_s": 0.0,
             "projection_counts": dict(self.safety.counts),
             "estop_steps": self.stats.estop_steps, "quarantined_steps": 0, "operator": {}, "operator_rejected": {},
             "reward_version": self.reward_version, "reward_events": {}, "metered_ticks": 0, "keeper_wait_s": 0.0,

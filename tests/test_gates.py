@@ -314,3 +314,21 @@ def test_stage_c_runs_the_candidate_through_the_bus_and_each_fault_test_can_fail
     for name, parts in broken.items():
         result = run_fault_tests(cfg, "", candidate, "nominal", tmp_path / name, 60_000, parts)[name]
         assert result["pass"] is False and result["attempts"] == 2, (name, result)
+
+
+def test_waiting_for_the_learner_holds_the_cell_and_does_not_age_the_next_action(tmp_path):
+    """Flow control: an actor ahead of the learner's updates waits after a step, with the simulated
+    cell held still; that wait is no part of the next action's age (as the keeper's leases are not),
+    so a slow learner does not make every episode's second action 'late'."""
+    from inproc import run_in_process_block
+    from hil.records import read_episode
+
+    cfg = load_config(overrides=["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50",
+                                 "learner.utd=8", "learner.batch_size=64", "learner.hidden=[64, 64]",
+                                 "actor.max_lead_steps=10", "learner.compile=false"])
+    _, statuses = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 400, 0)])
+    deadline = cfg.cell.safety.deadline_s
+    assert statuses[0]["flow_wait_s"] > 10 * deadline  # the actor did wait for the learner, often
+    ages = [s["action_age_s"] for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap"))
+            for s in read_episode(f)[0]]
+    assert len(ages) == 400 and sum(a > deadline for a in ages) <= 1, sorted(ages)[-5:]
