@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -19,7 +20,25 @@ from typing import Callable
 
 from hil.config import ConfigError, HilConfig, load_config
 
-__all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main"]
+__all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
+           "host_cores", "thread_problems"]
+
+
+def host_cores() -> int:
+    """The cores this process may run on (its CPU affinity, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def thread_problems(cfg: HilConfig, cores: int | None = None) -> str:
+    """'' or one line: torch threads beyond the host's cores only queue behind each other (and
+    behind the actor): a learner given 4 threads on 2 cores ran slower than on 1."""
+    cores = host_cores() if cores is None else cores
+    bad = [f"{name}.torch_threads = {n}" for name, n in (("learner", cfg.learner.torch_threads),
+                                                         ("actor", cfg.actor.torch_threads)) if n > cores]
+    return f"{' and '.join(bad)} is more than this host's {cores} cores" if bad else ""
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
@@ -77,6 +96,9 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     logging.basicConfig(level=logging.INFO, format=f"[{log_name(args)}] %(message)s")
     cfg = load_config_or_none(prog, args.config, args.overrides)
     if cfg is None:
+        return 2
+    if thread_problems(cfg):
+        print(f"{prog}: {thread_problems(cfg)}", file=sys.stderr)
         return 2
     stop = stop_on_signals()
     settle_gc()

@@ -32,6 +32,7 @@ from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
+from hil.app.progress import TrainingProgress
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses"]
@@ -60,7 +61,8 @@ class BlockProcesses:
     """`start()`, then `watch()` until every actor is done, then `finish()`; `stop()` on error.
     Use as a context manager: signals are caught inside it and the launcher's link closed after."""
 
-    def __init__(self, cfg: HilConfig, out: Path, frozen_config: Path, echo: Callable[[str], None] = print) -> None:
+    def __init__(self, cfg: HilConfig, out: Path, frozen_config: Path, echo: Callable[[str], None] = print,
+                 after_training_s: float = 0.0) -> None:
         self.cfg, self.out, self.frozen, self.echo = cfg, Path(out), Path(frozen_config), echo
         self.actors = [f"a{i}" for i in range(cfg.block.actors)]
         self.remote = [f"r{i}" for i in range(cfg.block.remote_actors)]  # join from other hosts
@@ -87,6 +89,7 @@ class BlockProcesses:
         self.interrupted = False
         self.halt_reason = "complete: env-step quota reached"
         self.t0 = time.monotonic()
+        self.progress = TrainingProgress(cfg.block.total_env_steps, cfg.learner.utd, after_training_s, t0=self.t0)
         try:  # a resumed block: its stopped part's wall-clock counts too
             self.prior_wall_s = float(json.loads((self.out / "launcher-status.json").read_text()).get("wall_s", 0.0))
         except (OSError, ValueError, AttributeError):
@@ -292,6 +295,9 @@ class BlockProcesses:
         self.echo(f"  {now - self.t0:6.1f} s  steps {total['sent_transitions']:>6}/{self.cfg.block.total_env_steps}  "
                   f"episodes {total['episodes']:>4} (success {total['successes']}/{total['episodes']})  learner: "
                   f"received {lb.get('received', 0)} updates {lb.get('updates', 0)} v{lb.get('version', 0)}")
+        waited = sum(self.beats.get(a, {}).get("flow_wait_s", 0.0) for a in self.actors + self.remote)
+        for line in self.progress.update(now, total["sent_transitions"], lb.get("updates", 0), waited):
+            self.echo(line)
 
     # -- stop -----------------------------------------------------------------------------------
     def finish(self) -> float:

@@ -49,6 +49,7 @@ class BlockState:
     card: object = None  # hil.budgets.card.ExperimentCard, frozen
     card_file_sha: str = ""  # SHA-256 of the card file's bytes at the freeze
     baseline: object = None  # hil.stats.SuccessRow on the failure slice
+    baseline_eval_s: float = 0.0  # its evaluation's wall-clock (s): the yardstick of the stages after training
     frozen_config: Path | None = None
     halt_reason: str = ""
     wall_s: float = 0.0
@@ -76,6 +77,10 @@ def freeze_card(s: BlockState) -> BlockState:
     from hil.budgets.card import card_hash, load_card, signature_problems
     from hil.budgets.owners import registry_append
 
+    from hil.proc import thread_problems
+
+    if thread_problems(s.cfg):
+        raise BlockError(thread_problems(s.cfg))
     try:
         card = load_card(s.card_path)
     except ConfigError as exc:
@@ -118,8 +123,10 @@ def evaluate_baseline(s: BlockState) -> BlockState:
     card = s.card
     s.echo(f"card {card.id} v{card.version} ({card_hash(card)[:12]}): evaluating the baseline on "
            f"{card.failure_slice} ({card.eval_episodes} episodes) ...")
+    t0 = time.monotonic()
     baseline = evaluate(s.cfg, card.baseline, card.failure_slice, card.eval_episodes,
                         out_dir=s.out / "eval" / "baseline")
+    s = replace(s, baseline_eval_s=time.monotonic() - t0)
     s.echo(f"baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}] "
            f"(KPI {card.thresholds.kpi_success:.2f})")
     s = replace(s, baseline=baseline)
@@ -283,7 +290,10 @@ def resume(out: Path, echo: Callable[[str], None] = print, viz: str | None = Non
 # -- train ----------------------------------------------------------------------------------------
 def train(s: BlockState) -> BlockState:
     """Learner, keeper, operators and actors as processes until the quota or a halt."""
-    with BlockProcesses(s.cfg, s.out, s.frozen_config, s.echo) as procs:
+    from hil.app.progress import AFTER_TRAINING_PER_BASELINE_EVAL
+
+    after = AFTER_TRAINING_PER_BASELINE_EVAL * s.baseline_eval_s  # 0 on a resumed block: not said
+    with BlockProcesses(s.cfg, s.out, s.frozen_config, s.echo, after_training_s=after) as procs:
         procs.start()
         halt_reason = procs.watch()
         wall = procs.finish()
