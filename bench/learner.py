@@ -7,7 +7,13 @@
    with the same batch and hidden sizes, 2 critics, no LayerNorm and one actor update per
    critic update (SB3's `train` step), on the same threads (`pip install -e ".[bench]"`).
 
+3. The floor: the matmul FLOPs of one critic update (the actor's update amortized over the UTD)
+   divided by this host's measured batched-matmul throughput at the critic's own shapes; each
+   rate is also printed as a fraction of that floor, so anyone can see how much is left.
+
 Rounds alternate the variants and keep each one's best: the machine is shared and noisy.
+
+Print the host (`lscpu`'s model and vector flags) beside the figures: they differ by host.
 
     python bench/learner.py [--seconds 3] [--rounds 3] [--threads 1,2] [--baseline-rev 3af0481]
 """
@@ -112,6 +118,46 @@ class Sb3Runner:
         return steps / (time.perf_counter() - t0)
 
 
+def host_line() -> str:
+    """`lscpu`'s model name, family/model and the widest vector units, for every timing printed."""
+    try:
+        info = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return "host: lscpu unavailable"
+    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
+    flags = fields.get("Flags", "").split()
+    vec = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
+    return (f"host: {fields.get('Model name', '?').strip()} (family {fields.get('CPU family', '?').strip()}, model "
+            f"{fields.get('Model', '?').strip()}), {fields.get('CPU(s)', '?').strip()} CPUs, "
+            f"{' '.join(vec) or 'no AVX2'}; torch {torch.__version__}, {torch.backends.cpu.get_cpu_capability()}")
+
+
+def update_flops(cfg: LearnerConfig, obs: int = OBS, act: int = ACT) -> float:
+    """Matmul FLOPs of one critic update plus 1/UTD of an actor update (backward = 2 × forward)."""
+    def mlp(sizes):  # forward FLOPs per sample
+        return 2 * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    q = mlp([obs + act, *cfg.hidden, 1])
+    pi = mlp([obs, *cfg.hidden, 2 * act])
+    critic = cfg.subset * q + pi + 3 * cfg.ensemble * q  # target subset, next action, critic fwd + bwd
+    actor = 3 * pi + 3 * cfg.ensemble * q  # actor fwd + bwd, critic fwd + bwd to the action
+    return cfg.batch_size * (critic + actor / cfg.utd)
+
+
+def matmul_gflops(cfg: LearnerConfig, seconds: float = 1.0) -> float:
+    """This host's batched-matmul throughput (GFLOP/s) at the critic's hidden-layer shape (E, B, H) × (E, H, H)."""
+    h = cfg.hidden[-1]
+    x, w, b = torch.randn(cfg.ensemble, cfg.batch_size, h), torch.randn(cfg.ensemble, h, h), torch.randn(cfg.ensemble, 1, h)
+    for _ in range(20):
+        torch.baddbmm(b, x, w)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for _ in range(50):
+            torch.baddbmm(b, x, w)
+        n += 50
+    return n * 2 * cfg.ensemble * cfg.batch_size * h * h / (time.perf_counter() - t0) / 1e9
+
+
 def _best(runners: dict, seconds: float, rounds: int) -> dict[str, float]:
     best = {k: 0.0 for k in runners}
     for _ in range(rounds):
@@ -128,6 +174,7 @@ def main() -> None:
     ap.add_argument("--baseline-rev", default="3af0481", help="git revision whose learner/rlpd.py is 'before'")
     ap.add_argument("--no-peer", action="store_true", help="skip Stable-Baselines3")
     args = ap.parse_args()
+    print(host_line(), flush=True)
     block = load_config(ROOT / "hil" / "configs" / "block.toml").learner
     store = _store()
     before = _baseline_agent_class(args.baseline_rev)
@@ -139,10 +186,13 @@ def main() -> None:
                    "compiled": HilRunner(RLPDAgent, replace(block, compile=True), store)}
         best = _best(runners, args.seconds, args.rounds)
         ref = best[f"before ({args.baseline_rev})"]
+        gflops = matmul_gflops(block)
+        floor = gflops * 1e9 / update_flops(block)
         print(f"threads={threads} default block sizes (UTD {block.utd}, batch {block.batch_size}, E={block.ensemble}, "
               f"hidden {list(block.hidden)}, LayerNorm): " + ", ".join(
-                  f"{k} {v:.0f}/s ({v / ref:.2f}×)" for k, v in best.items())
-              + f"; compile + warm-up {runners['compiled'].setup_s:.0f} s", flush=True)
+                  f"{k} {v:.0f}/s ({v / ref:.2f}×, {v / floor:.0%} of the floor)" for k, v in best.items())
+              + f"; floor {floor:.0f} updates/s ({update_flops(block) / 1e6:.1f} MFLOP per update at {gflops:.0f} "
+                f"GFLOP/s measured); compile + warm-up {runners['compiled'].setup_s:.0f} s", flush=True)
         if args.no_peer:
             continue
         try:
@@ -154,9 +204,11 @@ def main() -> None:
                  "hil compiled": HilRunner(RLPDAgent, replace(equal, compile=True), store)}
         best = _best(peer, args.seconds, args.rounds)
         sb3 = best["SB3 SAC"]
+        floor = matmul_gflops(equal) * 1e9 / update_flops(equal)
         print(f"threads={threads} equal work (2 critics, no LayerNorm, batch {equal.batch_size}, hidden "
               f"{list(equal.hidden)}, one actor update per critic update): " + ", ".join(
-                  f"{k} {v:.0f} gradient steps/s ({v / sb3:.2f}× SB3)" for k, v in best.items()), flush=True)
+                  f"{k} {v:.0f} gradient steps/s ({v / sb3:.2f}× SB3, {v / floor:.0%} of the floor)"
+                  for k, v in best.items()) + f"; floor {floor:.0f}/s", flush=True)
 
 
 if __name__ == "__main__":
