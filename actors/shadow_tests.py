@@ -38,6 +38,8 @@ TAKEOVER_TIMELINE = ("intervention_request", "controller_acceptance", "policy_qu
                      "handback_request", "handback_approval")
 SLOW_STEPS = 5  # the stale test's slowed steps, from FAULT_AT
 TAKEOVER_STEPS = 8  # the handoff test's operator steps, from FAULT_AT
+# What, besides the weights, makes an actor's action: a rollback checkpoint must share it.
+_COMPOSITION = ("residual_base", "residual_alpha", "base_checkpoint", "episode_clock")
 
 
 @dataclass(frozen=True)
@@ -194,11 +196,18 @@ def _rollback_checkpoint(setup: _Setup, baseline_file: str) -> tuple[CheckpointM
         weights = {k: (np.zeros_like(v) if k.startswith("mean.") else v) for k, v in net.weights().items()}
         return CheckpointMessage(2, net.architecture(), weights), None, "the nominal skill as a residual with δa = 0"
     base_net, _, _ = load_policy(Path(baseline_file))
-    base_mode = config_for_policy(setup.cfg, baseline_file).actor.mode
-    if base_mode != mode or (base_net.obs_dim, base_net.act_dim) != dims(setup.cfg):
-        return None, None, (f"the approved baseline {baseline_file} ({base_mode}, {base_net.obs_dim}→"
+    base_actor = config_for_policy(setup.cfg, baseline_file).actor
+    if base_actor.mode != mode or (base_net.obs_dim, base_net.act_dim) != dims(setup.cfg):
+        return None, None, (f"the approved baseline {baseline_file} ({base_actor.mode}, {base_net.obs_dim}→"
                             f"{base_net.act_dim}) is not in the candidate's action space ({mode}, "
                             f"{dims(setup.cfg)[0]}→{dims(setup.cfg)[1]}): no rollback over the bus")
+    # A checkpoint swap keeps the actor's composition: the baseline acts as approved only if that is its own.
+    differ = [k for k in _COMPOSITION if getattr(base_actor, k) != getattr(setup.cfg.actor, k)]
+    if differ:
+        return None, None, (f"the approved baseline {Path(baseline_file).name} composes its actions differently from "
+                            "the candidate's actor (" + ", ".join(f"actor.{k} {getattr(base_actor, k)!r} against "
+                            f"{getattr(setup.cfg.actor, k)!r}" for k in differ) + "): a checkpoint swap would not "
+                            "restore the baseline's behaviour")
     return (CheckpointMessage(2, base_net.architecture(), base_net.weights()), base_net,
             f"the approved checkpoint {Path(baseline_file).name}")
 

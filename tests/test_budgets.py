@@ -166,17 +166,28 @@ def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_no
 
     from hil.app.block import run_block
     from hil.budgets.report import build_report, write_report
+    from dataclasses import asdict
+
+    import torch
+
+    from hil.config import load_config
     from hil.policy import PolicyNet, save_policy
 
-    # The approved baseline of this small card is a policy that holds still (it never inserts);
-    # the candidate is a residual on the nominal skill, which inserts on the nominal slice.
-    weak = tmp_path / "hold-still.safetensors"
-    save_policy(weak, PolicyNet(25, 4), 1, {"actor": {"mode": "policy"}})
-    card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', baseline=f'"{weak}"', eval_episodes=8,
-                       run='["residual-zero", "calibration"]')
-    # warm-up beyond the block: the candidate is the fresh residual (≈ 0), i.e. the skill itself
+    # The approved baseline of this small card is a residual on the nominal skill that pushes +x at
+    # full scale (it lands beside every hole); the candidate, a fresh residual in the same actor, is
+    # the skill itself: it inserts on the nominal slice. Both compose alike, so Stage C can roll back.
     overrides = ["block.total_env_steps=300", "block.actors=1", "actor.mode=residual", "learner.warmup_transitions=1000",
                  "learner.hidden=[32, 32]", "learner.batch_size=32"]
+    weak = tmp_path / "push-aside.safetensors"
+    net = PolicyNet(33, 4, (8,))
+    with torch.no_grad():
+        net.mean.weight.zero_()
+        net.mean.bias.copy_(torch.tensor([3.0, 0.0, 0.0, 0.0]))  # tanh(3) ≈ 1 on x
+    save_policy(weak, net, 1, {"actor": asdict(load_config(overrides=overrides).actor)})
+    # Stage B at 6 pairs per slice: enough to settle the slices where the two arms differ this much.
+    card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', baseline=f'"{weak}"', eval_episodes=8,
+                       run='["residual-zero", "calibration"]', regression_episodes=6)
+    # warm-up beyond the block: the candidate is the fresh residual (≈ 0), i.e. the skill itself
     result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
     report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
     arms = report["success"]["nominal"]
@@ -192,7 +203,7 @@ def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_no
     assert [r["arm"] for r in report["attribution"]["rows"]] == ["online-rl"]
     write_report(tmp_path / "run", report)
     trial = (tmp_path / "run" / "trial-card.toml").read_text()  # Stage D: the unsigned bounded-trial card
-    assert "approved_by = []" in trial and "rollback" in trial and report["trial_card"].endswith("trial-card.toml")
+    assert 'status = "awaiting review"' in trial and "rollback" in trial and report["trial_card"].endswith("trial-card.toml")
     assert all(report["stages"][k].get("pass") for k in ("A", "support", "C"))
     # The same evidence under a card that allows no increase in peak-force events at all.
     strict = replace(card, thresholds=replace(card.thresholds, max_force_event_increase=-1.0))

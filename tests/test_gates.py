@@ -332,3 +332,27 @@ def test_waiting_for_the_learner_holds_the_cell_and_does_not_age_the_next_action
     ages = [s["action_age_s"] for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap"))
             for s in read_episode(f)[0]]
     assert len(ages) == 400 and sum(a > deadline for a in ages) <= 1, sorted(ages)[-5:]
+
+
+def test_stage_c_refuses_a_rollback_checkpoint_that_would_not_restore_the_baseline(tmp_path):
+    """A checkpoint swap keeps the actor's composition (mode, base, α): a baseline approved with
+    another α, or in another action space, is not what a rollback over the bus would restore."""
+    from hil.actors.shadow_tests import run_fault_tests
+    from hil.policy import PolicyNet, save_policy
+    from test_stages import _pushing_residual
+
+    from dataclasses import asdict
+
+    from hil.policy import load_policy
+
+    cfg = load_config()
+    candidate = str(_pushing_residual(tmp_path / "candidate.safetensors"))  # trained with α = 1.0
+    net = load_policy(candidate)[0]
+    approved = tmp_path / "approved.safetensors"  # the same weights, approved with the default α
+    save_policy(approved, net, 1, {"actor": asdict(load_config(overrides=["actor.mode=residual"]).actor)})
+    other_alpha = run_fault_tests(cfg, str(approved), candidate, "nominal", tmp_path / "a", 60_000)["rollback"]
+    assert other_alpha["pass"] is False and "actor.residual_alpha" in other_alpha["detail"], other_alpha
+    plain = tmp_path / "policy-mode.safetensors"
+    save_policy(plain, PolicyNet(25, 4), 1, {"actor": {"mode": "policy"}})
+    other_space = run_fault_tests(cfg, str(plain), candidate, "nominal", tmp_path / "b", 60_000)["rollback"]
+    assert other_space["pass"] is False and "not in the candidate's action space" in other_space["detail"]
