@@ -4,11 +4,10 @@ projected and sent action, reward terms and evaluator verdict; camera frames eve
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone
-from hil.records import EpisodeWriter, StepRecord
+from hil.records import EpisodeWriter, StepRecord, plain
 
 __all__ = ["Recorder", "step_record"]
 
@@ -22,7 +21,7 @@ def step_record(actor_id: str, step: StepDone, reward_version: str) -> StepRecor
         base_action=step.base.action.tolist(), proposal=step.proposal.tolist(), projected=p.sent.tolist(),
         sent=(p.sent if step.sent is None else step.sent).tolist(), projection_delta=p.delta.tolist(),
         projection_flags=list(p.flags.names()), phase=step.base.phase, intervened=step.authority == "operator",
-        authority=step.authority, reward=step.reward, reward_terms=asdict(rec.reward_terms), success=step.success,
+        authority=step.authority, reward=step.reward, reward_terms=plain(rec.reward_terms), success=step.success,
         terminated=step.terminated, truncated=step.truncated or step.quota_hit, verdict_reason=rec.verdict.reason,
         force_n=rec.force_n, checkpoint_version=step.checkpoint_version, classifier_prob=step.classifier_prob,
         reward_version=reward_version, action_age_s=step.action_age_s, queue_delay_s=step.queue_delay_s)

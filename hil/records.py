@@ -22,7 +22,7 @@ from mcap.writer import CompressionType, Writer
 
 from hil.events import AuthorityEvent, ControlEvent, HumanCharge, ResetEvent, ResetRecord, RewardEvent
 
-__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "read_episode", "read_topics", "count_mcap_steps", "STEP_TOPIC",
+__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "plain", "read_episode", "read_topics", "count_mcap_steps", "STEP_TOPIC",
            "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC",
            "RESET_EVENT_TOPIC", "RESET_TOPIC", "CONTROL_TOPIC", "CAMERA_TOPIC"]
 
@@ -96,6 +96,17 @@ def _schema(cls: type) -> bytes:
     return json.dumps({"title": f"hil.{cls.__name__}", "type": "object", "properties": props}).encode()
 
 
+def plain(record: Any) -> dict[str, Any]:
+    """A dataclass record as a dict for JSON, copying nothing: the records hold plain values
+    (lists, dicts, numbers, strings), and `dataclasses.asdict` deep-copies every float of every
+    list — a fifth of an evaluation episode's time, measured. A nested dataclass is converted."""
+    out = {}
+    for f in dataclasses.fields(record):
+        value = getattr(record, f.name)
+        out[f.name] = plain(value) if dataclasses.is_dataclass(value) and not isinstance(value, type) else value
+    return out
+
+
 class EpisodeWriter:
     """Writes one episode's MCAP file; `close` appends the episode record and the index.
 
@@ -130,7 +141,10 @@ class EpisodeWriter:
 
     def _add(self, channel: int, record: Any, t_ns: int) -> None:
         self._seq += 1
-        data = json.dumps(dataclasses.asdict(record)).encode()
+        try:
+            data = json.dumps(plain(record)).encode()
+        except TypeError:  # a dataclass nested in a list or dict: the deep conversion
+            data = json.dumps(dataclasses.asdict(record)).encode()
         self._w.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq)
 
     def write_step(self, record: StepRecord) -> None:
