@@ -212,8 +212,10 @@ def _machinery(r: dict) -> str:
         speed = f" at {lr['updates_per_s']:.0f}/s" if lr.get("updates_per_s") else ""
         mode = "compiled" if lr.get("compiled") else ("eager: " + lr["compile_fallback"] if lr.get("compile_fallback")
                                                       else "eager")
+        layout = lr.get("cpu_layout") or {}
+        where = (f", on CPU {','.join(map(str, layout['learner']))} of its own" if layout.get("learner") else "")
         parts.append(f"learner {lr['updates']} critic updates{speed} (UTD achieved {lr.get('utd_achieved', 0):.2f}, "
-                     f"{mode})")
+                     f"{mode}{where})")
     k = r.get("keeper") or {}
     if k:
         over = max((k.get("overshoot_steps") or {}).values(), default=0)

@@ -161,6 +161,9 @@ class BlockConfig:
     # near a limit the lease shrinks to one step. 1 = wait for every step to be metered.
     lease_max_steps: int = 64
     arm_workers: int = 1  # the card's cheaper arms, this many at once in worker processes (≤ the cores)
+    # During training the learner runs on learner.torch_threads cores of its own and every other
+    # block process on the rest (hil.proc.cpu_layout), when the host has a core left over.
+    pin_learner: bool = True
     # A process that dies mid-block is started again in place, at most `restarts` times over the
     # block, after restart_backoff_s, doubling with each restart of the same process.
     restarts: int = 3

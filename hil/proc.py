@@ -21,7 +21,9 @@ from typing import Callable
 from hil.config import ConfigError, HilConfig, load_config
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
-           "host_cores", "thread_problems"]
+           "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV"]
+
+CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
 
 
 def host_cores() -> int:
@@ -30,6 +32,29 @@ def host_cores() -> int:
         return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         return os.cpu_count() or 1
+
+
+def cpu_layout(learner_threads: int, cores: list[int] | None = None) -> dict[str, list[int]] | None:
+    """The learner on cores of its own (the last `learner_threads`), the block's other processes
+    (actors, operators, keeper, the launcher's router) on the rest; None when no core is left
+    over. On 2 cores, 1 + 1 ran the learner 1.77× faster than 2 threads shared by everything (126
+    → 223 critic updates/s in a 6 000-step block): its OpenMP threads were no longer preempted."""
+    cores = sorted(os.sched_getaffinity(0)) if cores is None else sorted(cores)
+    if learner_threads < 1 or len(cores) <= learner_threads:
+        return None
+    return {"learner": cores[-learner_threads:], "others": cores[:-learner_threads]}
+
+
+def pin_threads(cpus: set[int] | list[int]) -> set[int]:
+    """Move every thread of this process onto `cpus` (threads started later inherit it from
+    theirs); returns the calling thread's previous set."""
+    before = os.sched_getaffinity(0)
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), set(cpus))
+        except (OSError, ValueError):  # a thread that just ended
+            pass
+    return before
 
 
 def thread_problems(cfg: HilConfig, cores: int | None = None) -> str:
@@ -93,6 +118,8 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     add_config_arguments(p)
     add_arguments(p)
     args = p.parse_args(argv)
+    if os.environ.get(CPUS_ENV):  # the launcher's layout (`cpu_layout`), before any thread starts
+        pin_threads({int(c) for c in os.environ[CPUS_ENV].split(",")})
     logging.basicConfig(level=logging.INFO, format=f"[{log_name(args)}] %(message)s")
     cfg = load_config_or_none(prog, args.config, args.overrides)
     if cfg is None:

@@ -45,3 +45,39 @@ def test_more_torch_threads_than_cores_is_refused_in_one_line(tmp_path):
                         "--out", str(tmp_path / "l")],
                        capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONSAFEPATH": "1"})
     assert r.returncode == 2 and "more than this host's" in r.stderr and not (tmp_path / "l").exists()
+
+
+def test_the_learner_gets_cores_of_its_own_when_the_host_has_one_to_spare():
+    from hil.proc import cpu_layout
+
+    assert cpu_layout(1, [0, 1]) == {"learner": [1], "others": [0]}
+    assert cpu_layout(2, [0, 1, 2, 3]) == {"learner": [2, 3], "others": [0, 1]}
+    assert cpu_layout(2, [0, 1]) is None and cpu_layout(1, [0]) is None  # nothing left for the rest
+
+
+def test_pinning_moves_threads_already_running_and_those_started_after(tmp_path):
+    import subprocess
+    import sys
+
+    from hil.proc import host_cores
+
+    if host_cores() < 2:
+        import pytest
+
+        pytest.skip("one core: nothing to pin apart")
+    script = """
+import os, threading, time
+from hil.proc import pin_threads
+stop = threading.Event()
+early = threading.Thread(target=stop.wait); early.start()
+first = min(os.sched_getaffinity(0))
+pin_threads({first})
+late = threading.Thread(target=stop.wait); late.start()
+time.sleep(0.1)
+sets = {open(f"/proc/self/task/{t}/status").read().split("Cpus_allowed_list:")[1].split()[0] for t in os.listdir("/proc/self/task")}
+stop.set(); early.join(); late.join()
+print(len(os.listdir("/proc/self/task")), sets == {str(first)})
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONSAFEPATH": "1"})
+    assert r.returncode == 0 and r.stdout.split()[-1] == "True", r.stdout + r.stderr

@@ -33,6 +33,7 @@ from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
+from hil.proc import CPUS_ENV, cpu_layout, pin_threads
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses"]
@@ -89,6 +90,9 @@ class BlockProcesses:
         self.interrupted = False
         self.halt_reason = "complete: env-step quota reached"
         self.t0 = time.monotonic()
+        layout = cpu_layout(cfg.learner.torch_threads) if cfg.block.pin_learner else None
+        self.layout = layout or {}  # role → cores ({} = no pinning)
+        self._own_cpus: set[int] | None = None
         self.progress = TrainingProgress(cfg.block.total_env_steps, cfg.learner.utd, after_training_s, t0=self.t0)
         try:  # a resumed block: its stopped part's wall-clock counts too
             self.prior_wall_s = float(json.loads((self.out / "launcher-status.json").read_text()).get("wall_s", 0.0))
@@ -104,6 +108,8 @@ class BlockProcesses:
             link_cfg = replace(self.cfg.transport, listen=(ep["launcher"],),
                                connect=tuple(v for k, v in ep.items() if k != "launcher"))
         self.link = open_transport(link_cfg, principal="launcher")
+        if self.layout:  # the router's threads too: they carry every message of the block
+            self._own_cpus = pin_threads(self.layout["others"])
         rejections = Rejections("launcher")
         self.health = Inbox(Heartbeat.from_bytes, rejections).subscribe(self.link, self.keys.all_health)
         self.halts = HaltListener(self.link, self.keys, rejections)
@@ -119,6 +125,8 @@ class BlockProcesses:
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
         self.link.close()
+        if self._own_cpus is not None:  # the stages after training use every core
+            pin_threads(self._own_cpus)
 
     # -- start ----------------------------------------------------------------------------------
     def _transport_args(self, name: str) -> list[str]:
@@ -131,6 +139,8 @@ class BlockProcesses:
 
     def _spawn(self, name: str, args: list[str]) -> None:
         env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1"}
+        if self.layout:
+            env[CPUS_ENV] = ",".join(str(c) for c in self.layout["learner" if name == "learner" else "others"])
         log = self.out / "logs" / f"{name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         self.args[name] = args
@@ -172,7 +182,9 @@ class BlockProcesses:
                   + (f" + {len(self.remote)} joining from other hosts" if self.remote else "")
                   + (f" + {cfg.operator.mode} operator per actor" if self.operators else "")
                   + f", {cfg.block.total_env_steps} env steps on {cfg.cell.slice} ({cfg.actor.mode} mode), "
-                    f"output in {out}")
+                    f"output in {out}"
+                  + (f"; the learner on CPU {_cores(self.layout['learner'])}, the rest on CPU "
+                     f"{_cores(self.layout['others'])}" if self.layout else ""))
 
     def _invite(self, quota: int) -> None:
         """A join file per remote actor (DIR/join/r<i>.json, owner-only) and the command to run."""
@@ -326,7 +338,7 @@ class BlockProcesses:
         return self.prior_wall_s + now - self.t0
 
     def _write_status(self, now: float) -> None:
-        status = {"bus_refused": bus_refusals(self.link), "restarts": self.restarts,
+        status = {"bus_refused": bus_refusals(self.link), "restarts": self.restarts, "cpu_layout": self.layout,
                   "wall_s": self.prior_wall_s + now - self.t0}
         tmp = self.out / ".launcher-status.json.tmp"
         tmp.write_text(json.dumps(status, indent=1))
@@ -342,3 +354,7 @@ class BlockProcesses:
                 p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.popen.kill()
+
+
+def _cores(cores: list[int]) -> str:
+    return ",".join(str(c) for c in cores)

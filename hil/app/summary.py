@@ -132,7 +132,8 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                     "updates_per_s": (learner["updates"] - learner.get("resumed_updates", 0))
                     / max(learner.get("update_s", 0.0), 1e-9) if learner.get("update_s") else None,
                     "compiled": learner.get("compiled", False), "compile_fallback": learner.get("compile_fallback", ""),
-                    "compile_speedup": learner.get("compile_speedup", 0.0)},
+                    "compile_speedup": learner.get("compile_speedup", 0.0),
+                    "cpu_layout": _launcher_status(out).get("cpu_layout", {})},
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
                         "versions": [int(p.stem.split("-")[1]) for p in policies],
                         # a version an actor ran that the learner never wrote: a forged or foreign policy
@@ -168,6 +169,13 @@ def _restarts(out: Path) -> dict:
         by[e["process"]] = by.get(e["process"], 0) + 1
     return {"count": len(events), "by_process": by,
             "events": [{k: e[k] for k in ("t_s", "process", "exit_code", "restart")} for e in events]}
+
+
+def _launcher_status(out: Path) -> dict:
+    try:
+        return json.loads((out / "launcher-status.json").read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def _bus_refused(out: Path, actors: dict, learner: dict) -> dict:
