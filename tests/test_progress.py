@@ -7,25 +7,25 @@ from hil.app.progress import TrainingProgress
 
 def test_the_time_left_comes_after_30_s_from_the_recent_rate_and_stays_current():
     p = TrainingProgress(total_steps=20_000, utd=4, after_training_s=180.0, t0=0.0)
-    assert p.update(2.0, 100, 0, 0.0) == []  # too early to say
-    lines = []
+    assert p.update(2.0, 100, 0, 0.0) == ("", [])  # too early to say
+    suffix = ""
     for t in range(4, 62, 2):  # 50 steps/s
-        lines = p.update(float(t), 50 * t, 0, 0.0)
+        suffix, _ = p.update(float(t), 50 * t, 0, 0.0)
     assert p.eta_s(60.0) == 20_000 / 50 - 60
-    assert "~5.7 min of training left, then ~3.0 min of evaluation" in lines[0]
+    assert suffix == "  ~5.7 min of training left + ~3.0 min after"
     for t in range(62, 122, 2):  # the rate halves: the estimate follows within the window
-        lines = p.update(float(t), 3000 + 25 * (t - 60), 0, 0.0)
+        p.update(float(t), 3000 + 25 * (t - 60), 0, 0.0)
     assert abs(p.eta_s(120.0) - (20_000 - 4500) / 25) < 1.0
 
 
-def test_actors_waiting_for_the_learner_are_said_once_per_window():
+def test_actors_waiting_for_the_learner_are_said_every_two_minutes():
     p = TrainingProgress(total_steps=20_000, utd=4, t0=0.0)
     notes = []
-    for t in range(0, 92, 2):  # the actors wait 1.2 s of every 2 s
-        notes += [line for line in p.update(float(t), 10 * t, 150 * t, 0.6 * t) if "sets the pace" in line]
-    assert 2 <= len(notes) <= 3 and "waited 60% of the last" in notes[0] and "150 critic updates/s at UTD 4" in notes[0]
+    for t in range(0, 300, 2):  # the actors wait 1.2 s of every 2 s
+        notes += [line for line in p.update(float(t), 10 * t, 150 * t, 0.6 * t)[1] if "sets the pace" in line]
+    assert len(notes) == 3 and "waited 60% of the last" in notes[0] and "150 critic updates/s at UTD 4" in notes[0]
     quiet = TrainingProgress(total_steps=20_000, utd=4, t0=0.0)
-    assert not any("pace" in line for t in range(0, 92, 2) for line in quiet.update(float(t), 10 * t, 150 * t, 0.1 * t))
+    assert not any(quiet.update(float(t), 10 * t, 150 * t, 0.1 * t)[1] for t in range(0, 92, 2))
 
 
 def test_more_torch_threads_than_cores_is_refused_in_one_line(tmp_path):

@@ -304,11 +304,12 @@ class BlockProcesses:
         total = {k: sum(self.beats.get(a, {}).get(k, 0) for a in self.actors + self.remote)
                  for k in ("sent_transitions", "episodes", "successes")}
         lb = self.beats.get("learner", {})
+        waited = sum(self.beats.get(a, {}).get("flow_wait_s", 0.0) for a in self.actors + self.remote)
+        eta, notes = self.progress.update(now, total["sent_transitions"], lb.get("updates", 0), waited)
         self.echo(f"  {now - self.t0:6.1f} s  steps {total['sent_transitions']:>6}/{self.cfg.block.total_env_steps}  "
                   f"episodes {total['episodes']:>4} (success {total['successes']}/{total['episodes']})  learner: "
-                  f"received {lb.get('received', 0)} updates {lb.get('updates', 0)} v{lb.get('version', 0)}")
-        waited = sum(self.beats.get(a, {}).get("flow_wait_s", 0.0) for a in self.actors + self.remote)
-        for line in self.progress.update(now, total["sent_transitions"], lb.get("updates", 0), waited):
+                  f"received {lb.get('received', 0)} updates {lb.get('updates', 0)} v{lb.get('version', 0)}{eta}")
+        for line in notes:
             self.echo(line)
 
     # -- stop -----------------------------------------------------------------------------------

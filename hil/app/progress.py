@@ -2,14 +2,15 @@
 
 `TrainingProgress.update(now, steps, updates, flow_wait_s)` is fed the block's counters
 every couple of seconds (env steps sent by all actors, the learner's critic updates, the
-actors' summed wait for the learner, s) and returns the lines to print:
+actors' summed wait for the learner, s) and returns what to add to the progress line and
+the notes to print after it:
 
 - once training has run `warm_s` (30 s): the time left, from the step rate over the last
   `window_s`, and the stages after training, estimated from the baseline's own evaluation
   (`after_training_s`); kept current at every call;
 - when the actors spent more than `pace_fraction` of the last window waiting for the
   learner's updates: the learner cannot keep the card's UTD at the actors' speed, so the
-  block runs at the learner's (said at most once per window).
+  block runs at the learner's (said every `note_every_s`, 2 min, while it lasts).
 """
 
 from __future__ import annotations
@@ -33,24 +34,23 @@ class TrainingProgress:
     warm_s: float = 30.0
     window_s: float = 30.0
     pace_fraction: float = 0.25
+    note_every_s: float = 120.0
     t0: float = 0.0
     _samples: deque = field(default_factory=deque)  # (now, steps, updates, flow_wait_s)
     _last_pace_note: float = -1e9
 
-    def update(self, now: float, steps: int, updates: int, flow_wait_s: float) -> list[str]:
+    def update(self, now: float, steps: int, updates: int, flow_wait_s: float) -> tuple[str, list[str]]:
+        """(what to add to this progress line, lines to print after it)."""
         self._samples.append((now, steps, updates, flow_wait_s))
         while len(self._samples) > 2 and now - self._samples[1][0] >= self.window_s:
             self._samples.popleft()
-        lines = []
         eta = self.eta_s(now)
+        suffix = ""
         if eta is not None:
-            after = f", then ~{self.after_training_s / 60:.1f} min of evaluation, stages and arms" \
-                if self.after_training_s > 0 else ""
-            lines.append(f"           ~{eta / 60:.1f} min of training left{after}")
+            after = f" + ~{self.after_training_s / 60:.1f} min after" if self.after_training_s > 0 else ""
+            suffix = f"  ~{eta / 60:.1f} min of training left{after}"
         pace = self.pace_note(now)
-        if pace:
-            lines.append(pace)
-        return lines
+        return suffix, [pace] if pace else []
 
     def eta_s(self, now: float) -> float | None:
         """Seconds of training left at the recent step rate; None before `warm_s` or without a rate."""
@@ -62,7 +62,7 @@ class TrainingProgress:
         return max(0.0, self.total_steps - s_b) / ((s_b - s_a) / (t_b - t_a))
 
     def pace_note(self, now: float) -> str:
-        if len(self._samples) < 2 or now - self._last_pace_note < self.window_s:
+        if len(self._samples) < 2 or now - self._last_pace_note < self.note_every_s:
             return ""
         (t_a, _, u_a, w_a), (t_b, _, u_b, w_b) = self._samples[0], self._samples[-1]
         span = t_b - t_a
