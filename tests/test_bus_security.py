@@ -190,6 +190,7 @@ for i in range(100000):
         EpisodeWriter(tmp_path / "ep-000001.mcap")
 
 
+@pytest.mark.slow  # a real block's processes (the fast tier stays under 3 minutes)
 def test_a_restarted_actor_goes_on_after_its_last_record_and_nothing_is_lost(tmp_path):
     from inproc import run_in_process_block
 

@@ -48,6 +48,7 @@ def test_generic_env_reward_and_success_reach_the_records(tmp_path):
     assert status["episodes"] == episodes
 
 
+@pytest.mark.slow  # a learning run (the fast tier stays under 3 minutes)
 def test_learnability_success_rises_above_the_starting_policy(tmp_path):
     """A small config the learner must solve: RLPD on the 1-D reach task, in-process block."""
     from hil.actors.evaluate import evaluate
