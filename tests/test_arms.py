@@ -272,7 +272,7 @@ def test_arms_still_running_when_a_block_fails_are_stopped_not_waited_for(tmp_pa
     ctx = _ctx(tmp_path, episodes=200, run=("residual-zero", "calibration"))  # minutes in series
     cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=2))
     flight = start_arms(BlockState(cfg, tmp_path, tmp_path / "card.toml", lambda m: None, card=ctx.card)).arms_in_flight
-    processes = [p for pool in flight.pools for p in (pool._processes or {}).values()]
+    processes = list(flight.pool._processes.values()) if flight.pool._processes else []
     assert processes
     t0 = time.monotonic()
     flight.abort()
@@ -280,39 +280,6 @@ def test_arms_still_running_when_a_block_fails_are_stopped_not_waited_for(tmp_pa
         time.sleep(0.05)  # (the pool's own thread joins them too: poll rather than join)
     assert not any(p.is_alive() for p in processes), time.monotonic() - t0
     assert not (tmp_path / "arms" / "calibration" / "arm.json").exists()  # stopped before it finished
-
-
-def test_arms_that_need_no_training_data_start_before_training_on_the_actors_cores(tmp_path):
-    import os
-    import time
-
-    import pytest
-
-    from hil.app.arms import start_arms, start_early_arms
-    from hil.app.stages import BlockState
-    from hil.proc import cpu_layout
-
-    layout = cpu_layout(1)
-    if layout is None:
-        pytest.skip("one core: no core to spare for the learner")
-    ctx = _ctx(tmp_path, episodes=200, run=("residual-zero", "calibration", "dataset"))
-    cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=2, pin_learner=True),
-                  learner=replace(ctx.cfg.learner, torch_threads=1))
-    state = start_early_arms(BlockState(cfg, tmp_path, tmp_path / "card.toml", lambda m: None, card=ctx.card))
-    flight, later = state.arms_in_flight, None
-    try:
-        assert set(flight.futures) == {"residual-zero", "calibration"}  # the dataset arm needs the block's data
-        deadline = time.monotonic() + 30
-        while not flight.pools[0]._processes and time.monotonic() < deadline:
-            time.sleep(0.05)
-        worker = next(iter(flight.pools[0]._processes.values()))
-        while time.monotonic() < deadline and os.sched_getaffinity(worker.pid) != set(layout["others"]):
-            time.sleep(0.05)  # the initializer pins it as it starts
-        assert os.sched_getaffinity(worker.pid) == set(layout["others"]) and os.getpriority(os.PRIO_PROCESS, worker.pid) >= 10
-        later = start_arms(state).arms_in_flight  # after training: the rest, in a pool of their own
-        assert set(later.futures) == {"residual-zero", "calibration", "dataset"} and len(later.pools) == 2
-    finally:
-        (later or flight).abort()
 
 
 # -- issue 29: the data contract, competence, one cause --------------------------------------------

@@ -27,7 +27,6 @@ STAGES = (
     stages.admit_classifier,
     stages.record_demos,
     stages.freeze_config,
-    arms.start_early_arms,  # the arms that need no training data, beside training on the actors' cores
     stages.train,  # processes, supervision, halt
     arms.start_arms,  # the card's cheaper arms on the block's data, in workers beside the next four
     stages.select_candidate,  # evaluate
