@@ -37,8 +37,9 @@ def host_cores() -> int:
 def cpu_layout(learner_threads: int, cores: list[int] | None = None) -> dict[str, list[int]] | None:
     """The learner on cores of its own (the last `learner_threads`), the block's other processes
     (actors, operators, keeper, the launcher's router) on the rest; None when no core is left
-    over. On 2 cores, 1 + 1 ran the learner 1.77× faster than 2 threads shared by everything (126
-    → 223 critic updates/s in a 6 000-step block): its OpenMP threads were no longer preempted."""
+    over. On 2 cores, 1 + 1 ran the learner 1.5–1.8× as fast as 2 threads shared by everything
+    (126 → 189–223 critic updates/s in a 6 000-step block): its OpenMP threads are no longer
+    preempted by the actor, operator, keeper and router."""
     cores = sorted(os.sched_getaffinity(0)) if cores is None else sorted(cores)
     if learner_threads < 1 or len(cores) <= learner_threads:
         return None
