@@ -1,4 +1,4 @@
-"""The actor's authority gate (DESIGN §6): who commands the cell at this control step.
+"""The actor's authority gate: who commands the cell at this control step.
 
 Operator messages are validated in arrival order (well formed, not stale, in order per
 sender, sent by a role allowed to send that kind); the valid ones are applied with

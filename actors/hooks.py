@@ -1,6 +1,6 @@
 """The one interface the actor's optional collaborators share, and the records they amend.
 
-The loop (`hil.actors.loop`) runs the control step of DESIGN §5; everything optional
+The loop (`hil.actors.loop`) runs one control step top to bottom; everything optional
 — the operator link, the reset side, the keeper's meter, the reward classifier, the
 outbox to the learner, the MCAP recorder — is an `ActorHook`. A hook gets a frozen
 record, may return an amended copy (`dataclasses.replace`), and is called in the

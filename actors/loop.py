@@ -1,4 +1,4 @@
-"""The actor's episode loop (DESIGN §5), one control step top to bottom:
+"""The actor's episode loop, one control step top to bottom:
 
 observe → hooks.before (meter turn, acks, operator authority, reset-owner check)
 → proposal (policy from the newest accepted checkpoint, swapped only here, at the

@@ -1,6 +1,6 @@
 """`hil actor`: one actor process of a block, talking to the learner over zenoh only.
 
-`build_actor` composes the loop with its hooks (DESIGN §5 order, see `hil.actors.hooks`):
+`build_actor` composes the loop with its hooks (in the control step's order, see `hil.actors.hooks`):
 operator link, reset side, classifier, recorder, keeper meter and learner link.
 """
 

@@ -44,7 +44,7 @@ from hil.messages import CheckpointMessage, OperatorMessage, first_seq
 from hil.policy import PolicyNet
 from hil.safety import SafetyLayer
 from hil.signing import block_principals, generate_block_keys
-from hil.transport import free_ports, loopback_endpoints, open_transport
+from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 from hil.zenoh_auth import write_users
 
 __all__ = ["FaultParts", "FaultBus", "CheckpointFeed", "SlowPolicy", "Slowdown", "ScriptedSupervisor", "Handover"]
@@ -149,7 +149,7 @@ class FaultBus:
             raise RuntimeError(f"Stage C: a {what} sent on the fault tests' bus did not arrive")
 
     def refused(self) -> dict[str, int]:
-        return self.actor_side.counts() if hasattr(self.actor_side, "counts") else {}
+        return bus_refusals(self.actor_side)
 
     def close(self) -> None:
         for session in reversed(self._sessions):

@@ -1,4 +1,4 @@
-"""The experiment card (seed §5): hypothesis, failure slice and the bins under test, matched
+"""The experiment card: hypothesis, failure slice and the bins under test, matched
 baseline, reward version, owners (task, safety, learning, reset, stop), pre-registered
 thresholds and gates, ΔV weights with their meaning and signers, the budget (with a
 budget per human role), and the bounded-trial envelope a PROMOTE would propose.
@@ -135,7 +135,7 @@ def minutes_by_budget_role(seconds_by_role: dict[str, float]) -> dict[str, float
 
 @dataclass(frozen=True)
 class Owners:
-    """Who owns what (seed §4.1, §7): every one is required."""
+    """Who owns what (the card's owners, the promotion checklist's sign-offs): every one is required."""
 
     task: str = ""
     safety: str = ""

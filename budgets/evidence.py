@@ -1,4 +1,5 @@
-"""The promotion stages' evidence, read back from a block's raw records (seed §7).
+"""The promotion stages' evidence, read back from a block's raw records (README: "Experiment
+card, report and verdict").
 
 Stage A  replay: the reward recomputed from each training step's logged terms under the
          block's weights against the stored reward; the reward's success signal against

@@ -1,4 +1,4 @@
-"""The ΔV ledger (seed §1), term by term with its inputs and units, the feasibility check
+"""The ΔV ledger, term by term with its inputs and units, the feasibility check
 before any training, and the break-even of a finished block.
 
     ΔV = w_s ΔS − w_i ΔI − w_t ΔT − w_h C_human − w_r C_reset − w_x C_exposure − w_m C_maint − w_c C_compute

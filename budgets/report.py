@@ -1,4 +1,4 @@
-"""The block-end report (seed §1 ΔV and cost ledgers, §1.1 verdict rules, §7 stages and
+"""The block-end report (ΔV and cost ledgers, verdict rules, promotion stages and
 checklist): report.json + report.md.
 
 Everything is recomputed from the raw records of the run: the evaluation episodes of
@@ -211,6 +211,25 @@ def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt
         forget_topics()
 
 
+def _trend_reasons(iv: dict) -> list[str]:
+    """A reason to add when takeovers do not fall over the block, as the hypothesis expects."""
+    trend = iv.get("trend") or {}
+    if not (iv.get("takeovers") and trend.get("direction") in ("flat", "rising")):
+        return []
+    lo, hi = trend["ci95"]
+    return [f"interventions do not fall over the block ({trend['direction']}: slope {trend['slope']:+.3f} "
+            f"[{lo:+.3f}, {hi:+.3f}] per block): the supervisor's help did not taper as the hypothesis expects"]
+
+
+def _gain(card: ExperimentCard, base: dict, cand: dict) -> dict:
+    """The success gain, its 95 % interval and the card's two thresholds on it."""
+    lo, hi = gain_interval(cand["successes"], cand["episodes"], base["successes"], base["episodes"])
+    th = card.thresholds
+    return {"gain": cand["rate"] - base["rate"], "ci95": [lo, hi], "min_gain": th.min_success_gain,
+            "lower_bound_above": th.gain_lower_bound,
+            "pass": cand["rate"] - base["rate"] >= th.min_success_gain and lo > th.gain_lower_bound}
+
+
 def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reason: str, period_s: float,
                   frozen_card_hash: str) -> dict:
     cfg = load_config(run_dir / "config.toml") if (run_dir / "config.toml").is_file() else None
@@ -259,19 +278,8 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
     verdict, reasons, changes, deciding = decide_with_cause(card, evidence)
     mark_deciding(table, deciding)
-    trend = iv.get("trend") or {}
-    if iv.get("takeovers") and trend.get("direction") in ("flat", "rising"):
-        lo, hi = trend["ci95"]
-        reasons = [*reasons, f"interventions do not fall over the block ({trend['direction']}: slope "
-                             f"{trend['slope']:+.3f} [{lo:+.3f}, {hi:+.3f}] per block): the supervisor's help did not "
-                             "taper as the hypothesis expects"]
-    gain = None
-    if base and cand:
-        lo, hi = gain_interval(cand["successes"], cand["episodes"], base["successes"], base["episodes"])
-        th = card.thresholds
-        gain = {"gain": cand["rate"] - base["rate"], "ci95": [lo, hi], "min_gain": th.min_success_gain,
-                "lower_bound_above": th.gain_lower_bound,
-                "pass": cand["rate"] - base["rate"] >= th.min_success_gain and lo > th.gain_lower_bound}
+    reasons = [*reasons, *_trend_reasons(iv)]
+    gain = _gain(card, base, cand) if base and cand else None
     report = {
         "card": {"id": card.id, "version": card.version, "hash": card_hash(card), "frozen_hash": frozen_card_hash,
                  "hypothesis": card.hypothesis, "failure_slice": card.failure_slice,

@@ -1,4 +1,4 @@
-"""The offline-support audit (seed §3.1): does the candidate act where its data is?
+"""The offline-support audit: does the candidate act where its data is?
 
 Replay (the learner's persisted segments) and the candidate's evaluation states are
 sliced by skill phase, intervention state, clearance bin and calibration-error size. A

@@ -1,4 +1,4 @@
-"""The verdict (seed §1.1, §7) from a block's evidence: PROMOTE / REVISE / NO_RL, with its
+"""The verdict from a block's evidence: PROMOTE / REVISE / NO_RL, with its
 reasons and, for REVISE, what the next block should change.
 
 NO_RL  the baseline meets the KPI; the card cannot pay for RL even at best (feasibility);
@@ -68,7 +68,7 @@ def _competent(r: dict) -> bool:
 
 def _cheaper(card: ExperimentCard, arms: dict | None) -> list[dict]:
     """Competent cheaper arms that ran, were evaluated on the full evaluation set and, for
-    offline refinement, stay inside their data's support (seed §3)."""
+    offline refinement, stay inside their data's support."""
     rows = (arms or {}).get("rows", [])
     return [r for r in rows if r["status"] == "ok" and _is_cheaper(r) and _competent(r)
             and r["episodes"] >= card.eval_episodes and (r.get("support") or {}).get("pass") is not False]

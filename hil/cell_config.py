@@ -40,7 +40,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the separately logged reward terms (DESIGN §8)."""
+    """Weights of the separately logged reward terms."""
 
     pose_progress: float = 10.0  # per metre of approach to the hole mouth
     depth_progress: float = 40.0  # per metre of insertion

@@ -246,7 +246,7 @@ class SupervisorConfig:
 
 @dataclass(frozen=True)
 class OperatorConfig:
-    """Who may take over an actor, and how the actor listens (DESIGN §6)."""
+    """Who may take over an actor, and how the actor listens."""
 
     mode: str = "none"  # "none" | "scripted" | "teleop" | "stub" (teleop driven by `script`)
     # The person at this operator holds the safety operator's credential (hil.signing): only then
@@ -310,7 +310,7 @@ class ChallengeLimits:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Where reward comes from (DESIGN §8). With a classifier, its thresholded success
+    """Where reward comes from. With a classifier, its thresholded success
     replaces the success term of the shaped reward; the evaluator still judges success."""
 
     classifier: str = ""  # an admitted classifier file; "" = reward from the terms alone

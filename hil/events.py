@@ -15,7 +15,7 @@ from hil.codec import MessageSpec, decode, encode
 __all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "ResetEvent", "ResetRecord", "StepCharge", "StepCharges", "ControlEvent", "Event",
            "encode_event", "decode_event"]
 
-# One event per transition of the authority timeline (DESIGN §6), plus E-stop, labels
+# One event per transition of the authority timeline, plus E-stop, labels
 # and rejected operator messages, which belong on the same audited timeline.
 AUTHORITY_EVENTS = (
     "intervention_request", "controller_acceptance", "policy_queue_purge", "human_recovery",

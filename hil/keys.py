@@ -1,4 +1,4 @@
-"""Every zenoh key expression of a block, in one place (DESIGN §3).
+"""Every zenoh key expression of a block, in one place.
 
     hil/<block>/transitions/<actor>   actor → learner     batches of transitions, seq-numbered
     hil/<block>/acks                  learner → actors    highest persisted seq per actor

@@ -2,7 +2,7 @@
 
 Shapes: n transitions per batch, D = observation size, A = action size.
 
-Operator messages (DESIGN §6, `operator/<actor>` and `state/<actor>`) carry the sender,
+Operator messages (`operator/<actor>` and `state/<actor>`) carry the sender,
 a per-sender sequence number, a wall-clock stamp (s, `time.time()` on the sender) and
 the sender's role. Whether one is stale or out of order is decided by the receiving
 actor (`hil.actors.authority`); decoding only checks that a payload is well formed.

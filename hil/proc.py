@@ -125,8 +125,9 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     cfg = load_config_or_none(prog, args.config, args.overrides)
     if cfg is None:
         return 2
-    if thread_problems(cfg):
-        print(f"{prog}: {thread_problems(cfg)}", file=sys.stderr)
+    too_many = thread_problems(cfg)
+    if too_many:
+        print(f"{prog}: {too_many}", file=sys.stderr)
         return 2
     stop = stop_on_signals()
     settle_gc()

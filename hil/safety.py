@@ -1,4 +1,4 @@
-"""The safety projection Π_C, outside every policy (seed §2.2 and §4.3).
+"""The safety projection Π_C, outside every policy.
 
 `SafetyLayer.project` takes a proposed normalized action (4,) = (x, y, z, yaw) and
 returns a `Projection`: the action actually sent, the projection delta and the

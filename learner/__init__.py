@@ -1,1 +1,1 @@
-"""hil.learner — see DESIGN.md §2; filled in by the issue that builds it."""
+"""hil.learner — the learner process: replay, RLPD, checkpoints, behaviour cloning."""

@@ -1,1 +1,1 @@
-"""hil.resets — see DESIGN.md §2; filled in by the issue that builds it."""
+"""hil.resets — the reset-owner state machine, its ledger and the reset side's faults."""

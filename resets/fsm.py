@@ -1,4 +1,4 @@
-"""The reset-owner state machine (DESIGN §7; the seed's §4.1 table is the spec).
+"""The reset-owner state machine (README "Resets and faults" has its table of states and owners).
 
 One per cell. The policy acts only in RUNNING (and only while no operator holds
 authority and no E-stop is latched). Every reset state has one owner, a set of allowed

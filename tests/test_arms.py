@@ -232,7 +232,7 @@ def test_a_cheaper_arm_that_meets_the_kpi_turns_the_verdict_to_no_rl():
     # RL must beat the best cheaper arm by the card's gain, not only the baseline
     verdict, reasons, _ = decide(card, _evidence(0.88, [rl, _row("dataset", "dataset", 0.80, 500.0)]))
     assert verdict == "NO_RL" and "does not beat" in reasons[0] and "dataset" in reasons[0]
-    # an offline arm outside its data's support is not credited, even above the KPI (seed §3)
+    # an offline arm outside its data's support is not credited, even above the KPI
     unsupported = {**_row("offline-iql", "offline", 0.99, 0.1), "support": {"pass": False, "detail": "outside"}}
     verdict, _, _ = decide(card, _evidence(0.97, [rl, unsupported]))
     assert verdict == "PROMOTE"

@@ -1,4 +1,4 @@
-"""The verdict rules (seed §1.1), the ΔV ledger's arithmetic and the card's refusals, on
+"""The verdict rules, the ΔV ledger's arithmetic and the card's refusals, on
 hand-built evidence: every path of `decide`, and one ledger computed by hand."""
 
 from dataclasses import replace

@@ -1,4 +1,4 @@
-"""Controller and skill tuning (the parameter-adaptation role, seed §2.2): CMA-ES (the
+"""Controller and skill tuning (the parameter-adaptation route beside RL): CMA-ES (the
 `cmaes` library) over the engineering owner's admissible set, on simulation rollouts of
 the training slice with seeds disjoint from every evaluation's.
 

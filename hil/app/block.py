@@ -19,7 +19,7 @@ from hil.config import load_config
 
 __all__ = ["BlockError", "run_block", "STAGES"]
 
-# The block, in order. A new stage is one entry here (DESIGN §11).
+# The block, in order. A new stage is one entry here.
 STAGES = (
     stages.freeze_card,  # prepare
     stages.evaluate_baseline,  # the NO_RL exit when the baseline meets the KPI

@@ -1,4 +1,4 @@
-"""The stages of a block (DESIGN §11), each a function `BlockState → BlockState`.
+"""The stages of a block, each a function `BlockState → BlockState`.
 
     prepare   freeze_card, evaluate_baseline (the NO_RL exit), check_feasibility (NO_RL when
               even a perfect candidate cannot pay for the plan), admit_classifier (and the
@@ -79,8 +79,9 @@ def freeze_card(s: BlockState) -> BlockState:
 
     from hil.proc import thread_problems
 
-    if thread_problems(s.cfg):
-        raise BlockError(thread_problems(s.cfg))
+    too_many = thread_problems(s.cfg)
+    if too_many:
+        raise BlockError(too_many)
     try:
         card = load_card(s.card_path)
     except ConfigError as exc:

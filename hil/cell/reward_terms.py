@@ -1,4 +1,4 @@
-"""Reward terms of the insertion cell, each computed and logged separately (seed §3.2).
+"""Reward terms of the insertion cell, each computed and logged separately.
 
 r = w_p·Δp + w_d·Δd + w_c·1[success] − w_f·φ(F) − w_j·ψ(jerk) − w_o·1[outside] − w_s·1[stop]
 
