@@ -1,14 +1,17 @@
 """Learner throughput: RLPD critic updates per second, as ratios taken in one run.
 
 1. The default block's learner sizes (`hil/configs/block.toml`: UTD 4, batch 256, ensemble 4,
-   128×128, LayerNorm): this version eager and compiled (`learner.compile`), against the
-   learner of an earlier revision (`--baseline-rev`, loaded from git), on 1 and 2 torch threads.
+   128×128, LayerNorm): this version eager with MKL's products (torch's) and with OpenBLAS's
+   (numpy's, `learner.gemm`), and as the block configures it (`gemm = "auto"` picks the faster,
+   `compile` keeps inductor only where it measures faster), against the learner of an earlier
+   revision (`--baseline-rev`, loaded from git), on 1 and 2 torch threads.
 2. Equal work beside a peer: Stable-Baselines3 SAC's gradient steps/s against this learner
    with the same batch and hidden sizes, 2 critics, no LayerNorm and one actor update per
    critic update (SB3's `train` step), on the same threads (`pip install -e ".[bench]"`).
 
 3. The floor: the matmul FLOPs of one critic update (the actor's update amortized over the UTD)
-   divided by this host's measured batched-matmul throughput at the critic's own shapes; each
+   divided by this host's measured batched-matmul throughput at the critic's own shapes (the
+   better of MKL and OpenBLAS); each
    rate is also printed as a fraction of that floor, so anyone can see how much is left.
 
 Rounds alternate the variants and keep each one's best: the machine is shared and noisy.
@@ -34,6 +37,7 @@ import numpy as np
 import torch
 
 from hil.config import LearnerConfig, load_config
+from hil.learner.gemm import BACKENDS, limit_openblas_threads
 from hil.learner.replay import ReplayStore
 from hil.learner.rlpd import RLPDAgent
 
@@ -144,18 +148,30 @@ def update_flops(cfg: LearnerConfig, obs: int = OBS, act: int = ACT) -> float:
     return cfg.batch_size * (critic + actor / cfg.utd)
 
 
-def matmul_gflops(cfg: LearnerConfig, seconds: float = 1.0) -> float:
-    """This host's batched-matmul throughput (GFLOP/s) at the critic's hidden-layer shape (E, B, H) × (E, H, H)."""
+def matmul_gflops(cfg: LearnerConfig, seconds: float = 0.5, rounds: int = 3) -> float:
+    """This host's batched-matmul throughput (GFLOP/s) at the critic's hidden-layer shape
+    (E, B, H) × (E, H, H): the best of MKL (torch) and OpenBLAS (numpy), alternating."""
     h = cfg.hidden[-1]
     x, w, b = torch.randn(cfg.ensemble, cfg.batch_size, h), torch.randn(cfg.ensemble, h, h), torch.randn(cfg.ensemble, 1, h)
-    for _ in range(20):
-        torch.baddbmm(b, x, w)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        for _ in range(50):
-            torch.baddbmm(b, x, w)
-        n += 50
-    return n * 2 * cfg.ensemble * cfg.batch_size * h * h / (time.perf_counter() - t0) / 1e9
+    best = 0.0
+    for _ in range(rounds):
+        for fn in BACKENDS.values():
+            for _ in range(20):
+                fn(b, x, w)
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                for _ in range(50):
+                    fn(b, x, w)
+                n += 50
+            best = max(best, n * 2 * cfg.ensemble * cfg.batch_size * h * h / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def _mode(agent: RLPDAgent) -> str:
+    """How the configured learner chose to run: its products and whether its losses compiled."""
+    compiled = agent.critic_loss.active and agent.actor_loss.active
+    timed = ", ".join(f"{k} {v:.2f} ms" for k, v in agent.gemm.timings_ms.items())
+    return f"{agent.gemm.name} products ({timed or 'as set'}), {'compiled' if compiled else 'eager'}"
 
 
 def _best(runners: dict, seconds: float, rounds: int) -> dict[str, float]:
@@ -181,9 +197,12 @@ def main() -> None:
     equal = replace(block, ensemble=2, subset=2, layer_norm=False, utd=1, policy_ema=0.0, demo_ratio=0.0)
     for threads in (int(t) for t in args.threads.split(",")):
         torch.set_num_threads(threads)
+        limit_openblas_threads(threads)
         runners = {f"before ({args.baseline_rev})": HilRunner(before, replace(block, compile=False), store),
-                   "eager": HilRunner(RLPDAgent, replace(block, compile=False), store),
-                   "compiled": HilRunner(RLPDAgent, replace(block, compile=True), store)}
+                   "eager, MKL products": HilRunner(RLPDAgent, replace(block, compile=False, gemm="torch"), store),
+                   "eager, OpenBLAS products": HilRunner(RLPDAgent, replace(block, compile=False, gemm="openblas"),
+                                                         store),
+                   "as configured": HilRunner(RLPDAgent, block, store)}
         best = _best(runners, args.seconds, args.rounds)
         ref = best[f"before ({args.baseline_rev})"]
         gflops = matmul_gflops(block)
@@ -192,7 +211,8 @@ def main() -> None:
               f"hidden {list(block.hidden)}, LayerNorm): " + ", ".join(
                   f"{k} {v:.0f}/s ({v / ref:.2f}×, {v / floor:.0%} of the floor)" for k, v in best.items())
               + f"; floor {floor:.0f} updates/s ({update_flops(block) / 1e6:.1f} MFLOP per update at {gflops:.0f} "
-                f"GFLOP/s measured); compile + warm-up {runners['compiled'].setup_s:.0f} s", flush=True)
+                f"GFLOP/s measured); as configured: {_mode(runners['as configured'].agent)}, set-up "
+                f"{runners['as configured'].setup_s:.0f} s", flush=True)
         if args.no_peer:
             continue
         try:
@@ -200,15 +220,16 @@ def main() -> None:
         except ImportError:
             print("  (Stable-Baselines3 is not installed: pip install -e '.[bench]')", file=sys.stderr)
             continue
-        peer |= {"hil eager": HilRunner(RLPDAgent, replace(equal, compile=False), store),
-                 "hil compiled": HilRunner(RLPDAgent, replace(equal, compile=True), store)}
+        peer |= {"hil eager, MKL products": HilRunner(RLPDAgent, replace(equal, compile=False, gemm="torch"), store),
+                 "hil as configured": HilRunner(RLPDAgent, equal, store)}
         best = _best(peer, args.seconds, args.rounds)
         sb3 = best["SB3 SAC"]
         floor = matmul_gflops(equal) * 1e9 / update_flops(equal)
         print(f"threads={threads} equal work (2 critics, no LayerNorm, batch {equal.batch_size}, hidden "
               f"{list(equal.hidden)}, one actor update per critic update): " + ", ".join(
                   f"{k} {v:.0f} gradient steps/s ({v / sb3:.2f}× SB3, {v / floor:.0%} of the floor)"
-                  for k, v in best.items()) + f"; floor {floor:.0f}/s", flush=True)
+                  for k, v in best.items()) + f"; floor {floor:.0f}/s; as configured: "
+                f"{_mode(peer['hil as configured'].agent)}", flush=True)
 
 
 if __name__ == "__main__":

@@ -204,6 +204,15 @@ def _restarts(r: dict) -> str:
             + ", ".join(f"{p} ×{n}" for p, n in rs["by_process"].items()) + ", see restarts.jsonl)")
 
 
+def _gemm(lr: dict) -> str:
+    """Whose matrix products the critic ran and, where chosen by timing, both timings."""
+    names = {"torch": "MKL (torch)", "openblas": "OpenBLAS (numpy)"}
+    timed = lr.get("gemm_timings_ms") or {}
+    why = (" at " + ", ".join(f"{names.get(k, k)} {v:.2f} ms" for k, v in timed.items())
+           + " per critic forward-and-backward") if timed else ""
+    return f"products on {names.get(lr.get('gemm', 'torch'), lr.get('gemm'))}{why}"
+
+
 def _machinery(r: dict) -> str:
     """How the block ran: the learner's speed and mode, the keeper's lease."""
     parts = []
@@ -215,7 +224,7 @@ def _machinery(r: dict) -> str:
         layout = lr.get("cpu_layout") or {}
         where = (f", on CPU {','.join(map(str, layout['learner']))} of its own" if layout.get("learner") else "")
         parts.append(f"learner {lr['updates']} critic updates{speed} (UTD achieved {lr.get('utd_achieved', 0):.2f}, "
-                     f"{mode}{where})")
+                     f"{mode}, {_gemm(lr)}{where})")
     k = r.get("keeper") or {}
     if k:
         over = max((k.get("overshoot_steps") or {}).values(), default=0)

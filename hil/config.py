@@ -131,6 +131,9 @@ class LearnerConfig:
     # Keep the compiled losses only where their first forward-and-backward runs at least this
     # many times as fast as eager's (timed at the first update); 0 keeps them regardless.
     compile_min_speedup: float = 1.05
+    # The critic's matrix products: "torch" (MKL), "openblas" (numpy's), or "auto": the faster of
+    # the two, timed at the first update on this host (hil.learner.gemm; MKL is slow on AMD).
+    gemm: str = "auto"
     replay_capacity: int = 200_000
     seed: int = 0
 
@@ -142,6 +145,8 @@ class LearnerConfig:
             raise ConfigError(f"learner.subset must be within 1..ensemble ({self.ensemble}), got {self.subset}")
         if not self.compile_min_speedup >= 0.0:
             raise ConfigError(f"learner.compile_min_speedup must be ≥ 0, got {self.compile_min_speedup}")
+        if self.gemm not in ("auto", "torch", "openblas"):
+            raise ConfigError(f"learner.gemm must be auto, torch or openblas, got {self.gemm!r}")
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from torch import nn
 
 from hil.config import LearnerConfig
 from hil.learner.compiled import CompiledLoss
+from hil.learner.gemm import BACKENDS, GemmChoice, choose_gemm, limit_openblas_threads
 from hil.policy import PolicyNet
 
 __all__ = ["EnsembleCritic", "RLPDAgent", "Batch"]
@@ -53,6 +54,7 @@ class EnsembleCritic(nn.Module):
                 self.ln_shift.append(nn.Parameter(torch.zeros(ensemble, 1, fan_out)))
         self.layer_norm = layer_norm
         self.ensemble = ensemble
+        self.baddbmm = torch.baddbmm  # or hil.learner.gemm's OpenBLAS products (learner.gemm)
 
     def forward(self, obs_n: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
         """Q of every member (E, B), or of `members` only (M,) → (M, B): the target's random
@@ -62,7 +64,7 @@ class EnsembleCritic(nn.Module):
         x = x.expand(self.ensemble if members is None else members.shape[0], -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(pick(b), x, pick(w))
+            x = self.baddbmm(pick(b), x, pick(w))
             if i < last:
                 if self.layer_norm:  # per-member affine in one op (E, 1, H): fewer passes over (E, B, H)
                     x = torch.addcmul(pick(self.ln_shift[i]), nn.functional.layer_norm(x, x.shape[-1:]),
@@ -90,11 +92,34 @@ class RLPDAgent:
         self._target_params = list(self.target.parameters())
         self.act_dim = act_dim
         params = lambda: [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]  # noqa: E731
+        self.gemm = self._choose_gemm()
         self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params, cfg.compile_min_speedup)
         self.actor_loss = CompiledLoss(self._actor_loss, "actor", cfg.compile, params, cfg.compile_min_speedup)
         self.target_entropy = -act_dim / 2.0
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.critic_updates = 0
+
+    def _choose_gemm(self) -> GemmChoice:
+        """learner.gemm, with "auto" timed on one critic forward-and-backward at the block's sizes
+        (inputs from a generator of its own: the agent's random streams are untouched)."""
+        if self.cfg.gemm != "torch":
+            limit_openblas_threads(torch.get_num_threads())
+        g = torch.Generator().manual_seed(12345)
+        n, d = self.cfg.batch_size, self.actor.trunk[0].in_features
+        inputs = (torch.randn(n, d, generator=g), torch.rand(n, self.act_dim, generator=g) * 2 - 1,
+                  torch.randn(n, generator=g), torch.randn(n, d, generator=g), torch.full((n,), self.cfg.gamma),
+                  None if self.cfg.subset >= self.cfg.ensemble else torch.arange(self.cfg.subset),
+                  torch.randn(n, self.act_dim, generator=g))
+
+        def forward_backward(fn) -> None:
+            self.critic.baddbmm = self.target.baddbmm = fn
+            self._critic_loss(*inputs).backward()
+            for p in self._critic_params:
+                p.grad = None
+
+        choice = choose_gemm(self.cfg.gemm, forward_backward)
+        self.critic.baddbmm = self.target.baddbmm = BACKENDS[choice.name]
+        return choice
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
         self.actor.set_normalization(mean, std)

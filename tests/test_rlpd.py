@@ -204,3 +204,63 @@ def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(
     assert 0 < compiled.critic_loss.speedup < 1.05 and "compile_min_speedup 1.05" in reason
     assert abs(out_e["critic_loss"] - out_c["critic_loss"]) < 1e-6  # the timing left no trace in the update
     assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2
+
+
+def test_openblas_and_torch_products_give_the_same_updates_on_a_fixed_batch():
+    cfg = replace(LearnerConfig(), hidden=(32, 32), batch_size=32, utd=2, ensemble=4, subset=2, compile=False)
+    mkl, blas = RLPDAgent(6, 2, replace(cfg, gemm="torch"), seed=3), RLPDAgent(6, 2, replace(cfg, gemm="openblas"), seed=3)
+    assert (mkl.gemm.name, blas.gemm.name) == ("torch", "openblas")
+    assert blas.critic.baddbmm is not torch.baddbmm and mkl.critic.baddbmm is torch.baddbmm
+    for step in range(4):
+        b = _batch(seed=step)
+        torch.manual_seed(200 + step)
+        out_m = mkl.update(lambda: b)
+        torch.manual_seed(200 + step)
+        out_b = blas.update(lambda: b)
+        for k in ("critic_loss", "actor_loss", "alpha", "entropy"):
+            assert abs(out_m[k] - out_b[k]) <= 1e-4 * (1 + abs(out_m[k])), (step, k, out_m[k], out_b[k])
+    for (name, pm), pb in zip(mkl.critic.named_parameters(), blas.critic.parameters()):
+        assert torch.allclose(pm, pb, atol=1e-5), name
+    for pm, pb in zip(mkl.actor.parameters(), blas.actor.parameters()):
+        assert torch.allclose(pm, pb, atol=1e-5)
+
+
+def test_the_openblas_product_has_torch_gradients_for_every_input():
+    from hil.learner.gemm import openblas_baddbmm
+
+    g = torch.Generator().manual_seed(0)
+    args = [torch.randn(3, 1, 5, generator=g, dtype=torch.float64, requires_grad=True),
+            torch.randn(3, 4, 6, generator=g, dtype=torch.float64, requires_grad=True),
+            torch.randn(3, 6, 5, generator=g, dtype=torch.float64, requires_grad=True)]
+    assert torch.autograd.gradcheck(openblas_baddbmm, args)
+    x = torch.randn(4, 6, generator=g).unsqueeze(0).expand(3, -1, -1)  # the critic's first layer: a stride-0 view
+    w, b = torch.randn(3, 6, 5, generator=g), torch.zeros(3, 1, 5)
+    assert torch.allclose(openblas_baddbmm(b, x, w), torch.baddbmm(b, x, w), atol=1e-6)
+
+
+def test_auto_keeps_the_faster_products_and_both_timings(caplog):
+    import time
+
+    from hil.learner.gemm import choose_gemm, openblas_baddbmm
+
+    def slow_openblas(fn):
+        time.sleep(0.004 if fn is openblas_baddbmm else 0.0)
+
+    def slow_torch(fn):
+        time.sleep(0.004 if fn is torch.baddbmm else 0.0)
+
+    with caplog.at_level("INFO", logger="hil.learner"):
+        picked = choose_gemm("auto", slow_openblas, repeats=3)
+    assert picked.name == "torch" and picked.timings_ms["openblas"] >= 4.0 > picked.timings_ms["torch"]
+    assert choose_gemm("auto", slow_torch, repeats=3).name == "openblas"
+    assert choose_gemm("openblas", slow_openblas).timings_ms == {}  # named: nothing timed
+    assert "critic products on torch" in caplog.text
+
+
+def test_an_unknown_gemm_is_refused_by_the_config():
+    import pytest
+
+    from hil.config import ConfigError
+
+    with pytest.raises(ConfigError, match="learner.gemm must be auto, torch or openblas"):
+        LearnerConfig(gemm="blis")
