@@ -232,6 +232,11 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
     if not (card.trial.incident_logger.strip() and card.trial.incident_log.strip() and card.trial.incidents):
         refuse("the trial envelope needs incident logging: trial.incident_logger, trial.incident_log, trial.incidents")
     manifest = manifest or load_manifest(None)
+    from hil.cell.privileged import PRIVILEGED
+
+    if card.baseline.strip().lower() == PRIVILEGED or PRIVILEGED in (r.lower() for r in card.arms.run):
+        refuse(f"the {PRIVILEGED} strategy reads the simulator's truth about each part: it only proves a slice "
+               "solvable (hil cell check --privileged) and can be neither a baseline nor an arm")
     if card.env_id != ENV_ID:
         if card.env_success not in ("is_success", "return"):
             refuse(f"env_success must be 'is_success' or 'return', got {card.env_success!r}")

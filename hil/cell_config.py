@@ -101,6 +101,11 @@ class SkillConfig:
     search_step_m: float = 0.0005  # arc length per step; faster sweeps skip over the chamfer
     search_force_n: float = 5.0  # press lightly while sliding (friction)
     search_radius_m: float = 0.004  # restart from the estimate beyond this (3σ of the large calibration error)
+    # In contact (insert, search) command no yaw: hold the yaw aligned before contact, so that a
+    # turn made by a person or a residual stays instead of being squared back to the gripper's
+    # estimate (the part-tolerance experiment: a turned part must be turned in, against the
+    # gripper's frame). Off by default: the default card's baseline is unchanged.
+    insert_holds_yaw: bool = False
 
 
 @dataclass(frozen=True)

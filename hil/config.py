@@ -165,6 +165,10 @@ class BlockConfig:
     # How far an actor may run ahead of its meters, far from every limit (hil.budgets.lease);
     # near a limit the lease shrinks to one step. 1 = wait for every step to be metered.
     lease_max_steps: int = 64
+    # The experiment card this config's blocks run under ("" = budgets/cards/default.toml); a
+    # relative path is taken from the working directory, else from the repository root.
+    # `hil block run --card` overrides it.
+    card: str = ""
     arm_workers: int = 1  # the card's cheaper arms, this many at once in worker processes (≤ the cores)
     # During training the learner runs on learner.torch_threads cores of its own and every other
     # block process on the rest (hil.proc.cpu_layout), when the host has a core left over.
@@ -216,6 +220,12 @@ class SupervisorConfig:
     reaction_steps_sd: float = 1.0
     attention: float = 0.85  # chance that a non-safety event is noticed while it lasts, per episode
     perception_sd_m: float = 0.001  # a person sees the hole to about a millimetre (per takeover)
+    # A part turned against the hole by more than this, pressed on the fixture, is worth a
+    # correction (a 20 mm peg in a 1 mm clearance enters up to about 0.05 rad); the person sees
+    # the turn to about perception_sd_rad (per takeover) and turns the part while pressing.
+    askew_rad: float = 0.04
+    perception_sd_rad: float = 0.01
+    contact_force_n: float = 2.0  # the peg is pressing on the fixture (a person waits for contact)
     # The policy explores this long in the phases where it can act (α > 0) before any
     # correction but a safety one: 1 s of an 8 s episode (HIL-SERL waits 20–30 steps of longer ones).
     patience_steps: int = 10
@@ -243,7 +253,9 @@ class SupervisorConfig:
                   "trust_window": self.trust_window >= 1, "trust_success": 0.0 < self.trust_success <= 1.0,
                   "min_willingness": 0.0 <= self.min_willingness <= 1.0, "fatigue_per_hour": self.fatigue_per_hour >= 0,
                   "rest_every_min": self.rest_every_min > 0, "rest_min": self.rest_min >= 0,
-                  "correction_gain": 0.0 < self.correction_gain <= 1.0, "engage_depth_m": self.engage_depth_m >= 0}
+                  "correction_gain": 0.0 < self.correction_gain <= 1.0, "engage_depth_m": self.engage_depth_m >= 0,
+                  "askew_rad": self.askew_rad > 0, "perception_sd_rad": self.perception_sd_rad >= 0,
+                  "contact_force_n": self.contact_force_n >= 0}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ConfigError("operator.supervisor: out of range: " + ", ".join(f"{k} = {getattr(self, k)}" for k in bad))

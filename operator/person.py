@@ -16,8 +16,12 @@ How it corrects, after HIL-SERL's practice:
 - a short corrective motion from the current state toward the perceived hole, through the
   policy's action interface: in residual mode base + α·δa with δa ∈ [−1, 1] (so the replay
   label is exact); no skill restart;
-- handback as soon as the peg is engaged in the chamfer (`engage_depth_m`), after a force
-  spike once the force has eased (below half the spike threshold), or after `correction_steps`;
+- a part seen turned against the hole (`askew_rad`, perceived to `perception_sd_rad`) is left
+  alone until it presses on the fixture (`contact_force_n`); then the person turns it toward
+  the hole while the skill keeps pressing, and hands back once it is seated;
+- handback as soon as the peg is engaged in the chamfer (`engage_depth_m`) and square to the
+  hole, after a force spike once the force has eased (below half the spike threshold), or
+  after `correction_steps`;
 - trust: corrections taper as the policy's recent success (over `trust_window` episodes,
   judged by what the person sees at the episode's end) rises towards `trust_success`;
 - with `recheck_before_acting`, when the first command is due the person looks again and
@@ -69,7 +73,8 @@ class PersonSupervisor:
         self.pending: tuple[str, int] | None = None  # (trigger, step the first command is due)
         self.onsets: dict[str, bool] = {}  # trigger → condition held at the previous step
         self._best_dz, self._best_at = math.inf, step
-        self.bias = np.zeros(2)
+        self.bias = np.zeros(3)  # perception error of this takeover: x, y (m), yaw (rad)
+        self._dyaw = 0.0
 
     @property
     def fatigue(self) -> float:
@@ -107,7 +112,8 @@ class PersonSupervisor:
         self.shift_steps += 1
         if self.shift_steps * self.period_s >= c.rest_every_min * 60.0:
             self.shift_steps, self.rests = 0, self.rests + 1  # a rest: fatigue starts over
-        dx, dy, dz, _ = (float(v) for v in st.true_state[TCP_IN_FIXTURE])
+        dx, dy, dz, dyaw = (float(v) for v in st.true_state[TCP_IN_FIXTURE])
+        self._dyaw = dyaw  # the part's yaw against the hole, as a person sees it (before perception noise)
         self._last_dz = dz
         self.active_steps += st.alpha != 0.0
         if dz < self._best_dz - c.stall_progress_m:
@@ -127,7 +133,8 @@ class PersonSupervisor:
             self.triggers[trigger] = self.triggers.get(trigger, 0) + 1
             self.holding, self.start_step, self.trigger = True, st.step, trigger
             self.takeovers_this_episode += 1
-            self.bias = self.rng.normal(0.0, c.perception_sd_m, 2)
+            self.bias = np.concatenate([self.rng.normal(0.0, c.perception_sd_m, 2),
+                                        self.rng.normal(0.0, c.perception_sd_rad, 1)])
             return [self._msg("takeover", st.step), *self._correct(st, dx, dy, dz)]
         return [self._msg("watch", st.step)]
 
@@ -142,6 +149,8 @@ class PersonSupervisor:
             return not self._eased(st)
         if trigger == "misaligned":
             return lateral > c.misalign_m and dz > -c.engage_depth_m
+        if trigger == "askew":
+            return abs(self._dyaw) > c.askew_rad / 2 and dz > -c.engage_depth_m
         return st.step - self._best_at >= c.person_stall_steps  # a stall: still no depth progress
 
     def _notice(self, st: ActorState, dz: float, lateral: float) -> None:
@@ -152,6 +161,8 @@ class PersonSupervisor:
         near = dz < c.near_contact_m
         conditions = {"force_spike": st.force_n > c.force_spike_n,
                       "misaligned": near and lateral > c.misalign_m and dz > -0.001,
+                      "askew": near and abs(self._dyaw) > c.askew_rad and st.force_n > c.contact_force_n
+                      and dz > -c.engage_depth_m,
                       "stall": near and dz > -c.engage_depth_m and st.step - self._best_at >= c.person_stall_steps}
         patient = self.active_steps < c.patience_steps
         for trigger, now in conditions.items():
@@ -175,17 +186,22 @@ class PersonSupervisor:
         held = st.step - self.start_step
         if self.trigger == "force_spike":  # back off until the force has eased, then hand back
             done = held >= _MIN_BACKOFF_STEPS and self._eased(st)
-        else:
-            done = dz < -c.engage_depth_m and math.hypot(dx, dy) < c.misalign_m  # engaged in the chamfer
-        if done or held >= c.correction_steps:
+        else:  # engaged in the chamfer (a part seen askew: and square to the hole)
+            done = dz < -c.engage_depth_m and math.hypot(dx, dy) < c.misalign_m and (
+                self.trigger != "askew" or abs(self._dyaw + self.bias[2]) < c.askew_rad / 2)
+        # Turning a part in takes longer than a nudge, and handing back early lets the skill turn
+        # the gripper square again (the part with it): a turn lasts up to max_takeover_steps.
+        limit = c.max_takeover_steps if self.trigger == "askew" else c.correction_steps
+        if done or held >= limit:
             self.holding = False
             self._best_dz, self._best_at = dz, st.step
             return [self._msg("handback", st.step)]
         return [self._msg("action", st.step, self.command(st, dx, dy))]
 
     def command(self, st: ActorState, dx: float, dy: float) -> np.ndarray:
-        """The person's command (4,): lateral toward the hole as perceived, the base's z and
-        yaw (a spike backs off), expressed through the policy's action interface."""
+        """The person's command (4,): lateral toward the hole as perceived, the base's z (a spike
+        backs off), the part turned toward the hole where it is seen askew (else the base's
+        yaw), expressed through the policy's action interface."""
         c, a = self.cfg, self.action
         ex, ey = dx + self.bias[0], dy + self.bias[1]
         yaw = float(st.state[FIXTURE_ESTIMATE][2])
@@ -194,6 +210,9 @@ class PersonSupervisor:
         want = base.copy()
         want[0] = -c.correction_gain * (cy * ex - sy * ey) / a.scale_pos_m
         want[1] = -c.correction_gain * (sy * ex + cy * ey) / a.scale_pos_m
+        seen_yaw = self._dyaw + self.bias[2]
+        if self.trigger == "askew" or abs(seen_yaw) > c.askew_rad:  # turn the part, keep pressing
+            want[3] = -c.correction_gain * seen_yaw / a.scale_yaw_rad
         if st.force_n > c.force_spike_n:
             want[2] = 0.5  # back off: up
         if st.alpha < 0.0:  # not a residual actor: any action in [−1, 1]

@@ -2,6 +2,8 @@
 corrections the residual can express, trust that tapers, fatigue and rests, and the
 config's refusals."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -171,3 +173,71 @@ def test_reaction_delay_and_patience_show_at_the_takeovers_step_boundaries_in_mc
             corrections += 1
         assert not any(a != "policy" for a in authority[:3]), f.name  # nobody reacts inside 3 steps of a reset
     assert spikes > 0 and corrections > 0, (spikes, corrections)
+
+
+def _askew_state(episode, step, dyaw, dz=0.001, force=10.0, alpha=0.5):
+    true = np.zeros(STATE_DIM, np.float32)
+    true[TCP_IN_FIXTURE] = (0.0, 0.0, dz, dyaw)
+    return ActorState("a0", episode, step, "insert", "policy", False, force, 0.0, np.zeros(STATE_DIM, np.float32),
+                      true, {}, BASE, alpha)
+
+
+def test_a_part_seen_askew_is_turned_toward_the_hole_while_pressing_once_it_touches():
+    person = _person(patience_steps=0, perception_sd_rad=0.0)
+    free = _run(person, [_askew_state(1, t, dyaw=0.08, force=0.0) for t in range(8)])
+    assert all(kinds == ["watch"] for _, kinds, _ in free)  # no contact yet: the person waits
+    person = _person(patience_steps=0, perception_sd_rad=0.0)
+    rows = _run(person, [_askew_state(1, t, dyaw=0.08) for t in range(6)]
+                + [_askew_state(1, 6, dyaw=0.005, dz=-0.0015)])
+    assert "takeover" in rows[3][1] and person.triggers == {"askew": 1}
+    actions = [np.asarray(a) for _, _, a in rows if a is not None]
+    assert actions and all(a[3] < BASE[3] for a in actions)  # the part's +yaw turned back: on the defect's axis
+    assert all(a[2] == pytest.approx(BASE[2]) for a in actions)  # the skill keeps pressing
+    assert all(np.all(np.abs((a - np.asarray(BASE)) / 0.5) <= 1 + 1e-9) for a in actions)  # the residual's range
+    assert "handback" in rows[6][1]  # seated and square
+
+
+def test_on_the_askew_slice_the_persons_corrections_turn_the_real_part_into_the_hole():
+    """The real cell: the nominal skill as base, the person watching what a person at the cell
+    sees (the part itself), its commands sent while it holds the controls."""
+    from hil.cell.env import InsertionCellEnv
+    from hil.cell.skill import NominalSkill
+
+    # the experiment's skill holds its yaw in contact
+    cfg = load_config(Path(__file__).resolve().parent.parent / "hil" / "configs" / "part-tolerance.toml").cell
+    env = InsertionCellEnv(cfg)
+    person = PersonSupervisor("op-a0", SupervisorConfig(attention=1.0, min_willingness=1.0), cfg.action, seed=4)
+    seeds = [s for s in range(80) if (env.reset(seed=s), abs(env.part_offset[2]) > 0.07)[1]][:6]
+    alone = helped = 0
+    yaw_moves = []
+    for episode, seed in enumerate(seeds):
+        for supervised in (False, True):
+            obs, _ = env.reset(seed=seed)
+            skill, holding = NominalSkill(cfg.action, cfg.skill), False
+            for t in range(cfg.max_episode_steps):
+                base = skill.act(obs["state"])
+                action = base
+                if supervised:
+                    st = ActorState("a0", 2 * episode + 1, t, skill.phase_name, "operator" if holding else "policy",
+                                    False, float(np.linalg.norm(obs["state"][12:15])), 0.0, obs["state"],
+                                    env.true_state(), {}, tuple(float(v) for v in base), 1.0)
+                    msgs = person.on_state(st)
+                    kinds = [m.kind for m in msgs]
+                    holding = (holding or "takeover" in kinds) and "handback" not in kinds
+                    sent = next((m.action for m in msgs if m.kind == "action"), None)
+                    if holding and sent is not None:
+                        action = np.asarray(sent, np.float32)
+                        yaw_moves.append((float(env.true_state()[TCP_IN_FIXTURE][3]), float(action[3] - base[3])))
+                obs, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+            if supervised:
+                helped += info["is_success"]
+            else:
+                alone += info["is_success"]
+    env.close()
+    assert person.triggers.get("askew", 0) >= 3
+    # every yaw correction turns against the part's yaw error as the person saw it
+    signed = [np.sign(err) * move for err, move in yaw_moves if abs(err) > 0.02]
+    assert signed and np.mean(np.array(signed) < 0) > 0.9
+    assert helped >= alone + 3, (alone, helped)

@@ -41,18 +41,31 @@ STAGES = (
 )
 
 
+def configured_card(name: str) -> Path:
+    """The card a config names (`block.card`): the default card for "", a relative path from the
+    working directory or else from the repository root; ConfigError when neither holds it."""
+    from hil.budgets.card import DEFAULT_CARD
+    from hil.config import ConfigError
+
+    if not name:
+        return DEFAULT_CARD
+    path = Path(name)
+    for candidate in (path, DEFAULT_CARD.parent.parent.parent / path):
+        if candidate.is_file():
+            return candidate
+    raise ConfigError(f"block.card: no card file {name!r} (looked in the working directory and the repository)")
+
+
 def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print,
               card_path: Path | None = None, viz: str | None = None, resume: bool = False) -> dict:
     """Run every stage of a block; returns the summary with the verdict and the report's path.
     With `resume`, `out` is a stopped block: it goes on from training (`stages.resume`)."""
-    from hil.budgets.card import DEFAULT_CARD
-
     if resume:
         state = stages.resume(Path(out), echo, viz)
         todo = STAGES[STAGES.index(stages.train):]
     else:
-        state = stages.BlockState(load_config(config, overrides or []), Path(out), Path(card_path or DEFAULT_CARD),
-                                  echo, viz)
+        cfg = load_config(config, overrides or [])
+        state = stages.BlockState(cfg, Path(out), card_path or configured_card(cfg.block.card), echo, viz)
         todo = STAGES
     timings = {}
     try:

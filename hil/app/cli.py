@@ -70,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--min-nominal-success", type=float, default=0.9,
                        help="required success rate on the 'nominal' slice (default 0.9)")
     check.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this path")
+    check.add_argument("--privileged", action="store_true",
+                       help="also run the privileged strategy (the skill told how each part truly sits in the "
+                            "gripper) on the slices with a part tolerance: proof that such a slice is solvable, "
+                            "never a baseline or an arm")
 
     slices = cell_sub.add_parser("slices", help="list slices and manifest parameters",
                                  description="Print the randomization manifest: parameters and named slices.")
@@ -113,6 +117,17 @@ def _cell_check(args) -> int:
         outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
         print(f"{r.slice:<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} {r.mean_steps:>6.1f}  {outcomes}")
     by_name = {r.slice: r for r in table}
+    parted = [s for s in slices if manifest.slice(s).part_tolerance]
+    if args.privileged and parted:
+        print(f"privileged strategy (reads the simulator's part offset; proof of solvability only), "
+              f"{args.episodes} episodes per slice:", file=sys.stderr)
+        for r in success_table(cfg, parted, args.episodes, progress=_progress, privileged=True):
+            table.append(r)
+            outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
+            print(f"{r.slice + ' (priv.)':<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} "
+                  f"{r.mean_steps:>6.1f}  {outcomes}")
+    elif args.privileged:
+        print("hil cell check: --privileged: none of the slices has a part tolerance", file=sys.stderr)
     if "nominal" in by_name:
         nominal = by_name["nominal"]
         checks.append(_verdict("nominal_success", nominal.rate >= args.min_nominal_success,

@@ -16,6 +16,7 @@ from gymnasium.utils.env_checker import check_env
 
 from hil.cell import ENV_ID
 from hil.cell.env import InsertionCellEnv, state_slice
+from hil.cell.privileged import PRIVILEGED, PrivilegedSkill
 from hil.cell.rollout import run_slice
 from hil.cell.skill import NominalSkill
 from hil.config import CameraConfig, CellConfig
@@ -110,16 +111,22 @@ def check_tracking(cfg: CellConfig, tolerance_m: float = 0.001, tolerance_rad: f
 
 
 def success_table(cfg: CellConfig, slices: list[str], episodes: int, seed0: int = seed_range("cell-check").start,
-                  progress=None) -> list[SuccessRow]:
-    """The nominal skill (through Π_C) on each slice, over `episodes` seeded episodes."""
+                  progress=None, privileged: bool = False) -> list[SuccessRow]:
+    """The nominal skill (through Π_C) on each slice, over `episodes` seeded episodes; with
+    `privileged`, the skill told the part's true pose in the gripper (hil.cell.privileged),
+    which only proves a slice solvable."""
     results = []
     for name in slices:
         env = gym.make(ENV_ID, config=replace(cfg, slice=name), disable_env_checker=True)
         try:
             skill = NominalSkill(cfg.action, cfg.skill)
+            if privileged:
+                skill = PrivilegedSkill(env.unwrapped, skill)
             safety = SafetyLayer(cfg.safety)
             cb = (lambda i, n, k, name=name: progress(name, i, n, k)) if progress else None
-            results.append(run_slice(env, skill, safety, range(seed0, seed0 + episodes), cb))
+            row = run_slice(env, skill, safety, range(seed0, seed0 + episodes), cb)
+            results.append(replace(row, policy=f"{PRIVILEGED} strategy ({cfg.sampling} sampling)") if privileged
+                           else row)
         finally:
             env.close()
     return results

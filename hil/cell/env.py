@@ -16,7 +16,7 @@ in the state is the calibrated estimate; the true pose stays in the simulator.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gymnasium as gym
 import mujoco
@@ -35,6 +35,7 @@ from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
 __all__ = ["InsertionCellEnv", "CellStepInfo", "SafetyContext", "STATE_LAYOUT", "STATE_DIM", "state_slice", "R_DOWN"]
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
+_PART_STREAM = 0x9A27  # the part draw's stream key beside the episode seed: other draws never shift
 _IK_DAMPING = 1e-6 * np.eye(6)
 
 
@@ -66,8 +67,6 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
     def __init__(self, config: CellConfig | None = None, render_mode: str | None = None, **overrides) -> None:
         cfg = config or CellConfig()
         if overrides:  # gym.make("hil/InsertionCell-v0", slice="tight-offset")
-            from dataclasses import replace
-
             cfg = replace(cfg, **overrides)
         self.cfg = cfg
         self.render_mode = render_mode
@@ -88,6 +87,20 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._tcp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
         self._peg_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "peg")
         self._peg_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "peg")
+        self._peg_geom_pos0 = m.geom_pos[self._peg_geom].copy()  # the part exactly in the gripper
+        self._peg_geom_quat0 = m.geom_quat[self._peg_geom].copy()
+        self._part_rng: np.random.Generator | None = None
+        self._part_askew = False  # this episode's part sits off the gripper's frame (CellParams.part_offset)
+        # The compiler marks the peg's frame as its body's (an optimization that ignores a later
+        # geom_pos/geom_quat): an askew part needs its own.
+        m.geom_sameframe[self._peg_geom] = 0
+        # The collision midphase culls with the peg body's bounding box from compile time (the
+        # body holds one node: the peg): a turned part reaches outside it, and its contacts with
+        # the walls would be culled. An askew part gets a box around it, the square one the
+        # compiled box (hil.cell.env._apply_params).
+        self._peg_bvh = int(m.body_bvhadr[self._peg_body])
+        assert m.body_bvhnum[self._peg_body] == 1, "the peg body's only collision geom is the peg"
+        self._peg_bvh0 = m.bvh_aabb[self._peg_bvh].copy()
         self._fixture_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fixture")
         self._walls = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
                        for n, *_ in fixture_wall_layout(self.geometry, 0.001)]
@@ -139,6 +152,11 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self.params = self.manifest.sample(
             self.np_random, self.cfg.slice, self.cfg.sampling, self.geometry.fixture_xy, self._calibration_error
         )
+        if seed is not None or self._part_rng is None:  # the parts' own stream, seeded with the episode
+            self._part_rng = np.random.default_rng(None if seed is None else [seed, _PART_STREAM])
+        part = self.manifest.sample_part(self._part_rng, self.cfg.slice, self.cfg.sampling)
+        if any(part):
+            self.params = replace(self.params, part_offset=part)
         self._episode_index += 1
         # Sensor noise (held-out stress only) has its own stream, so other draws stay as they were.
         self._noise = (np.random.default_rng(int(self.np_random.integers(2**62)))
@@ -168,6 +186,19 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             m.geom_aabb[gid] = (0.0, 0.0, 0.0, *size)
         m.body_pos[self._fixture_body] = (p.fixture_pose[0], p.fixture_pose[1], 0.0)
         m.body_quat[self._fixture_body] = (math.cos(p.fixture_pose[2] / 2), 0.0, 0.0, math.sin(p.fixture_pose[2] / 2))
+        # The part in the gripper: shifted and turned about the peg's axis (the TCP's z). The TCP
+        # site, the state and the controller stay in the gripper's frame, as on a real cell.
+        ox, oy, oyaw = p.part_offset
+        self._part_askew = any(p.part_offset)
+        m.geom_pos[self._peg_geom] = self._peg_geom_pos0 + (ox, oy, 0.0)
+        m.geom_quat[self._peg_geom] = ((math.cos(oyaw / 2), 0.0, 0.0, math.sin(oyaw / 2)) if oyaw
+                                       else self._peg_geom_quat0)
+        box = self._peg_bvh0.copy()  # centre (3,), half-sizes (3,) in the peg body's frame
+        if self._part_askew:
+            reach = abs(math.cos(oyaw)) + abs(math.sin(oyaw))
+            box[:3] += (ox, oy, 0.0)
+            box[3:5] = self._peg_bvh0[3:5] * reach
+        m.bvh_aabb[self._peg_bvh] = box
         m.geom_friction[self._walls, 0] = p.friction
         m.geom_friction[self._peg_geom, 0] = p.friction
         m.geom_solref[self._walls, 0] = p.contact_stiffness
@@ -341,8 +372,23 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             self._renderer.update_scene(self.data, camera=cam)
             self._frames[cam] = self._renderer.render().copy()
 
+    def _peg_tip(self) -> np.ndarray:
+        """World position (3,) of the centre of the peg's bottom face: the TCP site unless the
+        part sits off the gripper's frame."""
+        if not self._part_askew:
+            return self.data.site_xpos[self._tcp]
+        rot = self.data.geom_xmat[self._peg_geom].reshape(3, 3)
+        return self.data.geom_xpos[self._peg_geom] + rot[:, 2] * self.geometry.peg_length / 2
+
+    def peg_yaw(self) -> float:
+        """Yaw of the part itself (rad, world): the TCP's unless the part sits askew."""
+        if not self._part_askew:
+            return self._yaw()
+        r = self.data.geom_xmat[self._peg_geom]
+        return math.atan2(r[3], r[0])
+
     def _reward_input(self, force: float = 0.0) -> RewardInput:
-        tcp = tuple(self.data.site_xpos[self._tcp].tolist())  # floats: cheaper than (3,) arrays here
+        tcp = tuple(self._peg_tip().tolist())  # floats: cheaper than (3,) arrays here
         lo, hi = self._safety.workspace_lo, self._safety.workspace_hi
         outside = not (lo[0] <= tcp[0] <= hi[0] and lo[1] <= tcp[1] <= hi[1] and lo[2] <= tcp[2] <= hi[2])
         return RewardInput(
@@ -359,11 +405,11 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
 
     def _judge(self) -> Verdict:
         p = self.params
-        tip = self.data.site_xpos[self._tcp]
+        tip = self._peg_tip()
         return judge(
             EvaluatorInput(
                 peg_tip=(float(tip[0]), float(tip[1]), float(tip[2])),
-                peg_yaw=self._yaw(),
+                peg_yaw=self.peg_yaw(),
                 hole_xy=(p.fixture_pose[0], p.fixture_pose[1]),  # type: ignore[union-attr]
                 hole_top_z=self.geometry.hole_depth,
                 hole_yaw=p.fixture_pose[2],  # type: ignore[union-attr]
@@ -381,8 +427,9 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         c, sn = math.cos(hyaw), math.sin(hyaw)
         dx, dy = float(s[0]) - hx, float(s[1]) - hy
         s[FIXTURE_ESTIMATE] = (hx, hy, hyaw)
+        # A person sees the part, not the gripper's frame: its yaw against the hole's.
         s[TCP_IN_FIXTURE] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth,
-                    wrap_square_yaw(self._yaw() - hyaw))
+                    wrap_square_yaw(self.peg_yaw() - hyaw))
         return s
 
     # -- the Cell protocol: status and perturbations (hil.cell.protocol) --------------------------
@@ -396,6 +443,12 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
 
     def tcp_yaw(self) -> float:
         return self._yaw()
+
+    @property
+    def part_offset(self) -> tuple[float, float, float]:
+        """How this episode's part sits in the gripper (x, y m; yaw rad): simulator truth, for the
+        privileged check of `hil cell check` and for supervisors, never for policies."""
+        return self.params.part_offset if self.params is not None else (0.0, 0.0, 0.0)
 
     @property
     def estimate(self) -> tuple[float, float, float]:

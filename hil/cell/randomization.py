@@ -66,6 +66,7 @@ class SliceSpec:
     name: str
     clearance_bin: str
     calibration_level: str
+    part_tolerance: str = ""  # a [part_tolerance] band: how each part sits in the gripper ("" = exactly)
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,10 @@ class CellParams:
     contact_stiffness: float
     # 1σ sensor noise on what the policy sees: TCP position (m), wrist force (N), torque (N·m)
     observation_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # How this episode's part sits in the gripper: x, y (m) and yaw (rad) of the peg in the
+    # gripper's (TCP) frame, drawn per part. No estimate or state field sees it; the wrist
+    # camera does, and the wrist torque once the peg touches.
+    part_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def fixture_estimate(self) -> tuple[float, float, float]:
@@ -102,6 +107,10 @@ class Manifest:
     slices: dict[str, SliceSpec]
     source: str
     observation_noise: tuple[float, float, float] = (0.0005, 0.5, 0.02)  # position m, force N, torque N·m (1σ)
+    # Per tolerance band: uniform half-ranges of the part's x, y (m) in the gripper, and its yaw:
+    # a share of the parts sits turned by a magnitude uniform in [yaw_min, yaw] (rad, either
+    # sign), the rest square: (x, y, yaw, yaw_min, share).
+    part_tolerances: tuple[tuple[str, tuple[float, float, float, float, float]], ...] = ()
 
     def slice(self, name: str) -> SliceSpec:
         if name not in self.slices:
@@ -120,6 +129,23 @@ class Manifest:
     def sample_calibration_error(self, slice_name: str, rng: np.random.Generator) -> tuple[float, float, float]:
         sigma = np.asarray(self.calibration_levels[self.slice(slice_name).calibration_level])
         return tuple((rng.standard_normal(3) * sigma).tolist())  # type: ignore[return-value]
+
+    def sample_part(self, rng: np.random.Generator, slice_name: str, sampling: str) -> tuple[float, float, float]:
+        """How one part sits in the gripper: (x m, y m, yaw rad), uniform within the slice's
+        part tolerance (widened by the stress scale under "stress" and "stress:initial_state"
+        sampling); (0, 0, 0) and no draw for a slice without one. The env draws it from a
+        stream of its own, so that every other draw of an episode is the same as without it."""
+        spec = self.slice(slice_name)
+        if not spec.part_tolerance:
+            return (0.0, 0.0, 0.0)
+        scale = self.fixture_stress_scale if sampling in ("stress", "stress:initial_state") else 1.0
+        hx, hy, hyaw, yaw_min, share = dict(self.part_tolerances)[spec.part_tolerance]
+        x = float(rng.uniform(-scale * hx, scale * hx)) if hx > 0 else 0.0
+        y = float(rng.uniform(-scale * hy, scale * hy)) if hy > 0 else 0.0
+        turned = float(rng.random()) < share  # this part slipped to a turned seat in the fingers
+        magnitude = float(rng.uniform(yaw_min, hyaw)) * scale if turned and hyaw > 0 else 0.0
+        yaw = magnitude if float(rng.random()) < 0.5 else -magnitude
+        return (x, y, yaw)
 
     def sample(
         self,
@@ -209,11 +235,22 @@ def load_manifest(path: str | Path | None = None) -> Manifest:
     stress_scale = float(fp.pop("stress_scale", 1.0))
     ranges = {k: (float(v["x"]), float(v["y"]), float(v["yaw"])) for k, v in fp.items()}
     levels = {k: tuple(float(x) for x in v) for k, v in raw["calibration"].items()}
+    parts = {k: (float(v.get("x", 0.0)), float(v.get("y", 0.0)), float(v.get("yaw", 0.0)), float(v.get("yaw_min", 0.0)),
+                 float(v.get("share", 1.0))) for k, v in raw.get("part_tolerance", {}).items()}
+    for k, band in parts.items():
+        if not all(math.isfinite(h) and h >= 0 for h in band) or band[3] > band[2] or band[4] > 1:
+            raise ConfigError(f"manifest part_tolerance {k}: x, y, yaw ≥ 0, yaw_min ≤ yaw and share in [0, 1], got "
+                              f"x {band[0]}, y {band[1]}, yaw {band[2]}, yaw_min {band[3]}, share {band[4]}")
     slices = {}
     for name, s in raw.get("slices", {}).items():
         if s["clearance"] not in bins or s["calibration"] not in levels or s["clearance"] not in ranges:
             raise ConfigError(f"manifest slice {name}: unknown clearance bin or calibration level")
-        slices[name] = SliceSpec(name, s["clearance"], s["calibration"])
+        part = str(s.get("part", ""))
+        if part and part not in parts:
+            raise ConfigError(f"manifest slice {name}: part tolerance {part!r} is not defined in [part_tolerance] "
+                              f"({', '.join(sorted(parts)) or 'none defined'})")
+        slices[name] = SliceSpec(name, s["clearance"], s["calibration"], part)
     on = raw.get("observation_noise", {})
     noise = (float(on.get("position_m", 0.0005)), float(on.get("force_n", 0.5)), float(on.get("torque_nm", 0.02)))
-    return Manifest(params, corr, bins, ranges, stress_scale, levels, slices, str(p), noise)  # type: ignore[arg-type]
+    return Manifest(params, corr, bins, ranges, stress_scale, levels, slices, str(p), noise,  # type: ignore[arg-type]
+                    tuple(sorted(parts.items())))

@@ -108,6 +108,7 @@ class NominalSkill:
         wx, wy = cy * dx_cmd - sy * dy_cmd, sy * dx_cmd + cy * dy_cmd
         g = c.gain
         s_pos, s_yaw = self.action.scale_pos_m, self.action.scale_yaw_rad
+        hold_yaw = c.insert_holds_yaw and self.phase == Phase.INSERT
         action = np.array([g * wx / s_pos, g * wy / s_pos, dz_cmd / s_pos if self.phase == Phase.INSERT else g * dz_cmd / s_pos,
-                           -g * dyaw / s_yaw])
+                           0.0 if hold_yaw else -g * dyaw / s_yaw])
         return np.clip(action, -1.0, 1.0).astype(np.float32)
