@@ -370,7 +370,11 @@ def regression(s: BlockState) -> BlockState:
     if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress factors)"):
         return s
     cfg, th = s.cfg, s.card.thresholds
-    others = [n for n in load_manifest(cfg.cell.manifest or None).slices if n != s.card.failure_slice]
+    manifest = load_manifest(cfg.cell.manifest or None)
+    # Slices with a part tolerance hold other parts (another experiment's): only a card whose
+    # failure slice has one is regressed on them too.
+    parted = bool(manifest.slice(s.card.failure_slice).part_tolerance) if s.card.failure_slice in manifest.slices else False
+    others = [n for n, spec in manifest.slices.items() if n != s.card.failure_slice and (parted or not spec.part_tolerance)]
     runs = ([(stress_folder(s.card.failure_slice, f), s.card.failure_slice, f"stress:{f}", th.stress_margin)
              for f in STRESS_FACTORS] + [(n, n, cfg.cell.sampling, th.regression_margin) for n in others])
     s.echo(f"Stage B: {len(STRESS_FACTORS)} stress factors on {s.card.failure_slice} and {len(others)} other slices, "
