@@ -74,12 +74,6 @@ class GemmChoice:
     requested: str  # learner.gemm
     timings_ms: dict[str, float]
 
-    @property
-    def speedup(self) -> float:
-        """torch's time over the chosen backend's (1.0 when nothing was measured)."""
-        t = self.timings_ms
-        return t["torch"] / t[self.name] if t.get("torch") and t.get(self.name) else 1.0
-
     def as_status(self) -> dict:
         return {"gemm": self.name, "gemm_requested": self.requested, "gemm_timings_ms": self.timings_ms}
 
@@ -96,7 +90,7 @@ def choose_gemm(requested: str, forward_backward: Callable[[Baddbmm], None], rep
     if requested != "auto":
         return GemmChoice(requested, requested, {})
     best = {name: float("inf") for name in BACKENDS}
-    for name, fn in BACKENDS.items():
+    for fn in BACKENDS.values():
         forward_backward(fn)  # warm-up: first-call allocations and thread pools
     for _ in range(repeats):
         for name, fn in BACKENDS.items():

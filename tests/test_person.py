@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.cell.layout import STATE_DIM, TCP_IN_FIXTURE
+from hil.cell.layout import STATE_DIM, TCP_IN_FIXTURE, wrist_force_n
 from hil.config import ConfigError, SupervisorConfig, load_config
 from hil.messages import ActorState
 from hil.operator.person import PersonSupervisor
@@ -207,7 +207,11 @@ def test_on_the_askew_slice_the_persons_corrections_turn_the_real_part_into_the_
     cfg = load_config(Path(__file__).resolve().parent.parent / "hil" / "configs" / "part-tolerance.toml").cell
     env = InsertionCellEnv(cfg)
     person = PersonSupervisor("op-a0", SupervisorConfig(attention=1.0, min_willingness=1.0), cfg.action, seed=4)
-    seeds = [s for s in range(80) if (env.reset(seed=s), abs(env.part_offset[2]) > 0.07)[1]][:6]
+    seeds = []
+    for seed in range(80):  # parts turned well past the 0.05 rad the clearance admits
+        env.reset(seed=seed)
+        if abs(env.part_offset[2]) > 0.07 and len(seeds) < 6:
+            seeds.append(seed)
     alone = helped = 0
     yaw_moves = []
     for episode, seed in enumerate(seeds):
@@ -219,7 +223,7 @@ def test_on_the_askew_slice_the_persons_corrections_turn_the_real_part_into_the_
                 action = base
                 if supervised:
                     st = ActorState("a0", 2 * episode + 1, t, skill.phase_name, "operator" if holding else "policy",
-                                    False, float(np.linalg.norm(obs["state"][12:15])), 0.0, obs["state"],
+                                    False, wrist_force_n(obs["state"]), 0.0, obs["state"],
                                     env.true_state(), {}, tuple(float(v) for v in base), 1.0)
                     msgs = person.on_state(st)
                     kinds = [m.kind for m in msgs]

@@ -105,19 +105,29 @@ def test_compiled_and_eager_updates_give_the_same_numbers_on_a_fixed_batch():
         pytest.skip(compiler_missing())  # the fallback test below covers that machine
     cfg = replace(LearnerConfig(), hidden=(32, 32), batch_size=32, utd=2, ensemble=4, subset=2)
     eager, compiled = _twins(cfg)
-    for step in range(3):
-        b = _batch(seed=step)
-        torch.manual_seed(100 + step)  # the same noise for both
-        out_e = eager.update(lambda: b)
-        torch.manual_seed(100 + step)
-        out_c = compiled.update(lambda: b)
+
+    def still_compiled():
         assert compiled.critic_loss.active and compiled.actor_loss.active, compiled.critic_loss.fallback
+
+    _assert_same_updates(eager, compiled, steps=3, noise_seed=100, after_each=still_compiled)
+
+
+def _assert_same_updates(a: RLPDAgent, b: RLPDAgent, steps: int, noise_seed: int, after_each=lambda: None) -> None:
+    """`steps` updates of each agent on the same batches and noise give the same losses and
+    leave the same critic and actor weights."""
+    for step in range(steps):
+        batch = _batch(seed=step)
+        torch.manual_seed(noise_seed + step)  # the same noise for both
+        out_a = a.update(lambda: batch)
+        torch.manual_seed(noise_seed + step)
+        out_b = b.update(lambda: batch)
+        after_each()
         for k in ("critic_loss", "actor_loss", "alpha", "entropy"):
-            assert abs(out_e[k] - out_c[k]) <= 1e-4 * (1 + abs(out_e[k])), (step, k, out_e[k], out_c[k])
-    for (name, pe), pc in zip(eager.critic.named_parameters(), compiled.critic.parameters()):
-        assert torch.allclose(pe, pc, atol=1e-5), name
-    for pe, pc in zip(eager.actor.parameters(), compiled.actor.parameters()):
-        assert torch.allclose(pe, pc, atol=1e-5)
+            assert abs(out_a[k] - out_b[k]) <= 1e-4 * (1 + abs(out_a[k])), (step, k, out_a[k], out_b[k])
+    for (name, pa), pb in zip(a.critic.named_parameters(), b.critic.parameters()):
+        assert torch.allclose(pa, pb, atol=1e-5), name
+    for pa, pb in zip(a.actor.parameters(), b.actor.parameters()):
+        assert torch.allclose(pa, pb, atol=1e-5)
 
 
 def test_without_a_compiler_the_learner_runs_eager_with_one_warning(monkeypatch, caplog):
@@ -211,18 +221,7 @@ def test_openblas_and_torch_products_give_the_same_updates_on_a_fixed_batch():
     mkl, blas = RLPDAgent(6, 2, replace(cfg, gemm="torch"), seed=3), RLPDAgent(6, 2, replace(cfg, gemm="openblas"), seed=3)
     assert (mkl.gemm.name, blas.gemm.name) == ("torch", "openblas")
     assert blas.critic.baddbmm is not torch.baddbmm and mkl.critic.baddbmm is torch.baddbmm
-    for step in range(4):
-        b = _batch(seed=step)
-        torch.manual_seed(200 + step)
-        out_m = mkl.update(lambda: b)
-        torch.manual_seed(200 + step)
-        out_b = blas.update(lambda: b)
-        for k in ("critic_loss", "actor_loss", "alpha", "entropy"):
-            assert abs(out_m[k] - out_b[k]) <= 1e-4 * (1 + abs(out_m[k])), (step, k, out_m[k], out_b[k])
-    for (name, pm), pb in zip(mkl.critic.named_parameters(), blas.critic.parameters()):
-        assert torch.allclose(pm, pb, atol=1e-5), name
-    for pm, pb in zip(mkl.actor.parameters(), blas.actor.parameters()):
-        assert torch.allclose(pm, pb, atol=1e-5)
+    _assert_same_updates(mkl, blas, steps=4, noise_seed=200)
 
 
 def test_the_openblas_product_has_torch_gradients_for_every_input():

@@ -90,6 +90,12 @@ def _progress(name: str, i: int, n: int, k: int) -> None:
         print(f"  {name:<16} {i:>4}/{n} episodes, {k} successes", file=sys.stderr, flush=True)
 
 
+def _print_row(r, label: str) -> None:
+    """One line of the success table: label, rate, Wilson interval, mean steps, outcomes."""
+    outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
+    print(f"{label:<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} {r.mean_steps:>6.1f}  {outcomes}")
+
+
 def _cell_check(args) -> int:
     from hil.cell.check import binomial_gap_ok, check_api, check_determinism, check_tracking, success_table
     from hil.config import load_config
@@ -114,8 +120,7 @@ def _cell_check(args) -> int:
     table = success_table(cfg, slices, args.episodes, progress=_progress)
     print(f"{'slice':<16} {'success':>8} {'95% CI':>15} {'steps':>6}  outcomes")
     for r in table:
-        outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
-        print(f"{r.slice:<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} {r.mean_steps:>6.1f}  {outcomes}")
+        _print_row(r, r.slice)
     by_name = {r.slice: r for r in table}
     parted = [s for s in slices if manifest.slice(s).part_tolerance]
     if args.privileged and parted:
@@ -123,9 +128,7 @@ def _cell_check(args) -> int:
               f"{args.episodes} episodes per slice:", file=sys.stderr)
         for r in success_table(cfg, parted, args.episodes, progress=_progress, privileged=True):
             table.append(r)
-            outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r.reasons.items()))
-            print(f"{r.slice + ' (priv.)':<16} {r.rate:>8.3f} {f'[{r.ci95[0]:.3f}, {r.ci95[1]:.3f}]':>15} "
-                  f"{r.mean_steps:>6.1f}  {outcomes}")
+            _print_row(r, r.slice + " (priv.)")
     elif args.privileged:
         print("hil cell check: --privileged: none of the slices has a part tolerance", file=sys.stderr)
     if "nominal" in by_name:
