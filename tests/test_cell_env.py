@@ -114,3 +114,34 @@ def test_protective_stop_costs_its_reward_weight(make_env):
         _, reward, *_ = env.step(np.zeros(4, np.float32))
         totals.append(reward)
     assert totals[1] == pytest.approx(totals[0] - 5.0)
+
+
+@pytest.mark.parametrize("slice_name", ["tight-offset", "tight"])
+def test_collision_midphase_never_culls_a_rewritten_wall(make_env, slice_name):
+    """The walls move with each episode's clearance; the midphase's boxes must follow them.
+
+    The same nominal-skill episodes with MuJoCo's midphase on and off must touch the walls
+    alike: any culled wall contact would change the trajectory.
+    """
+    import mujoco
+
+    from hil.cell.skill import NominalSkill
+
+    on, off = make_env(slice=slice_name), make_env(slice=slice_name)
+    off.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+    touched = 0
+    for seed in range(4):
+        trajectories = []
+        for env in (on, off):
+            obs, _ = env.reset(seed=seed)
+            skill = NominalSkill(env.cfg.action, env.cfg.skill)
+            states = []
+            for _ in range(120):
+                obs, _, terminated, truncated, _ = env.step(skill.act(obs["state"]))
+                states.append(obs["state"].copy())
+                touched += int(env.data.ncon > 0)
+                if terminated or truncated:
+                    break
+            trajectories.append(np.array(states))
+        assert trajectories[0].shape == trajectories[1].shape and np.array_equal(*trajectories), seed
+    assert touched > 0  # the episodes reached the walls

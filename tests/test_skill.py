@@ -45,14 +45,15 @@ class _PhaseLog(NominalSkill):
 
 
 def _search_episode(cfg: CellConfig, seed: int) -> tuple[bool, list[str], float]:
-    """(success, phase names per step, |calibration error| in m) of one episode, through the
-    same loop as `hil cell check`."""
+    """(success, phase names per step, calibration error in m) of one episode, through the
+    same loop as `hil cell check`. The error is its larger axis: the hole and its chamfer are
+    square, so a diagonal error of 1.8 mm can still land in the chamfer."""
     env = gym.make(ENV_ID, config=cfg)
     skill = _PhaseLog(cfg.action, cfg.skill)
     try:
         ep = run_skill_episode(env, skill, SafetyLayer(cfg.safety), seed)
         p = env.unwrapped.params
-        return ep.success, skill.phases, float(np.hypot(*np.subtract(p.fixture_estimate[:2], p.fixture_pose[:2])))
+        return ep.success, skill.phases, float(np.max(np.abs(np.subtract(p.fixture_estimate[:2], p.fixture_pose[:2]))))
     finally:
         env.close()
 
@@ -60,8 +61,8 @@ def _search_episode(cfg: CellConfig, seed: int) -> tuple[bool, list[str], float]
 def test_spiral_search_finds_holes_beyond_the_chamfer_and_is_idle_when_the_peg_drops_in():
     cfg = CellConfig(slice="tight-offset")
     off = replace(cfg, skill=replace(cfg.skill, search=False))
-    beyond = [s for s in range(700_000, 700_040) if _search_episode(off, s)[2] > 0.0018][:6]
-    assert len(beyond) >= 4  # the large calibration error puts the estimate 1.8 mm+ away this often
+    beyond = [s for s in range(700_000, 700_060) if _search_episode(off, s)[2] > 0.0018][:6]
+    assert len(beyond) >= 4  # the large calibration error puts the estimate 1.8 mm+ off on an axis this often
     found = 0
     for seed in beyond:
         ok_off, phases_off, _ = _search_episode(off, seed)

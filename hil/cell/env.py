@@ -35,6 +35,7 @@ from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
 __all__ = ["InsertionCellEnv", "CellStepInfo", "SafetyContext", "STATE_LAYOUT", "STATE_DIM", "state_slice", "R_DOWN"]
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
+_COMPILED_CLEARANCE = 0.001  # m: the hole the model is compiled with; resets rewrite the walls
 _PART_STREAM = 0x9A27  # the part draw's stream key beside the episode seed: other draws never shift
 _IK_DAMPING = 1e-6 * np.eye(6)
 
@@ -79,7 +80,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         if n_sub < 1:
             raise ValueError("control period must be at least one physics step")
         self.n_substeps = int(n_sub)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.geometry, timestep=cfg.physics_dt))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.geometry, clearance=_COMPILED_CLEARANCE, timestep=cfg.physics_dt))
         self.data = mujoco.MjData(self.model)
         self.controller = CartesianImpedance(self.model)
         self.controller.set_gains(cfg.controller, PANDA_Q_HOME)
@@ -103,7 +104,13 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._peg_bvh0 = m.bvh_aabb[self._peg_bvh].copy()
         self._fixture_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fixture")
         self._walls = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
-                       for n, *_ in fixture_wall_layout(self.geometry, 0.001)]
+                       for n, *_ in fixture_wall_layout(self.geometry, _COMPILED_CLEARANCE)]
+        # The same culling holds for the fixture: its boxes are the compiled walls', and a
+        # tighter hole moves the walls inwards, out of them. Each reset widens every box by
+        # the walls' shift (hil.cell.env._apply_params).
+        a, n = int(m.body_bvhadr[self._fixture_body]), int(m.body_bvhnum[self._fixture_body])
+        self._fixture_bvh = slice(a, a + n)
+        self._fixture_bvh0 = m.bvh_aabb[self._fixture_bvh].copy()
         # The peg body carries the flange (fixed mass) and the peg (randomized mass).
         self._peg_body_mass = float(m.body_mass[self._peg_body])
         self._peg_inertia_nominal = m.body_inertia[self._peg_body].copy()
@@ -184,6 +191,12 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             m.geom_size[gid] = size
             m.geom_rbound[gid] = float(np.linalg.norm(size))
             m.geom_aabb[gid] = (0.0, 0.0, 0.0, *size)
+        # Every wall moves or grows by at most the half-clearance's change: a box widened by it
+        # on each of its axes holds the wall wherever the clearance put it.
+        shift = abs(p.clearance - _COMPILED_CLEARANCE) / 2
+        boxes = self._fixture_bvh0.copy()  # (nodes, 6): centre, half-sizes in the body's frame
+        boxes[:, 3:] += shift
+        m.bvh_aabb[self._fixture_bvh] = boxes
         m.body_pos[self._fixture_body] = (p.fixture_pose[0], p.fixture_pose[1], 0.0)
         m.body_quat[self._fixture_body] = (math.cos(p.fixture_pose[2] / 2), 0.0, 0.0, math.sin(p.fixture_pose[2] / 2))
         # The part in the gripper: shifted and turned about the peg's axis (the TCP's z). The TCP
