@@ -65,8 +65,14 @@ def _arm_note(row: dict) -> str:
     if row["status"] != "ok":
         return f"**{row['status']}**: {row['reason']}"
     if row["route"] == "calibration":
-        return (f"estimate error {d['error_before_mm']:.2f} → {d['error_after_mm']:.2f} mm; probe {d['probe_cell_s']:.0f} s "
+        note = (f"estimate error {d['error_before_mm']:.2f} → {d['error_after_mm']:.2f} mm; probe {d['probe_cell_s']:.0f} s "
                 f"({d['probe_contacts']:.0f} contacts) per calibration epoch of {d['calibration_epoch_episodes']} episodes")
+        if d.get("part_probe"):
+            note += (f"; **part probe every cycle**: turn error {d['part_yaw_before_rad']:.3f} → "
+                     f"{d['part_yaw_after_rad']:.3f} rad, +{d['part_probe_cell_s']:.1f} s and "
+                     f"{d['part_probe_contacts']:.0f} contacts ({d['part_probe_impulse_ns']:.2f} N·s) per cycle, "
+                     f"{d['part_probe_failures']} failed")
+        return note
     if row["route"] == "tuning":
         return (f"{d['candidates']} candidates, {d['unstable_candidates']} refused as unstable, "
                 f"{d['evaluation_gain_fallbacks']} fallbacks at evaluation; " + ", ".join(
@@ -128,6 +134,12 @@ def _attribution(r: dict) -> list[str]:
         for src in row.get("sources", []):
             out.append(f"- {row['arm']}: **{src['name']}** ({src.get('transitions') or '—'} transitions): "
                        f"{src['human_min']:.1f} human min, {src['cell_min']:.1f} cell min — {src['how']}")
+    if t.get("engineering"):
+        out += ["", "Routes not run: engineering changes a team could make instead (no arm can try them; "
+                "their success is not measured here, their cost is the card's estimate):", ""] + [
+            f"- **{e['name']}** ({e['defect'] or 'defect not named'}): {e['changes']} — {e['engineer_min']:.0f} "
+            f"engineer-min once + {e['maintenance_min']:.0f} per quarter = cost {e['cost']:.1f} ({e['weight']})"
+            for e in t["engineering"]]
     checks = [(row["arm"], c) for row in t["rows"] for c in (row.get("competence") or {}).get("checks", [])]
     if checks:
         out += ["", "Competence checks:", ""] + [

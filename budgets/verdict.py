@@ -6,7 +6,9 @@ NO_RL  the baseline meets the KPI; the card cannot pay for RL even at best (feas
        on data that exist without the online block) meets the KPI — every such arm is listed
        and the card's `arms.pick` rule (lowest cost) names one — or comes within the
        non-inferiority margin of the RL candidate at a lower cost; the reason names the arm
-       and the defect class its evidence supports; coverage cannot
+       and the defect class its evidence supports. An arm of a cheaper route that costs more
+       than the RL candidate here (a probe every cycle pays its cycle time each quarter) is not
+       cheaper: it is judged on ΔV beside RL, not on success alone. Coverage cannot
        support the comparison; the gain over the baseline, or over the best cheaper arm,
        misses the pre-registered threshold; or ΔV ≤ the signed minimum, over the baseline
        or over the best cheaper arm's ΔV (the benefit is smaller than the cost).
@@ -112,7 +114,10 @@ def _decide(card: ExperimentCard, ev: Evidence) -> tuple:
         return _no_rl(f"infeasible before training: the best ΔV the card allows is "
                       f"{ev.feasibility['best_delta_v']:.1f} ≤ the signed minimum {ev.feasibility['min_delta_v']:.1f}")
     cheaper = _cheaper(card, ev.arms)
-    meeting = sorted((r for r in cheaper if r["rate"] >= th.kpi_success), key=lambda r: (r["cost"], -r["rate"]))
+    rl = next((r for r in (ev.arms or {}).get("rows", []) if r["route"] == "online" and r["status"] == "ok"), None)
+    dearer = [r for r in cheaper if rl is not None and r["cost"] > rl["cost"]]  # ΔV judges these, below
+    affordable = [r for r in cheaper if r not in dearer]
+    meeting = sorted((r for r in affordable if r["rate"] >= th.kpi_success), key=lambda r: (r["cost"], -r["rate"]))
     if meeting:
         r = meeting[0]
         also = (f" ({len(meeting)} cheaper arms meet it: " + ", ".join(f"{m['arm']} {m['rate']:.2f} at {m['cost']:.1f}"
@@ -130,9 +135,8 @@ def _decide(card: ExperimentCard, ev: Evidence) -> tuple:
                      f"(< {th.min_training_coverage:.0%})")
     if short:
         return _no_rl("coverage cannot support the comparison: " + "; ".join(short))
-    rl = next((r for r in (ev.arms or {}).get("rows", []) if r["route"] == "online" and r["status"] == "ok"), None)
     margin = card.arms.non_inferiority_margin
-    for r in sorted(cheaper, key=lambda r: r["cost"]):
+    for r in sorted(affordable, key=lambda r: r["cost"]):
         if rl is not None and r["rate"] >= ev.cand["rate"] - margin and r["cost"] < rl["cost"]:
             return (*_no_rl(f"{_names(r)} matches the RL candidate within the margin {margin:.2f}: success "
                             f"{r['rate']:.2f} against {ev.cand['rate']:.2f}, at a cost of {r['cost']:.1f} against "
@@ -143,11 +147,18 @@ def _decide(card: ExperimentCard, ev: Evidence) -> tuple:
         return (*_no_rl(f"success gain {gain:+.2f} (95 % lower bound {lo:+.2f}) misses the pre-registered "
                         f"{th.min_success_gain:+.2f} with lower bound > {th.gain_lower_bound:+.2f}: keep the baseline"),
                 RL_ROW)
-    return _against_the_arms(card, ev, cheaper, gain, lo)
+    verdict, reasons, *rest = _against_the_arms(card, ev, affordable, cheaper, gain, lo)
+    dear = [f"{r['arm']} {r['rate']:.2f} at a cost of {r['cost']:.1f} against the RL candidate's {rl['cost']:.1f}"
+            for r in dearer]
+    if dear:
+        reasons = reasons + ["judged on ΔV, not success, since they cost more than RL here: " + "; ".join(dear)]
+    return (verdict, reasons, *rest)
 
 
-def _against_the_arms(card: ExperimentCard, ev: Evidence, cheaper: list[dict], gain: float, lo: float) -> tuple:
-    """Once RL beats the baseline: every cheaper arm competent, RL beating the best of them, ΔV, the gates."""
+def _against_the_arms(card: ExperimentCard, ev: Evidence, cheaper: list[dict], every_cheaper: list[dict],
+                      gain: float, lo: float) -> tuple:
+    """Once RL beats the baseline: every cheaper arm competent, RL beating the best of those that cost
+    less in success, RL's ΔV above every one's, the gates."""
     th = card.thresholds
     broken = _incompetent(ev.arms)
     if broken:
@@ -169,8 +180,8 @@ def _against_the_arms(card: ExperimentCard, ev: Evidence, cheaper: list[dict], g
     if ev.ledger is not None and ev.ledger["total"] <= card.delta_v.min_delta_v:
         return (*_no_rl(f"ΔV {ev.ledger['total']:.1f} {card.delta_v.unit} ≤ the signed minimum "
                         f"{card.delta_v.min_delta_v:.1f}: the benefit is smaller than the cost"), RL_ROW)
-    if ev.ledger is not None and cheaper:
-        best_v = max(cheaper, key=lambda r: r["delta_v"])
+    if ev.ledger is not None and every_cheaper:
+        best_v = max(every_cheaper, key=lambda r: r["delta_v"])
         inc = ev.ledger["total"] - best_v["delta_v"]
         if inc <= card.delta_v.min_delta_v:
             return (*_no_rl(f"ΔV over {_names(best_v)} is {inc:+.1f} {card.delta_v.unit} ≤ the signed minimum "

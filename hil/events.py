@@ -103,7 +103,7 @@ class ControlEvent:
     actor: str
     episode: int
     step: int
-    kind: str  # "gain_fallback" | "gain_schedule" | "calibration_probe"
+    kind: str  # "gain_fallback" | "gain_schedule" | "calibration_probe" | "part_probe"
     detail: str
     cell_time_s: float
 

@@ -230,7 +230,7 @@ def test_a_cheaper_arm_that_meets_the_kpi_turns_the_verdict_to_no_rl():
     verdict, reasons, _ = decide(card, _evidence(0.88, [rl, _row("tuning", "tuning", 0.85, 50.0)]))
     assert verdict == "NO_RL" and "tuning" in reasons[0] and "controller" in reasons[0]
     # RL must beat the best cheaper arm by the card's gain, not only the baseline
-    verdict, reasons, _ = decide(card, _evidence(0.88, [rl, _row("dataset", "dataset", 0.80, 500.0)]))
+    verdict, reasons, _ = decide(card, _evidence(0.88, [rl, _row("dataset", "dataset", 0.80, 150.0)]))
     assert verdict == "NO_RL" and "does not beat" in reasons[0] and "dataset" in reasons[0]
     # an offline arm outside its data's support is not credited, even above the KPI
     unsupported = {**_row("offline-iql", "offline", 0.99, 0.1), "support": {"pass": False, "detail": "outside"}}
@@ -239,6 +239,23 @@ def test_a_cheaper_arm_that_meets_the_kpi_turns_the_verdict_to_no_rl():
     # beating every cheaper arm clearly, with ΔV above theirs: PROMOTE
     verdict, _, _ = decide(card, _evidence(0.97, [rl, _row("dataset", "dataset", 0.75, 500.0, dv=-100.0)]))
     assert verdict == "PROMOTE"
+
+
+def test_an_arm_that_meets_the_kpi_at_a_higher_cost_than_rl_is_judged_on_delta_v():
+    """A probe every cycle meets the KPI but pays its cycle time each quarter: not cheaper than RL."""
+    from hil.budgets.verdict import decide
+
+    card = load_card(DEFAULT_CARD)
+    rl = _row("online-rl", "online", 0.95, 400.0)
+    probe = _row("calibration", "calibration", 1.00, 1300.0, dv=1700.0)  # the ledger's ΔV of the arm
+    verdict, reasons, _ = decide(card, _evidence(0.95, [rl, probe]))  # RL's ΔV 500 < 1700: the probe wins
+    assert verdict == "NO_RL" and "calibration" in reasons[0] and "less than it costs" in reasons[0]
+    assert any("judged on ΔV" in r and "1300.0" in r for r in reasons)
+    verdict, reasons, _ = decide(card, _evidence(0.95, [rl, {**probe, "delta_v": 300.0}]))
+    assert verdict == "PROMOTE" and any("judged on ΔV" in r for r in reasons)
+    # the same arm at a cost below RL's makes NO_RL on the KPI alone, whatever the ΔV says
+    verdict, reasons, _ = decide(card, _evidence(0.95, [rl, {**probe, "cost": 300.0, "delta_v": 300.0}]))
+    assert verdict == "NO_RL" and "meets the KPI" in reasons[0]
 
 
 def test_hil_arm_run_refuses_a_folder_that_is_not_a_block_and_never_writes_into_a_sealed_one(tmp_path):

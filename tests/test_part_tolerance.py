@@ -150,3 +150,64 @@ def test_a_card_naming_the_privileged_strategy_is_refused(tmp_path: Path, field:
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(ConfigError, match="privileged strategy reads the simulator's truth"):
         load_card(path)
+
+
+def test_the_part_probe_measures_the_turn_and_the_calibration_hook_then_inserts_it():
+    """The calibration arm's probe every cycle: two touches give the part's turn without the truth;
+    the hook carries it in the estimate's yaw, and the same episode then inserts."""
+    import gymnasium as gym
+
+    from hil import ENV_ID
+    from hil.actors.hooks import EpisodeStart, Events
+    from hil.budgets.arms.hooks import CalibrationProbe
+    from hil.budgets.arms.part_probe import part_yaw_probe
+    from hil.cell.protocol import adaptable_cell_of
+    from hil.safety import SafetyLayer
+
+    cfg = CellConfig(slice="part-askew")
+    env = gym.make(ENV_ID, config=cfg, disable_env_checker=True)
+    cell, safety = adaptable_cell_of(env), SafetyLayer(cfg.safety, act_dim=4)
+    seeds = [s for s in range(60) if _part_yaw(cell, s) > 0.08][:4]
+    for seed in seeds[:2]:
+        obs = env.reset(seed=seed)[0]
+        r = part_yaw_probe(env, cell, safety, obs)
+        assert r.ok and r.contacts == 2 and r.cell_s > 0 and r.peak_force_n < 20.0, r
+        assert abs(r.measured_yaw_rad - cell.part_offset[2]) < 0.01, (r.measured_yaw_rad, cell.part_offset)
+    events = Events("a0")
+    hook = CalibrationProbe("a0", env, cell, safety, events, 4.0, 0.01, part_probe=True)
+    for seed in seeds:
+        start = hook.begin(EpisodeStart(episode=seed, seed=seed, obs=None))
+        skill = NominalSkill(cfg.action, cfg.skill)
+        state = start.obs["state"]
+        for _ in range(cfg.max_episode_steps):
+            obs, _, terminated, truncated, info = env.step(
+                safety.project(skill.act(state), cell.safety_context()).sent)
+            state = obs["state"]
+            if terminated or truncated:
+                break
+        assert info["is_success"], seed  # the same parts the nominal skill alone fails on
+    assert len(hook.part_results) == len(seeds) and all(r.ok for r in hook.part_results)
+    assert [e.kind for e in events.log].count("part_probe") == len(seeds)
+    env.close()
+
+
+def test_an_engineering_route_is_named_and_costed_and_cannot_take_an_arms_name(tmp_path: Path):
+    from hil.budgets.arms.table import attribution
+    from hil.budgets.card import load_card
+    from hil.budgets.report_md import _attribution
+
+    path = Path(__file__).resolve().parent.parent / "budgets" / "cards" / "part-tolerance.toml"
+    card = load_card(path)
+    (route,) = card.arms.engineering
+    base = {"rate": 0.4, "successes": 80, "episodes": 200}
+    table = attribution(card, tmp_path, {}, base, None)
+    (row,) = table["engineering"]
+    assert row["name"] == route.name == "skill-yaw-search"
+    assert row["cost"] > 0 and row["cost"] == pytest.approx(card.delta_v.human * (route.engineer_min + route.maintenance_min))
+    text = "\n".join(_attribution({"attribution": table}))
+    assert "Routes not run" in text and "skill-yaw-search" in text and f"cost {row['cost']:.1f}" in text
+    bad = tmp_path / "card.toml"
+    bad.write_text(path.read_text().replace('name = "skill-yaw-search"', 'name = "tuning"'))
+    with pytest.raises(ConfigError, match="arms.engineering 'tuning': the name of a route an arm runs") as err:
+        load_card(bad)
+    assert "\n" not in str(err.value)

@@ -4,7 +4,8 @@ and pass/fail; an arm that fails one is "incompetent: <figure>", and the verdict
 says NO_RL on its evidence nor credits RL over it (REVISE: fix the arm).
 
     residual-zero  its steps equal the baseline's, bit for bit
-    calibration    the probe's mean residual error on training seeds ≤ the card's bound
+    calibration    the probe's mean residual error on training seeds ≤ the card's bound (and the
+                   part probe's turn error, where the card runs it every cycle)
     tuning         the best score gained ≤ flat_tolerance in the last generation (flattened)
     dataset        demo and actor observations agree in every field; BC on the demos alone
                    reaches the baseline's success less the margin, on the failure slice and on
@@ -98,6 +99,12 @@ def competence(card, rec: dict, row_rate: float | None, run_dir: Path, score) ->
         checks = [_check("the probe recovers the pose on training seeds", err <= bound,
                          f"mean error after the probe {err:.3f} mm over {d.get('validation_probes', 0)} probes",
                          f"≤ {bound:.2f} mm")]
+        if d.get("part_probe"):
+            yaw_bound = card.arms.calibration.max_validation_part_yaw_rad
+            yaw = d.get("validation_part_yaw_after_rad", float("inf"))
+            checks.append(_check("the part probe recovers the part's turn on training seeds", yaw <= yaw_bound,
+                                 f"mean turn error after the part probe {yaw:.4f} rad over "
+                                 f"{d.get('validation_probes', 0)} probes", f"≤ {yaw_bound:.3f} rad"))
     elif route == "tuning":
         curve = d.get("best_by_generation", [])
         tol = card.arms.tuning.flat_tolerance

@@ -23,7 +23,7 @@ from hil.config import ConfigError, ControllerConfig, SkillConfig
 from hil.residual import PHASES
 
 __all__ = ["TunableParam", "TuningPlan", "CalibrationPlan", "DatasetPlan", "OfflinePlan", "PriorDataset",
-           "Maintenance", "ArmsPlan", "SKILL_PARAM_PHASES", "PICK_RULES", "nominal_value", "validate_arms"]
+           "Maintenance", "EngineeringRoute", "ArmsPlan", "SKILL_PARAM_PHASES", "PICK_RULES", "nominal_value", "validate_arms"]
 
 PICK_RULES = ("lowest-cost",)  # among several cheaper arms that meet the KPI, the one the verdict names
 # Where the skill reads each tunable skill parameter: it can only change there.
@@ -67,6 +67,10 @@ class CalibrationPlan:
     max_speed_m_s: float = 0.01  # probe speed towards a face
     validation_probes: int = 10  # probes on training seeds that validate the routine (its one-time cost)
     max_validation_error_mm: float = 0.25  # competence: the probe's mean residual error on those seeds
+    # Every cycle, a two-touch probe of the part's turn in the gripper (hil.budgets.arms.part_probe)
+    # before the insertion: its cycle time is charged in ΔT each cycle, its contacts in the record.
+    part_probe: bool = False
+    max_validation_part_yaw_rad: float = 0.01  # competence: its mean residual turn error on the validation seeds
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,19 @@ class PriorDataset:
 
 
 @dataclass(frozen=True)
+class EngineeringRoute:
+    """A fix a team could build instead of learning one, that no arm can run: a change to the
+    skill or the cell itself. The report names it and what it would cost, at the human weight;
+    its success is not measured by the block."""
+
+    name: str
+    changes: str  # what the team would change
+    defect: str = ""  # the defect class it addresses
+    engineer_min: float = 0.0  # one-time engineering, engineer-minutes (design, code, validation)
+    maintenance_min: float = 0.0  # recurring upkeep, engineer-minutes per quarter
+
+
+@dataclass(frozen=True)
 class Maintenance:
     """Recurring maintenance per route, engineer-minutes per quarter: what keeps its fix working
     (charged in C_maint at the human weight, beside replaced parts)."""
@@ -129,6 +146,7 @@ class ArmsPlan:
     prior: PriorDataset = field(default_factory=PriorDataset)
     maintenance: Maintenance = field(default_factory=Maintenance)
     calibration: CalibrationPlan = field(default_factory=CalibrationPlan)
+    engineering: tuple[EngineeringRoute, ...] = ()  # routes the report names and costs, never runs
     tuning: TuningPlan = field(default_factory=TuningPlan)
     dataset: DatasetPlan = field(default_factory=DatasetPlan)
     offline: OfflinePlan = field(default_factory=OfflinePlan)
@@ -183,6 +201,10 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
     if "prior" in plan.offline.sources + plan.offline_replay.sources and not plan.prior.path:
         bad.append("arms.prior.path: a source 'prior' needs the pre-registered dataset's folder")
     bad += [f"arms.maintenance.{k} = {v} (< 0)" for k, v in vars(plan.maintenance).items() if v < 0]
+    bad += [f"arms.engineering {e.name!r}: engineer_min and maintenance_min must be ≥ 0" for e in plan.engineering
+            if e.engineer_min < 0 or e.maintenance_min < 0]
+    bad += [f"arms.engineering {e.name!r}: the name of a route an arm runs" for e in plan.engineering
+            if e.name in ROUTE_NAMES or not e.name]
     if len(set(plan.run)) != len(plan.run):
         bad.append("arms.run lists an arm twice")
     if not 0.0 <= plan.non_inferiority_margin <= 1.0:

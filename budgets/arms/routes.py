@@ -4,7 +4,8 @@ it is a cheaper alternative to online RL, and the check that proves it a compete
     route           changes                               data                       NO_RL?
     online          the residual, by RLPD with supervision demos + its own replay      (the candidate)
     residual-zero   nothing (δa = 0): the rollback path   none                       no
-    calibration     the fixture estimate (touch probe)    none                       yes
+    calibration     the fixture estimate (touch probe);   none                       yes
+                    optionally the part's turn, per cycle
     tuning          controller / skill parameters         none (its own rollouts)    yes
     dataset         BC residual                           demos + interventions      yes
     offline         IQL / CQL residual                    demos + interventions      yes
@@ -45,8 +46,9 @@ ROUTES: dict[str, Route] = {r.name: r for r in (
           "training coverage and the gates"),
     Route("residual-zero", "nothing: δa = 0 (the rollback path)", "none (the baseline itself)", (), False, False,
           "reproduces the baseline's steps bit for bit"),
-    Route("calibration", "the fixture estimate, by a bounded touch probe", "calibration", (), True, False,
-          "the probe recovers the pose on training seeds"),
+    Route("calibration", "the fixture estimate, by a bounded touch probe (and, where the card asks, the part's "
+          "turn in the gripper by a probe every cycle)", "calibration", (), True, False,
+          "the probe recovers the pose (and the part's turn) on training seeds"),
     Route("tuning", "controller and skill parameters within the admissible set", "controller", (), True, False,
           "the best score by generation has flattened"),
     Route("dataset", "a BC residual on demos and corrections (HG-DAgger)", "data", ("demos", "interventions"),

@@ -103,6 +103,7 @@ def arm_calibration(ctx: ArmContext) -> list[dict]:
 
     from hil import ENV_ID
     from hil.budgets.arms.hooks import CalibrationProbe
+    from hil.budgets.arms.part_probe import part_yaw_probe
     from hil.budgets.arms.probe import touch_probe
     from hil.cell.protocol import adaptable_cell_of
     from hil.safety import SafetyLayer
@@ -113,42 +114,55 @@ def arm_calibration(ctx: ArmContext) -> list[dict]:
     env = gym.make(ENV_ID, config=replace(cfg.cell, slice=ctx.card.failure_slice), disable_env_checker=True)
     cell, safety = adaptable_cell_of(env), SafetyLayer(cfg.cell.safety, act_dim=4)
     show = ctx.progress("calibration: validating the probe on training seeds")
-    validation = []
+    validation, part_validation = [], []
     try:
         for i in range(plan.validation_probes):
+            cell.recalibrate((0.0, 0.0, 0.0))
             obs = env.reset(seed=seed_range("probe").seed(i))[0]
             validation.append(touch_probe(env, cell, safety, obs, plan.max_force_n, plan.max_speed_m_s))
+            if plan.part_probe:
+                obs = env.reset(seed=seed_range("probe").seed(i))[0]
+                part_validation.append(part_yaw_probe(env, cell, safety, obs, plan.max_force_n, plan.max_speed_m_s))
             show(i + 1, plan.validation_probes)
     finally:
         env.close()
-    failed = [r.reason for r in validation if not r.ok]
+    failed = [r.reason for r in validation + part_validation if not r.ok]
     if failed:
-        raise RuntimeError(f"the probe failed {len(failed)} of {len(validation)} validation runs: {failed[0]}")
+        raise RuntimeError(f"the probe failed {len(failed)} of {len(validation) + len(part_validation)} "
+                           f"validation runs: {failed[0]}")
     probes: list = []
 
     def hooks(env, loop):
         probes.append(CalibrationProbe(loop.id, env, adaptable_cell_of(env), loop.safety, loop.events,
-                                       plan.max_force_n, plan.max_speed_m_s))
+                                       plan.max_force_n, plan.max_speed_m_s, plan.part_probe))
         return [probes[-1]]
 
     ctx.evaluate("calibration", cfg, "", hooks)
-    results = probes[0].results
+    results, parts = probes[0].results, probes[0].part_results
     mean = lambda xs: float(np.mean(xs)) if xs else 0.0  # noqa: E731
     probe_s = mean([r.cell_s for r in results])
+    part_s = mean([r.cell_s for r in parts])  # every cycle, so all of it is ΔT
     epoch = max(1, ctx.cfg.cell.calibration_epoch_episodes)
-    costs = replace(_zero_costs(), impulse_ns=sum(r.impulse_ns for r in validation),
-                    cell_min=sum(r.cell_s for r in validation) / 60.0)
+    costs = replace(_zero_costs(), impulse_ns=sum(r.impulse_ns for r in validation + part_validation),
+                    cell_min=sum(r.cell_s for r in validation + part_validation) / 60.0)
     details = {"error_before_mm": mean([r.error_before_mm for r in results]),
                "error_after_mm": mean([r.error_after_mm for r in results]),
                "yaw_error_before_rad": mean([r.yaw_error_before_rad for r in results]),
                "yaw_error_after_rad": mean([r.yaw_error_after_rad for r in results]),
                "probe_failures": sum(not r.ok for r in results), "probe_cell_s": probe_s,
                "probe_contacts": mean([r.contacts for r in results]), "probe_impulse_ns": mean([r.impulse_ns for r in results]),
-               "probe_peak_force_n": max((r.peak_force_n for r in results), default=0.0),
+               "probe_peak_force_n": max((r.peak_force_n for r in results + parts), default=0.0),
                "validation_probes": len(validation), "calibration_epoch_episodes": epoch,
                "validation_error_after_mm": mean([r.error_after_mm for r in validation])}
-    return [ctx.record("calibration", "calibration", costs, t0, details=details, extra_cycle_s=probe_s / epoch,
-                       env_steps=sum(r.steps for r in validation), sources=[])]
+    if plan.part_probe:
+        details.update(part_probe=True, part_probe_cell_s=part_s, part_probe_failures=sum(not r.ok for r in parts),
+                       part_probe_contacts=mean([r.contacts for r in parts]),
+                       part_probe_impulse_ns=mean([r.impulse_ns for r in parts]),
+                       part_yaw_before_rad=mean([r.yaw_error_before_rad for r in parts]),
+                       part_yaw_after_rad=mean([r.yaw_error_after_rad for r in parts]),
+                       validation_part_yaw_after_rad=mean([r.yaw_error_after_rad for r in part_validation]))
+    return [ctx.record("calibration", "calibration", costs, t0, details=details, extra_cycle_s=probe_s / epoch + part_s,
+                       env_steps=sum(r.steps for r in validation + part_validation), sources=[])]
 
 
 def arm_tuning(ctx: ArmContext) -> list[dict]:

@@ -140,7 +140,13 @@ def attribution(card: ExperimentCard, run_dir: Path, scored: dict, base: dict | 
                      "cheaper": ROUTES[a].cheaper, "rl_dependent": ROUTES[a].rl_dependent})
     for r in rows:
         r["best"] = False
-    return {"rows": rows, "deciding": None, "registered": list(card.arms.run), "pick": card.arms.pick,
+    w = card.delta_v.human
+    engineering = [{"name": e.name, "changes": e.changes, "defect": e.defect, "engineer_min": e.engineer_min,
+                    "maintenance_min": e.maintenance_min, "cost": w * (e.engineer_min + e.maintenance_min),
+                    "weight": f"w_h {w:g} per engineer-minute, once + upkeep per quarter (in C_maint)"}
+                   for e in card.arms.engineering]
+    return {"rows": rows, "engineering": engineering, "deciding": None, "registered": list(card.arms.run),
+            "pick": card.arms.pick,
             "non_inferiority_margin": card.arms.non_inferiority_margin,
             "cost_note": "cost = one-time C terms (the route's own, its data sources' collection, its upkeep per "
                          "quarter) + any recurring cycle-time cost (w_t·ΔT > 0), in ΔV units"}
