@@ -1,6 +1,8 @@
 """The HIL advantage: matched supervised and unsupervised blocks on the failure slice.
 
-For each seed, two real blocks (`hil block run`, the default block config) that differ only
+For each seed, two real blocks (`hil block run`, the block config given: by default the main
+job's, `--config hil/configs/part-tolerance.toml` for the part-askew experiment; its card names
+the failure slice) that differ only
 in `operator.mode`: "scripted" (the supervisor preset given, default the person) against
 "none". Same demos (recorded once), same seeds, same settings. Every milestone's checkpoint
 (1/8, 1/4, 1/2 and all of --steps: 2.5 k, 5 k, 10 k and 20 k at the default 20 k) is
@@ -11,7 +13,7 @@ Printed per milestone: success of each arm (mean over seeds), the gap with its 9
 intervention rate by fifth of the block, its trend, human minutes, takeovers per episode and
 the saturated-label fraction.
 
-    python bench/hil_advantage.py [--seeds 3] [--steps 20000] [--preset person|oracle]
+    python bench/hil_advantage.py [--config hil/configs/block.toml] [--seeds 3] [--steps 20000] [--preset person|oracle]
                                   [--eval-episodes 200] [--out bench-out/hil] [--reuse]
                                   [--supervised-set learner.interventions_to_demo=false --tag no-demo]
 """
@@ -20,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 from pathlib import Path
 
 import hil  # noqa: F401
@@ -29,32 +30,33 @@ from hil.actors.evaluate import evaluate, record_demos
 from hil.config import load_config
 from hil.stats import gain_interval
 
-SLICE = "tight-offset"
 EVAL_SEED0 = 700_000
 CONFIG = Path(__file__).resolve().parent.parent / "hil" / "configs" / "block.toml"
 
 
-def _card(out: Path, steps: int) -> Path:
-    """The default card with a 20-episode block evaluation (this bench evaluates itself), a
-    KPI of 1.0 (an early NO_RL needs all 20 baseline episodes to succeed: 0.71^20), no cheaper arms, and budgets that never halt."""
-    from hil.budgets.card import DEFAULT_CARD
+def experiment(config: Path) -> tuple[Path, str]:
+    """(the card, its failure slice) of a block config: its `block.card`, else the default card."""
+    from hil.budgets.card import DEFAULT_CARD, load_card
 
-    text = DEFAULT_CARD.read_text()
-    for key, value in (("eval_episodes", 20), ("kpi_success", 1.0), ("env_steps", 10 * steps),
-                       ("takeovers", 100000), ("episodes", 100000), ("supervision", 100000.0),
-                       ("correction", 100000.0), ("human_minutes", 100000.0)):
-        text = re.sub(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
-    text = re.sub(r'^run = \[.*\]$', "run = []", text, flags=re.M)
-    path = out / "bench-card.toml"
-    path.write_text(text)
-    return path
+    named = load_config(config).block.card
+    card = Path(named) if named else DEFAULT_CARD
+    if not card.is_absolute():
+        card = Path(__file__).resolve().parent.parent / card
+    return card, load_card(card).failure_slice
+
+
+def _card(out: Path, steps: int, source: Path) -> Path:
+    """The config's card, signed again, for this bench's blocks (bench/_cards.py); nothing halts them."""
+    from _cards import bench_card
+
+    return bench_card(source, out, steps, supervision="100000.0", correction="100000.0", human_minutes="100000.0")
 
 
 def run_pair(seed: int, out: Path, demos: Path, steps: int, preset: str, reuse: bool,
-             supervised_sets: list[str] = (), tag: str = "supervised") -> dict:
+             supervised_sets: list[str] = (), tag: str = "supervised", config: Path = CONFIG) -> dict:
     from hil.app.block import run_block
 
-    card = _card(out, steps)
+    card = _card(out, steps, experiment(config)[0])
     dirs = {}
     for arm, mode in (("supervised", "scripted"), ("unsupervised", "none")):
         run_dir = out / f"{tag if arm == 'supervised' else arm}-{seed}"
@@ -62,7 +64,7 @@ def run_pair(seed: int, out: Path, demos: Path, steps: int, preset: str, reuse: 
         if reuse and (run_dir / "summary.json").exists():
             continue
         print(f"seed {seed}: {arm} block ({steps} steps) ...", flush=True)
-        run_block(CONFIG, run_dir, [f"operator.mode={mode}", f'operator.supervisor.preset="{preset}"',
+        run_block(config, run_dir, [f"operator.mode={mode}", f'operator.supervisor.preset="{preset}"',
                                     f"block.total_env_steps={steps}", f"block.demos={demos}", f"block.seed={seed}",
                                     f"learner.seed={seed}", "block.select_checkpoints=1",
                                     *(supervised_sets if arm == "supervised" else ())],
@@ -70,7 +72,7 @@ def run_pair(seed: int, out: Path, demos: Path, steps: int, preset: str, reuse: 
     return dirs
 
 
-def milestone_rows(run_dir: Path, steps: int, episodes: int) -> list[dict]:
+def milestone_rows(run_dir: Path, steps: int, episodes: int, slice_name: str) -> list[dict]:
     from hil.policy import load_policy
 
     cfg = load_config(run_dir / "config.toml")
@@ -79,7 +81,7 @@ def milestone_rows(run_dir: Path, steps: int, episodes: int) -> list[dict]:
     rows = []
     for m in sorted({int(steps * f) for f in (0.125, 0.25, 0.5, 1.0)}):
         path, at = ([x for x in info if x[1] >= m] or info[-1:])[0]
-        r = evaluate(cfg, str(path), SLICE, episodes, seed0=EVAL_SEED0)  # unsupervised: no operator here
+        r = evaluate(cfg, str(path), slice_name, episodes, seed0=EVAL_SEED0)  # unsupervised: no operator here
         rows.append({"milestone": m, "env_steps": at, "successes": r.successes, "episodes": r.episodes})
     return rows
 
@@ -100,6 +102,7 @@ def supervision(run_dir: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, default=CONFIG, help="block config (its card names the failure slice)")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=20000)
@@ -112,21 +115,24 @@ def main() -> None:
     ap.add_argument("--tag", default="supervised", help="folder prefix of the supervised blocks (a variant's name)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    _, slice_name = experiment(args.config)
     demos = args.out / "demos"
     if not demos.exists():
-        print("recording 20 nominal-skill demos on the failure slice (shared by every block) ...", flush=True)
-        cfg = load_config(CONFIG, [f"cell.slice={SLICE}"])
+        print(f"recording 20 nominal-skill demos on {slice_name} (shared by every block) ...", flush=True)
+        cfg = load_config(args.config, [f"cell.slice={slice_name}"])
         record_demos(cfg, demos, 20, only_success=True, seed=777)
     by_arm: dict[str, dict[int, list]] = {"supervised": {}, "unsupervised": {}}
     sup = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        dirs = run_pair(seed, args.out, demos, args.steps, args.preset, args.reuse, args.supervised_set, args.tag)
+        dirs = run_pair(seed, args.out, demos, args.steps, args.preset, args.reuse, args.supervised_set, args.tag,
+                        args.config)
         for arm, run_dir in dirs.items():
-            for row in milestone_rows(run_dir, args.steps, args.eval_episodes):
+            for row in milestone_rows(run_dir, args.steps, args.eval_episodes, slice_name):
                 by_arm[arm].setdefault(row["milestone"], []).append(row)
         sup.append(supervision(dirs["supervised"]))
         print(f"seed {seed}: supervised {sup[-1]}", flush=True)
-    print(f"\nHIL advantage ({args.preset} supervisor), {args.seeds} seeds, {args.eval_episodes} shared episodes:")
+    print(f"\nHIL advantage on {slice_name} ({args.preset} supervisor), {args.seeds} seeds, "
+          f"{args.eval_episodes} shared episodes:")
     print("| env steps | supervised | unsupervised | gap [95 %] |\n|---|---|---|---|")
     table = []
     for m in sorted(by_arm["supervised"]):
@@ -146,7 +152,8 @@ def main() -> None:
           + f"; takeovers/episode {sum(x['takeovers_per_episode'] for x in sup) / len(sup):.3f}"
           + f"; saturated labels {sum(x['saturated_fraction'] for x in sup) / len(sup):.1%}")
     (args.out / "hil_advantage.json").write_text(json.dumps({"table": table, "supervision": sup,
-                                                            "preset": args.preset, "steps": args.steps}, indent=1))
+                                                            "preset": args.preset, "steps": args.steps,
+                                                            "config": str(args.config), "slice": slice_name}, indent=1))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ Variants (each over --seeds seeds; every point of every seed is evaluated on the
   sb3       Stable-Baselines3 SAC from scratch on the same env through the same Π_C (the peer;
             `pip install stable-baselines3` for this benchmark only)
 
-    python bench/learning.py [--variants bc,nominal,rlpd,residual,sb3] [--seeds 3] [--steps 20000]
+    python bench/learning.py [--config CONFIG] [--variants bc,nominal,rlpd,residual,sb3] [--seeds 3] [--steps 20000]
                              [--sb3-steps 60000] [--eval-episodes 200] [--out bench-out/learning]
                              [--reuse]  (re-evaluate the finished blocks under --out, train nothing)
 
@@ -18,6 +18,8 @@ search and the 8 mm impedance-target clip, both defaults since the eighth sessio
 one seed per process:
     python bench/learning.py --variants residual --first-seed 0 --seeds 1 --set learner.utd=4 \
         --set learner.policy_ema=0.002 --set learner.batch_size=256
+The part-askew experiment: `--config hil/configs/part-tolerance.toml --variants nominal,residual`
+(its card's failure slice, its learner sizes and `cell.skill.insert_holds_yaw`).
 `--set cell.skill.search=false --set cell.controller.max_target_lag_m=0.015` gives the cell of
 the earlier figures (0.86-0.87).
 """
@@ -26,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -38,7 +39,6 @@ from hil.actors.evaluate import evaluate, record_demos
 from hil.config import load_config
 from hil.safety import SafetyLayer
 
-SLICE = "tight-offset"
 EVAL_SEED0 = 700_000  # shared by all seeds and variants; disjoint from demos (4242) and training streams
 
 
@@ -47,6 +47,7 @@ def _milestones(total: int) -> list[int]:
 
 
 def run_bc(cfg, demos: Path, out: Path, seeds: int, episodes: int) -> list[dict]:
+    """BC per seed, evaluated on `cfg.cell.slice` (the experiment's failure slice)."""
     from hil.learner.bc import BCConfig, train_bc
 
     rows = []
@@ -54,7 +55,7 @@ def run_bc(cfg, demos: Path, out: Path, seeds: int, episodes: int) -> list[dict]
         path = out / f"bc-{s}.safetensors"
         t0 = time.time()
         train_bc(demos, path, BCConfig(seed=s))
-        r = evaluate(cfg, str(path), SLICE, episodes, seed0=EVAL_SEED0)
+        r = evaluate(cfg, str(path), cfg.cell.slice, episodes, seed0=EVAL_SEED0)
         rows.append({"variant": "bc", "seed": s, "env_steps": 0, "wall_s": time.time() - t0, "success": r.rate,
                      "ci95": r.ci95})
     return rows
@@ -62,28 +63,22 @@ def run_bc(cfg, demos: Path, out: Path, seeds: int, episodes: int) -> list[dict]
 
 def run_nominal(cfg, seeds: int, episodes: int) -> list[dict]:
     return [{"variant": "nominal", "seed": s, "env_steps": 0, "wall_s": 0.0,
-             "success": (r := evaluate(cfg, "", SLICE, episodes, seed0=EVAL_SEED0)).rate, "ci95": r.ci95}
+             "success": (r := evaluate(cfg, "", cfg.cell.slice, episodes, seed0=EVAL_SEED0)).rate, "ci95": r.ci95}
             for s in range(seeds)]
 
 
 def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out: Path, seeds: range, steps: int,
-                      episodes: int, reuse: bool = False) -> list[dict]:
-    from hil.app.block import run_block
+                      episodes: int, reuse: bool = False, config: Path | None = None,
+                      slice_name: str = "tight-offset", source_card: Path | None = None) -> list[dict]:
+    from _cards import bench_card
 
+    from hil.app.block import run_block
     from hil.budgets.card import DEFAULT_CARD
 
     mode = ["actor.mode=policy"] if variant == "rlpd" else ["actor.mode=residual", "actor.residual_base=nominal"]
     # This bench evaluates the checkpoints itself: a card with a 20-episode evaluation and
-    # no checkpoint selection keeps the block's own evaluation out of the way, and a KPI of 1.0
-    # keeps it from halting the block as NO_RL (the card refuses a KPI above 1).
-    card = out / "bench-card.toml"
-    out.mkdir(parents=True, exist_ok=True)
-    text = DEFAULT_CARD.read_text()
-    # No cheaper arms either: this bench measures learning, and they would add minutes a block.
-    for key, value in (("eval_episodes", 20), ("kpi_success", 1.0), ("env_steps", 10 * steps),
-                       ("takeovers", 100000), ("run", "[]")):
-        text = re.sub(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
-    card.write_text(text)
+    # no checkpoint selection keeps the block's own evaluation out of the way (bench/_cards.py).
+    card = bench_card(source_card or DEFAULT_CARD, out, steps)
     rows = []
     for s in seeds:
         run_dir = out / f"{variant}-{s}"
@@ -91,7 +86,7 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
             if not (run_dir / "summary.json").exists():
                 raise SystemExit(f"--reuse: {run_dir} holds no finished block")
         else:
-            run_block(None, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
+            run_block(config, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
                                       f"block.demos={demos}", f"block.seed={s}", f"learner.seed={s}",
                                       "block.select_checkpoints=1"], echo=lambda *a: None, card_path=card)
         t0 = (run_dir / "config.toml").stat().st_mtime  # frozen when the block starts
@@ -103,7 +98,7 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
         for m in _milestones(steps):
             candidates = [x for x in info if x[1] >= m] or info[-1:]
             path, at, wall = candidates[0]
-            r = evaluate(cfg, str(path), SLICE, episodes, seed0=EVAL_SEED0)
+            r = evaluate(cfg, str(path), slice_name, episodes, seed0=EVAL_SEED0)
             rows.append({"variant": variant, "seed": s, "milestone": m, "env_steps": at, "wall_s": wall,
                          "success": r.rate, "ci95": r.ci95, "reasons": r.reasons})
             print(f"  {variant} seed {s}: {at} steps, {wall:.0f} s → success {r.rate:.2f} {r.reasons}", flush=True)
@@ -193,6 +188,8 @@ def summarize(rows: list[dict]) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, default=None,
+                    help="block config (default: built-in defaults); its card (block.card) names the failure slice")
     ap.add_argument("--variants", default="nominal,bc,residual,rlpd,sb3")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=0)
@@ -205,8 +202,13 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="re-evaluate the blocks already under --out")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    base = [f"cell.slice={SLICE}", *args.overrides]
-    cfg = load_config(overrides=base)
+    from hil.budgets.card import DEFAULT_CARD, load_card
+
+    named = load_config(args.config).block.card if args.config else ""
+    source_card = Path(named) if named else DEFAULT_CARD
+    slice_name = load_card(source_card).failure_slice
+    base = [f"cell.slice={slice_name}", *args.overrides]
+    cfg = load_config(args.config, base)
     demos = args.out / "demos"
     if not list(demos.glob("*.mcap")):
         record_demos(cfg, demos, args.demos, only_success=True, seed=4242)
@@ -220,7 +222,8 @@ def main() -> None:
             rows += run_nominal(cfg, args.seeds, args.eval_episodes)
         elif v in ("rlpd", "residual"):
             seeds = range(args.first_seed, args.first_seed + args.seeds)
-            rows += run_block_variant(v, base, demos, args.out, seeds, args.steps, args.eval_episodes, args.reuse)
+            rows += run_block_variant(v, base, demos, args.out, seeds, args.steps, args.eval_episodes, args.reuse,
+                                      args.config, slice_name, source_card)
         elif v == "sb3":
             rows += run_sb3(replace(cfg), args.seeds, args.sb3_steps, args.eval_episodes)
         (args.out / f"rows{suffix}.json").write_text(json.dumps(rows, indent=2))
