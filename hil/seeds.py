@@ -9,7 +9,8 @@ has its own range and the ranges never overlap (`tests/test_seeds.py` checks bot
     select      validation, shadow            checkpoint selection, Stage C
     fit         training, demos, tuning,      RL's actors, demo recording, CMA-ES rollouts and
                 tuning-stability, probe,      their stability check, the touch probe's validation,
-                competence, reward-frames     the arms' competence checks, the reward classifier's frames
+                competence, corrections,      the arms' competence checks and their corrections,
+                reward-frames                 the reward classifier's frames
     check       cell-check                    `hil cell check`'s success table
 
 A range's `seed(i, block_seed)` is `start + block_seed * stride + i`: per-block ranges
@@ -69,6 +70,7 @@ SEEDS: dict[str, SeedRange] = {r.name: r for r in (
     SeedRange("probe", "fit", 100_000, 10_000, what="the touch probe's validation runs"),
     SeedRange("competence", "fit", 110_000, 10_000, what="the arms' competence checks (reproduce the source)"),
     SeedRange("cell-check", "check", 120_000, 10_000, what="`hil cell check`'s success table"),
+    SeedRange("corrections", "fit", 130_000, 10_000, what="the person watching the baseline for the cheaper arms' corrections"),
     SeedRange("training", "fit", 1_000_000, 1_000 * _BLOCKS, 1_000, "each actor's first training episode"),
     SeedRange("demos", "fit", 2_000_000, 10_000 * _BLOCKS, 10_000, "demo recording attempts"),
     # keyed by the collection's own seed (training frames and the challenge set's, 0–9 999)

@@ -47,13 +47,16 @@ def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.nda
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",
                           alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0),
-                          clock_horizon: int = 0) -> dict[str, np.ndarray]:
+                          clock_horizon: int = 0, keep=None) -> dict[str, np.ndarray]:
     """Transition arrays of demo episodes; with clock_horizon > 0 (the cell's max_episode_steps)
-    obs and next_obs end with the episode clock t / clock_horizon, as the actor's do."""
+    obs and next_obs end with the episode clock t / clock_horizon, as the actor's do. `keep(step)`
+    selects steps (the operator's, for corrections); every step by default."""
     rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "episode", "step")}
     for episode, f in enumerate(files):
         steps, _ = read_episode(f)
         for i, s in enumerate(steps):
+            if keep is not None and not keep(s):
+                continue
             if mode == "residual":
                 nxt = steps[i + 1] if i + 1 < len(steps) else s
                 obs = _features(s, "obs", s["base_action"], s["phase"])

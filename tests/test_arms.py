@@ -24,7 +24,10 @@ PARAMS = load_card(DEFAULT_CARD).arms.tuning.params
 def _ctx(tmp_path, episodes=4, **arms):
     from hil.app.arms import arm_context as ArmContext
 
+    from hil.budgets.arms.plan import CorrectionsPlan
+
     card = load_card(DEFAULT_CARD)
+    arms = {"corrections": CorrectionsPlan(watched_episodes=3), **arms}  # a test-sized watch of the baseline
     card = replace(card, eval_episodes=episodes, arms=replace(card.arms, **arms))
     cfg = replace(load_config(), cell=replace(load_config().cell, slice=card.failure_slice))
     return ArmContext(tmp_path, tmp_path, cfg, card, lambda line: None)
@@ -170,8 +173,8 @@ def test_a_failing_arm_is_recorded_and_the_others_still_run(tmp_path):
 
     ctx = _ctx(tmp_path, episodes=2)
     evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, seed_range("evaluation").start, tmp_path / "eval" / "baseline")
-    [offline] = run_arm(ctx, "offline")  # the folder holds no demos and no replay
-    assert offline["status"] == "failed" and "no rows in the data sources demos, interventions" in offline["reason"]
+    [offline] = run_arm(ctx, "offline")  # no demos, and 3 watched episodes are far too few rows
+    assert offline["status"] == "failed" and "the sources demos, baseline-corrections hold" in offline["reason"]
     [zero] = run_arm(ctx, "residual-zero")
     assert zero["status"] == "ok"
     assert json.loads((tmp_path / "arms" / "offline" / "arm.json").read_text())["status"] == "failed"
@@ -418,3 +421,34 @@ def test_the_watched_residual_zero_draws_the_baselines_takeovers(tmp_path):
     a = takeovers_per_episode(sorted((tmp_path / "base").glob("*.mcap")), read_topics)
     b = takeovers_per_episode(sorted((tmp_path / "zero").glob("*.mcap")), read_topics)
     assert a == b and a["takeovers_per_episode"] == n_base / 12
+
+
+def test_the_cheaper_arms_collect_their_own_corrections_of_the_baseline_and_pay_for_the_whole_watch(tmp_path):
+    """HG-DAgger's collection without any online block: the person watches the baseline on seeds
+    of its own; only its steps become rows, every watched step is charged; the online block's
+    interventions are RL-dependent and a cheaper offline arm may not name them."""
+    from hil.budgets.arms.corrections import collect_corrections, correction_rows
+    from hil.budgets.arms.sources import load_sources, source_costs
+    from hil.records import read_episode
+
+    cfg = replace(load_config(), cell=replace(load_config().cell, slice="part-askew"),
+                  actor=replace(load_config().actor, mode="residual", residual_base="nominal"))
+    folder = tmp_path / "arms" / "corrections"
+    rec = collect_corrections(cfg, "part-askew", 12, folder)
+    assert rec["episodes"] == 12 and rec["takeovers"] > 0 and 0 < rec["operator_steps"] < rec["steps"]
+    assert collect_corrections(cfg, "part-askew", 12, folder) == rec  # collected once, then reused
+    steps = [s for f in sorted(folder.glob("*.mcap")) for s in read_episode(f)[0]]
+    assert sum(s["authority"] == "operator" for s in steps) == rec["operator_steps"]
+    rows = correction_rows(folder, cfg)
+    assert len(rows["obs"]) == rec["operator_steps"]
+    data, uses = load_sources(tmp_path, cfg, ("baseline-corrections",), corrections=folder)
+    assert data["intervened"].all() and not data["demo"].any()
+    assert uses == [{"name": "baseline-corrections", "transitions": rec["operator_steps"]}]
+    costs, how = source_costs("baseline-corrections", tmp_path, cfg, 0.1, [], None)
+    assert costs.supervision_min == pytest.approx(rec["steps"] * 0.1 / 60) and "watched 12 baseline episodes" in how
+    bad = DEFAULT_CARD.read_text().replace('sources = ["demos", "baseline-corrections"]',
+                                           'sources = ["demos", "interventions"]')
+    f = tmp_path / "card.toml"
+    f.write_text(bad)
+    with pytest.raises(ConfigError, match="interventions exist only because the online block ran"):
+        load_card(f)

@@ -17,7 +17,8 @@ REPORT_FIELDS = ("card", "reward_version", "halt_reason", "meters", "success", "
 
 # The card's arms at test size: one CMA-ES generation of two, a one-probe validation, short fits.
 _SMALL_ARMS = {"population": 4, "generations": 1, "rollout_episodes": 2, "stability_episodes": 1,
-               "validation_probes": 1, "epochs": 2, "steps": 30, "min_transitions": 100, "batch_size": 64}
+               "validation_probes": 1, "epochs": 2, "steps": 30, "min_transitions": 100, "batch_size": 64,
+               "watched_episodes": 8}
 
 
 def _write_card(path: Path, **changes) -> Path:
@@ -79,8 +80,9 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
     rows = {row["arm"]: row for row in first["attribution"]["rows"]}  # the card's arms beside the RL candidate
     assert rows["dataset"]["status"] == "ok" and rows["dataset"]["details"]["correction_transitions"] > 0
     assert rows["dataset"]["cost_terms"]["C_human"] > 0  # charged the supervision its corrections came from
-    # the data contract: the offline arm learns from demos and corrections, and pays for both ...
-    assert [s["name"] for s in rows["offline-iql"]["sources"]] == ["demos", "interventions"]
+    # the data contract: the offline arm learns from demos and its own corrections of the baseline,
+    # and pays for both ...
+    assert [s["name"] for s in rows["offline-iql"]["sources"]] == ["demos", "baseline-corrections"]
     assert rows["offline-iql"]["cost_terms"]["C_human"] == rows["dataset"]["cost_terms"]["C_human"] > 0
     assert not rows["offline-iql"]["rl_dependent"] and rows["offline-iql"]["competence"]["checks"]
     # ... while the arm on the online replay pays the online block's costs and is RL-dependent

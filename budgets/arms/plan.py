@@ -18,11 +18,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from hil.budgets.arms.routes import ROUTE_NAMES, SOURCES
+from hil.budgets.arms.routes import RL_DEPENDENT_SOURCES, ROUTE_NAMES, SOURCES
 from hil.config import ConfigError, ControllerConfig, SkillConfig
 from hil.residual import PHASES
 
-__all__ = ["TunableParam", "TuningPlan", "CalibrationPlan", "DatasetPlan", "OfflinePlan", "PriorDataset",
+__all__ = ["TunableParam", "TuningPlan", "CalibrationPlan", "DatasetPlan", "OfflinePlan", "PriorDataset", "CorrectionsPlan",
            "Maintenance", "EngineeringRoute", "ArmsPlan", "SKILL_PARAM_PHASES", "PICK_RULES", "nominal_value", "validate_arms"]
 
 PICK_RULES = ("lowest-cost",)  # among several cheaper arms that meet the KPI, the one the verdict names
@@ -74,9 +74,17 @@ class CalibrationPlan:
 
 
 @dataclass(frozen=True)
+class CorrectionsPlan:
+    """The cheaper arms' own corrections (source baseline-corrections): the person watches this
+    many baseline episodes on seeds of their own (hil.budgets.arms.corrections)."""
+
+    watched_episodes: int = 300  # about the online block's 33-minute shift in watch time, at ~6 s an episode
+
+
+@dataclass(frozen=True)
 class DatasetPlan:
     epochs: int = 60
-    include_corrections: bool = True  # the block's operator steps, relabelled as residuals
+    include_corrections: bool = True  # the person's corrections of the baseline (baseline-corrections), as residuals
     # Competence: BC on the demos alone, on this many episodes per slice (the failure slice and
     # nominal, on competence seeds), must reach the baseline's success less the card's margin.
     competence_episodes: int = 50
@@ -88,9 +96,9 @@ class OfflinePlan:
     steps: int = 3000  # gradient steps per method
     batch_size: int = 256
     min_transitions: int = 1000  # a smaller dataset is refused as too small for the batch
-    # The data it learns from (hil.budgets.arms.sources). The "offline" route may not use the
-    # online replay; "offline-replay" does, and is labelled RL-dependent.
-    sources: tuple[str, ...] = ("demos", "interventions")
+    # The data it learns from (hil.budgets.arms.sources). The "offline" route may not use what
+    # exists only because the online block ran; "offline-replay" does, and is labelled RL-dependent.
+    sources: tuple[str, ...] = ("demos", "baseline-corrections")
     # Competence: the critic's loss over the last fifth of the steps differs from the fifth
     # before by at most this fraction (the loss curve has flattened).
     flat_tolerance: float = 0.25
@@ -147,6 +155,7 @@ class ArmsPlan:
     maintenance: Maintenance = field(default_factory=Maintenance)
     calibration: CalibrationPlan = field(default_factory=CalibrationPlan)
     engineering: tuple[EngineeringRoute, ...] = ()  # routes the report names and costs, never runs
+    corrections: CorrectionsPlan = field(default_factory=CorrectionsPlan)
     tuning: TuningPlan = field(default_factory=TuningPlan)
     dataset: DatasetPlan = field(default_factory=DatasetPlan)
     offline: OfflinePlan = field(default_factory=OfflinePlan)
@@ -195,9 +204,12 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
         unknown = [x for x in offline.sources if x not in SOURCES]
         if unknown or not offline.sources:
             bad.append(f"arms.{key}.sources: {list(offline.sources)} (known: {', '.join(SOURCES)})")
-    if "online-replay" in plan.offline.sources:
-        bad.append("arms.offline.sources: the online replay exists only because the online block ran; "
-                   "run the offline-replay arm for it (labelled RL-dependent, never a cheaper alternative)")
+    dependent = [x for x in plan.offline.sources if x in RL_DEPENDENT_SOURCES]
+    if dependent:
+        bad.append(f"arms.offline.sources: {', '.join(dependent)} exist only because the online block ran "
+                   "(the online block's interventions are corrections of the learning policy); use "
+                   "baseline-corrections, or run the offline-replay arm for them (labelled RL-dependent, "
+                   "never a cheaper alternative)")
     if "prior" in plan.offline.sources + plan.offline_replay.sources and not plan.prior.path:
         bad.append("arms.prior.path: a source 'prior' needs the pre-registered dataset's folder")
     bad += [f"arms.maintenance.{k} = {v} (< 0)" for k, v in vars(plan.maintenance).items() if v < 0]
@@ -220,7 +232,8 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
               "tuning.stability_episodes": t.stability_episodes, "dataset.epochs": plan.dataset.epochs,
               "offline.steps": plan.offline.steps, "offline.batch_size": plan.offline.batch_size,
               "calibration.validation_probes": plan.calibration.validation_probes,
-              "dataset.competence_episodes": plan.dataset.competence_episodes}
+              "dataset.competence_episodes": plan.dataset.competence_episodes,
+              "corrections.watched_episodes": plan.corrections.watched_episodes}
     if plan.supervised_episodes < 0:
         bad.append(f"arms.supervised_episodes = {plan.supervised_episodes} (< 0; 0 = no supervised evaluation)")
     bad += [f"arms.{k} = {v} (< 1)" for k, v in counts.items() if v < 1]

@@ -7,8 +7,9 @@ it is a cheaper alternative to online RL, and the check that proves it a compete
     calibration     the fixture estimate (touch probe);   none                       yes
                     optionally the part's turn, per cycle
     tuning          controller / skill parameters         none (its own rollouts)    yes
-    dataset         BC residual                           demos + interventions      yes
-    offline         IQL / CQL residual                    demos + interventions      yes
+    dataset         BC residual                           demos + corrections of     yes
+                                                          the baseline (its own)
+    offline         IQL / CQL residual                    the same                   yes
     offline-replay  IQL / CQL residual                    demos + the online replay  never: it exists
                                                                                      only because the
                                                                                      online block ran
@@ -26,8 +27,10 @@ __all__ = ["Route", "ROUTES", "ROUTE_NAMES", "CHEAPER_ROUTES", "ONLINE", "SOURCE
 
 ONLINE = "online"  # the RL candidate's route
 # The data sources an arm may declare (their arrays and costs: hil.budgets.arms.sources).
-SOURCES = ("demos", "prior", "interventions", "online-replay", "baseline-rollouts")
-RL_DEPENDENT_SOURCES = ("online-replay",)  # they exist only because the online block ran
+SOURCES = ("demos", "prior", "baseline-corrections", "interventions", "online-replay", "baseline-rollouts")
+# They exist only because the online block ran: its replay, and the person's corrections of the
+# learning policy on the states its exploration reached.
+RL_DEPENDENT_SOURCES = ("online-replay", "interventions")
 
 
 @dataclass(frozen=True)
@@ -51,9 +54,10 @@ ROUTES: dict[str, Route] = {r.name: r for r in (
           "the probe recovers the pose (and the part's turn) on training seeds"),
     Route("tuning", "controller and skill parameters within the admissible set", "controller", (), True, False,
           "the best score by generation has flattened"),
-    Route("dataset", "a BC residual on demos and corrections (HG-DAgger)", "data", ("demos", "interventions"),
+    Route("dataset", "a BC residual on demos and the person's corrections of the baseline (HG-DAgger)", "data",
+          ("demos", "baseline-corrections"),
           True, False, "retrained on the demos alone it reproduces the baseline; demo and actor observations agree"),
-    Route("offline", "an IQL / CQL residual on fixed data", "data", ("demos", "interventions"), True, False,
+    Route("offline", "an IQL / CQL residual on fixed data", "data", ("demos", "baseline-corrections"), True, False,
           "not below matched BC on the same data; its loss curve has flattened"),
     Route("offline-replay", "an IQL / CQL residual on the online block's replay", "—", ("demos", "online-replay"),
           False, True, "not below matched BC on the same data; its loss curve has flattened"),

@@ -262,13 +262,31 @@ def _competence_evals(ctx: ArmContext, name: str, policy: str) -> dict:
     return out
 
 
+def _dataset_sources(ctx: ArmContext) -> tuple[str, ...]:
+    return ("demos", "baseline-corrections") if ctx.card.arms.dataset.include_corrections else ("demos",)
+
+
+def _load(ctx: ArmContext, sources: tuple[str, ...]) -> tuple[dict, list[dict]]:
+    """The sources' rows; the baseline's corrections are collected first when they are among them
+    (once per block: the other arms reuse the folder)."""
+    folder = None
+    if "baseline-corrections" in sources:
+        from hil.budgets.arms.corrections import CORRECTIONS_DIR, collect_corrections
+
+        folder = ctx.out / ARMS_DIR / CORRECTIONS_DIR
+        t0 = time.monotonic()
+        collect_corrections(ctx.cfg, ctx.card.failure_slice, ctx.card.arms.corrections.watched_episodes, folder,
+                            ctx.cfg.block.seed)
+        ctx.timings["corrections (collected or reused)"] = time.monotonic() - t0
+    return load_sources(ctx.run_dir, ctx.cfg, sources, ctx.card.arms.prior.path, folder)
+
+
 def arm_dataset(ctx: ArmContext) -> list[dict]:
     from hil.learner.bc import BCConfig, fit_bc
 
     t0 = time.monotonic()
     plan = ctx.card.arms.dataset
-    sources = ("demos", "interventions") if plan.include_corrections else ("demos",)
-    data, uses = load_sources(ctx.run_dir, ctx.cfg, sources)
+    data, uses = _load(ctx, _dataset_sources(ctx))
     bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=plan.epochs, seed=ctx.seed)
     demo = data["demo"]
     if demo.sum() >= 10:  # the competence check's policy: BC on the demos alone
@@ -295,7 +313,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
     from hil.budgets.arms.offline import train_offline
     from hil.learner.bc import BCConfig, bc_split, fit_bc
 
-    data, uses = load_sources(ctx.run_dir, ctx.cfg, plan.sources, ctx.card.arms.prior.path)
+    data, uses = _load(ctx, tuple(plan.sources))
     if len(data["obs"]) < plan.min_transitions:
         raise ValueError(f"the sources {', '.join(plan.sources)} hold {len(data['obs'])} transitions, fewer than "
                          f"the card's arms.{route.replace('-', '_')}.min_transitions {plan.min_transitions}")
@@ -303,9 +321,8 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
     # the same sources with the same settings (fit_bc is deterministic), so its evaluation serves.
     bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=ctx.card.arms.dataset.epochs, seed=ctx.seed)
     train, held = bc_split(len(data["obs"]), bc_cfg)
-    dataset_sources = ("demos", "interventions") if ctx.card.arms.dataset.include_corrections else ("demos",)
     t_bc = time.monotonic()
-    if "dataset" in ctx.card.arms.run and tuple(plan.sources) == dataset_sources:
+    if "dataset" in ctx.card.arms.run and tuple(plan.sources) == _dataset_sources(ctx):
         matched, bc_metrics = "dataset", {"shared_with": "the dataset arm (the same rows, split and settings)"}
         matched_eval = "eval/dataset"
     else:

@@ -4,9 +4,12 @@ cost to collect, in the ledger's terms (`Costs`). An arm is charged for every so
     source             rows                                          collection cost
     demos              the nominal skill's demo episodes              their cell time and automatic resets
     prior              a pre-registered dataset the card names        what the card declares it cost
-    interventions      the operator's steps of the block              the supervision of the episodes they
-                                                                      came from (a person watched each
-                                                                      whole), their resets and impulse
+    baseline-          the person's steps while watching the          the person's watch of every episode,
+      corrections      baseline on seeds of their own                 their resets and impulse
+                       (`hil.budgets.arms.corrections`)
+    interventions      the operator's steps of the online block       the supervision of the episodes they
+                       (RL-dependent: corrections of the learning     came from (a person watched each
+                       policy, on states its exploration reached)     whole), their resets and impulse
     online-replay      every transition the learner persisted         the whole online block (RL-dependent)
     baseline-rollouts  the baseline's evaluation episodes             never fitted: they are on evaluation seeds
 
@@ -65,7 +68,7 @@ def _episode_rows(folder: Path, cfg: HilConfig) -> dict[str, np.ndarray]:
 def _rows(demo_like: dict, replay: dict) -> dict[str, np.ndarray]:
     out = {}
     for k in ("obs", "action", "reward", "next_obs", "terminated"):
-        out[k] = np.concatenate([a[k].astype(np.float32) for a in (demo_like, replay) if a])
+        out[k] = np.concatenate([np.asarray(a[k]).astype(np.float32) for a in (demo_like, replay) if a])
     n_demo, n_replay = (len(demo_like["obs"]) if demo_like else 0), (len(replay["obs"]) if replay else 0)
     out["intervened"] = np.concatenate([np.zeros(n_demo, bool), replay["intervened"].astype(bool) if replay
                                         else np.zeros(0, bool)])
@@ -73,9 +76,12 @@ def _rows(demo_like: dict, replay: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def load_sources(run_dir: Path, cfg: HilConfig, sources: tuple[str, ...], prior: str = "") -> tuple[dict, list[dict]]:
+def load_sources(run_dir: Path, cfg: HilConfig, sources: tuple[str, ...], prior: str = "",
+                 corrections: Path | None = None) -> tuple[dict, list[dict]]:
     """The arrays of `sources` joined (demo-like rows first), and one use record per source
-    (name, transitions). ValueError on an unknown or forbidden source, or when nothing is there."""
+    (name, transitions). `corrections`: the folder of the baseline's watched episodes
+    (`hil.budgets.arms.corrections`). ValueError on an unknown or forbidden source, or when
+    nothing is there."""
     bad = [s for s in sources if s not in SOURCES]
     if bad:
         raise ValueError(f"unknown data source(s) {bad} (known: {', '.join(SOURCES)})")
@@ -100,6 +106,15 @@ def load_sources(run_dir: Path, cfg: HilConfig, sources: tuple[str, ...], prior:
     elif "interventions" in sources:
         uses.append({"name": "interventions", "transitions": len(replay.get("obs", ()))})
     replay = replay if replay and len(replay["obs"]) else {}
+    if "baseline-corrections" in sources:
+        from hil.budgets.arms.corrections import correction_rows
+
+        own = correction_rows(corrections, cfg) if corrections is not None else {}
+        uses.append({"name": "baseline-corrections", "transitions": len(own.get("obs", ()))})
+        if own:
+            own = {**{k: own[k] for k in ("obs", "action", "reward", "next_obs", "terminated")},
+                   "intervened": np.ones(len(own["obs"]), bool)}
+            replay = own if not replay else {k: np.concatenate([replay[k], own[k]]) for k in own}
     if not demo_like and not replay:
         raise ValueError(f"{run_dir}: no rows in the data sources {', '.join(sources)}")
     return _rows(demo_like, replay), uses
@@ -134,6 +149,17 @@ def source_costs(name: str, run_dir: Path, cfg: HilConfig, period_s: float, time
         return (replace(_zero(), cell_min=cell_min, reset_min=reset_min, impulse_ns=rec.get("impulse_ns", 0.0)),
                 f"{rec['attempts']} attempts ({rec['kept']} kept), {rec['steps']} steps of cell time, "
                 f"{rec['attempts']} automatic resets")
+    if name == "baseline-corrections":
+        from hil.budgets.arms.corrections import CORRECTIONS_DIR, correction_collection
+
+        rec = correction_collection(Path(run_dir) / "arms" / CORRECTIONS_DIR)
+        if rec is None:
+            return _zero(), "no collection record: not charged"
+        watched = rec["steps"] * period_s / 60.0
+        return (replace(_zero(), supervision_min=watched, reset_min=rec["episodes"] * cfg.resets.auto_reset_s / 60.0,
+                        impulse_ns=rec["impulse_ns"]),
+                f"a person watched {rec['episodes']} baseline episodes ({watched:.1f} min) and took over "
+                f"{rec['takeovers']} times ({rec['operator_steps']} steps), with their resets and impulse")
     if name == "interventions":
         rows = [r for r in timeline if r.get("takeovers", 0) or r.get("operator_steps", 0)]
         watched = sum(r["steps"] for r in rows) * period_s / 60.0

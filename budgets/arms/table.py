@@ -21,7 +21,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from hil.budgets.arms.competence import competence
-from hil.budgets.arms.routes import ONLINE, ROUTES, defect_class
+from hil.budgets.arms.routes import ONLINE, RL_DEPENDENT_SOURCES, ROUTES, defect_class
 from hil.budgets.arms.runners import ARMS_DIR
 from hil.budgets.card import ExperimentCard
 from hil.budgets.ledger import Costs, arm_events, costs_of, delta_v, sum_costs
@@ -77,7 +77,7 @@ def _row(card: ExperimentCard, name: str, route: str, base: dict, stats: dict | 
            "wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps", 0),
            "interventions_used": rec.get("interventions_used", 0),
            "cheaper": bool(r and r.cheaper), "rl_dependent": bool(r and r.rl_dependent) or any(
-               u["name"] == "online-replay" for u in uses)}
+               u["name"] in RL_DEPENDENT_SOURCES for u in uses)}
     if row["status"] != "ok" or stats is None or costs is None:
         if row["status"] == "ok":
             row.update(status="failed", reason="no evaluation episodes found")
