@@ -46,9 +46,10 @@ def test_block_run_two_actors_and_learner(tmp_path):
                     .replace("stability_episodes = 6", "stability_episodes = 1")
                     .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 2000", "steps = 30")
                     .replace("min_transitions = 1000", "min_transitions = 100")
-                    .replace("min_transitions = 500", "min_transitions = 100").replace("batch_size = 256", "batch_size = 32"))
+                    .replace("min_transitions = 500", "min_transitions = 100").replace("batch_size = 256", "batch_size = 32")
+                    .replace("watched_episodes = 300", "watched_episodes = 4"))
     demo_signed(card)
-    # a few demos: the offline and dataset arms learn from demos and corrections (no operator here)
+    # a few demos: the offline and dataset arms learn from demos and their own corrections of the baseline
     sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4"] for x in ("--set", s)]
     r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

@@ -178,8 +178,11 @@ def test_an_unsigned_or_re_edited_card_is_refused_and_the_registry_shows_earlier
 
     cfg = load_config(None)
     v1 = tmp_path / "v1.toml"
-    v1.write_text(DEFAULT_CARD.read_text().replace("version = 7", "version = 70").replace("id = \"tight-offset-residual\"",
-                                                                                          "id = \"registry-test\""))
+    import re
+
+    own_version = re.compile(r"^version = \d+$", re.M)  # the card's own, the first: [[history]] keeps the others
+    v1.write_text(own_version.sub("version = 70", DEFAULT_CARD.read_text(), count=1)
+                  .replace("id = \"tight-offset-residual\"", "id = \"registry-test\""))
     with pytest.raises(BlockError, match="signs an earlier version"):  # edited: the old signatures no longer hold
         stages.freeze_card(stages.BlockState(cfg, tmp_path / "r0", v1, echo=lambda *a: None))
     bare = tmp_path / "bare.toml"

@@ -67,8 +67,8 @@ def add_arm_commands(sub, add_config_args) -> None:
         description="Run one route from the approved starting point on a block's data — residual-zero (δa = 0 "
                     "must reproduce the baseline), calibration (a bounded touch probe re-identifies the fixture "
                     "pose), tuning (CMA-ES over the card's admissible controller and skill parameters), dataset "
-                    "(BC residual on the demos plus the block's corrections), offline (IQL and CQL on the demos "
-                    "and corrections) or offline-replay (the same on the online block's replay: RL-dependent, never a "
+                    "(BC residual on the demos plus the person's corrections of the baseline, collected on seeds of "
+                    "their own), offline (IQL and CQL on the same) or offline-replay (the same on the online block's replay: RL-dependent, never a "
                     "cheaper alternative) — evaluate it on the baseline's evaluation seeds, and print its "
                     "success, cost and ΔV against the block's baseline. Writes OUT/arms/<arm>/arm.json and "
                     "OUT/eval/<arm>/*.mcap; `hil report` puts every arm in the attribution table.")
