@@ -128,7 +128,7 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp
 def test_a_keeper_halt_over_zenoh_stops_the_block_and_the_report_says_why(tmp_path: Path):
     from hil.app.block import run_block
 
-    card = _write_card(tmp_path / "card.toml", eval_episodes=2, env_steps=250)
+    card = _write_card(tmp_path / "card.toml", eval_episodes=4, env_steps=250)  # the first 2 evaluation seeds both insert
     overrides = ["block.total_env_steps=2000", "block.actors=2", "learner.warmup_transitions=50",
                  "learner.hidden=[32, 32]", "learner.batch_size=32"]
     result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
@@ -144,7 +144,7 @@ def test_a_keeper_halt_over_zenoh_stops_the_block_and_the_report_says_why(tmp_pa
 def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
     from hil.app.block import BlockError, run_block
 
-    card = _write_card(tmp_path / "card.toml", eval_episodes=2)
+    card = _write_card(tmp_path / "card.toml", eval_episodes=4)  # the first 2 evaluation seeds both insert
     overrides = ["block.total_env_steps=400", "block.actors=1", "learner.warmup_transitions=50",
                  "learner.hidden=[32, 32]", "learner.batch_size=32"]
 

@@ -100,7 +100,7 @@ def test_a_peer_outside_the_block_cannot_steer_it(tmp_path: Path):
 
     out = tmp_path / "block"
     card = tmp_path / "card.toml"
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 2")
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 4")
                     .replace("supervised_episodes = 40", "supervised_episodes = 2")
                     .replace("competence_episodes = 50", "competence_episodes = 2")
                     .replace("regression_episodes = 60", "regression_episodes = 1")

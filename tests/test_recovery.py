@@ -27,7 +27,7 @@ SETS = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions
 
 def _card(tmp_path: Path) -> Path:
     card = tmp_path / "card.toml"
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 2")
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 4")
                     .replace("supervised_episodes = 40", "supervised_episodes = 2")
                     .replace("competence_episodes = 50", "competence_episodes = 2")
                     .replace("regression_episodes = 60", "regression_episodes = 1")

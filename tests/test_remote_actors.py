@@ -49,7 +49,7 @@ def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp
     router = f"tcp/{address}:{free_ports(1)[0]}"
     out = tmp_path / "block"
     card = tmp_path / "card.toml"
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 2")
+    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 4")
                     .replace("supervised_episodes = 40", "supervised_episodes = 2")
                     .replace("competence_episodes = 50", "competence_episodes = 2")
                     .replace("regression_episodes = 60", "regression_episodes = 1")

@@ -103,3 +103,11 @@ def test_a_card_that_cannot_support_a_decision_is_refused_with_one_line(tmp_path
     with pytest.raises(ConfigError, match=needle) as exc:
         load_card(tmp_path / "card.toml")
     assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["default", "gym", "part-tolerance"])
+def test_every_shipped_card_is_signed_over_its_current_content(name):
+    """A new card field changes every card's content hash: the shipped cards are signed again."""
+    from hil.budgets.card import DEFAULT_CARD, signature_problems
+
+    assert signature_problems(load_card(DEFAULT_CARD.parent / f"{name}.toml")) == []

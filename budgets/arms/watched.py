@@ -43,6 +43,7 @@ class WatchingPerson(ActorHook):
         self.person = PersonSupervisor("person", cfg.operator.supervisor, cfg.cell.action, period, seed,
                                        clock=lambda: 0.0)
         self.holding, self.takeovers = False, 0
+        self._commanded = False  # the last step went out under the person's authority
 
     def before(self, step: StepStart) -> StepStart:
         seen = ActorState(self.id, step.episode, step.t, step.base.phase, "operator" if self.holding else "policy",
@@ -51,12 +52,18 @@ class WatchingPerson(ActorHook):
         command = None
         for msg in self.person.on_state(seen):
             if msg.kind == "takeover":
-                self.holding, self.takeovers = True, self.takeovers + 1
+                self.holding = True
             elif msg.kind == "handback":
                 self.holding = False
             elif msg.kind == "action" and msg.action is not None:
                 command = np.asarray(msg.action, np.float32)
-        if self.holding and command is not None:
+        commanded = self.holding and command is not None
+        # A takeover is an onset of the person's authority over the steps sent, as the report
+        # counts them from the MCAP files: a hand-back and a takeover in one step, or a takeover
+        # before any command, change nothing that was sent.
+        self.takeovers += commanded and (step.t == 0 or not self._commanded)
+        self._commanded = commanded
+        if commanded:
             return replace(step, authority="operator", operator_action=command)
         return step
 
