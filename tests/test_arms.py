@@ -450,5 +450,9 @@ def test_the_cheaper_arms_collect_their_own_corrections_of_the_baseline_and_pay_
                                            'sources = ["demos", "interventions"]')
     f = tmp_path / "card.toml"
     f.write_text(bad)
-    with pytest.raises(ConfigError, match="interventions exist only because the online block ran"):
-        load_card(f)
+    from hil.app import stages
+    from hil.app.block import BlockError
+
+    with pytest.raises(BlockError, match="interventions exist only because the online block ran"):
+        stages.freeze_card(stages.BlockState(load_config(), tmp_path / "run", f, echo=lambda *a: None))
+    assert load_card(f).arms.offline.sources == ("demos", "interventions")  # an older block's card still loads

@@ -23,7 +23,7 @@ from hil.config import ConfigError, ControllerConfig, SkillConfig
 from hil.residual import PHASES
 
 __all__ = ["TunableParam", "TuningPlan", "CalibrationPlan", "DatasetPlan", "OfflinePlan", "PriorDataset", "CorrectionsPlan",
-           "Maintenance", "EngineeringRoute", "ArmsPlan", "SKILL_PARAM_PHASES", "PICK_RULES", "nominal_value", "validate_arms"]
+           "Maintenance", "EngineeringRoute", "ArmsPlan", "SKILL_PARAM_PHASES", "PICK_RULES", "nominal_value", "validate_arms", "start_refusals"]
 
 PICK_RULES = ("lowest-cost",)  # among several cheaper arms that meet the KPI, the one the verdict names
 # Where the skill reads each tunable skill parameter: it can only change there.
@@ -195,6 +195,18 @@ def _check_param(p: TunableParam) -> str:
     return ""
 
 
+def start_refusals(plan: ArmsPlan) -> list[str]:
+    """What a new block refuses in a plan that an older block's frozen card may still hold (its
+    report marks such an arm RL-dependent instead): a cheaper offline arm on RL-dependent data."""
+    dependent = [x for x in plan.offline.sources if x in RL_DEPENDENT_SOURCES]
+    if not dependent:
+        return []
+    return [f"arms.offline.sources: {', '.join(dependent)} exist only because the online block ran "
+            "(the online block's interventions are corrections of the learning policy); use "
+            "baseline-corrections, or run the offline-replay arm for them (labelled RL-dependent, "
+            "never a cheaper alternative)"]
+
+
 def validate_arms(plan: ArmsPlan) -> list[str]:
     """Every reason the plan cannot run (empty: it can)."""
     bad = [f"arms.run: unknown arm {a!r} (known: {', '.join(ROUTE_NAMES)})" for a in plan.run if a not in ROUTE_NAMES]
@@ -204,12 +216,6 @@ def validate_arms(plan: ArmsPlan) -> list[str]:
         unknown = [x for x in offline.sources if x not in SOURCES]
         if unknown or not offline.sources:
             bad.append(f"arms.{key}.sources: {list(offline.sources)} (known: {', '.join(SOURCES)})")
-    dependent = [x for x in plan.offline.sources if x in RL_DEPENDENT_SOURCES]
-    if dependent:
-        bad.append(f"arms.offline.sources: {', '.join(dependent)} exist only because the online block ran "
-                   "(the online block's interventions are corrections of the learning policy); use "
-                   "baseline-corrections, or run the offline-replay arm for them (labelled RL-dependent, "
-                   "never a cheaper alternative)")
     if "prior" in plan.offline.sources + plan.offline_replay.sources and not plan.prior.path:
         bad.append("arms.prior.path: a source 'prior' needs the pre-registered dataset's folder")
     bad += [f"arms.maintenance.{k} = {v} (< 0)" for k, v in vars(plan.maintenance).items() if v < 0]

@@ -74,6 +74,7 @@ def _file_sha(path: Path) -> str:
 # -- prepare --------------------------------------------------------------------------------------
 def freeze_card(s: BlockState) -> BlockState:
     """Refuse a finished --out; freeze the card (copy + hash); the card rules slice, baseline, size."""
+    from hil.budgets.arms.plan import start_refusals
     from hil.budgets.card import card_hash, load_card, signature_problems
     from hil.budgets.owners import registry_append
 
@@ -86,6 +87,9 @@ def freeze_card(s: BlockState) -> BlockState:
         card = load_card(s.card_path)
     except ConfigError as exc:
         raise BlockError(str(exc)) from exc
+    refused = start_refusals(card.arms)
+    if refused:
+        raise BlockError(f"card {s.card_path}: " + "; ".join(refused))
     unsigned = signature_problems(card)
     if unsigned:
         raise BlockError(f"card {s.card_path} (v{card.version}, {card_hash(card)[:12]}) is not signed by every owner "
