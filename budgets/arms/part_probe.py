@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.budgets.arms.probe import _ABOVE_TOP_M, _BELOW_TOP_M, _OVERTRAVEL_M, _POS, _STANDOFF_M, _TRANSIT_M, _Mover
+from hil.budgets.arms.probe import (_ABOVE_TOP_M, _BELOW_TOP_M, _OVERTRAVEL_M, _POS, _STANDOFF_M, _TRANSIT_M, _Mover,
+                                    estimate_frame)
 from hil.cell.layout import wrist_force_n
 from hil.cell.protocol import AdaptableCell
 from hil.safety import SafetyLayer
@@ -58,9 +59,8 @@ def part_yaw_probe(env, cell: AdaptableCell, safety: SafetyLayer, obs: dict, max
     """Two touches of the fixture's +x face at gripper turns ±φ₀, from the state `obs` a reset left."""
     g = cell.geometry
     period = cell.safety_context().period_s
-    ex, ey, eyaw = cell.estimate
+    (ex, ey, eyaw), to_world = estimate_frame(cell)
     c, s = math.cos(eyaw), math.sin(eyaw)
-    to_world = lambda u, v, z: np.array([ex + c * u - s * v, ey + s * u + c * v, z])  # noqa: E731
     top, h = g.hole_depth, g.peg_side / 2
     reach = g.fixture_half_extent + h * (math.cos(PROBE_TURN_RAD) + math.sin(PROBE_TURN_RAD))
     mover = _Mover(env, cell, safety, period, eyaw)
@@ -74,10 +74,7 @@ def part_yaw_probe(env, cell: AdaptableCell, safety: SafetyLayer, obs: dict, max
             start, end = (reach + _STANDOFF_M, 0.0), (reach - _OVERTRAVEL_M, 0.0)
             mover.move_to(to_world(*start, top + _ABOVE_TOP_M), _TRANSIT_M, tol_m=0.003)
             mover.move_to(to_world(*start, top - _BELOW_TOP_M), _TRANSIT_M, tol_m=0.001)
-            for _ in range(20):  # the turn settles before the touch
-                if abs(math.remainder(mover.yaw - cell.tcp_yaw(), math.pi / 2)) < 0.002:
-                    break
-                mover.step(to_world(*start, top - _BELOW_TOP_M), _TRANSIT_M)
+            mover.turn_to(eyaw + turn, to_world(*start, top - _BELOW_TOP_M))  # settled before the touch
             hit = None
             for _ in range(int((_STANDOFF_M + _OVERTRAVEL_M) / touch_step) + 2):
                 target = to_world(*end, top - _BELOW_TOP_M)
@@ -94,11 +91,7 @@ def part_yaw_probe(env, cell: AdaptableCell, safety: SafetyLayer, obs: dict, max
             reached[turn] = c * (hit[0] - ex) + s * (hit[1] - ey)  # u of the TCP at contact
             mover.move_to(to_world(*start, top - _BELOW_TOP_M), _TRANSIT_M, tol_m=0.003)
             mover.move_to(to_world(*start, top + _ABOVE_TOP_M), _TRANSIT_M, tol_m=0.004)
-        mover.yaw = eyaw  # square again before the cycle goes on
-        for _ in range(20):
-            if abs(math.remainder(eyaw - cell.tcp_yaw(), math.pi / 2)) < 0.002:
-                break
-            mover.step(to_world(reach + _STANDOFF_M, 0.0, top + _ABOVE_TOP_M), _TRANSIT_M)
+        mover.turn_to(eyaw, to_world(reach + _STANDOFF_M, 0.0, top + _ABOVE_TOP_M))  # square before the cycle goes on
     except RuntimeError as exc:
         return _result(cell, None, str(exc), contacts, mover)
     d = reached[+PROBE_TURN_RAD] - reached[-PROBE_TURN_RAD]

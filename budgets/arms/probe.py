@@ -91,6 +91,21 @@ class _Mover:
                 return
             self.step(target, max_step_m)
 
+    def turn_to(self, yaw: float, hold: np.ndarray, tol_rad: float = 0.002) -> None:
+        """Turn the gripper to `yaw` (rad, world) while holding the TCP at `hold` (m)."""
+        self.yaw = yaw
+        for _ in range(20):
+            if abs(math.remainder(yaw - self.cell.tcp_yaw(), math.pi / 2)) < tol_rad:
+                return
+            self.step(hold, _TRANSIT_M)
+
+
+def estimate_frame(cell: AdaptableCell):
+    """(x, y, yaw) of the fixture estimate and its map (u, v, z) → world point (3,), m."""
+    ex, ey, eyaw = cell.estimate
+    c, s = math.cos(eyaw), math.sin(eyaw)
+    return (ex, ey, eyaw), lambda u, v, z: np.array([ex + c * u - s * v, ey + s * u + c * v, z])
+
 
 def _fit(points: list[tuple[str, int, float, float]], reach: float) -> np.ndarray:
     """(a, b, δ) from touches (axis, sign, u, v) in the estimated frame; see the module text."""
@@ -111,9 +126,8 @@ def touch_probe(env, cell: AdaptableCell, safety: SafetyLayer, obs: dict, max_fo
     """Run the probe from the state an env reset left (`obs`); the arm ends above the fixture."""
     g = cell.geometry
     period = cell.safety_context().period_s
-    ex, ey, eyaw = cell.estimate
+    (ex, ey, eyaw), to_world = estimate_frame(cell)
     c, s = math.cos(eyaw), math.sin(eyaw)
-    to_world = lambda u, v, z: np.array([ex + c * u - s * v, ey + s * u + c * v, z])  # noqa: E731
     top = g.hole_depth
     half = g.fixture_half_extent
     reach = half + g.peg_side / 2
