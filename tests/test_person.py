@@ -149,7 +149,11 @@ def test_reaction_delay_and_patience_show_at_the_takeovers_step_boundaries_in_mc
             "learner.hidden=[32, 32]", "learner.batch_size=32", "learner.utd=1",
             "operator.supervisor.reaction_steps_sd=0.0", "operator.supervisor.attention=1.0",
             "operator.supervisor.min_willingness=1.0", "operator.supervisor.patience_steps=10",
-            "operator.supervisor.fatigue_per_hour=0.0"]
+            "operator.supervisor.fatigue_per_hour=0.0",
+            # 25 N, not the default 35 N: since the walls are solid everywhere (the midphase fix), an
+            # early policy's peak force per episode spreads over 22-80 N, so 35 N saw 0-1 spikes a run
+            # (0 on CI) while 25 N sees 7-9 spikes and 10-11 patience takeovers, both kinds with margin.
+            "operator.supervisor.force_spike_n=25.0"]
     cfg = load_config(overrides=sets)
     run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 1200, 5)])
     spike_n = cfg.operator.supervisor.force_spike_n
