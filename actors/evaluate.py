@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
 from pathlib import Path
 
 from hil.actors.build import make_components
@@ -16,6 +19,7 @@ from hil.actors.recording import Recorder
 from hil import ENV_ID
 from hil.config import HilConfig
 from hil.seeds import seed_range
+from hil.chunking import is_chunk_policy
 from hil.policy import load_policy
 from hil.stats import SuccessRow, wilson_interval
 
@@ -26,7 +30,10 @@ def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
     """The actor mode a policy file was trained for, from its manifest ("" → the nominal skill, or
     in a stock Gymnasium env, which has no skill, the zero action)."""
     if not policy_file:
-        return replace(cfg, actor=replace(cfg.actor, mode="nominal" if cfg.actor.env_id == ENV_ID else "policy"))
+        return replace(cfg, actor=replace(cfg.actor, mode="nominal" if cfg.actor.env_id == ENV_ID else "policy",
+                                          residual_base="nominal"))
+    if is_chunk_policy(policy_file):  # an action-chunking checkpoint is a base: it acts alone
+        return replace(cfg, actor=replace(cfg.actor, mode="nominal", residual_base="act", base_checkpoint=str(policy_file)))
     _, _, manifest = load_policy(Path(policy_file))
     actor = manifest.get("actor", {"mode": manifest.get("mode", "policy")})
     fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in actor.items() if hasattr(cfg.actor, k)}
@@ -96,11 +103,30 @@ def success_row_of(folder: Path, slice_name: str, policy: str) -> SuccessRow:
                       sum(rec["steps"] for rec in records) / max(1, n), reasons)
 
 
+class ExecutionNoise(gym.ActionWrapper):
+    """DART (Laskey et al. 2017): the cell executes the demonstrator's action plus Gaussian noise
+    (σ, normalized units) while the record keeps what the demonstrator sent, so the demos show
+    how the skill corrects the drift an imitator will make."""
+
+    def __init__(self, env: gym.Env, sigma: float, seed: int) -> None:
+        super().__init__(env)
+        self.sigma, self.rng = sigma, np.random.default_rng(seed)
+
+    def action(self, action):
+        noisy = action + self.sigma * self.rng.standard_normal(np.shape(action))
+        return np.clip(noisy, -1.0, 1.0).astype(np.float32)
+
+
 def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = True, seed: int = 0,
-                 max_attempts: int | None = None, progress=None) -> int:
-    """Record nominal-skill episodes to out/ep-*.mcap; keeps only successes when asked. Returns kept."""
-    run_cfg = replace(cfg, actor=replace(cfg.actor, mode="nominal"))
+                 max_attempts: int | None = None, progress=None, execution_noise: float = 0.0) -> int:
+    """Record nominal-skill episodes to out/ep-*.mcap; keeps only successes when asked. Returns kept.
+    `execution_noise` > 0: DART demos (`ExecutionNoise`)."""
+    if execution_noise < 0:
+        raise ValueError(f"execution noise must be ≥ 0, got {execution_noise}")
+    run_cfg = replace(cfg, actor=replace(cfg.actor, mode="nominal", residual_base="nominal"))
     env, safety, base, slot = make_components(run_cfg)
+    if execution_noise > 0:
+        env = ExecutionNoise(env, execution_noise, seed)
     loop = recording_loop("demo", env, run_cfg, safety, base, slot, Path(out), seed)
     kept, attempt, steps = 0, 0, 0
     limit = max_attempts or episodes * 50
@@ -121,6 +147,7 @@ def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = 
     # What the demos cost to collect, discarded attempts included (hil.budgets.arms.sources).
     (Path(out) / "collection.json").write_text(json.dumps(
         {"attempts": attempt, "kept": kept, "steps": steps, "slice": cfg.cell.slice, "first_seed": seed + 1,
+         "execution_noise": execution_noise,
          "period_s": 1.0 / cfg.cell.control_hz}, indent=1))
     if kept < episodes:
         raise RuntimeError(f"only {kept} successful demos in {attempt} attempts on slice {cfg.cell.slice}")

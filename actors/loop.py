@@ -165,6 +165,10 @@ class ActorLoop:
             proposal = compose(self.cfg.mode, base, policy_action, self.cfg.residual_alpha)
         send = self.clock()
         age = max(0.0, send - step.observed_at - step.paused_s)
+        if authority == "policy" and base.chunk_rejected and self.cfg.mode != "policy":
+            # The chunk under this step came later than the deadline: as old as its inference, and
+            # never younger than the deadline, so Π_C rejects it as stale and holds.
+            age = max(age, base.chunk_latency_s, np.nextafter(self.safety.cfg.deadline_s, np.inf))
         queue = send - (step.command_stamp if authority == "operator" and step.command_stamp else ready)
         if authority == "operator":
             age = max(age, queue)  # the command itself is at least as old as its time in the queue

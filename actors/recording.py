@@ -24,7 +24,8 @@ def step_record(actor_id: str, step: StepDone, reward_version: str) -> StepRecor
         authority=step.authority, reward=step.reward, reward_terms=plain(rec.reward_terms), success=step.success,
         terminated=step.terminated, truncated=step.truncated or step.quota_hit, verdict_reason=rec.verdict.reason,
         force_n=rec.force_n, checkpoint_version=step.checkpoint_version, classifier_prob=step.classifier_prob,
-        reward_version=reward_version, action_age_s=step.action_age_s, queue_delay_s=step.queue_delay_s)
+        reward_version=reward_version, action_age_s=step.action_age_s, queue_delay_s=step.queue_delay_s,
+        chunk_age_steps=step.base.chunk_age_steps, chunk_latency_s=step.base.chunk_latency_s)
 
 
 class Recorder(ActorHook):

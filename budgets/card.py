@@ -194,6 +194,9 @@ class ExperimentCard:
     env_success: str = "is_success"
     success_return: float = 0.0
     baseline: str = ""  # approved baseline policy file; "" = the nominal skill (the zero action in a stock env)
+    # The approved file's sha256 (required for an action-chunking checkpoint): a file whose hash
+    # differs is refused before anything runs (hil.budgets.approval).
+    baseline_sha256: str = ""
     reward_version: str = ""  # expected reward version ("" = whatever the block's config gives)
     eval_episodes: int = 30  # per arm
     bins: tuple[str, ...] = ()  # clearance bins under test ("" = the failure slice's)
@@ -237,6 +240,11 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
     if card.baseline.strip().lower() == PRIVILEGED or PRIVILEGED in (r.lower() for r in card.arms.run):
         refuse(f"the {PRIVILEGED} strategy reads the simulator's truth about each part: it only proves a slice "
                "solvable (hil cell check --privileged) and can be neither a baseline nor an arm")
+    sha = card.baseline_sha256.strip().lower()
+    if sha and (len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha)):
+        refuse(f"baseline_sha256 must be 64 hex digits, got {card.baseline_sha256!r}")
+    if sha and not card.baseline:
+        refuse("baseline_sha256 is set but no baseline file is named")
     if card.env_id != ENV_ID:
         if card.env_success not in ("is_success", "return"):
             refuse(f"env_success must be 'is_success' or 'return', got {card.env_success!r}")
@@ -271,9 +279,13 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
         refuse("; ".join(arms))
 
 
+_LATER_FIELDS = {"baseline_sha256": ""}
+
+
 def card_hash(card: ExperimentCard) -> str:
     """SHA-256 of the card's content: everything but its signatures."""
-    content = {k: v for k, v in to_dict(card).items() if k != "signatures"}
+    # Fields added after cards were signed count only when set, so earlier cards keep their hash.
+    content = {k: v for k, v in to_dict(card).items() if k != "signatures" and not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
     blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()
 

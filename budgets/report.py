@@ -202,6 +202,18 @@ def card_provenance(card: ExperimentCard) -> dict:
             "earlier_versions": earlier_versions(card.id, card_hash(card))}
 
 
+from hil.budgets.chunk_diagnosis import diagnosis_of  # noqa: E402
+
+
+def _baseline_record(run_dir: Path, card: ExperimentCard) -> dict:
+    """What the block approved as its baseline (OUT/baseline.json), or what the card names."""
+    f = Path(run_dir) / "baseline.json"
+    if f.is_file():
+        return json.loads(f.read_text())
+    return {"kind": "policy" if card.baseline else "skill",
+            "label": f"policy file {card.baseline}" if card.baseline else "the nominal skill"}
+
+
 def build_report(run_dir: Path, card: ExperimentCard, summary: dict | None, halt_reason: str,
                  period_s: float = 0.1, frozen_card_hash: str = "") -> dict:
     """The report's dict, from the run's records (parsed once, dropped when it is built)."""
@@ -275,7 +287,9 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         f"summary.json: actors ran checkpoint version {v}, which the learner never wrote"
         for v in summary.get("checkpoints", {}).get("unknown_swapped", []))
     gates = _gates(card, base, cand, {**stages, "deadlines": deadlines}, table) if base and cand else {}
-    evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table)
+    diagnosis = diagnosis_of(run_dir)
+    evidence = Evidence(base, cand, ledger, feas, deadline_misses, train["env_steps"], planned, tampered, gates, table,
+                        diagnosis)
     verdict, reasons, changes, deciding = decide_with_cause(card, evidence)
     mark_deciding(table, deciding)
     reasons = [*reasons, *_trend_reasons(iv)]
@@ -285,6 +299,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
                  "hypothesis": card.hypothesis, "failure_slice": card.failure_slice,
                  "owners": {k: getattr(card.owners, k) for k in ("task", "safety", "learning", "reset", "stop")},
                  **card_provenance(card)},
+        "baseline": _baseline_record(run_dir, card), "diagnosis": diagnosis,
         "verdict": verdict, "reasons": reasons, "revise": changes,
         "reward_version": summary.get("reward", {}).get("version", ""), "halt_reason": halt_reason,
         "success": {card.failure_slice: {"baseline": base, "candidate": cand}},

@@ -273,6 +273,30 @@ def _provenance(r: dict) -> list[str]:
     return out
 
 
+def _diagnosis(r: dict) -> list[str]:
+    """The ACT baseline's horizon and action-semantics probes, one line each."""
+    d = r.get("diagnosis")
+    if not d:
+        return []
+    b = d["baseline"]
+    out = ["", f"Diagnosis before training (approved checkpoint on the failure slice, {d['episodes']} episodes):",
+           f"- execution horizon {b['horizon']} (approved): success {b['rate']:.2f}, "
+           f"inference {b['inference_ms_per_step']:.2f} ms per control step"]
+    out += [f"- execution horizon {h['horizon']}: success {h['rate']:.2f}, inference {h['inference_ms_per_step']:.2f} ms "
+            f"per control step, {h['replans_per_step']:.2f} re-plans per step" for h in d["horizons"]]
+    if not d["horizons"]:
+        out.append("- the checkpoint already re-plans every step: no shorter horizon to try")
+    sem = d.get("semantics")
+    if sem:
+        conv = sem.get("converted")
+        out.append("- action semantics differ: " + ", ".join(f"{k} {v['recorded']} recorded, {v['executed']} executed"
+                                                           for k, v in sem["mismatch"].items())
+                   + (f"; converted: success {conv['rate']:.2f}" if conv else ""))
+    else:
+        out.append("- action semantics (frame, scales, control rate): the cell's, as recorded")
+    return out
+
+
 def report_markdown(r: dict, plots: list[str]) -> str:
     card = r["card"]
     machinery = _machinery(r)
@@ -282,6 +306,7 @@ def report_markdown(r: dict, plots: list[str]) -> str:
         lines += ["", "Change for the next block:"] + [f"- {x}" for x in r["revise"]]
     if r.get("tampered"):
         lines += ["", f"**Evidence changed since the block:** {', '.join(r['tampered'][:10])}"]
+    lines += ["", f"Baseline: {r.get('baseline', {}).get('label', 'the nominal skill')}."] + _diagnosis(r)
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
                   f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}."
               + (f" {machinery[:1].upper()}{machinery[1:]}." if machinery else ""), "",

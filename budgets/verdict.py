@@ -20,6 +20,8 @@ PROMOTE every gate passes; it means "to the bounded-trial card", never to hardwa
 
 from __future__ import annotations
 
+from hil.budgets.chunk_diagnosis import no_rl_reason
+
 from dataclasses import dataclass, field
 
 from hil import ENV_ID
@@ -57,6 +59,7 @@ class Evidence:
     tampered: tuple[str, ...] = ()  # evidence files whose hash changed since the block
     gates: dict = field(default_factory=dict)  # gate name → {"pass": bool, "detail": str}; absent = not run
     arms: dict | None = None  # budgets.attribution.attribution (the cheaper arms beside the RL candidate)
+    diagnosis: dict | None = None  # budgets.chunk_diagnosis: an ACT baseline's horizon and semantics probes
 
 
 def _is_cheaper(r: dict) -> bool:
@@ -110,6 +113,9 @@ def _decide(card: ExperimentCard, ev: Evidence) -> tuple:
         return _no_rl("no baseline evaluation found")
     if ev.base["rate"] >= th.kpi_success:
         return _no_rl(f"baseline success {ev.base['rate']:.2f} meets the KPI {th.kpi_success:.2f}: RL is not needed")
+    diagnosed = no_rl_reason(ev.diagnosis)
+    if diagnosed:
+        return _no_rl(diagnosed)
     if ev.feasibility is not None and not ev.feasibility["feasible"]:
         return _no_rl(f"infeasible before training: the best ΔV the card allows is "
                       f"{ev.feasibility['best_delta_v']:.1f} ≤ the signed minimum {ev.feasibility['min_delta_v']:.1f}")

@@ -82,8 +82,14 @@ class ActorConfig:
     success_from: str = "is_success"
     success_return: float = 0.0
     mode: str = "policy"  # "policy" | "residual" | "nominal" (no learning: the skill alone)
-    residual_base: str = "nominal"  # residual on "nominal" (the skill) or "bc" (base_checkpoint)
-    base_checkpoint: str = ""  # BC checkpoint file for residual_base = "bc"
+    # The base under a residual: "nominal" (the skill), "bc" or "act" (base_checkpoint). With
+    # "act", mode "nominal" is the approved chunk policy acting alone (an ACT baseline).
+    residual_base: str = "nominal"
+    base_checkpoint: str = ""  # the policy file of residual_base = "bc" or "act"
+    chunk_horizon: int = 0  # an ACT base's execution horizon (steps per re-plan); 0 = its checkpoint's
+    # Convert an ACT base's actions from the semantics its demos were recorded with (action scales,
+    # control rate: its manifest) into the cell's. Off: executed as the checkpoint emits them.
+    chunk_rescale: bool = False
     # α(phase) bounds the residual per nominal-skill phase: approach, align, descend, insert.
     # Zero in approach/align: exploration there only spoils the skill's settling; the value
     # is in contact (descend/insert), where the wrench says where the hole is.
@@ -97,6 +103,12 @@ class ActorConfig:
     # Append the episode clock t / cell.max_episode_steps (0..1) to the policy observation (cell
     # only): a deterministic policy that cancels the base action otherwise sits still to the end.
     episode_clock: bool = False
+
+    def __post_init__(self) -> None:
+        if self.residual_base not in ("nominal", "bc", "act"):
+            raise ConfigError(f"actor.residual_base must be nominal, bc or act, got {self.residual_base!r}")
+        if self.chunk_horizon < 0:
+            raise ConfigError(f"actor.chunk_horizon must be ≥ 1 (or 0: the checkpoint's own), got {self.chunk_horizon}")
 
 
 @dataclass(frozen=True)

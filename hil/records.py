@@ -69,6 +69,8 @@ class StepRecord:
     reward_version: str = ""
     action_age_s: float = 0.0  # observation → send on the actor's clock, less simulated-cell pauses (s)
     queue_delay_s: float = 0.0  # command ready → send (s); an operator's: since it was sent
+    chunk_age_steps: int = -1  # an ACT base: steps since the oldest acting chunk's observation (-1: no chunk)
+    chunk_latency_s: float = 0.0  # an ACT base: this step's chunk inference (s; 0 = no re-plan)
 
 
 @dataclass(frozen=True)

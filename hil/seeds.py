@@ -71,6 +71,7 @@ SEEDS: dict[str, SeedRange] = {r.name: r for r in (
     SeedRange("competence", "fit", 110_000, 10_000, what="the arms' competence checks (reproduce the source)"),
     SeedRange("cell-check", "check", 120_000, 10_000, what="`hil cell check`'s success table"),
     SeedRange("corrections", "fit", 130_000, 10_000, what="the person watching the baseline for the cheaper arms' corrections"),
+    SeedRange("act-demos", "fit", 140_000, 10_000, what="the shipped ACT checkpoint's demos (budgets/cards/act/)"),
     SeedRange("training", "fit", 1_000_000, 1_000 * _BLOCKS, 1_000, "each actor's first training episode"),
     SeedRange("demos", "fit", 2_000_000, 10_000 * _BLOCKS, 10_000, "demo recording attempts"),
     # keyed by the collection's own seed (training frames and the challenge set's, 0–9 999)

@@ -47,13 +47,18 @@ def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.nda
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",
                           alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0),
-                          clock_horizon: int = 0, keep=None) -> dict[str, np.ndarray]:
+                          clock_horizon: int = 0, keep=None, base_actions=None) -> dict[str, np.ndarray]:
     """Transition arrays of demo episodes; with clock_horizon > 0 (the cell's max_episode_steps)
     obs and next_obs end with the episode clock t / clock_horizon, as the actor's do. `keep(step)`
-    selects steps (the operator's, for corrections); every step by default."""
+    selects steps (the operator's, for corrections); every step by default. `base_actions(steps)`
+    → (N, 4): the base under the residual along an episode, when it is not the one recorded (a
+    residual over an ACT base learns from demos the skill recorded)."""
     rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "episode", "step")}
     for episode, f in enumerate(files):
         steps, _ = read_episode(f)
+        if mode == "residual" and base_actions is not None:
+            bases = base_actions(steps)
+            steps = [{**s, "base_action": bases[i]} for i, s in enumerate(steps)]
         for i, s in enumerate(steps):
             if keep is not None and not keep(s):
                 continue

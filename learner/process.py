@@ -27,8 +27,10 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
     demos = None
     if cfg.block.demos:
         horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
+        from hil.actors.build import demo_base_actions  # MuJoCo's skill and the cell's layout: only with demos
+
         demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha,
-                                      clock_horizon=horizon)
+                                      clock_horizon=horizon, base_actions=demo_base_actions(cfg))
     transport = transport or open_transport(cfg.transport, bus, principal="learner")
     try:
         service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos)

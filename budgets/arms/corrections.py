@@ -54,7 +54,7 @@ def collect_corrections(cfg: HilConfig, slice_name: str, episodes: int, folder: 
         done = correction_collection(folder)
         if done is not None and done.get("episodes") == episodes and done.get("slice") == slice_name:
             return done
-        run_cfg = replace(cfg, actor=replace(cfg.actor, mode="residual", residual_base="nominal"))
+        run_cfg = replace(cfg, actor=replace(cfg.actor, mode="residual"))  # residual-zero over the block's base
         people: list[WatchingPerson] = []
 
         def with_person(env, loop):

@@ -80,7 +80,7 @@ def arm_residual_zero(ctx: ArmContext) -> list[dict]:
     from hil.records import STEP_TOPIC, read_topics
 
     t0 = time.monotonic()
-    run_cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="residual", residual_base="nominal"))
+    run_cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="residual"))  # over the block's base
     ctx.evaluate("residual-zero", run_cfg)
     base_dir, zero_dir = ctx.run_dir / "eval" / "baseline", ctx.out / "eval" / "residual-zero"
     compared, differ = 0, []
@@ -210,8 +210,8 @@ def observation_agreement(run_dir: Path, cfg: HilConfig, episodes: int = 5) -> d
     """Demo rows as the loader builds them against the features the actor computes from the same
     recorded states (a fresh skill walks each episode): mismatched rows per field. The two must
     agree in every field, or a policy trained on demos sees at run time what it never saw."""
-    from hil.actors.compose import BaseSource, policy_obs
-    from hil.cell import NominalSkill
+    from hil.actors.build import base_source, demo_base_actions
+    from hil.actors.compose import policy_obs
     from hil.learner.demos import demo_files, load_demo_transitions
     from hil.records import read_episode
     from hil.residual import alpha_at, residual_equivalent
@@ -220,7 +220,8 @@ def observation_agreement(run_dir: Path, cfg: HilConfig, episodes: int = 5) -> d
     files = demo_files(folder)[:episodes]
     horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
     residual = cfg.actor.mode == "residual"
-    rows = load_demo_transitions(files, cfg.actor.mode, cfg.actor.residual_alpha, horizon)
+    rows = load_demo_transitions(files, cfg.actor.mode, cfg.actor.residual_alpha, horizon,
+                                 base_actions=demo_base_actions(cfg))
     s_dim = len(read_episode(files[0])[0][0]["obs"])
     fields = {"state": slice(0, s_dim)}
     if residual:
@@ -230,7 +231,7 @@ def observation_agreement(run_dir: Path, cfg: HilConfig, episodes: int = 5) -> d
     mismatched = {k: 0 for k in (*fields, "action label")}
     i = 0
     for f in files:
-        base = BaseSource("nominal", NominalSkill(cfg.cell.action, cfg.cell.skill))
+        base = base_source(cfg, deadline_s=float("inf"))  # the block's own base (skill or ACT), walked afresh
         base.reset()
         for t, s in enumerate(read_episode(f)[0]):
             b = base(np.asarray(s["obs"], np.float32))
@@ -281,12 +282,50 @@ def _load(ctx: ArmContext, sources: tuple[str, ...]) -> tuple[dict, list[dict]]:
     return load_sources(ctx.run_dir, ctx.cfg, sources, ctx.card.arms.prior.path, folder)
 
 
+def _act_dataset(ctx: ArmContext, t0: float, uses: list[dict]) -> list[dict]:
+    """Under an approved ACT checkpoint: that checkpoint retrained, initialised from it, on its own
+    demos plus the person's corrections of it; the competence check's policy is the same
+    retraining on the demos alone, which must reproduce the checkpoint."""
+    from dataclasses import fields
+
+    from hil.budgets.arms.corrections import CORRECTIONS_DIR
+    from hil.chunking import load_chunk_policy
+    from hil.learner.act import ACTConfig, train_act
+
+    plan, approved = ctx.card.arms.dataset, ctx.cfg.actor.base_checkpoint
+    _, manifest = load_chunk_policy(approved)
+    known = {f.name for f in fields(ACTConfig)}
+    act_cfg = replace(ACTConfig(**{k: v for k, v in manifest.get("config", {}).items() if k in known}),
+                      epochs=plan.epochs, seed=ctx.seed)
+    folder = ctx.out / ARMS_DIR / CORRECTIONS_DIR
+    corrections = sorted(folder.glob("*.mcap")) if plan.include_corrections else []
+    solo = ctx.out / ARMS_DIR / "dataset" / "demos-only" / "policy.safetensors"
+    solo_manifest = train_act(ctx.cfg.block.demos, solo, act_cfg, ctx.cfg.cell, init=approved)
+    demos_only = {"policy": str(solo.relative_to(ctx.out)), **solo_manifest["metrics"],
+                  "evaluations": _competence_evals(ctx, "dataset", str(solo))}
+    path = ctx.out / ARMS_DIR / "dataset" / "policy.safetensors"
+    m = train_act(ctx.cfg.block.demos, path, act_cfg, ctx.cfg.cell, init=approved, extra=corrections,
+                  progress=ctx.progress("dataset: ACT epochs", lambda v: f" (validation L1 {v[0]:.4f})"))
+    run_cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="nominal", base_checkpoint=str(path)))
+    ctx.evaluate("dataset", run_cfg, str(path))
+    n_corr = m["metrics"]["correction_samples"]
+    details = {"retrained": "the approved ACT checkpoint, initialised from it", "init_sha256": m["init"]["sha256"],
+               "demo_samples": m["metrics"]["samples"] - n_corr, "correction_samples": n_corr,
+               "correction_episodes": m["metrics"]["episodes"] - len(list(Path(ctx.cfg.block.demos).rglob("*.mcap"))),
+               **{k: v for k, v in m["metrics"].items() if k != "samples"}, "demos_only": demos_only,
+               "observation_agreement": observation_agreement(ctx.run_dir, ctx.cfg)}
+    return [ctx.record("dataset", "dataset", _zero_costs(), t0, policy=str(path), details=details,
+                       interventions_used=n_corr, sources=uses)]
+
+
 def arm_dataset(ctx: ArmContext) -> list[dict]:
     from hil.learner.bc import BCConfig, fit_bc
 
     t0 = time.monotonic()
     plan = ctx.card.arms.dataset
     data, uses = _load(ctx, _dataset_sources(ctx))
+    if ctx.cfg.actor.residual_base == "act":
+        return _act_dataset(ctx, t0, uses)
     bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=plan.epochs, seed=ctx.seed)
     demo = data["demo"]
     if demo.sum() >= 10:  # the competence check's policy: BC on the demos alone

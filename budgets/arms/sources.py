@@ -62,7 +62,11 @@ def _episode_rows(folder: Path, cfg: HilConfig) -> dict[str, np.ndarray]:
     if not folder.is_dir() or not any(folder.rglob("*.mcap")):
         return {}
     horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
-    return load_demo_transitions(demo_files(folder), cfg.actor.mode, cfg.actor.residual_alpha, horizon)
+    from hil.actors.build import demo_base_actions
+
+    # Episodes the skill recorded: under an ACT base, the base along them is the checkpoint's.
+    return load_demo_transitions(demo_files(folder), cfg.actor.mode, cfg.actor.residual_alpha, horizon,
+                                 base_actions=demo_base_actions(cfg))
 
 
 def _rows(demo_like: dict, replay: dict) -> dict[str, np.ndarray]:

@@ -23,6 +23,7 @@ __all__ = ["BlockError", "run_block", "STAGES"]
 STAGES = (
     stages.freeze_card,  # prepare
     stages.evaluate_baseline,  # the NO_RL exit when the baseline meets the KPI
+    stages.diagnose_chunks,  # an ACT baseline: the NO_RL exit on stale chunks or action semantics
     stages.check_feasibility,  # the NO_RL exit when even a perfect candidate cannot pay
     stages.admit_classifier,
     stages.record_demos,

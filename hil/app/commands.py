@@ -68,19 +68,43 @@ def _demos_record(args) -> int:
 
     cfg = load_config(args.config, args.overrides)
     kept = record_demos(cfg, args.out, args.episodes, only_success=not args.keep_failures, seed=args.seed,
-                        progress=progress("demos"))
+                        progress=progress("demos"), execution_noise=args.execution_noise)
     print(f"recorded {kept} demo episodes on slice {cfg.cell.slice} to {args.out}")
     return 0
 
 
 def _bc_train(args) -> int:
+    if args.policy == "act":
+        return _act_train(args)
     from hil.learner.bc import BCConfig, train_bc
 
-    manifest = train_bc(args.demos, args.out, BCConfig(epochs=args.epochs, seed=args.seed),
+    manifest = train_bc(args.demos, args.out, BCConfig(epochs=args.epochs or 60, seed=args.seed),
                         progress=progress("epoch"))
     m = manifest["metrics"]
     print(f"BC policy {args.out}: {m['transitions']} transitions from {m['episodes']} episodes, "
           f"val MSE {m['val_mse']:.4f}, data {manifest['data_hash'][:12]}")
+    return 0
+
+
+def _act_train(args) -> int:
+    import hashlib
+
+    from hil.config import load_config
+    from hil.learner.act import ACTConfig, train_act
+
+    cfg = load_config(args.config, args.overrides)
+    try:
+        act = ACTConfig(chunk=args.chunk, horizon=args.horizon, ensemble=args.ensemble,
+                        epochs=args.epochs or ACTConfig.epochs, seed=args.seed)
+    except ValueError as exc:
+        raise SystemExit(f"hil bc train --policy act: {exc}") from None
+    manifest = train_act(args.demos, args.out, act, cfg.cell, init=args.init, progress=progress("epoch"))
+    m = manifest["metrics"]
+    sha = hashlib.sha256(Path(args.out).read_bytes()).hexdigest()
+    print(f"ACT policy {args.out}: chunk {act.chunk}, horizon {act.horizon}"
+          f"{', temporal ensembling' if act.ensemble else ''}; {m['samples']} samples from {m['episodes']} episodes, "
+          f"val L1 {m['val_l1']:.4f}, {m['train_seconds']:.0f} s; data {manifest['data_hash'][:12]}\n"
+          f"sha256 {sha}  (a card approves it with baseline = \"{args.out}\", baseline_sha256 = \"{sha}\")")
     return 0
 
 
@@ -155,17 +179,30 @@ def add_commands(sub, add_config_args) -> None:
     rec.add_argument("--out", type=Path, required=True)
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--keep-failures", action="store_true")
+    rec.add_argument("--execution-noise", type=float, default=0.0,
+                     help="DART: the cell executes the skill's action plus Gaussian noise of this σ (normalized "
+                          "units) while the record keeps the skill's own; 0 = plain demos")
     rec.set_defaults(handler=_demos_record)
 
     bc = sub.add_parser("bc", help="behaviour cloning", description="The approved imitation baseline.")
     bcsub = bc.add_subparsers(dest="bc_command", required=True, metavar="ACTION")
     train = bcsub.add_parser("train", help="train BC from demo MCAP files",
                              description="Fit a policy to demo actions; save weights as safetensors with a "
-                                         "manifest (data hash, config, metrics).")
+                                         "manifest (data hash, config, metrics; for --policy act also the chunk "
+                                         "size, execution, observation layout and the action semantics of "
+                                         "--config's cell, where the demos were recorded).")
     train.add_argument("--demos", type=Path, required=True)
     train.add_argument("--out", type=Path, required=True, help="policy file to write (.safetensors)")
-    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--policy", choices=("mlp", "act"), default="mlp",
+                       help="mlp: one action per step (MSE); act: an ACT-style chunk policy (L1 on K-action chunks)")
+    train.add_argument("--epochs", type=int, default=0, help="0 = the policy's default (mlp 60, act 150)")
     train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--chunk", type=int, default=5, help="act: actions per chunk (K)")
+    train.add_argument("--horizon", type=int, default=1, help="act: steps executed per chunk before re-planning (1..K)")
+    train.add_argument("--ensemble", action="store_true",
+                       help="act: ACT's temporal ensembling (average the overlapping chunks) instead of the newest chunk")
+    train.add_argument("--init", type=Path, default=None, help="act: fine-tune this chunk policy instead of a fresh one")
+    add_config_args(train)
     train.set_defaults(handler=_bc_train)
 
     ev = sub.add_parser("eval", help="evaluate a checkpoint on named slices",

@@ -1,6 +1,7 @@
 """The stages of a block, each a function `BlockState → BlockState`.
 
-    prepare   freeze_card, evaluate_baseline (the NO_RL exit), check_feasibility (NO_RL when
+    prepare   freeze_card, evaluate_baseline (the NO_RL exit), diagnose_chunks (an ACT baseline:
+              NO_RL on stale chunks or action semantics), check_feasibility (NO_RL when
               even a perfect candidate cannot pay for the plan), admit_classifier (and the
               card's reward version), record_demos, freeze_config
     train     train: the processes, supervision, the halt
@@ -30,7 +31,7 @@ from hil.config import ConfigError, HilConfig, config_hash, to_toml
 from hil.seeds import seed_range
 from hil.viewlog import is_live
 
-__all__ = ["BlockState", "freeze_card", "evaluate_baseline", "check_feasibility", "admit_classifier",
+__all__ = ["BlockState", "freeze_card", "evaluate_baseline", "diagnose_chunks", "check_feasibility", "admit_classifier",
            "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate", "regression", "shadow",
            "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0", "resume"]
 
@@ -95,14 +96,6 @@ def freeze_card(s: BlockState) -> BlockState:
         raise BlockError(f"card {s.card_path} (v{card.version}, {card_hash(card)[:12]}) is not signed by every owner "
                          f"it names: {'; '.join(unsigned)}. Each owner signs this version before any block: "
                          f"`hil card sign {s.card_path} --owner ROLE`")
-    if (s.out / "summary.json").exists() or (s.out / "report").exists():
-        raise BlockError(f"{s.out} already holds a finished block; choose another --out (runs are never overwritten)")
-    s.out.mkdir(parents=True, exist_ok=True)
-    sha = _file_sha(s.card_path)
-    (s.out / "card.toml").write_bytes(s.card_path.read_bytes())
-    (s.out / "card.sha256").write_text(card_hash(card) + "\n")
-    registry_append({"event": "block", "card_id": card.id, "version": card.version, "sha256": card_hash(card),
-                     "block_dir": str(s.out.resolve()), "signers": [(g.role, g.name, g.key[:16]) for g in card.signatures]})
     cfg = s.cfg
     for field_name, mine, theirs in (("actor.env_id", cfg.actor.env_id, card.env_id),
                                      ("cell.slice", cfg.cell.slice, card.failure_slice),
@@ -114,6 +107,24 @@ def freeze_card(s: BlockState) -> BlockState:
                   actor=replace(cfg.actor, env_id=card.env_id, success_from=card.env_success,
                                 success_return=card.success_return),
                   block=replace(cfg.block, baseline=card.baseline, eval_episodes=card.eval_episodes))
+    from hil.budgets.approval import BASELINE_FILE, ApprovalError, approve_baseline
+
+    try:
+        cfg, approved = approve_baseline(card, cfg)
+    except ApprovalError as exc:
+        raise BlockError(str(exc)) from None
+    if (s.out / "summary.json").exists() or (s.out / "report").exists():
+        raise BlockError(f"{s.out} already holds a finished block; choose another --out (runs are never overwritten)")
+    s.out.mkdir(parents=True, exist_ok=True)
+    sha = _file_sha(s.card_path)
+    (s.out / "card.toml").write_bytes(s.card_path.read_bytes())
+    (s.out / "card.sha256").write_text(card_hash(card) + "\n")
+    registry_append({"event": "block", "card_id": card.id, "version": card.version, "sha256": card_hash(card),
+                     "block_dir": str(s.out.resolve()), "signers": [(g.role, g.name, g.key[:16]) for g in card.signatures]})
+    (s.out / BASELINE_FILE).write_text(json.dumps(approved, indent=1))
+    if approved["kind"] == "act":
+        s.echo(f"baseline: {approved['label']}, chunk {approved['chunk']}, horizon {approved['horizon']}; "
+               f"the residual composes over it and its demos ({approved['demos']}) are the block's")
     from hil.budgets.trial import freeze_rollback
 
     freeze_rollback(s.out, card, cfg)  # what a trial would fall back to, hashed before any result
@@ -140,6 +151,22 @@ def evaluate_baseline(s: BlockState) -> BlockState:
         return s
     s.echo("the baseline meets the card's KPI: NO_RL, no interaction budget spent on training")
     return _early_report(s, "no_rl: the baseline meets the KPI before training")
+
+
+def diagnose_chunks(s: BlockState) -> BlockState:
+    """An action-chunking baseline: shorter execution horizons and converted action semantics on the
+    failure slice (hil.budgets.chunk_diagnosis); NO_RL before training when one of them meets the KPI."""
+    from hil.budgets.approval import BASELINE_FILE
+    from hil.budgets.chunk_diagnosis import diagnose_chunks as diagnose, no_rl_reason
+
+    approved = json.loads((s.out / BASELINE_FILE).read_text())
+    if approved.get("kind") != "act":
+        return s
+    why = no_rl_reason(diagnose(s.cfg, s.card, approved, s.out, s.echo))
+    if why is None:
+        s.echo("diagnosis: neither a shorter horizon nor converted actions meet the KPI; the block goes on")
+        return s
+    return _early_report(s, "no_rl: " + why.split(" — ")[0] + " (diagnosis before training)")
 
 
 def _early_report(s: BlockState, why: str) -> BlockState:

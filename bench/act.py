@@ -1,0 +1,91 @@
+"""The ACT-style baseline's costs and competence, in one run:
+
+- inference per control step (ms): the chunk policy's forward pass on one observation, and the
+  executor's whole step (re-plan + pick the entry), one torch thread, median and p99 over
+  `--steps` calls, beside the MLP policy's forward pass as a reference;
+- training time (s) on the demos, and the checkpoint's success on nominal against the skill
+  that made the demos, on the same evaluation seeds (`--episodes`).
+
+    python bench/act.py [--demos budgets/cards/act/demos] [--episodes 200] [--steps 2000]
+    python bench/act.py --checkpoint budgets/cards/act/act-nominal.safetensors   # no training
+
+The goals: ≤ 2 ms per control step; within 0.05 of the skill on nominal from ≤ 50 demos;
+≤ 3 min of training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import hil  # noqa: F401
+from hil.actors.build import chunk_execution_of
+from hil.actors.evaluate import evaluate
+from hil.chunking import ChunkExecutor, load_chunk_policy
+from hil.config import load_config
+from hil.learner.act import ACTConfig, train_act
+from hil.policy import PolicyNet
+
+
+def _cpu() -> str:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    model = next((l.split(":", 1)[1].strip() for l in out.splitlines() if l.startswith("Model name")), "?")
+    flags = next((l for l in out.splitlines() if l.startswith("Flags")), "")
+    return f"{model} ({'AVX-512' if 'avx512f' in flags else 'AVX2' if 'avx2' in flags else 'no AVX2'})"
+
+
+def _timings(fn, steps: int) -> tuple[float, float]:
+    for _ in range(50):
+        fn()
+    t = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t) * 1e3), float(np.percentile(t, 99) * 1e3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", default="budgets/cards/act/demos")
+    ap.add_argument("--checkpoint", default="", help="time and evaluate this file instead of training one")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cfg = load_config()
+    print(f"host: {_cpu()}, torch {torch.__version__}, 1 torch thread")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = args.checkpoint
+        if not path:
+            path = str(Path(tmp) / "act.safetensors")
+            t0 = time.perf_counter()
+            m = train_act(args.demos, path, ACTConfig(seed=args.seed), cfg.cell)
+            print(f"training: {time.perf_counter() - t0:.1f} s on {m['metrics']['episodes']} demos "
+                  f"({m['metrics']['samples']} samples), val L1 {m['metrics']['val_l1']:.4f}")
+        net, manifest = load_chunk_policy(path)
+        obs = np.zeros(net.obs_dim, np.float32)
+        ex = ChunkExecutor(net, chunk_execution_of(cfg, manifest), 1.0)
+        mlp = PolicyNet(net.obs_dim, net.act_dim, (128, 128)).eval()
+        rows = [("chunk policy forward (1 obs → K×A)", _timings(lambda: net.predict(obs), args.steps)),
+                ("executor step (re-plan every step)", _timings(lambda: ex.step(obs), args.steps)),
+                ("MLP policy forward (reference)", _timings(lambda: mlp.act(obs), args.steps))]
+        print(f"{'per control step':<40} {'median ms':>10} {'p99 ms':>8}")
+        for name, (med, p99) in rows:
+            print(f"{name:<40} {med:>10.3f} {p99:>8.3f}")
+        if args.episodes:
+            act = evaluate(cfg, path, "nominal", args.episodes)
+            skill = evaluate(cfg, "", "nominal", args.episodes)
+            print(f"nominal, {args.episodes} evaluation episodes: ACT {act.rate:.3f} [{act.ci95[0]:.3f}, {act.ci95[1]:.3f}], "
+                  f"skill {skill.rate:.3f} [{skill.ci95[0]:.3f}, {skill.ci95[1]:.3f}], gap {skill.rate - act.rate:+.3f}")
+
+
+if __name__ == "__main__":
+    main()
