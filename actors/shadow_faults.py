@@ -47,7 +47,7 @@ from hil.signing import block_principals, generate_block_keys
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 from hil.zenoh_auth import write_users
 
-__all__ = ["FaultParts", "FaultBus", "CheckpointFeed", "SlowPolicy", "Slowdown", "ScriptedSupervisor", "Handover"]
+__all__ = ["FaultParts", "FaultBus", "CheckpointFeed", "SlowPolicy", "Slowdown", "SlowChunkNet", "ChunkSlowdown", "ScriptedSupervisor", "Handover"]
 
 FAULT_AT = 5  # the step at which each fault begins
 EPISODE_STEPS = 30  # each test's episode is cut here: every fault has begun and ended by then
@@ -205,6 +205,33 @@ class Slowdown(ActorHook):
             self.slot.policy = SlowPolicy(self.slot.policy, self.delay_s)
         elif step.t >= self.stop and slowed:
             self.slot.policy = self.slot.policy.policy
+        return step
+
+
+class SlowChunkNet:
+    """An ACT base's chunk policy, `delay_s` slower on each inference."""
+
+    def __init__(self, net, delay_s: float) -> None:
+        self.net, self.delay_s = net, delay_s
+        self.act_dim, self.chunk, self.obs_dim = net.act_dim, net.chunk, net.obs_dim
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        time.sleep(self.delay_s)
+        return self.net.predict(obs)
+
+
+class ChunkSlowdown(ActorHook):
+    """The chunks for steps [start, stop) come `delay_s` late: the base's inference for state t
+    runs after step t − 1 (hil.actors.loop.NextFeatures), so it is slowed from step start − 1."""
+
+    RANK = {"before": 40}
+
+    def __init__(self, executor, start: int, stop: int, delay_s: float) -> None:
+        self.ex, self.start, self.stop, self.delay_s = executor, start, stop, delay_s
+        self.real = executor.net
+
+    def before(self, step: StepStart) -> StepStart:
+        self.ex.net = SlowChunkNet(self.real, self.delay_s) if self.start - 1 <= step.t < self.stop - 1 else self.real
         return step
 
 

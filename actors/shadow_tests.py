@@ -1,4 +1,4 @@
-"""Stage C's four fault tests on the candidate (their parts: `hil.actors.shadow_faults`).
+"""Stage C's four fault tests (five over an ACT base: its late chunks too) on the candidate (their parts: `hil.actors.shadow_faults`).
 
 `run_fault_tests` runs each test as one episode of the candidate in its own actor mode,
 with its checkpoint and the supervisor's messages sent over a signed loopback zenoh bus,
@@ -24,9 +24,10 @@ from hil.actors.build import dims, make_components
 from hil.actors.evaluate import config_for_policy
 from hil.actors.loop import ActorLoop, NextFeatures
 from hil.actors.recording import Recorder
-from hil.actors.shadow_faults import (EPISODE_STEPS, FAULT_AT, CheckpointFeed, FaultBus, FaultParts, Handover,
-                                      ScriptedSupervisor, Slowdown)
+from hil.actors.shadow_faults import (EPISODE_STEPS, FAULT_AT, CheckpointFeed, ChunkSlowdown, FaultBus, FaultParts,
+                                      Handover, ScriptedSupervisor, Slowdown)
 from hil.actors.slot import PolicySlot
+from hil.chunking import is_chunk_policy
 from hil.config import HilConfig
 from hil.messages import CheckpointMessage
 from hil.policy import PolicyNet, load_policy
@@ -104,6 +105,34 @@ def stale_test(setup: _Setup) -> dict:
                        f"{window.stop - 1} (ages {min(ages):.0f}–{max(ages):.0f} ms, deadline {deadline * 1000:.0f} ms): "
                        f"{held} of {len(inside)} held by Π_C, {stray} other steps rejected as stale",
                    held=held, slowed=len(inside), stray_stale=stray)
+
+
+def stale_chunk_test(setup: _Setup) -> dict:
+    """Under an ACT base: its chunks for five steps come 1.5 deadlines late; each is rejected,
+    Π_C holds, and the chunk's age and inference time are in every step's record."""
+    deadline = setup.cfg.cell.safety.deadline_s
+    slot = setup.slot()
+    window = range(FAULT_AT, FAULT_AT + SLOW_STEPS)
+    executors = []
+
+    def hooks(loop):
+        executors.append(loop.base.chunks)
+        return [CheckpointFeed(setup.bus, {0: [setup.candidate]}),
+                ChunkSlowdown(loop.base.chunks, window.start, window.stop, 1.5 * deadline)]
+
+    steps, _ = _run(setup, "stale-chunk", slot, hooks)
+    inside = [s for s in steps if _t(s) in window]
+    held = sum("rejected_stale" in s["projection_flags"] and not any(s["sent"]) and s["chunk_latency_s"] > deadline
+               for s in inside)
+    stray = sum("rejected_stale" in s["projection_flags"] for s in steps if _t(s) not in window)
+    logged = all(s["chunk_age_steps"] >= 0 for s in steps if _t(s) not in window)
+    rejected = executors[0].rejected if executors else 0
+    ok = len(inside) == SLOW_STEPS and held == SLOW_STEPS and stray == 0 and rejected == SLOW_STEPS and logged
+    return _result(ok, f"the ACT base's chunks for steps {window.start}–{window.stop - 1} came "
+                       f"{1.5 * deadline * 1000:.0f} ms late (deadline {deadline * 1000:.0f} ms): {rejected} rejected, "
+                       f"{held} of {len(inside)} steps held by Π_C, {stray} other steps rejected as stale; chunk age "
+                       f"{'logged on every other step' if logged else 'missing from some steps'}",
+                   held=held, slowed=len(inside), rejected_chunks=rejected, stray_stale=stray)
 
 
 def reorder_test(setup: _Setup) -> dict:
@@ -189,6 +218,13 @@ def _rollback_checkpoint(setup: _Setup, baseline_file: str) -> tuple[CheckpointM
     """The approved baseline as a checkpoint in the candidate's action space (version 2), the policy
     the reference run hands over to, and what it is; (None, None, why not) when it cannot be sent."""
     mode, net = setup.cfg.actor.mode, setup.candidate_net
+    over_act = (bool(baseline_file) and is_chunk_policy(baseline_file) and mode == "residual"
+                and setup.cfg.actor.residual_base == "act"
+                and Path(setup.cfg.actor.base_checkpoint).resolve() == Path(baseline_file).resolve())
+    if over_act:  # the residual's base is the approved checkpoint itself
+        weights = {k: (np.zeros_like(v) if k.startswith("mean.") else v) for k, v in net.weights().items()}
+        return (CheckpointMessage(2, net.architecture(), weights), None,
+                f"the approved checkpoint {Path(baseline_file).name} as a residual with δa = 0")
     if not baseline_file:
         if mode != "residual":
             return None, None, (f"the approved baseline is the nominal skill, which a candidate in {mode!r} mode "
@@ -224,6 +260,8 @@ def run_fault_tests(cfg: HilConfig, baseline_file: str, candidate_file: str, sli
                        CheckpointMessage(1, net.architecture(), net.weights()), net)
         tests = {"stale": stale_test, "reorder": reorder_test, "handoff": handoff_test,
                  "rollback": lambda st: rollback_test(st, baseline_file)}
+        if cand_cfg.actor.mode == "residual" and cand_cfg.actor.residual_base == "act":
+            tests = {"stale": stale_test, "stale-chunk": stale_chunk_test, **tests}
         results = {}
         for name, test in tests.items():
             result = {**test(setup), "seed": setup.seed}

@@ -237,3 +237,27 @@ def test_the_horizon_sweep_turns_the_verdict_to_no_rl_on_a_slice_built_to_fail_f
     assert d["stale"]["replans_per_step"] > 0  # the cost: more inference per control step
     md = (tmp_path / "run" / "report" / "report.md").read_text()
     assert "Diagnosis before training" in md and f"approved checkpoint {stale}" in md
+
+
+def test_stage_c_over_the_act_checkpoint_holds_late_chunks_and_rolls_back_to_it(tmp_path):
+    """The fault tests on a residual over the approved checkpoint, over the signed loopback bus:
+    the late-chunk test joins the four, and the rollback is the checkpoint as δa = 0."""
+    from dataclasses import asdict
+
+    import torch
+
+    from hil.actors.shadow_tests import run_fault_tests
+    from hil.policy import PolicyNet, save_policy
+
+    cfg = load_config(overrides=["actor.mode=residual", "actor.residual_base=act", f"actor.base_checkpoint={CHECKPOINT}",
+                                 "actor.residual_alpha=[0.3, 0.3, 0.3, 0.3]"])
+    net = PolicyNet(33, 4, (8,))
+    with torch.no_grad():
+        net.mean.bias.copy_(torch.tensor([0.5, 0.0, 0.0, 0.0]))  # a residual that differs from δa = 0
+    candidate = tmp_path / "candidate.safetensors"
+    save_policy(candidate, net, 1, {"actor": asdict(cfg.actor)})
+    results = run_fault_tests(cfg, str(CHECKPOINT), str(candidate), "nominal", tmp_path / "faults", 60_000)
+    assert set(results) == {"stale", "stale-chunk", "reorder", "handoff", "rollback"}
+    assert all(r["pass"] for r in results.values()), {k: r["detail"] for k, r in results.items()}
+    assert results["stale-chunk"]["counts"]["rejected_chunks"] == 5 and results["stale-chunk"]["counts"]["held"] == 5
+    assert "as a residual with δa = 0" in results["rollback"]["detail"]
