@@ -35,9 +35,10 @@ from hil.policy import PolicyNet
 
 def _cpu() -> str:
     out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    model = next((l.split(":", 1)[1].strip() for l in out.splitlines() if l.startswith("Model name")), "?")
-    flags = next((l for l in out.splitlines() if l.startswith("Flags")), "")
-    return f"{model} ({'AVX-512' if 'avx512f' in flags else 'AVX2' if 'avx2' in flags else 'no AVX2'})"
+    field = lambda key: next((l.split(":", 1)[1].strip() for l in out.splitlines() if l.startswith(key)), "?")  # noqa: E731
+    flags = field("Flags")
+    vec = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    return f"{field('Model name')} family {field('CPU family')} model {field('Model:')} ({vec}, {field('CPU(s)')} CPUs)"
 
 
 def _timings(fn, steps: int) -> tuple[float, float]:

@@ -105,6 +105,7 @@ class ChunkPolicyNet(nn.Module):
             self.eval()
             with warnings.catch_warnings():  # TorchScript is deprecated in favour of torch.compile, which
                 warnings.simplefilter("ignore", DeprecationWarning)  # needs a C++ compiler and seconds to build
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks traced as constants: one shape
                 traced = torch.jit.trace(self, (x,), check_trace=False)
                 object.__setattr__(self, "_traced", torch.jit.optimize_for_inference(torch.jit.freeze(traced)))
         return self._traced(x)[0].numpy().astype(np.float32)

@@ -261,3 +261,23 @@ def test_stage_c_over_the_act_checkpoint_holds_late_chunks_and_rolls_back_to_it(
     assert all(r["pass"] for r in results.values()), {k: r["detail"] for k, r in results.items()}
     assert results["stale-chunk"]["counts"]["rejected_chunks"] == 5 and results["stale-chunk"]["counts"]["held"] == 5
     assert "as a residual with δa = 0" in results["rollback"]["detail"]
+
+
+def test_an_action_scale_mismatch_is_diagnosed_and_converting_the_actions_gives_no_rl(tmp_path):
+    """The cell's action scale doubled against the one the demos were recorded with: each of the
+    checkpoint's actions moves twice as far. Converted into the cell's semantics it inserts again."""
+    from hil.actors.build import semantic_scale
+    from hil.app import stages
+
+    cfg = load_config(overrides=["cell.action.scale_pos_m=0.02"])
+    _, manifest = load_chunk_policy(CHECKPOINT)
+    assert semantic_scale(manifest, cfg.cell).tolist() == pytest.approx([0.5, 0.5, 0.5, 1.0])
+    card = _card(tmp_path, CHECKPOINT, _sha(CHECKPOINT), slice_name="nominal", episodes=20)
+    s = stages.BlockState(cfg, tmp_path / "run", card, echo=lambda *a: None)
+    for stage in (stages.freeze_card, stages.evaluate_baseline, stages.diagnose_chunks):
+        s = stage(s)
+    d = s.report["diagnosis"]
+    assert d["baseline"]["rate"] < 0.9 and d["horizons"] == []  # it already re-plans every step
+    assert d["semantics"]["mismatch"] == {"scale_pos_m": {"recorded": 0.01, "executed": 0.02}}
+    assert d["semantics"]["fixed"] and s.report["verdict"] == "NO_RL"
+    assert s.report["reasons"][0].startswith("action semantics")
