@@ -20,7 +20,7 @@ from hil import ENV_ID
 from hil.config import HilConfig
 from hil.seeds import seed_range
 from hil.chunking import is_chunk_policy
-from hil.policy import load_policy
+from hil.policy import load_policy, one_torch_thread
 from hil.stats import SuccessRow, wilson_interval
 
 __all__ = ["evaluate", "run_episodes", "config_for_policy", "record_demos", "recording_loop", "success_row_of"]
@@ -60,10 +60,11 @@ def run_episodes(run_cfg: HilConfig, policy_file: str, slice_name: str, episodes
         loop.attach([*loop.hooks.hooks, *hooks(env, loop)])
     records = []
     try:
-        for i in range(episodes):
-            records.append(loop.run_episode(episode0 + i + 1, seed0 + i))
-            if progress:
-                progress(i + 1, episodes, loop.stats.successes)
+        with one_torch_thread():
+            for i in range(episodes):
+                records.append(loop.run_episode(episode0 + i + 1, seed0 + i))
+                if progress:
+                    progress(i + 1, episodes, loop.stats.successes)
     finally:
         env.close()
     return records, loop

@@ -27,7 +27,7 @@ from hil.actors.recording import Recorder
 from hil.actors.shadow_tests import run_fault_tests
 from hil.cell.protocol import safety_cell_of
 from hil.config import HilConfig
-from hil.policy import PolicyNet, load_policy
+from hil.policy import PolicyNet, load_policy, one_torch_thread
 from hil.safety import SafetyLayer
 from hil.seeds import seed_range
 
@@ -83,13 +83,15 @@ def run_shadow(cfg: HilConfig, baseline_file: str, candidate_file: str, slice_na
     loop = ActorLoop("shadow", env, base_cfg.actor, safety, base, slot, deterministic=True, seed=seed0)
     loop.attach([NextFeatures(loop), proposer, Recorder("shadow", out_dir, loop.events)])
     try:
-        for i in range(episodes):
-            proposer.reset()
-            loop.run_episode(i + 1, seed0 + i)
-            if progress is not None:
-                progress(i + 1)
+        with one_torch_thread():
+            for i in range(episodes):
+                proposer.reset()
+                loop.run_episode(i + 1, seed0 + i)
+                if progress is not None:
+                    progress(i + 1)
     finally:
         env.close()
-    tests = run_fault_tests(cfg, baseline_file, candidate_file, slice_name, out_dir / "faults", seed0)
+    with one_torch_thread():
+        tests = run_fault_tests(cfg, baseline_file, candidate_file, slice_name, out_dir / "faults", seed0)
     (out_dir / "tests.json").write_text(json.dumps(tests, indent=2))
     return tests

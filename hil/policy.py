@@ -12,6 +12,7 @@ import json
 import math
 import os
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ from hil import ENV_ID
 from hil.codec import CodecError, safetensors_metadata
 from hil.messages import CheckpointMessage
 
-__all__ = ["PolicyNet", "policy_from_message", "save_policy", "load_policy", "atomic_write_bytes",
+__all__ = ["PolicyNet", "one_torch_thread", "policy_from_message", "save_policy", "load_policy", "atomic_write_bytes",
            "policy_obs_dim", "policy_dims", "LOG_STD_MIN", "LOG_STD_MAX"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
@@ -52,6 +53,19 @@ def policy_dims(mode: str, env_id: str = ENV_ID, episode_clock: bool = False) ->
     from hil.cell.env import STATE_DIM
 
     return policy_obs_dim(STATE_DIM, mode, episode_clock), 4
+
+
+@contextmanager
+def one_torch_thread():
+    """Rollouts in this process with one torch thread, then the count it had: a policy acts on one
+    observation at a time, and intra-op threads only queue behind other processes on a busy host
+    (an ACT base's step went from 1 ms to a 490 ms p99 at two threads beside a block)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class PolicyNet(nn.Module):
