@@ -78,6 +78,9 @@ def _arm_note(row: dict) -> str:
                 f"{d['evaluation_gain_fallbacks']} fallbacks at evaluation; " + ", ".join(
                     f"{k.split('.', 1)[1]} {v:.4g}" for k, v in d["tuned"].items()))
     if row["route"] == "dataset":
+        if d.get("retrained"):  # over an ACT baseline: one chunk sample per step
+            return (f"{d['retrained']}: {d['demo_samples']} demo + {d['correction_samples']} correction steps, "
+                    f"validation L1 {d['val_l1']:.4f}")
         return f"{d['demo_transitions']} demo + {d['correction_transitions']} correction transitions"
     if row["route"].startswith("offline"):
         sup = row.get("support") or {}
