@@ -90,7 +90,8 @@ def _arm_note(row: dict) -> str:
                    if row.get("rl_dependent") else "") + f"; {gate} ({sup.get('detail', '')})")
     if row["route"] == "residual-zero":
         return ("reproduces the baseline bit for bit" if d.get("identical_to_baseline")
-                else f"**differs from the baseline** in {d.get('differing_episodes')}") + f" ({d.get('episodes_compared')} episodes)"
+                else f"**differs from the baseline** in {d.get('differing_episodes')}") + f" ({d.get('episodes_compared')} episodes"
+                + (f"; {d['excluded']} left out: Π_C held a late action on one side" if d.get("excluded") else "") + ")"
     return f"{row['env_steps']} training steps, {row['interventions_used']} operator steps"
 
 

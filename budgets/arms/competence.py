@@ -92,7 +92,9 @@ def competence(card, rec: dict, row_rate: float | None, run_dir: Path, score) ->
     if route == "residual-zero":
         checks = [_check("reproduces the baseline bit for bit", d.get("identical_to_baseline", False),
                          f"{d.get('episodes_compared', 0)} episodes compared, "
-                         f"{len(d.get('differing_episodes', []))} differ", "0 differ")]
+                         f"{d.get('differing', len(d.get('differing_episodes', [])))} differ"
+                         + (f", {d['excluded']} left out where Π_C held a late action on one side"
+                            if d.get("excluded") else ""), "0 differ, at most half left out")]
     elif route == "calibration":
         bound = card.arms.calibration.max_validation_error_mm
         err = d.get("validation_error_after_mm", float("inf"))

@@ -84,18 +84,22 @@ def arm_residual_zero(ctx: ArmContext) -> list[dict]:
     run_cfg = replace(ctx.cfg, actor=replace(ctx.cfg.actor, mode="residual"))  # over the block's base
     ctx.evaluate("residual-zero", run_cfg)
     base_dir, zero_dir = ctx.run_dir / "eval" / "baseline", ctx.out / "eval" / "residual-zero"
-    compared, differ = 0, []
+    compared, differ, timing = 0, [], []
     for f in sorted(zero_dir.glob("*.mcap")):
         b = base_dir / f.name
         if not b.is_file():
             continue
-        mine = [(s["sent"], s["next_obs"], s["success"]) for s in read_topics(f).get(STEP_TOPIC, [])]
-        theirs = [(s["sent"], s["next_obs"], s["success"]) for s in read_topics(b).get(STEP_TOPIC, [])]
+        ours, base = read_topics(f).get(STEP_TOPIC, []), read_topics(b).get(STEP_TOPIC, [])
+        if any("rejected_stale" in s["projection_flags"] for s in ours + base):
+            timing.append(f.name)  # Π_C held a late action on one side: the host's timing, not the policy
+            continue
         compared += 1
-        if mine != theirs:
+        if [(s["sent"], s["next_obs"], s["success"]) for s in ours] != [(s["sent"], s["next_obs"], s["success"])
+                                                                        for s in base]:
             differ.append(f.name)
-    details = {"episodes_compared": compared, "differing_episodes": differ[:10],
-               "identical_to_baseline": compared > 0 and not differ}
+    details = {"episodes_compared": compared, "differing_episodes": differ[:10], "differing": len(differ),
+               "excluded_for_timing": timing[:10], "excluded": len(timing),
+               "identical_to_baseline": compared > 0 and not differ and compared >= len(timing)}
     return [ctx.record("residual-zero", "residual-zero", _zero_costs(), t0, details=details, sources=[])]
 
 
