@@ -30,24 +30,29 @@ def _hil(*args, timeout=600):
                           timeout=timeout, env=ENV)
 
 
+def _shrunk(card_text: str) -> str:
+    """A shipped card's text with every evaluation, search and fit cut to a few episodes or steps."""
+    return (card_text.replace("eval_episodes = 200", "eval_episodes = 3")
+            .replace("supervised_episodes = 40", "supervised_episodes = 2")
+            .replace("competence_episodes = 50", "competence_episodes = 2")
+            .replace("regression_episodes = 60", "regression_episodes = 2")
+            .replace("shadow_episodes = 20", "shadow_episodes = 2")
+            .replace("generations = 6", "generations = 1").replace("population = 6", "population = 4")
+            .replace("rollout_episodes = 16", "rollout_episodes = 2")
+            .replace("stability_episodes = 6", "stability_episodes = 1")
+            .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 2000", "steps = 30")
+            .replace("min_transitions = 1000", "min_transitions = 100")
+            .replace("min_transitions = 500", "min_transitions = 100").replace("batch_size = 256", "batch_size = 32")
+            .replace("watched_episodes = 300", "watched_episodes = 4"))
+
+
 @pytest.mark.slow
 def test_block_run_two_actors_and_learner(tmp_path):
     from hil.budgets.card import DEFAULT_CARD
 
     out = tmp_path / "block"
     card = tmp_path / "card.toml"  # the card rules the slice and the evaluation size
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 3")
-                    .replace("supervised_episodes = 40", "supervised_episodes = 2")
-                    .replace("competence_episodes = 50", "competence_episodes = 2")
-                    .replace("regression_episodes = 60", "regression_episodes = 2")
-                    .replace("shadow_episodes = 20", "shadow_episodes = 2")
-                    .replace("generations = 6", "generations = 1").replace("population = 6", "population = 4")
-                    .replace("rollout_episodes = 16", "rollout_episodes = 2")
-                    .replace("stability_episodes = 6", "stability_episodes = 1")
-                    .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 2000", "steps = 30")
-                    .replace("min_transitions = 1000", "min_transitions = 100")
-                    .replace("min_transitions = 500", "min_transitions = 100").replace("batch_size = 256", "batch_size = 32")
-                    .replace("watched_episodes = 300", "watched_episodes = 4"))
+    card.write_text(_shrunk(DEFAULT_CARD.read_text()))
     demo_signed(card)
     # a few demos: the offline and dataset arms learn from demos and their own corrections of the baseline
     sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4"] for x in ("--set", s)]
@@ -172,3 +177,37 @@ def test_sigterm_to_the_launcher_stops_every_block_process(tmp_path):
     assert left == []
     steps, episodes, closed = count_mcap_steps(out / "actors")
     assert steps > 0 and closed == episodes  # every episode record was closed, none left torn
+
+
+@pytest.mark.slow
+def test_a_block_over_the_approved_act_checkpoint_runs_every_stage_and_arm(tmp_path):
+    """The ACT card end to end, cut small: the residual over the checkpoint, the diagnosis, every
+    arm (the dataset arm retrains the checkpoint), Stage C's late-chunk test, and the report."""
+    from pathlib import Path
+
+    from hil.records import read_episode
+
+    repo = Path(__file__).resolve().parents[1]
+    card = tmp_path / "card.toml"
+    card.write_text(_shrunk((repo / "budgets" / "cards" / "act.toml").read_text())
+                    .replace('baseline = "budgets/', f'baseline = "{repo}/budgets/'))
+    demo_signed(card)
+    out = tmp_path / "block"
+    sets = ["learner.warmup_transitions=100", "learner.checkpoint_every_updates=80", "learner.utd=1",
+            "learner.batch_size=64", "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=600"]
+    r = _hil("block", "run", str(repo / "hil" / "configs" / "act.toml"), "--out", str(out), "--card", str(card),
+             *[x for s in sets for x in ("--set", s)])
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["baseline"]["kind"] == "act" and report["baseline"]["label"].startswith("approved checkpoint")
+    assert report["diagnosis"]["baseline"]["horizon"] == 1 and report["diagnosis"]["horizons"] == []
+    rows = {row["arm"]: row for row in report["attribution"]["rows"]}
+    assert {"online-rl", "residual-zero", "calibration", "tuning", "dataset", "offline-iql", "offline-cql"} <= set(rows)
+    assert all(row["status"] == "ok" for row in rows.values()), {k: v.get("reason") for k, v in rows.items()}
+    assert rows["dataset"]["details"]["retrained"].startswith("the approved ACT checkpoint")
+    assert rows["residual-zero"]["details"]["identical_to_baseline"]
+    assert "stale-chunk" in report["stages"]["C"].get("tests", report["stages"]["C"])
+    md = (out / "report" / "report.md").read_text()
+    assert "Baseline: approved checkpoint" in md and "Diagnosis before training" in md
+    steps, _ = read_episode(sorted((out / "actors").rglob("ep-*.mcap"))[0])
+    assert all(s["chunk_age_steps"] == 0 for s in steps if "rejected_stale" not in s["projection_flags"])
