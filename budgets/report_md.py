@@ -89,9 +89,10 @@ def _arm_note(row: dict) -> str:
                 + ("; **RL-dependent: trained on the online block's replay, never a cheaper alternative**"
                    if row.get("rl_dependent") else "") + f"; {gate} ({sup.get('detail', '')})")
     if row["route"] == "residual-zero":
-        return ("reproduces the baseline bit for bit" if d.get("identical_to_baseline")
-                else f"**differs from the baseline** in {d.get('differing_episodes')}") + f" ({d.get('episodes_compared')} episodes"
-                + (f"; {d['excluded']} left out: Π_C held a late action on one side" if d.get("excluded") else "") + ")"
+        left_out = f"; {d['excluded']} left out: Π_C held a late action on one side" if d.get("excluded") else ""
+        return (("reproduces the baseline bit for bit" if d.get("identical_to_baseline")
+                 else f"**differs from the baseline** in {d.get('differing_episodes')}")
+                + f" ({d.get('episodes_compared')} episodes{left_out})")
     return f"{row['env_steps']} training steps, {row['interventions_used']} operator steps"
 
 
