@@ -91,7 +91,6 @@ def run_shadow(cfg: HilConfig, baseline_file: str, candidate_file: str, slice_na
                     progress(i + 1)
     finally:
         env.close()
-    with one_torch_thread():
-        tests = run_fault_tests(cfg, baseline_file, candidate_file, slice_name, out_dir / "faults", seed0)
+    tests = run_fault_tests(cfg, baseline_file, candidate_file, slice_name, out_dir / "faults", seed0)
     (out_dir / "tests.json").write_text(json.dumps(tests, indent=2))
     return tests

@@ -30,7 +30,7 @@ from hil.actors.slot import PolicySlot
 from hil.chunking import is_chunk_policy
 from hil.config import HilConfig
 from hil.messages import CheckpointMessage
-from hil.policy import PolicyNet, load_policy
+from hil.policy import PolicyNet, load_policy, one_torch_thread
 from hil.records import AUTHORITY_TOPIC, read_episode, read_topics
 
 __all__ = ["run_fault_tests", "TAKEOVER_TIMELINE"]
@@ -263,11 +263,12 @@ def run_fault_tests(cfg: HilConfig, baseline_file: str, candidate_file: str, sli
         if cand_cfg.actor.mode == "residual" and cand_cfg.actor.residual_base == "act":
             tests = {"stale": stale_test, "stale-chunk": stale_chunk_test, **tests}
         results = {}
-        for name, test in tests.items():
-            result = {**test(setup), "seed": setup.seed}
-            if not result["pass"]:  # once more, on the next seed (a short episode, a late step on a busy host)
-                result = {**test(replace(setup, seed=setup.seed + 1)), "seed": setup.seed + 1, "attempts": 2}
-            results[name] = result
+        with one_torch_thread():  # as every rollout: intra-op threads only queue on a busy host
+            for name, test in tests.items():
+                result = {**test(setup), "seed": setup.seed}
+                if not result["pass"]:  # once more, on the next seed (a short episode, a late step on a busy host)
+                    result = {**test(replace(setup, seed=setup.seed + 1)), "seed": setup.seed + 1, "attempts": 2}
+                results[name] = result
         refused = bus.refused()
     finally:
         bus.close()
