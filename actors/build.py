@@ -44,7 +44,7 @@ def chunk_execution_of(cfg: HilConfig, manifest: dict) -> ChunkExecution:
     """The checkpoint's own execution, with `actor.chunk_horizon` (> 0) overriding its horizon."""
     ex = manifest.get("execution", {})
     horizon = cfg.actor.chunk_horizon or int(ex.get("horizon", 1))
-    return ChunkExecution(int(manifest.get("chunk", 1)), horizon, bool(ex.get("ensemble", True)),
+    return ChunkExecution(int(manifest.get("chunk", 1)), horizon, bool(ex.get("ensemble", False)),
                           float(ex.get("ensemble_m", 0.1)))
 
 

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from pathlib import Path
 
 from hil.actors.build import make_components
 from hil.actors.loop import ActorLoop

@@ -47,7 +47,8 @@ from hil.signing import block_principals, generate_block_keys
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 from hil.zenoh_auth import write_users
 
-__all__ = ["FaultParts", "FaultBus", "CheckpointFeed", "SlowPolicy", "Slowdown", "SlowChunkNet", "ChunkSlowdown", "ScriptedSupervisor", "Handover"]
+__all__ = ["FaultParts", "FaultBus", "CheckpointFeed", "SlowPolicy", "Slowdown", "SlowChunkNet", "ChunkSlowdown",
+           "ScriptedSupervisor", "Handover"]
 
 FAULT_AT = 5  # the step at which each fault begins
 EPISODE_STEPS = 30  # each test's episode is cut here: every fault has begun and ended by then

@@ -1,4 +1,5 @@
-"""Stage C's four fault tests (five over an ACT base: its late chunks too) on the candidate (their parts: `hil.actors.shadow_faults`).
+"""Stage C's four fault tests on the candidate, five over an ACT base (its late chunks too);
+their parts are in `hil.actors.shadow_faults`.
 
 `run_fault_tests` runs each test as one episode of the candidate in its own actor mode,
 with its checkpoint and the supervisor's messages sent over a signed loopback zenoh bus,

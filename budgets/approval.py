@@ -12,24 +12,19 @@ names the baseline from it as "approved checkpoint <file> (sha256 …)".
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import replace
 from pathlib import Path
 
 from hil.config import HilConfig
+from hil.rewards.classifier import file_sha256
 
-__all__ = ["approve_baseline", "baseline_label", "demos_of", "BASELINE_FILE", "ApprovalError"]
+__all__ = ["approve_baseline", "demos_of", "BASELINE_FILE", "ApprovalError"]
 
 BASELINE_FILE = "baseline.json"
 
 
 class ApprovalError(ValueError):
     """The card's baseline cannot be used: one line saying why."""
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def demos_of(checkpoint: str | Path, manifest: dict) -> Path:
@@ -71,9 +66,10 @@ def approve_baseline(card, cfg: HilConfig) -> tuple[HilConfig, dict]:
         files = demo_files(demos)
     except FileNotFoundError:
         raise ApprovalError(f"baseline {path}: its manifest names demos at {demos}, and there are none") from None
-    if data_hash(files) != manifest.get("data_hash"):
+    found = data_hash(files)
+    if found != manifest.get("data_hash"):
         raise ApprovalError(f"baseline {path}: the demos at {demos} are not the ones it was trained on "
-                            f"(data hash {data_hash(files)[:12]}, manifest {str(manifest.get('data_hash'))[:12]})")
+                            f"(data hash {found[:12]}, manifest {str(manifest.get('data_hash'))[:12]})")
     actor = replace(cfg.actor, residual_base="act", base_checkpoint=str(path))
     block = replace(cfg.block, demos=str(demos))  # the approved dataset: the learner's demos and the arms'
     record = {"kind": "act", "file": str(path), "sha256": sha, "approved_by_hash": True, "chunk": execution.chunk,
@@ -81,11 +77,3 @@ def approve_baseline(card, cfg: HilConfig) -> tuple[HilConfig, dict]:
               "data_hash": manifest["data_hash"], "action_semantics": manifest.get("action_semantics", {}),
               "metrics": manifest.get("metrics", {}), "label": f"approved checkpoint {path} (sha256 {sha[:16]}…)"}
     return replace(cfg, actor=actor, block=block), record
-
-
-def baseline_label(run_dir: Path) -> str:
-    """How the report names a block's baseline (from OUT/baseline.json; the skill when absent)."""
-    f = Path(run_dir) / BASELINE_FILE
-    if not f.is_file():
-        return ""
-    return json.loads(f.read_text()).get("label", "")

@@ -285,7 +285,8 @@ _LATER_FIELDS = {"baseline_sha256": ""}
 def card_hash(card: ExperimentCard) -> str:
     """SHA-256 of the card's content: everything but its signatures."""
     # Fields added after cards were signed count only when set, so earlier cards keep their hash.
-    content = {k: v for k, v in to_dict(card).items() if k != "signatures" and not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
+    content = {k: v for k, v in to_dict(card).items()
+               if k != "signatures" and not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
     blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()
 

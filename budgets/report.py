@@ -202,12 +202,13 @@ def card_provenance(card: ExperimentCard) -> dict:
             "earlier_versions": earlier_versions(card.id, card_hash(card))}
 
 
+from hil.budgets.approval import BASELINE_FILE  # noqa: E402
 from hil.budgets.chunk_diagnosis import diagnosis_of  # noqa: E402
 
 
 def _baseline_record(run_dir: Path, card: ExperimentCard) -> dict:
     """What the block approved as its baseline (OUT/baseline.json), or what the card names."""
-    f = Path(run_dir) / "baseline.json"
+    f = Path(run_dir) / BASELINE_FILE
     if f.is_file():
         return json.loads(f.read_text())
     return {"kind": "policy" if card.baseline else "skill",

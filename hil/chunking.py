@@ -48,7 +48,7 @@ class ChunkExecution:
 
     chunk: int
     horizon: int
-    ensemble: bool = True
+    ensemble: bool = False
     ensemble_m: float = 0.1
 
     def __post_init__(self) -> None:
@@ -148,7 +148,6 @@ class ChunkExecutor:
         # (A,) per-component factor from the checkpoint's action semantics into the cell's (None = as is)
         self.scale = None if scale is None else np.asarray(scale, np.float32)
         self.rejected = 0  # chunks that came later than the deadline, over the executor's life
-        self.inferences = 0
         self.reset()
 
     def reset(self) -> None:
@@ -168,7 +167,6 @@ class ChunkExecutor:
             if self.scale is not None:
                 chunk = np.clip(chunk * self.scale, -1.0, 1.0)
             latency = self.clock() - t0
-            self.inferences += 1
             if latency > self.deadline_s:
                 rejected = True
                 self.rejected += 1

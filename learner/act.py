@@ -10,7 +10,6 @@ observation layout, so a block can refuse a checkpoint that does not fit its cel
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -22,6 +21,7 @@ import torch
 from hil.chunking import ChunkExecution, ChunkPolicyNet, load_chunk_policy, save_chunk_policy
 from hil.learner.demos import data_hash, demo_files
 from hil.records import read_episode
+from hil.rewards.classifier import file_sha256
 
 from hil.cell.layout import FIXTURE_ESTIMATE, state_slice
 
@@ -77,7 +77,8 @@ def action_semantics(cell) -> dict:
 
 def chunk_samples(files: list[Path], chunk: int, keep=None) -> dict[str, np.ndarray]:
     """obs (N, D), target (N, K, A), mask (N, K) bool and episode (N,) of demo files; `keep(step)`
-    picks the steps that start a sample (the operator's, for corrections)."""
+    picks the steps that start a sample (the operator's, for corrections); with `keep`, none kept gives
+    empty arrays."""
     obs, target, mask, episode = [], [], [], []
     for e, f in enumerate(files):
         steps, _ = read_episode(f)
@@ -92,7 +93,10 @@ def chunk_samples(files: list[Path], chunk: int, keep=None) -> dict[str, np.ndar
             mask.append(np.arange(chunk) < len(ahead))
             episode.append(e)
     if not obs:
-        raise ValueError("no demo steps to learn chunks from")
+        if keep is None:
+            raise ValueError("no demo steps to learn chunks from")
+        return {"obs": np.zeros((0, 0), np.float32), "target": np.zeros((0, chunk, 0), np.float32),
+                "mask": np.zeros((0, chunk), bool), "episode": np.zeros(0, np.int64)}  # nothing kept
     return {"obs": np.stack(obs), "target": np.stack(target), "mask": np.stack(mask),
             "episode": np.asarray(episode, np.int64)}
 
@@ -158,10 +162,6 @@ def fit_act(data: dict[str, np.ndarray], cfg: ACTConfig, init: ChunkPolicyNet | 
     return net, metrics
 
 
-def _sha(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def train_act(demos: str | Path, out: str | Path, cfg: ACTConfig, cell, init: str | Path | None = None,
               extra: list[Path] | None = None, progress=None) -> dict:
     """Train (or, from `init`, fine-tune) a chunk policy on the demos under a folder (plus `extra`
@@ -170,20 +170,21 @@ def train_act(demos: str | Path, out: str | Path, cfg: ACTConfig, cell, init: st
     extra = list(extra or [])
     init_net = load_chunk_policy(init)[0] if init else None
     data = chunk_samples(files, cfg.chunk)
-    corrected = [f for f in extra if any(s["authority"] == "operator" for s in read_episode(f)[0])]
-    if corrected:  # corrections: the operator's steps start samples; their chunks run on past the handback
-        more = chunk_samples(corrected, cfg.chunk, keep=lambda s: s["authority"] == "operator")
-        more["episode"] = more["episode"] + len(files)
-        data = {k: np.concatenate([data[k], more[k]]) for k in data}
-    metrics_extra = {"correction_samples": int(len(more["obs"])) if corrected else 0}
+    n_corr = corrected = 0
+    if extra:  # corrections: the operator's steps start samples; their chunks run on past the handback
+        more = chunk_samples(extra, cfg.chunk, keep=lambda s: s["authority"] == "operator")
+        n_corr, corrected = len(more["obs"]), len(np.unique(more["episode"]))
+        if n_corr:
+            more["episode"] = more["episode"] + len(files)
+            data = {k: np.concatenate([data[k], more[k]]) for k in data}
     net, metrics = fit_act(data, cfg, init_net, progress)
-    metrics.update(metrics_extra, episodes=len(files) + len(corrected))
+    metrics.update(correction_samples=n_corr, correction_episodes=corrected, episodes=len(files) + corrected)
     demos_named = os.path.relpath(Path(demos).resolve(), Path(out).resolve().parent)  # found from the file's folder
     manifest = {"kind": "act", "mode": "nominal", "data_hash": data_hash(files), "demos": demos_named,
-                "extra_episodes": len(extra or []), "extra_hash": data_hash(list(extra)) if extra else "",
+                "extra_episodes": len(extra), "extra_hash": data_hash(extra) if extra else "",
                 "config": asdict(cfg), "chunk": cfg.chunk,
                 "execution": {"horizon": cfg.horizon, "ensemble": cfg.ensemble, "ensemble_m": cfg.ensemble_m},
                 "obs_layout": obs_layout(), "action_semantics": action_semantics(cell),
-                "init": {"file": str(init), "sha256": _sha(Path(init))} if init else {}, "metrics": metrics}
+                "init": {"file": str(init), "sha256": file_sha256(Path(init))} if init else {}, "metrics": metrics}
     save_chunk_policy(Path(out), net, manifest)
     return manifest

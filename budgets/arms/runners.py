@@ -274,7 +274,6 @@ def _act_dataset(ctx: ArmContext, t0: float, uses: list[dict]) -> list[dict]:
     n_corr = m["metrics"]["correction_samples"]
     details = {"retrained": "the approved ACT checkpoint, initialised from it", "init_sha256": m["init"]["sha256"],
                "demo_samples": m["metrics"]["samples"] - n_corr, "correction_samples": n_corr,
-               "correction_episodes": m["metrics"]["episodes"] - len(list(Path(ctx.cfg.block.demos).rglob("*.mcap"))),
                **{k: v for k, v in m["metrics"].items() if k != "samples"}, "demos_only": demos_only,
                "observation_agreement": observation_agreement(ctx.run_dir, ctx.cfg)}
     return [ctx.record("dataset", "dataset", _zero_costs(), t0, policy=str(path), details=details,

@@ -87,10 +87,9 @@ def _bc_train(args) -> int:
 
 
 def _act_train(args) -> int:
-    import hashlib
-
     from hil.config import load_config
     from hil.learner.act import ACTConfig, train_act
+    from hil.rewards.classifier import file_sha256
 
     cfg = load_config(args.config, args.overrides)
     try:
@@ -100,7 +99,7 @@ def _act_train(args) -> int:
         raise SystemExit(f"hil bc train --policy act: {exc}") from None
     manifest = train_act(args.demos, args.out, act, cfg.cell, init=args.init, progress=progress("epoch"))
     m = manifest["metrics"]
-    sha = hashlib.sha256(Path(args.out).read_bytes()).hexdigest()
+    sha = file_sha256(Path(args.out))
     print(f"ACT policy {args.out}: chunk {act.chunk}, horizon {act.horizon}"
           f"{', temporal ensembling' if act.ensemble else ''}; {m['samples']} samples from {m['episodes']} episodes, "
           f"val L1 {m['val_l1']:.4f}, {m['train_seconds']:.0f} s; data {manifest['data_hash'][:12]}\n"
