@@ -53,7 +53,7 @@ def join_main(argv: list[str]) -> int:
         (out / "config.toml").write_text(creds["config_toml"])
         cfg = load_config(out / "config.toml", [
             'transport.mode="client"', "transport.listen=[]", f"transport.connect={json.dumps([args.join])}",
-            f"transport.keyring={json.dumps(str(keys.resolve()))}"])
+            f"transport.keyring={json.dumps(str(keys.resolve()))}", f"transport.run={json.dumps(creds.get('run', ''))}"])
     except (OSError, ConfigError) as exc:
         print(f"hil actor: {exc}", file=sys.stderr)
         return 2

@@ -97,7 +97,7 @@ class FaultBus:
         write_users(keyring, principals)
         self.keys = Keys(f"shadow{int(time.time()) % 100000}")
         base = replace(cfg.transport, block=self.keys.block, keyring=str(keyring.resolve()), shared_memory=False,
-                       low_latency=False)
+                       low_latency=False, run="")  # its own bus: no launcher, no roster
         endpoint = loopback_endpoints(free_ports(1))
         self._sessions = []
         try:

@@ -213,14 +213,16 @@ def run_keeper(cfg: HilConfig, card: ExperimentCard, out: Path | None, bus: Bus 
                 break
             if out is not None and now - last_snapshot > _SNAPSHOT_S:
                 last_snapshot = now
-                _write_status(out, {**keeper.status(), "final": False})
+                _write_status(out, {**keeper.status(), "wall_clock_s": now - t0, "run": cfg.transport.run,
+                                    "final": False})
                 _burn_row(out, keeper, view)
             if now - last_beat > 0.5:
                 last_beat = now
                 transport.publish(keys.health("keeper"), Heartbeat("keeper", "keeper", {
                     "budget_left": keeper.budget_left(), "halt": keeper.halt.reason if keeper.halt else ""}).to_bytes())
     finally:
-        status = {**keeper.status(), "wall_clock_s": time.monotonic() - t0, "rejected": dict(rejections.counts),
+        status = {**keeper.status(), "wall_clock_s": time.monotonic() - t0, "run": cfg.transport.run,
+                  "rejected": dict(rejections.counts),
                   "bus_refused": bus_refusals(transport), "restored": restored, "final": True}
         if out is not None:
             _write_status(out, status)

@@ -116,8 +116,11 @@ def _keeper_status(run_dir: Path) -> dict | None:
     if not f.is_file():
         return None
     k = json.loads(f.read_text())
-    return {"halt": k["halt"], "overshoot_steps": k["overshoot_steps"], "wall_clock_s": k["wall_clock_s"],
-            "deadline_misses": k["deadline_misses"], "lease_max_steps": k.get("lease_max_steps", 1)}
+    # A snapshot (final false) is what a keeper killed mid-run, or an earlier run's, left: its
+    # figures stand, and the report says whose they are.
+    return {"halt": k.get("halt"), "overshoot_steps": k.get("overshoot_steps", 0),
+            "wall_clock_s": k.get("wall_clock_s"), "deadline_misses": k.get("deadline_misses", 0),
+            "lease_max_steps": k.get("lease_max_steps", 1), "run": k.get("run", ""), "final": bool(k.get("final"))}
 
 
 def versions() -> dict[str, str]:

@@ -246,7 +246,10 @@ def _machinery(r: dict) -> str:
     if k:
         over = max((k.get("overshoot_steps") or {}).values(), default=0)
         parts.append(f"metered by leases of up to {k.get('lease_max_steps', 1)} steps, overshoot {over} "
-                     f"step{'s' if over != 1 else ''}")
+                     f"step{'s' if over != 1 else ''}"
+                     + ("" if k.get("final", True) else
+                        f" (the keeper's figures from its last snapshot, run {k.get('run') or '?'}: it did not end "
+                        f"normally)"))
     v = r.get("views") or {}
     if v.get("supervisor_view_frames"):
         parts.append(f"the supervisor's cameras rendered for {v['supervisor_view_frames']} states, "

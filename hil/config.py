@@ -72,6 +72,9 @@ class TransportConfig:
     # The block's signing keys (hil.signing): the launcher generates DIR/keys and sets this;
     # "" = unsigned (tests on an in-process bus, hand-started processes without a block).
     keyring: str = ""
+    # This run of the block (hil.freshness): the launcher sets a fresh one on every start and
+    # resume; "" = no launcher (no roster to wait for).
+    run: str = ""
 
 
 @dataclass(frozen=True)

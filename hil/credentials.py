@@ -33,10 +33,11 @@ def _private_write(path: Path, text: str) -> None:
 
 
 def write_credentials(path: Path, keyring: Path, block: str, actor: str, quota: int, seed: int,
-                      config_toml: str) -> Path:
-    """The join file of `actor` from the block's keyring folder (owner-only)."""
+                      config_toml: str, run: str = "") -> Path:
+    """The join file of `actor` from the block's keyring folder (owner-only), for this run."""
     principal = f"actor:{actor}"
     data = {"block": block, "actor": actor, "quota": int(quota), "seed": int(seed), "config_toml": config_toml,
+            "run": run,
             "signing_key": key_file(keyring, principal).read_text().strip(),
             "zenoh_password": read_password(keyring, principal),
             "public": json.loads((Path(keyring) / PUBLIC_FILE).read_text())}

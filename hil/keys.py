@@ -10,6 +10,7 @@
     hil/<block>/keeper                keeper → actors     metered ticks per actor + the budget left
     hil/<block>/halt                  keeper → all        halt with reason
     hil/<block>/health/<proc>         all → launcher      heartbeat with progress counters
+    hil/<block>/roster                launcher → all      each sender's incarnation and counter floor
 
 `Keys.senders(key, payload)` says which principals (`hil.signing`) may send a message on a
 key: the authority a signed bus enforces on every receiver.
@@ -28,6 +29,7 @@ __all__ = ["Keys", "PUBLISHERS"]
 # (`Keys.senders`) and the router's ACL (`Keys.published_by`).
 PUBLISHERS = {
     "acks": ("learner",), "checkpoints": ("learner",), "keeper": ("keeper",), "halt": ("keeper", "launcher"),
+    "roster": ("launcher",),
     "freeze": ("actor:*",),
     "transitions/{a}": ("actor:{a}",), "state/{a}": ("actor:{a}",), "events/{a}": ("actor:{a}",),
     "operator/{a}": ("operator:{a}", "safety:{a}"),  # an E-stop clear: safety:{a} only
@@ -85,6 +87,10 @@ class Keys:
     @property
     def halt(self) -> str:
         return self._k("halt")
+
+    @property
+    def roster(self) -> str:
+        return self._k("roster")
 
     def health(self, proc: str) -> str:
         return self._k("health", proc)

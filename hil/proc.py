@@ -10,6 +10,7 @@ objects out of every later collection; what the loop allocates is still collecte
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import logging
 import os
@@ -21,9 +22,25 @@ from typing import Callable
 from hil.config import ConfigError, HilConfig, load_config
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
-           "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV"]
+           "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
+           "die_with_parent"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
+LAUNCHER_ENV = "HIL_LAUNCHER_PID"  # the launcher that started this block process
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> None:
+    """Have the kernel send `sig` to this process when its parent dies (Linux PR_SET_PDEATHSIG;
+    a no-op elsewhere), and leave at once if `parent_pid` is already gone (it died before the
+    call). A launcher killed with SIGKILL then leaves no process of its block behind."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
 def host_cores() -> int:
@@ -119,6 +136,8 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     add_config_arguments(p)
     add_arguments(p)
     args = p.parse_args(argv)
+    if os.environ.get(LAUNCHER_ENV):
+        die_with_parent(int(os.environ[LAUNCHER_ENV]))
     if os.environ.get(CPUS_ENV):  # the launcher's layout (`cpu_layout`), before any thread starts
         pin_threads({int(c) for c in os.environ[CPUS_ENV].split(",")})
     logging.basicConfig(level=logging.INFO, format=f"[{log_name(args)}] %(message)s")

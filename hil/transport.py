@@ -146,15 +146,19 @@ class InProcessTransport:
 def open_transport(cfg: TransportConfig, bus: Bus | None = None, principal: str = "") -> Transport:
     """In-process when a bus is given (tests), zenoh otherwise; signed (`hil.signing`) when the
     block has a keyring (`transport.keyring`, set by the launcher) and the caller names its principal."""
+    if cfg.run and not re.fullmatch(r"[0-9a-f]{16}", cfg.run):
+        raise ValueError(f"transport.run must be 16 hex digits (the launcher's run id), got {cfg.run!r}")
     inner = bus.transport() if bus is not None else ZenohTransport(cfg, principal)
     if not cfg.keyring or not principal:
         return inner
     from hil.keys import Keys
-    from hil.signing import SignedTransport, load_signer, load_verifier
+    from hil.signing import NO_RUN, SignedTransport, load_signer, load_verifier
 
     try:
-        return SignedTransport(inner, load_signer(cfg.keyring, principal), load_verifier(cfg.keyring),
-                               Keys(cfg.block).senders)
+        run = bytes.fromhex(cfg.run) if cfg.run else NO_RUN
+        return SignedTransport(inner, load_signer(cfg.keyring, principal, run), load_verifier(cfg.keyring),
+                               Keys(cfg.block).senders, roster_key=Keys(cfg.block).roster if cfg.run else "",
+                               announces=principal == "launcher")
     except BaseException:
         inner.close()
         raise

@@ -7,6 +7,7 @@ its own.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -83,7 +84,10 @@ def start_arms(s):
 
     _announce(s, workers)
     order = sorted(plan.run, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    from hil.proc import die_with_parent
+
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
+                               initargs=(os.getpid(),))
     futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in order}
     # One torch thread here while the workers run: with more busy threads than cores, a
     # second OpenMP thread spins waiting for a descheduled peer (evaluation ran 2-4x slower).

@@ -10,6 +10,7 @@ card's cheaper arms), DIR/summary.json, DIR/report/.
 from __future__ import annotations
 
 import json
+import signal
 import time
 from pathlib import Path
 
@@ -57,6 +58,10 @@ def configured_card(name: str) -> Path:
     raise ConfigError(f"block.card: no card file {name!r} (looked in the working directory and the repository)")
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def run_block(config: Path | None, out: Path, overrides: list[str] | None = None, echo=print,
               card_path: Path | None = None, viz: str | None = None, resume: bool = False) -> dict:
     """Run every stage of a block; returns the summary with the verdict and the report's path.
@@ -69,6 +74,10 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         state = stages.BlockState(cfg, Path(out), card_path or configured_card(cfg.block.card), echo, viz)
         todo = STAGES
     timings = {}
+    stage = todo[0]
+    # SIGTERM as Ctrl-C in every stage (training installs its own handlers, then restores these):
+    # the arms' workers are stopped and the line names the stage.
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         for stage in todo:
             t0 = time.monotonic()
@@ -76,7 +85,11 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
             timings[stage.__name__] = round(time.monotonic() - t0, 1)
             if state.finished:
                 break
+    except KeyboardInterrupt:
+        raise BlockError(f"interrupted (Ctrl-C or SIGTERM) in stage {stage.__name__}: every worker stopped, "
+                         f"the records so far are kept in {state.out}") from None
     finally:
+        signal.signal(signal.SIGTERM, old_term)
         if state.arms_in_flight is not None:  # a stage failed while arms ran: stop them
             state.arms_in_flight.abort()
     name = "stage_timings-resumed.json" if resume else "stage_timings.json"

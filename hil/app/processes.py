@@ -28,15 +28,18 @@ from pathlib import Path
 
 from hil.codec import Rejections
 from hil.config import HilConfig
+from hil.freshness import new_run_id
 from hil.inbox import HaltListener, Inbox
 from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
-from hil.proc import CPUS_ENV, cpu_layout, pin_threads
+from hil.proc import CPUS_ENV, LAUNCHER_ENV, cpu_layout, pin_threads
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
-__all__ = ["BlockError", "BlockProcesses"]
+__all__ = ["BlockError", "BlockProcesses", "alive_from_earlier_run", "PIDS_FILE"]
+
+PIDS_FILE = "pids.json"  # the launcher and every process it started, with their start times
 
 _REFUSED_LIMIT = 20  # batches refused for their reward version, with none accepted: the block cannot learn
 
@@ -80,6 +83,9 @@ class BlockProcesses:
                              "keyring (hil block run sets one)")
         (self.out / "endpoints.json").write_text(json.dumps(self.endpoints, indent=1))  # who listens where
         self.keys = Keys(cfg.transport.block)
+        # A fresh run id at every start and resume: nothing signed in an earlier run is taken
+        # in this one (hil.freshness).
+        self.run_id = new_run_id() if self.star else ""
         self.procs: dict[str, _Proc] = {}
         self.args: dict[str, list[str]] = {}  # how each process was started (a restart repeats it)
         self.restart_at: dict[str, float] = {}  # dead processes waiting out their backoff
@@ -103,7 +109,8 @@ class BlockProcesses:
         ep = self.endpoints
         if self.star:
             extra = (self.cfg.block.router_listen,) if self.remote else ()
-            link_cfg = replace(self.cfg.transport, mode="router", listen=(ep["router"], *extra), connect=())
+            link_cfg = replace(self.cfg.transport, mode="router", listen=(ep["router"], *extra), connect=(),
+                               run=self.run_id)
         else:
             link_cfg = replace(self.cfg.transport, listen=(ep["launcher"],),
                                connect=tuple(v for k, v in ep.items() if k != "launcher"))
@@ -133,12 +140,13 @@ class BlockProcesses:
         ep = self.endpoints
         if self.star:
             return ["--set", 'transport.mode="client"', "--set", "transport.listen=[]",
-                    "--set", f"transport.connect={json.dumps([ep['router']])}"]
+                    "--set", f"transport.connect={json.dumps([ep['router']])}",
+                    "--set", f"transport.run={json.dumps(self.run_id)}"]
         others = [v for k, v in ep.items() if k != name]
         return ["--set", f"transport.listen={json.dumps([ep[name]])}", "--set", f"transport.connect={json.dumps(others)}"]
 
     def _spawn(self, name: str, args: list[str]) -> None:
-        env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1", LAUNCHER_ENV: str(os.getpid())}
         if self.layout:
             env[CPUS_ENV] = ",".join(str(c) for c in self.layout["learner" if name == "learner" else "others"])
         log = self.out / "logs" / f"{name}.log"
@@ -149,6 +157,10 @@ class BlockProcesses:
                                       *self._transport_args(name)], stdout=f, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
         self.procs[name] = _Proc(name, popen, log)
+        pids = {n: {"pid": p.popen.pid, "started": _start_ticks(p.popen.pid)} for n, p in self.procs.items()}
+        tmp = self.out / ".pids.json.tmp"
+        tmp.write_text(json.dumps({"launcher": {"pid": os.getpid(), "started": _start_ticks(os.getpid())}, **pids}))
+        os.replace(tmp, self.out / PIDS_FILE)
 
     def _await_beats(self, names: list[str], what: str) -> None:
         timeout = self.cfg.block.startup_timeout_s
@@ -198,7 +210,8 @@ class BlockProcesses:
                   f"listens on {cfg.block.router_listen}. On each actor host, with its join file copied there:")
         for j, rid in enumerate(self.remote):
             path = write_credentials(self.out / "join" / f"{rid}.json", Path(cfg.transport.keyring), cfg.transport.block,
-                                     rid, quota, seed_range("training").seed(len(self.actors) + j, cfg.block.seed), frozen)
+                                     rid, quota, seed_range("training").seed(len(self.actors) + j, cfg.block.seed), frozen,
+                                     run=self.run_id)
             self.echo(f"  hil actor --join {cfg.block.router_listen.replace('0.0.0.0', '<this host>')} "
                       f"--credentials {path.name} --out runs/{rid}")
 
@@ -339,7 +352,8 @@ class BlockProcesses:
         return self.prior_wall_s + now - self.t0
 
     def _write_status(self, now: float) -> None:
-        status = {"bus_refused": bus_refusals(self.link), "restarts": self.restarts, "cpu_layout": self.layout,
+        status = {"run": self.run_id, "bus_refused": bus_refusals(self.link), "restarts": self.restarts,
+                  "cpu_layout": self.layout,
                   "wall_s": self.prior_wall_s + now - self.t0}
         tmp = self.out / ".launcher-status.json.tmp"
         tmp.write_text(json.dumps(status, indent=1))
@@ -355,6 +369,30 @@ class BlockProcesses:
                 p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.popen.kill()
+
+
+def _start_ticks(pid: int) -> int:
+    """The process's start time (clock ticks since boot, /proc/<pid>/stat field 22): with the
+    pid, it names one process even after the pid is reused; -1 when it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return -1
+    return int(stat.rpartition(")")[2].split()[19])
+
+
+def alive_from_earlier_run(out: Path) -> list[str]:
+    """'name (pid N)' for each process of the block's last run that is still alive."""
+    try:
+        pids = json.loads((Path(out) / PIDS_FILE).read_text())
+    except (OSError, ValueError):
+        return []
+    alive = []
+    for name, entry in pids.items():
+        pid, started = int(entry["pid"]), int(entry["started"])
+        if pid != os.getpid() and started >= 0 and _start_ticks(pid) == started:
+            alive.append(f"{name} (pid {pid})")
+    return alive
 
 
 def _cores(cores: list[int]) -> str:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from hil.app.processes import BlockError, BlockProcesses
+from hil.app.processes import BlockError, BlockProcesses, alive_from_earlier_run
 from hil.config import ConfigError, HilConfig, config_hash, to_toml
 from hil.seeds import seed_range
 from hil.viewlog import is_live
@@ -287,6 +287,10 @@ def resume(out: Path, echo: Callable[[str], None] = print, viz: str | None = Non
     from hil.config import load_config
 
     out = Path(out)
+    alive = alive_from_earlier_run(out)
+    if alive:  # two runs of one block would write the same records
+        raise BlockError(f"{out}: a process of this block's earlier run is still alive ({', '.join(alive)}); "
+                         f"stop it (kill {' '.join(a.split('pid ')[1].rstrip(')') for a in alive)}) and resume again")
     if (out / "report").exists() or (out / "summary.json").exists():
         raise BlockError(f"{out} holds a finished block: nothing to resume")
     for name in ("card.toml", "card.sha256", "config.toml", "config.sha256"):
