@@ -184,6 +184,19 @@ for i in range(100000):
     kept = read_topics(tmp_path / "ep-000001.mcap").get(STEP_TOPIC, [])
     assert [s["step"] for s in kept] == list(range(len(kept)))  # a prefix, in order
     assert written - len(kept) < 400 and len(kept) > 100  # at most ~0.5 s (+ the kill's lag) of steps lost
+    # The stock MCAP stream reader (not hil's) gets every one of those steps, then meets the cut.
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    topics, steps = {}, 0
+    with open(tmp_path / "ep-000001.mcap", "rb") as f, pytest.raises(EndOfFile):
+        for record in StreamReader(f).records:
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message):
+                steps += topics[record.channel_id] == STEP_TOPIC
+    assert steps == len(kept)
     from hil.records import EpisodeWriter
 
     with pytest.raises(FileExistsError):  # a record is never overwritten
