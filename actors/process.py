@@ -201,7 +201,10 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
         while loop.stats.steps < steps and not loop.halted and not (stop is not None and stop()):
             episode += 1
             loop.run_episode(episode, seed + episode - 1 if episode == first else None, max_steps=steps)
-        drained = link.drain(drain_timeout_s)
+        # Told to stop (the launcher's SIGTERM, or its death): what the learner has not yet
+        # persisted stays in the outbox's spool for the next run, so do not wait on a learner
+        # that may be gone.
+        drained = link.drain(1.0 if stop is not None and stop() else drain_timeout_s)
         result = {**snapshot(), "drained": drained, "halted": loop.halted, "final": True}
         if report_records:
             result["records"] = episode_counts(Path(out) / "episodes")

@@ -22,7 +22,7 @@ import re
 from dataclasses import dataclass
 from fnmatch import fnmatchcase
 
-__all__ = ["Keys", "PUBLISHERS"]
+__all__ = ["Keys", "PUBLISHERS", "READERS"]
 
 # Who may publish on each key under hil/<block>/ ("{a}": an actor id), in match order (the
 # named health keys before the actors'). The one table behind the signature check
@@ -35,6 +35,18 @@ PUBLISHERS = {
     "operator/{a}": ("operator:{a}", "safety:{a}"),  # an E-stop clear: safety:{a} only
     "health/learner": ("learner",), "health/keeper": ("keeper",),
     "health/op-{a}": ("operator:{a}", "safety:{a}"), "health/{a}": ("actor:{a}",),
+}
+
+
+# Who may receive each key (the router's ACL on what it forwards, `Keys.read_by`): what each
+# process subscribes to, and no more. An actor host reads its own operator key, the
+# checkpoints, acks, the keeper's word, halts and the roster; nothing of another actor.
+_EVERYONE = ("learner", "keeper", "actor:*", "operator:*", "safety:*")
+READERS = {
+    "acks": ("actor:*",), "checkpoints": ("actor:*",), "keeper": ("actor:*", "operator:*", "safety:*"),
+    "halt": (*_EVERYONE, "launcher"), "roster": _EVERYONE, "freeze": ("learner",),
+    "transitions/{a}": ("learner",), "events/{a}": ("keeper",), "health/{a}": ("launcher",),
+    "operator/{a}": ("actor:{a}",), "state/{a}": ("operator:{a}", "safety:{a}"),
 }
 
 
@@ -125,6 +137,20 @@ class Keys:
             if any(fnmatchcase(principal, w.format(a=ident)) for w in who):
                 out.append(self._k(*chunk.format(a=ident).split("/")))
         return out
+
+
+    def read_by(self, principal: str) -> list[str]:
+        """Every key expression `principal` may receive (the router's ACL, `hil.zenoh_auth`)."""
+        ident = principal.partition(":")[2]
+        out = []
+        for chunk, who in READERS.items():
+            for w in who:
+                if "{a}" in w:
+                    if ident and fnmatchcase(principal, w.format(a=ident)):
+                        out.append(self._k(*chunk.format(a=ident).split("/")))
+                elif fnmatchcase(principal, w):
+                    out.append(f"hil/{self.block}/{chunk.replace('{a}', '*')}")
+        return sorted(set(out))
 
 
 def _is_estop_clear(payload: bytes) -> bool:

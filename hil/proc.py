@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import errno
 import gc
 import logging
 import os
@@ -23,10 +24,15 @@ from hil.config import ConfigError, HilConfig, load_config
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
-           "die_with_parent"]
+           "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
 LAUNCHER_ENV = "HIL_LAUNCHER_PID"  # the launcher that started this block process
+# Exit codes of faults a restart cannot fix (the launcher stops the block instead of
+# restarting into them): a full disk or quota, a read-only or forbidden folder, a missing module.
+UNRECOVERABLE = {errno.ENOSPC: 74, errno.EDQUOT: 74, errno.EROFS: 73, errno.EACCES: 77, errno.EPERM: 77}
+MISSING_DEPENDENCY = 69
+FAULT_NAMES = {74: "disk full", 73: "read-only file system", 77: "permission denied", 69: "missing dependency"}
 _PR_SET_PDEATHSIG = 1
 
 
@@ -155,6 +161,22 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     except usage_errors as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        code = UNRECOVERABLE.get(exc.errno or 0)
+        if code is None:
+            raise
+        _say(f"{prog}: {exc.strerror}: {exc.filename or '?'}")  # the disk may take no more: maybe lost
+        return code
+    except ImportError as exc:
+        _say(f"{prog}: a dependency is missing: {exc}")
+        return MISSING_DEPENDENCY
+
+
+def _say(line: str) -> None:
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except OSError:
+        pass
 
 
 def load_config_or_none(prog: str, path: Path | None, overrides: list[str]) -> HilConfig | None:

@@ -5,16 +5,19 @@
                 password, `name:password` per line, in DIR/keys (0600): a peer that cannot
                 present one is refused when its link is set up (`transport/auth/usrpwd`)
     ACL         the router's `access_control`: deny by default; declarations flow both
-                ways and the router may forward anything, but it accepts a `put` (ingress)
-                from user U only on the keys U's principal may publish (`Keys.published_by`, from
-                the same table as the signature check's `Keys.senders`)
+                ways; the router accepts a `put` (ingress) from user U only on the keys U's
+                principal may publish (`Keys.published_by`, from the same table as the
+                signature check's `Keys.senders`), and forwards one (egress) to U only on the
+                keys U's process reads (`Keys.read_by`): an actor host gets nothing of
+                another actor
 
 zenoh knows a link's user only on the side that accepted it, so a signed block is a star:
 the launcher's session is a zenoh router that accepts every process (as a client) and
 enforces the ACL on each client's ingress — the verified set-up (NOTES.md; a full peer
 mesh let ACLs deny everything on links a peer had opened itself). A put the ACL denies
-raises nothing at the sender and is not counted; a message that passes it is still checked
-for its signature.
+raises nothing at the sender, and zenoh 1.x counts ACL denials nowhere a client can read
+(they appear only in the router's own trace log): they are not counted. A message that
+passes the ACL is still checked for its signature.
 """
 
 from __future__ import annotations
@@ -64,16 +67,21 @@ def session_settings(folder: Path, principal: str, block: str, accepting: bool =
     everything = [f"hil/{block}/**"]
     rules = [{"id": "declarations", "messages": _DECLARE, "flows": ["ingress", "egress"], "permission": "allow",
               "key_exprs": everything},
-             {"id": "send", "messages": ["put", "delete"], "flows": ["egress"], "permission": "allow",
-              "key_exprs": everything}]
+             ]
     subjects, policies = [], []
     for user in users:  # one subject per user (a user in two subjects is not combined by zenoh)
-        allowed = ["declarations", "send"]
-        keys = Keys(block).published_by(user.replace("-", ":", 1))
+        allowed = ["declarations"]
+        principal = user.replace("-", ":", 1)
+        keys = Keys(block).published_by(principal)
         if keys:
             rules.append({"id": f"put-{user}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
                           "key_exprs": keys})
             allowed.append(f"put-{user}")
+        readable = Keys(block).read_by(principal)
+        if readable:  # what the router forwards to this user: what its process subscribes to, no more
+            rules.append({"id": f"get-{user}", "messages": ["put", "delete"], "flows": ["egress"],
+                          "permission": "allow", "key_exprs": readable})
+            allowed.append(f"get-{user}")
         subjects.append({"id": f"u-{user}", "usernames": [user]})
         policies.append({"rules": allowed, "subjects": [f"u-{user}"]})
     return {"transport/auth/usrpwd": {**mine, "dictionary_file": str(Path(folder) / USERS_FILE)},

@@ -114,7 +114,7 @@ def test_a_captured_message_is_not_taken_again_nor_in_another_run(tmp_path):
     # A resumed block is a new run: nothing of the first is taken, though the keys are the same.
     cfg2 = TransportConfig(block="b1", keyring=str(keyring), run=run2)
     bus2 = Bus()
-    open_transport(cfg2, bus2, principal="launcher")
+    launcher2 = open_transport(cfg2, bus2, principal="launcher")
     learner2, actor2 = open_transport(cfg2, bus2, principal="learner"), open_transport(cfg2, bus2, principal="actor:a0")
     got2 = queue.Queue()
     actor2.subscribe(k.checkpoints, got2)
@@ -126,6 +126,8 @@ def test_a_captured_message_is_not_taken_again_nor_in_another_run(tmp_path):
     while got2.qsize() < 1 and time.monotonic() < deadline:
         time.sleep(0.05)
     assert len(_drain(got2)) == 1 and actor2.counts() == {"checkpoints:replayed": 1, "halt:replayed": 1}
+    for t in (launcher, learner, actor, late, launcher2, learner2, actor2):  # their threads stop with them
+        t.close()
 
 
 def test_a_restarted_senders_predecessor_is_refused_after_it(tmp_path):
@@ -261,12 +263,18 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
         wire.replay(wire.capture())  # and this run's own, heard and sent again
         # a1's own credentials (what its join file holds), naming a0:
         a1 = open_transport(replace(client, run=run2), principal="actor:a1")
+        from hil.transport import ZenohTransport
+
+        listener = ZenohTransport(replace(client, run=""), principal="actor:a1")  # and reading everything
+        heard_by_a1: queue.Queue = queue.Queue()
+        listener.subscribe(f"hil/{cfg.transport.block}/**", heard_by_a1)
         time.sleep(1.0)
         a1.publish(keys.transitions("a1"), _batch("a0"))
         a1.publish(keys.freeze, TrainingFreeze("a0", 10**6, True, "ambiguity").to_bytes())
         a1.publish(keys.events("a1"), _charges("a0"))
-        time.sleep(1.0)
+        time.sleep(2.0)
         a1.close()
+        listener.close()
         wire.close()
         attacked = time.time()
         a0_status = out / "actors" / "a0" / "status.json"
@@ -290,3 +298,10 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
     assert refused["keeper"].get("events:identity_mismatch") == 1
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["halt_reason"].startswith("complete")
+    # The router forwards to a1's user only what an actor host reads: nothing of a0's.
+    from hil.transport import key_matches
+
+    heard = {key for key, _ in _drain(heard_by_a1)}
+    readable = keys.read_by("actor:a1")
+    assert heard and all(any(key_matches(expr, key) for expr in readable) for key in heard), heard
+    assert not any("/a0" in key or "/transitions/" in key or "/events/" in key for key in heard), heard

@@ -32,6 +32,34 @@ def _children(pid: int) -> set[int]:
     return out
 
 
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie waiting for its parent)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def _resume_to_its_report(out: Path, steps: int) -> None:
+    """`hil block run --resume DIR` ends rc 0, matching at `steps`, with its report."""
+    resumed = _launch(["--resume", str(out)])
+    try:
+        text, _ = resumed.communicate(timeout=600)
+    finally:
+        _cleanup(out, resumed)
+    assert resumed.returncode == 0, text[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["transitions"]["match"] and summary["transitions"]["mcap_steps"] == steps
+    assert (out / "report" / "report.md").is_file()
+
+
 def test_resume_refuses_while_a_process_of_the_earlier_run_lives(tmp_path):
     from hil.app.processes import PIDS_FILE, _start_ticks
     from hil.app.stages import resume
@@ -63,21 +91,13 @@ def test_a_killed_launcher_leaves_no_process_and_the_block_resumes_to_its_report
         launcher.kill()  # SIGKILL: no handler runs
         launcher.wait()
         deadline = time.monotonic() + 5
-        while _children(launcher.pid) | {p for p in block if Path(f"/proc/{p}").exists()
-                                         and Path(f"/proc/{p}/stat").read_text().split()[2] != "Z"}:
-            assert time.monotonic() < deadline, "block processes outlived their launcher by 5 s"
+        while left := {p for p in block if _alive(p)}:
+            assert time.monotonic() < deadline, f"block processes outlived their launcher by 5 s: " \
+                                                f"{[_cmdline(p)[:80] for p in left]}"
             time.sleep(0.1)
     finally:
         _cleanup(out, launcher)
-    resumed = _launch(["--resume", str(out)])
-    try:
-        text, _ = resumed.communicate(timeout=600)
-    finally:
-        _cleanup(out, resumed)
-    assert resumed.returncode == 0, text[-3000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["transitions"]["match"] and summary["transitions"]["mcap_steps"] == 1000
-    assert (out / "report" / "report.md").is_file()
+    _resume_to_its_report(out, 1000)
 
 
 @pytest.mark.slow
@@ -96,8 +116,7 @@ def test_sigterm_during_the_arms_stops_every_worker_with_one_line(tmp_path):
     try:
         deadline = time.monotonic() + 400
         while True:  # the arms' worker processes are running
-            workers = {p for p in _children(launcher.pid)
-                       if b"multiprocessing" in Path(f"/proc/{p}/cmdline").read_bytes()}
+            workers = {p for p in _children(launcher.pid) if b"multiprocessing" in _cmdline(p)}
             if len(workers) >= 2:
                 break
             assert launcher.poll() is None and time.monotonic() < deadline, "the arms did not start"
@@ -111,4 +130,35 @@ def test_sigterm_during_the_arms_stops_every_worker_with_one_line(tmp_path):
     lines = [line for line in err.splitlines() if line.strip()]
     assert "Traceback" not in err and "interrupted" in lines[-1] and "in stage" in lines[-1], err[-2000:]
     time.sleep(1.0)
-    assert not {p for p in workers if Path(f"/proc/{p}").exists()}, "arm workers outlived the block"
+    left = {p for p in workers if _alive(p)}
+    assert not left, f"arm workers outlived the block: {[_cmdline(p)[:120] for p in left]}"
+
+
+@pytest.mark.slow
+def test_a_full_disk_stops_the_block_in_one_line_and_resume_finishes_it_after_space_is_freed(tmp_path):
+    """On a tmpfs of its own, filled to the last byte mid-training: no restart into the full
+    disk, one line that says where and what to do, and `--resume` once space is back."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400m", "tmpfs", str(disk)]).returncode != 0:
+        pytest.skip("no tmpfs mount here (needs root)")
+    try:
+        out = disk / "block"
+        sets = SETS + ["block.total_env_steps=1200"]
+        launcher = _launch(["--out", str(out), "--card", str(_card(tmp_path)),
+                            *[x for s in sets for x in ("--set", s)]])
+        try:
+            _wait("training", lambda: len(list(out.glob("actors/*/episodes/ep-*.mcap"))) >= 3, launcher)
+            filler = disk / "filler"
+            subprocess.run(["dd", "if=/dev/zero", f"of={filler}", "bs=1M"], capture_output=True)  # until ENOSPC
+            text, _ = launcher.communicate(timeout=300)
+        finally:
+            _cleanup(out, launcher)
+        assert launcher.returncode == 1, text[-3000:]
+        last = [line for line in text.splitlines() if line.startswith("hil block run:")]
+        assert len(last) == 1 and "disk full at" in last[0] and "--resume" in last[0], text[-3000:]
+        assert "RESTART" not in text and "Traceback" not in text
+        filler.unlink()
+        _resume_to_its_report(out, 1200)
+    finally:
+        subprocess.run(["umount", "-l", str(disk)])

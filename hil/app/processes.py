@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -34,7 +35,7 @@ from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
-from hil.proc import CPUS_ENV, LAUNCHER_ENV, cpu_layout, pin_threads
+from hil.proc import CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, UNRECOVERABLE, cpu_layout, pin_threads
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses", "alive_from_earlier_run", "PIDS_FILE"]
@@ -159,8 +160,13 @@ class BlockProcesses:
         self.procs[name] = _Proc(name, popen, log)
         pids = {n: {"pid": p.popen.pid, "started": _start_ticks(p.popen.pid)} for n, p in self.procs.items()}
         tmp = self.out / ".pids.json.tmp"
-        tmp.write_text(json.dumps({"launcher": {"pid": os.getpid(), "started": _start_ticks(os.getpid())}, **pids}))
-        os.replace(tmp, self.out / PIDS_FILE)
+        try:
+            tmp.write_text(json.dumps({"launcher": {"pid": os.getpid(), "started": _start_ticks(os.getpid())},
+                                       **pids}))
+            os.replace(tmp, self.out / PIDS_FILE)
+        except OSError as exc:  # a full disk: the process runs; only its resume guard is older
+            if exc.errno not in UNRECOVERABLE:
+                raise
 
     def _await_beats(self, names: list[str], what: str) -> None:
         timeout = self.cfg.block.startup_timeout_s
@@ -250,8 +256,31 @@ class BlockProcesses:
         rc = self.procs[name].popen.poll()
         return rc if rc is not None and (rc != 0 or name == "learner") else None
 
+    def _unrecoverable(self, name: str, rc: int) -> None:
+        """A fault no restart fixes (a full disk, a read-only or forbidden folder, a missing
+        module): stop the block now, in one line that says what to do."""
+        fault = FAULT_NAMES.get(rc)
+        if fault is None:
+            return
+        args = self.args.get(name, [])
+        folder = Path(args[args.index("--out") + 1]) if "--out" in args else self.out
+        try:
+            where = folder.relative_to(self.out)
+        except ValueError:
+            where = folder
+        try:
+            free = f"{shutil.disk_usage(self.out).free} bytes free"
+        except OSError:
+            free = "free space unknown"
+        fix = {"disk full": "free space", "read-only file system": "make it writable",
+               "permission denied": "give this user write access to it",
+               "missing dependency": "run ./setup.sh"}[fault]
+        raise BlockError(f"{fault} at {where} ({name} stopped, exit {rc}; {free}); records so far are intact; "
+                         f"{fix} and run `hil block run --resume {self.out}`")
+
     def _restart_later(self, name: str, rc: int) -> None:
         """Schedule a restart after the backoff, or fail the block when the budget is spent."""
+        self._unrecoverable(name, rc)
         proc, budget = self.procs[name], self.cfg.block.restarts
         if sum(self.restarts.values()) >= budget:
             raise BlockError(f"{name} exited with code {rc} and the block's restart budget ({budget}) is spent:\n"
@@ -356,8 +385,12 @@ class BlockProcesses:
                   "cpu_layout": self.layout,
                   "wall_s": self.prior_wall_s + now - self.t0}
         tmp = self.out / ".launcher-status.json.tmp"
-        tmp.write_text(json.dumps(status, indent=1))
-        os.replace(tmp, self.out / "launcher-status.json")
+        try:
+            tmp.write_text(json.dumps(status, indent=1))
+            os.replace(tmp, self.out / "launcher-status.json")
+        except OSError as exc:  # a full disk: the processes' own exits say so; this file can wait
+            if exc.errno not in UNRECOVERABLE:
+                raise
 
     def stop(self, sig=signal.SIGTERM, grace_s: float = 20.0) -> None:
         for p in self.procs.values():
@@ -375,10 +408,10 @@ def _start_ticks(pid: int) -> int:
     """The process's start time (clock ticks since boot, /proc/<pid>/stat field 22): with the
     pid, it names one process even after the pid is reused; -1 when it is gone."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
     except OSError:
         return -1
-    return int(stat.rpartition(")")[2].split()[19])
+    return -1 if fields[0] in ("Z", "X") else int(fields[19])  # a zombie has ended (nobody reaped it yet)
 
 
 def alive_from_earlier_run(out: Path) -> list[str]:
