@@ -13,6 +13,7 @@ import argparse
 import ctypes
 import errno
 import gc
+import json
 import logging
 import os
 import signal
@@ -24,10 +25,12 @@ from hil.config import ConfigError, HilConfig, load_config
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
-           "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES"]
+           "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES", "PIDS_FILE", "start_ticks",
+           "alive_from_earlier_run"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
 LAUNCHER_ENV = "HIL_LAUNCHER_PID"  # the launcher that started this block process
+PIDS_FILE = "pids.json"  # DIR/pids.json: the launcher and every process it started, with their start times
 # Exit codes of faults a restart cannot fix (the launcher stops the block instead of
 # restarting into them): a full disk or quota, a read-only or forbidden folder, a missing module.
 UNRECOVERABLE = {errno.ENOSPC: 74, errno.EDQUOT: 74, errno.EROFS: 73, errno.EACCES: 77, errno.EPERM: 77}
@@ -186,3 +189,27 @@ def load_config_or_none(prog: str, path: Path | None, overrides: list[str]) -> H
     except ConfigError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return None
+
+
+def start_ticks(pid: int) -> int:
+    """The process's start time (clock ticks since boot, /proc/<pid>/stat field 22): with the
+    pid, it names one process even after the pid is reused; -1 when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return -1
+    return -1 if fields[0] in ("Z", "X") else int(fields[19])  # a zombie has ended (nobody reaped it yet)
+
+
+def alive_from_earlier_run(out: Path) -> list[str]:
+    """'name (pid N)' for each process of the block's last run that is still alive."""
+    try:
+        pids = json.loads((Path(out) / PIDS_FILE).read_text())
+    except (OSError, ValueError):
+        return []
+    alive = []
+    for name, entry in pids.items():
+        pid, started = int(entry["pid"]), int(entry["started"])
+        if pid != os.getpid() and started >= 0 and start_ticks(pid) == started:
+            alive.append(f"{name} (pid {pid})")
+    return alive

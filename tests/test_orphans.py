@@ -61,14 +61,14 @@ def _resume_to_its_report(out: Path, steps: int) -> None:
 
 
 def test_resume_refuses_while_a_process_of_the_earlier_run_lives(tmp_path):
-    from hil.app.processes import PIDS_FILE, _start_ticks
-    from hil.app.stages import resume
     from hil.app.processes import BlockError
+    from hil.app.stages import resume
+    from hil.proc import PIDS_FILE, start_ticks
 
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         (tmp_path / PIDS_FILE).write_text(json.dumps({"keeper": {"pid": sleeper.pid,
-                                                                 "started": _start_ticks(sleeper.pid)}}))
+                                                                 "started": start_ticks(sleeper.pid)}}))
         with pytest.raises(BlockError, match=rf"still alive \(keeper \(pid {sleeper.pid}\)\); stop it"):
             resume(tmp_path)
     finally:

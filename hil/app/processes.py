@@ -35,12 +35,11 @@ from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
-from hil.proc import CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, UNRECOVERABLE, cpu_layout, pin_threads
+from hil.proc import (CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, PIDS_FILE, UNRECOVERABLE, cpu_layout, pin_threads,
+                      start_ticks)
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
-__all__ = ["BlockError", "BlockProcesses", "alive_from_earlier_run", "PIDS_FILE"]
-
-PIDS_FILE = "pids.json"  # the launcher and every process it started, with their start times
+__all__ = ["BlockError", "BlockProcesses"]
 
 _REFUSED_LIMIT = 20  # batches refused for their reward version, with none accepted: the block cannot learn
 
@@ -158,10 +157,10 @@ class BlockProcesses:
                                       *self._transport_args(name)], stdout=f, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
         self.procs[name] = _Proc(name, popen, log)
-        pids = {n: {"pid": p.popen.pid, "started": _start_ticks(p.popen.pid)} for n, p in self.procs.items()}
+        pids = {n: {"pid": p.popen.pid, "started": start_ticks(p.popen.pid)} for n, p in self.procs.items()}
         tmp = self.out / ".pids.json.tmp"
         try:
-            tmp.write_text(json.dumps({"launcher": {"pid": os.getpid(), "started": _start_ticks(os.getpid())},
+            tmp.write_text(json.dumps({"launcher": {"pid": os.getpid(), "started": start_ticks(os.getpid())},
                                        **pids}))
             os.replace(tmp, self.out / PIDS_FILE)
         except OSError as exc:  # a full disk: the process runs; only its resume guard is older
@@ -402,30 +401,6 @@ class BlockProcesses:
                 p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.popen.kill()
-
-
-def _start_ticks(pid: int) -> int:
-    """The process's start time (clock ticks since boot, /proc/<pid>/stat field 22): with the
-    pid, it names one process even after the pid is reused; -1 when it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
-    except OSError:
-        return -1
-    return -1 if fields[0] in ("Z", "X") else int(fields[19])  # a zombie has ended (nobody reaped it yet)
-
-
-def alive_from_earlier_run(out: Path) -> list[str]:
-    """'name (pid N)' for each process of the block's last run that is still alive."""
-    try:
-        pids = json.loads((Path(out) / PIDS_FILE).read_text())
-    except (OSError, ValueError):
-        return []
-    alive = []
-    for name, entry in pids.items():
-        pid, started = int(entry["pid"]), int(entry["started"])
-        if pid != os.getpid() and started >= 0 and _start_ticks(pid) == started:
-            alive.append(f"{name} (pid {pid})")
-    return alive
 
 
 def _cores(cores: list[int]) -> str:

@@ -26,7 +26,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from hil.app.processes import BlockError, BlockProcesses, alive_from_earlier_run
+from hil.app.processes import BlockError, BlockProcesses
+from hil.proc import alive_from_earlier_run
 from hil.config import ConfigError, HilConfig, config_hash, to_toml
 from hil.seeds import seed_range
 from hil.viewlog import is_live
