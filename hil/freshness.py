@@ -13,7 +13,7 @@ A receiver (`Freshness.check`) refuses, and counts as `replayed`:
 - an envelope of another run: nothing captured before a resume is taken after it;
 - an incarnation older than the newest it knows of that sender (a restarted sender's
   predecessor), or older than the one the launcher announces;
-- a counter not above the highest it took from that incarnation.
+- a counter not above the highest it took from that incarnation on the same key.
 
 The launcher announces (key hil/<block>/roster, twice a second) each principal's
 incarnation and the highest counter it had taken from it a second before. A block process

@@ -269,10 +269,10 @@ class SignedTransport:
             lagged = history[0][1] if history[0][0] <= now - ROSTER_LAG_S else {}
             try:
                 self.publish(self.roster_key, roster_payload(lagged))
-            except Exception:  # a session closing under the thread
+            except Exception as exc:  # noqa: BLE001 - a thread that died would silence the roster for good
                 if self._closed.is_set():
-                    return
-                raise
+                    return  # the session closed under the thread
+                log.warning("the roster was not sent (%s); trying again", exc)
 
     def _watch_launcher(self) -> None:
         while not self._closed.wait(1.0):
