@@ -36,6 +36,10 @@ __all__ = ["LearnerService"]
 log = logging.getLogger("hil.learner")
 
 
+# A learner with no updates owed persists what arrived once no batch came for this long (s).
+QUIET_PERSIST_S = 0.5
+
+
 class LearnerService:
     def __init__(self, cfg: HilConfig, out: Path, transport: Transport, obs_dim: int, act_dim: int,
                  demos: dict[str, np.ndarray] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
@@ -62,6 +66,7 @@ class LearnerService:
         self.orphaned = 0
         self.update_s = 0.0
         self.resumed_updates = 0
+        self._last_arrival_t = clock()  # when a batch last arrived (s, this clock)
         from hil.rewards.runtime import reward_version
 
         self.reward_version = reward_version(cfg)
@@ -131,6 +136,8 @@ class LearnerService:
                                                     f"{batch.reward_version!r}, this block {self.reward_version!r}"))
                 continue
             got += self.replay.ingest(batch)
+        if got:
+            self._last_arrival_t = self.clock()
         return got
 
     def updates_owed(self) -> int:
@@ -206,6 +213,11 @@ class LearnerService:
         elif now - self._last_ckpt_t >= self.lc.checkpoint_every_s and self.replay.has_pending:
             self.persist()  # no new policy, but what arrived is made durable (and acked) anyway
             self._last_ckpt_t = now
+        elif self.replay.has_pending and owed <= 0 and now - self._last_arrival_t >= QUIET_PERSIST_S:
+            # Caught up and nothing new for a moment: the actors have finished (or wait on an
+            # ack). Persist now rather than at the next periodic checkpoint, up to 10 s away,
+            # which every actor's final drain would otherwise wait out.
+            self.persist()
         if now - self._last_beat >= 0.25:
             self.beat()
         return metrics

@@ -55,7 +55,8 @@ def test_block_run_two_actors_and_learner(tmp_path):
     card.write_text(_shrunk(DEFAULT_CARD.read_text()))
     demo_signed(card)
     # a few demos: the offline and dataset arms learn from demos and their own corrections of the baseline
-    sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4"] for x in ("--set", s)]
+    sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4", "block.select_checkpoints=3",
+                                "block.select_episodes=2"] for x in ("--set", s)]
     r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "card sets cell.slice = tight-offset" in r.stdout  # the config's slice was overridden, visibly
@@ -194,7 +195,8 @@ def test_a_block_over_the_approved_act_checkpoint_runs_every_stage_and_arm(tmp_p
     demo_signed(card)
     out = tmp_path / "block"
     sets = ["learner.warmup_transitions=100", "learner.checkpoint_every_updates=80", "learner.utd=1",
-            "learner.batch_size=64", "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=600"]
+            "learner.batch_size=64", "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=600",
+            "block.select_checkpoints=2", "block.select_episodes=2"]  # the choice is tested elsewhere
     r = _hil("block", "run", str(repo / "hil" / "configs" / "act.toml"), "--out", str(out), "--card", str(card),
              *[x for s in sets for x in ("--set", s)])
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

@@ -167,7 +167,7 @@ class BlockProcesses:
             if exc.errno not in UNRECOVERABLE:
                 raise
 
-    def _await_beats(self, names: list[str], what: str) -> None:
+    def _await_beats(self, names: list[str]) -> None:
         timeout = self.cfg.block.startup_timeout_s
         while not all(p in self.beats for p in names):
             self.read_health()
@@ -176,20 +176,22 @@ class BlockProcesses:
                     raise BlockError(f"{name} exited with code {self.procs[name].popen.returncode} during start-up:\n"
                                      f"{self.procs[name].tail()}")
             if time.monotonic() - self.t0 > timeout:
-                raise BlockError(f"{what} sent no heartbeat within {timeout:.0f} s")
+                missing = ", ".join(p for p in names if p not in self.beats)
+                raise BlockError(f"{missing} sent no heartbeat within {timeout:.0f} s")
             if self.interrupted:
                 raise BlockError("interrupted")
             time.sleep(0.05)
 
     def start(self) -> None:
         cfg, out = self.cfg, self.out
+        # The learner, keeper and operators start together (none needs another to come up); the
+        # actors only once all of them beat, so that no transition or state goes unanswered.
         self._spawn("learner", ["hil.learner", "--out", str(out / "learner")])
-        self._await_beats(["learner"], "learner")
         self._spawn("keeper", ["hil.budgets.keeper", "--card", str(out / "card.toml"), "--out", str(out / "keeper")])
         for op in self.operators:  # before the actors, so that no state goes unanswered
             self._spawn(op, ["hil.operator.process", "--mode", cfg.operator.mode, "--actor", op[3:],
                              "--out", str(out / "operators" / op[3:])])
-        self._await_beats(["keeper", *self.operators], "keeper/operators")
+        self._await_beats(["learner", "keeper", *self.operators])
         quota = -(-cfg.block.total_env_steps // (len(self.actors) + len(self.remote)))
         for i, aid in enumerate(self.actors):
             self._spawn(aid, ["hil.actors", "--id", aid, "--out", str(out / "actors" / aid), "--steps", str(quota),
