@@ -11,22 +11,30 @@ machine. The learner runs eager from then on, and says so in one warning line, w
   is not `learner.compile_min_speedup` times as fast. Inductor's CPU kernels depend on the
   processor: the same losses ran 1.7x eager on one host and 0.6x on another (NOTES.md).
 Compilation never fails a block.
+
+A measured "slower" is remembered per host ($HIL_DATA_DIR/compile-decisions.json, keyed by
+the processor's model and flags, torch's version, the threads, the loss and its shapes): the
+next learner with the same key runs eager from its first update instead of spending the
+compilation (20-46 s on a 2-core host) to learn it again. Delete the file to measure again.
 """
 
 from __future__ import annotations
 
 import atexit
+import hashlib
+import json
 import logging
 import os
 import shutil
 import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["CompiledLoss", "compiler_missing"]
+__all__ = ["CompiledLoss", "compiler_missing", "decisions_file"]
 log = logging.getLogger("hil.learner")
 _TIMED_CALLS = 5  # forward-and-backward pairs per variant when deciding compiled or eager
 
@@ -60,6 +68,49 @@ def use_fresh_inductor_cache() -> str:
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
     clear_caches()
     return folder
+
+
+def decisions_file() -> Path:
+    from hil.budgets.owners import data_dir
+
+    return data_dir() / "compile-decisions.json"
+
+
+def _host() -> str:
+    """The processor's model name and flags (what inductor's kernels depend on), hashed."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        info = ""
+    lines = [line for line in info.splitlines() if line.startswith(("model name", "flags"))][:2]
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()[:16]
+
+
+def decision_key(name: str, args: tuple, params: list[torch.nn.Parameter]) -> str:
+    shapes = [tuple(a.shape) if isinstance(a, torch.Tensor) else None for a in args]
+    parts = [_host(), torch.__version__, str(torch.get_num_threads()), name, repr(shapes),
+             repr([tuple(p.shape) for p in params])]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:24]
+
+
+def _load_decisions() -> dict:
+    try:
+        return json.loads(decisions_file().read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _remember(key: str, record: dict) -> None:
+    """Best effort: a read-only or full data folder only costs the next learner the measurement."""
+    try:
+        path = decisions_file()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        decisions = {**_load_decisions(), key: record}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(decisions, indent=1))
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.info("learner: could not remember the compile decision (%s)", exc)
 
 
 def _forward_backward(fn: Callable[..., Any], args: tuple, params: list[torch.nn.Parameter]) -> float:
@@ -111,6 +162,13 @@ class CompiledLoss:
         log.warning("learner: torch.compile of the %s loss fell back to eager mode (%s)", self.name, self.fallback)
 
     def _probe(self, args: tuple) -> None:
+        key = decision_key(self.name, args, self.params()) if self.min_speedup > 0.0 else ""
+        known = _load_decisions().get(key) if key else None
+        if known and known.get("speedup", 0.0) < self.min_speedup:  # measured on this host before
+            self.speedup = known["speedup"]
+            self._fall_back(f"slower than needed on this machine ({known['speedup']:.2f}x, measured "
+                            f"{known.get('when', 'before')}; {decisions_file()} holds it)")
+            return
         try:
             _forward_backward(self.compiled, args, self.params())
         except Exception:  # noqa: BLE001 - once more from an empty cache, then eager
@@ -130,6 +188,8 @@ class CompiledLoss:
             compiled_s = min(compiled_s, _forward_backward(self.compiled, args, params))
             eager_s = min(eager_s, _forward_backward(self.fn, args, params))
         self.speedup = eager_s / compiled_s
+        _remember(key, {"speedup": round(self.speedup, 3), "compiled_ms": round(compiled_s * 1e3, 3),
+                        "eager_ms": round(eager_s * 1e3, 3), "when": time.strftime("%Y-%m-%d")})
         if self.speedup < self.min_speedup:
             self._fall_back(f"slower than needed on this machine: compiled {compiled_s * 1e3:.2f} ms, eager "
                             f"{eager_s * 1e3:.2f} ms per forward-and-backward ({self.speedup:.2f}x, "

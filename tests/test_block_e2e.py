@@ -47,20 +47,11 @@ def _shrunk(card_text: str) -> str:
 
 
 @pytest.mark.slow
-def test_block_run_two_actors_and_learner(tmp_path):
-    from hil.budgets.card import DEFAULT_CARD
-
-    out = tmp_path / "block"
-    card = tmp_path / "card.toml"  # the card rules the slice and the evaluation size
-    card.write_text(_shrunk(DEFAULT_CARD.read_text()))
-    demo_signed(card)
-    # a few demos: the offline and dataset arms learn from demos and their own corrections of the baseline
-    sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4", "block.select_checkpoints=3",
-                                "block.select_episodes=2"] for x in ("--set", s)]
-    r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert "card sets cell.slice = tight-offset" in r.stdout  # the config's slice was overridden, visibly
-    assert (out / "report" / "report.json").exists() and "report:" in r.stdout
+@pytest.mark.xdist_group("shared_block")
+def test_block_run_two_actors_and_learner(shared_block):
+    out, _, stdout, sets = shared_block
+    assert "card sets cell.slice = tight-offset" in stdout  # the config's slice was overridden, visibly
+    assert (out / "report" / "report.json").exists() and "report:" in stdout
     sel = json.loads((out / "summary.json").read_text())["checkpoints"]
     best = max(row["validation_success"] for row in sel["selection"])
     assert sel["candidate"] in [row["checkpoint"] for row in sel["selection"] if row["validation_success"] == best]
@@ -74,8 +65,8 @@ def test_block_run_two_actors_and_learner(tmp_path):
         assert a["mcap_closed"] == a["mcap_episodes"]
         assert a["swapped_versions"] == sorted(a["swapped_versions"])  # only ever newer versions
     assert any(a["swapped_versions"] for a in summary["actors"].values())
-    assert summary["checkpoints"]["versions"] and summary["evaluation"]["baseline"]["episodes"] == 3
-    assert "summary:" in r.stdout
+    assert summary["checkpoints"]["versions"] and summary["evaluation"]["baseline"]["episodes"] == 4
+    assert "summary:" in stdout
     report = json.loads((out / "report" / "report.json").read_text())  # every pre-registered arm beside RL
     rows = {row["arm"]: row for row in report["attribution"]["rows"]}
     assert {"online-rl", "residual-zero", "calibration", "tuning", "dataset", "offline-iql", "offline-cql"} <= set(rows)
@@ -156,9 +147,15 @@ def _processes_under(folder) -> list[int]:
 
 @pytest.mark.slow
 def test_sigterm_to_the_launcher_stops_every_block_process(tmp_path):
+    from hil.budgets.card import DEFAULT_CARD
+
     out = tmp_path / "block"
+    card = tmp_path / "card.toml"  # a small card: the default one evaluates its baseline on 200 episodes first
+    card.write_text(_shrunk(DEFAULT_CARD.read_text()))
+    demo_signed(card)
     sets = [x for s in SMALL + ["block.total_env_steps=200000"] for x in ("--set", s)]
-    launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), *sets],
+    launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card",
+                                 str(card), *sets],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
     try:
         deadline = time.time() + 180

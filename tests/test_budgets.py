@@ -60,21 +60,20 @@ def test_no_rl_before_training_when_the_card_cannot_pay_for_the_block(tmp_path: 
 
 
 @pytest.mark.slow
-def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(tmp_path: Path):
-    from hil.app.block import run_block
+@pytest.mark.xdist_group("shared_block")
+def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(shared_block, tmp_path: Path):
+    import shutil
+
     from hil.app.cli import main
 
-    card = _write_card(tmp_path / "card.toml", eval_episodes=4, supervised_episodes=3, competence_episodes=3,
-                       run='["residual-zero", "calibration", "tuning", "dataset", "offline", "offline-replay"]')
     # residual on the skill: on tight-offset the supervisor takes over in about half the episodes
-    overrides = ["block.total_env_steps=900", "block.actors=1", "learner.warmup_transitions=50", "block.demo_episodes=3",
-                 "learner.hidden=[32, 32]", "learner.batch_size=32", "operator.mode=scripted", "actor.mode=residual"]
-    result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
+    shutil.copytree(shared_block[0], tmp_path / "run")  # `hil report` and the tampering below write into it
+    printed = [line.split()[1].rstrip(":") for line in shared_block[2].splitlines() if line.startswith("verdict ")]
     first = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
     assert all(k in first for k in REPORT_FIELDS) and first["verdict"] in ("PROMOTE", "REVISE", "NO_RL")
-    assert first["verdict"] == result["verdict"]
+    assert [first["verdict"]] == printed  # the console said what the report says
     meters = {m["meter"]: m for m in first["meters"]}
-    assert meters["env_steps"]["used"] == 900 and meters["env_steps"]["limit"] == 24000
+    assert meters["env_steps"]["used"] == 1200 and meters["env_steps"]["limit"] == 24000
     assert [t["symbol"] for t in first["delta_v"]["terms"]] == ["ΔS", "ΔI", "ΔT", "C_human", "C_reset",
                                                                  "C_exposure", "C_maint", "C_compute"]
     rows = {row["arm"]: row for row in first["attribution"]["rows"]}  # the card's arms beside the RL candidate

@@ -25,18 +25,20 @@ SUBCOMMANDS = {
 }
 
 
-def test_help_names_every_subcommand_and_each_explains_its_flags():
-    from hil.app.cli import build_parser
+def test_help_names_every_subcommand_and_each_explains_its_flags(capsys):
+    from hil.app.cli import build_parser, main
 
-    top = _hil("--help").stdout
+    top = _hil("--help").stdout  # the installed entry point, in a process of its own
     parser_commands = set(build_parser()._subparsers._group_actions[0].choices)
     assert parser_commands == {words[0] for words in SUBCOMMANDS}  # a new subcommand must be listed here
-    for words, flags in SUBCOMMANDS.items():
+    for words, flags in SUBCOMMANDS.items():  # each subcommand's help in this process (0.4 s a process)
         assert " ".join(words) in top, words
-        r = _hil(*words, "--help")
-        assert r.returncode == 0, (words, r.stderr)
+        with pytest.raises(SystemExit) as done:
+            main([*words, "--help"])
+        out = capsys.readouterr().out
+        assert done.value.code == 0, (words, out)
         for flag in flags:
-            assert flag in r.stdout, (words, flag)
+            assert flag in out, (words, flag)
 
 
 @pytest.mark.slow

@@ -81,7 +81,7 @@ def test_resume_refuses_while_a_process_of_the_earlier_run_lives(tmp_path):
 @pytest.mark.slow
 def test_a_killed_launcher_leaves_no_process_and_the_block_resumes_to_its_report(tmp_path):
     out = tmp_path / "block"
-    sets = SETS + ["block.total_env_steps=1000", "operator.mode=scripted"]
+    sets = SETS + ["block.total_env_steps=600", "operator.mode=scripted"]
     launcher = _launch(["--out", str(out), "--card", str(_card(tmp_path)), *[x for s in sets for x in ("--set", s)]])
     try:
         _wait("actor a1", lambda: _pid(out, "hil.actors", "a1"), launcher)
@@ -97,7 +97,7 @@ def test_a_killed_launcher_leaves_no_process_and_the_block_resumes_to_its_report
             time.sleep(0.1)
     finally:
         _cleanup(out, launcher)
-    _resume_to_its_report(out, 1000)
+    _resume_to_its_report(out, 600)
 
 
 @pytest.mark.slow
@@ -144,7 +144,7 @@ def test_a_full_disk_stops_the_block_in_one_line_and_resume_finishes_it_after_sp
         pytest.skip("no tmpfs mount here (needs root)")
     try:
         out = disk / "block"
-        sets = SETS + ["block.total_env_steps=1200"]
+        sets = SETS + ["block.total_env_steps=800"]
         launcher = _launch(["--out", str(out), "--card", str(_card(tmp_path)),
                             *[x for s in sets for x in ("--set", s)]])
         try:
@@ -159,6 +159,6 @@ def test_a_full_disk_stops_the_block_in_one_line_and_resume_finishes_it_after_sp
         assert len(last) == 1 and "disk full at" in last[0] and "--resume" in last[0], text[-3000:]
         assert "RESTART" not in text and "Traceback" not in text
         filler.unlink()
-        _resume_to_its_report(out, 1200)
+        _resume_to_its_report(out, 800)
     finally:
         subprocess.run(["umount", "-l", str(disk)])

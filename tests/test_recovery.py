@@ -137,7 +137,7 @@ def test_a_block_restarts_a_killed_actor_and_a_killed_learner_and_ends_matching(
 @pytest.mark.slow
 def test_resume_completes_a_stopped_block_under_its_own_id(tmp_path):
     out = tmp_path / "block"
-    sets = SETS + ["block.total_env_steps=1200", "block.demo_episodes=2"]
+    sets = SETS + ["block.total_env_steps=800", "block.demo_episodes=2"]
     launcher = _launch(["--out", str(out), "--card", str(_card(tmp_path)), *[x for s in sets for x in ("--set", s)]])
     try:
         _wait("a few episodes", lambda: len(list(out.glob("actors/*/episodes/ep-*.mcap"))) >= 4, launcher)
@@ -163,7 +163,7 @@ def test_resume_completes_a_stopped_block_under_its_own_id(tmp_path):
     assert [f.stat().st_mtime_ns for f in sorted((out / "demos").glob("*.mcap"))] == demo_times  # not re-recorded
     summary = json.loads((out / "summary.json").read_text())
     t = summary["transitions"]
-    assert t["match"] and t["received_deduplicated"] == t["mcap_steps"] == 1200, t
+    assert t["match"] and t["received_deduplicated"] == t["mcap_steps"] == 800, t
     assert all(a["incarnations"] == 2 for a in summary["actors"].values())
     learner = json.loads((out / "learner" / "status.json").read_text())
     assert learner["resumed_from"] is not None

@@ -12,6 +12,10 @@ from hil.rewards.challenge import AdmissionError, admission, build_challenge_set
 from hil.rewards.classifier import TrainConfig, choose_threshold, save_classifier, train_classifier
 from hil.rewards.frames import CATEGORIES, collect_frames
 
+# One worker runs this file under `pytest -n` (`--dist loadgroup`): the trained classifiers are
+# built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("classifiers")
+
 
 def test_choose_threshold_meets_the_target_false_positive_rate():
     rng = np.random.default_rng(0)

@@ -195,11 +195,18 @@ def test_a_first_compilation_that_fails_is_retried_once_in_a_fresh_inductor_cach
     assert not [r for r in caplog.records if "fell back" in r.getMessage()]
 
 
-def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(monkeypatch, caplog):
+def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(monkeypatch, tmp_path, caplog):
+    import json
     import time
+
+    from hil.learner.compiled import decisions_file
+
+    monkeypatch.setenv("HIL_DATA_DIR", str(tmp_path))
+    calls = []
 
     def slow(fn, **kwargs):  # a "compilation" that makes every call 20 ms slower
         def slower(*a, **k):
+            calls.append(1)
             time.sleep(0.02)
             return fn(*a, **k)
         return slower
@@ -214,6 +221,17 @@ def test_compiled_losses_slower_than_eager_are_dropped_with_the_measured_reason(
     assert 0 < compiled.critic_loss.speedup < 1.05 and "compile_min_speedup 1.05" in reason
     assert abs(out_e["critic_loss"] - out_c["critic_loss"]) < 1e-6  # the timing left no trace in the update
     assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2
+    # The host remembers: the next learner of these sizes never calls the compiled losses ...
+    assert len(json.loads(decisions_file().read_text())) == 2 and calls
+    calls.clear()
+    again = RLPDAgent(6, 2, replace(cfg, compile=True), seed=3)
+    _one_update_each(eager, again, caplog)
+    assert not calls and not again.critic_loss.active and "measured" in again.critic_loss.fallback
+    assert abs(again.critic_loss.speedup - compiled.critic_loss.speedup) < 1e-3
+    # ... while other sizes are measured afresh
+    other = RLPDAgent(6, 2, replace(cfg, compile=True, hidden=(8, 8)), seed=3)
+    _one_update_each(RLPDAgent(6, 2, replace(cfg, hidden=(8, 8)), seed=3), other, caplog)
+    assert calls and len(json.loads(decisions_file().read_text())) == 4
 
 
 def test_openblas_and_torch_products_give_the_same_updates_on_a_fixed_batch():
