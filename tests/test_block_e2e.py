@@ -193,7 +193,8 @@ def test_a_block_over_the_approved_act_checkpoint_runs_every_stage_and_arm(tmp_p
     out = tmp_path / "block"
     sets = ["learner.warmup_transitions=100", "learner.checkpoint_every_updates=80", "learner.utd=1",
             "learner.batch_size=64", "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=600",
-            "block.select_checkpoints=2", "block.select_episodes=2"]  # the choice is tested elsewhere
+            "block.select_checkpoints=2", "block.select_episodes=2",  # the choice is tested elsewhere
+            "learner.compile=false"]  # and compilation (its first update took 40 s of this test)
     r = _hil("block", "run", str(repo / "hil" / "configs" / "act.toml"), "--out", str(out), "--card", str(card),
              *[x for s in sets for x in ("--set", s)])
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

@@ -91,7 +91,8 @@ def test_a_block_refuses_an_unadmitted_or_changed_classifier(classifiers, tmp_pa
         classifiers["paths"]["good"].with_suffix(".challenge.json").read_text())
     with pytest.raises(BlockError, match="changed after its challenge"):
         run_block(None, tmp_path / "b2", [f"reward.classifier={changed}"])
-    assert not (tmp_path / "b1" / "learner").exists()  # nothing started
+    assert not (tmp_path / "b1" / "learner").exists()  # nothing started,
+    assert not (tmp_path / "b1" / "eval").exists()  # not even the baseline's evaluation (minutes of cell time)
 
 
 @pytest.mark.slow

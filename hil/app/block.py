@@ -23,6 +23,7 @@ __all__ = ["BlockError", "run_block", "STAGES"]
 # The block, in order. A new stage is one entry here.
 STAGES = (
     stages.freeze_card,  # prepare
+    stages.check_inputs,  # refuse a bad classifier or actor count before the baseline's evaluation
     stages.evaluate_baseline,  # the NO_RL exit when the baseline meets the KPI
     stages.diagnose_chunks,  # an ACT baseline: the NO_RL exit on stale chunks or action semantics
     stages.check_feasibility,  # the NO_RL exit when even a perfect candidate cannot pay

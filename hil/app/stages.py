@@ -32,9 +32,10 @@ from hil.config import ConfigError, HilConfig, config_hash, to_toml
 from hil.seeds import seed_range
 from hil.viewlog import is_live
 
-__all__ = ["BlockState", "freeze_card", "evaluate_baseline", "diagnose_chunks", "check_feasibility", "admit_classifier",
-           "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate", "regression", "shadow",
-           "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0", "resume"]
+__all__ = ["BlockState", "freeze_card", "check_inputs", "evaluate_baseline", "diagnose_chunks", "check_feasibility",
+           "admit_classifier", "record_demos", "freeze_config", "train", "select_candidate", "evaluate_candidate",
+           "regression", "shadow", "summarise", "check_card_unchanged", "report", "visualise", "VALIDATION_SEED0",
+           "resume"]
 
 VALIDATION_SEED0 = seed_range("validation").start  # selection: disjoint from the evaluation seeds (hil.seeds)
 
@@ -204,20 +205,30 @@ def check_feasibility(s: BlockState) -> BlockState:
     return _early_report(s, "no_rl: infeasible under the card's weights before training")
 
 
-def admit_classifier(s: BlockState) -> BlockState:
-    """Refuse a classifier the challenge set did not admit, before anything runs; render its cameras."""
+def check_inputs(s: BlockState) -> BlockState:
+    """Refuse what would stop the block later before anything runs (the baseline's evaluation is
+    minutes of cell time): no actor, a classifier the challenge set did not admit or that changed
+    since."""
     cfg = s.cfg
     if cfg.block.actors < 0 or cfg.block.remote_actors < 0 or cfg.block.actors + cfg.block.remote_actors < 1:
         raise BlockError("a block needs at least one actor (block.actors local + block.remote_actors joined)")
+    if cfg.reward.classifier:
+        from hil.rewards.challenge import AdmissionError, admission
+
+        try:
+            admission(Path(cfg.reward.classifier))
+        except AdmissionError as exc:
+            raise BlockError(f"reward classifier refused: {exc}") from exc
+    return s
+
+
+def admit_classifier(s: BlockState) -> BlockState:
+    """The admitted classifier's cameras are rendered from here on; the reward version is checked."""
+    cfg = check_inputs(s).cfg  # again: the file may have changed since the block began
     if not cfg.reward.classifier:
         return _check_reward_version(s)
-    from hil.rewards.challenge import AdmissionError, admission
     from hil.rewards.frames import CAMERAS
 
-    try:
-        admission(Path(cfg.reward.classifier))
-    except AdmissionError as exc:
-        raise BlockError(f"reward classifier refused: {exc}") from exc
     cameras = tuple(dict.fromkeys((*cfg.cell.cameras.names, *CAMERAS)))
     s = replace(s, cfg=replace(cfg, cell=replace(cfg.cell, cameras=replace(cfg.cell.cameras, names=cameras))))
     return _check_reward_version(s)  # the classifier is part of the reward version
