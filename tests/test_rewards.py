@@ -26,7 +26,7 @@ def test_choose_threshold_meets_the_target_false_positive_rate():
         assert (neg >= thr - 1e-3).mean() > target - 0.01  # and not needlessly high
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # session, not module: a worker interleaves other files between these tests
 def classifiers(tmp_path_factory):
     """A good and a weak classifier trained on real cell frames, and their challenge verdicts."""
     tmp = tmp_path_factory.mktemp("rewards")
