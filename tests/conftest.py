@@ -45,28 +45,19 @@ def demo_signed(path: Path) -> Path:
 # scripted supervisor, every arm of the default card at test size). A test that writes into a
 # block's folder works on a copy. Tests that use it carry xdist_group("shared_block"), so that
 # `pytest -n` runs them on one worker and the block is run once.
-SHARED_BLOCK_SETS = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
-                     "learner.checkpoint_every_updates=80", "learner.utd=1", "learner.batch_size=64",
-                     "learner.hidden=[64, 64]", "block.actors=2", "block.total_env_steps=1200",
-                     "block.demo_episodes=4", "block.select_checkpoints=3", "block.select_episodes=2",
-                     "operator.mode=scripted"]
-
-
 @pytest.fixture(scope="session")
 def shared_block(tmp_path_factory):
-    """(out, card, stdout, sets) of the shared block; the card is the default one with Stage B and
-    C, the evaluations and the arms cut to a few episodes, and the arm on the online replay too."""
-    import subprocess
-    import sys
-
+    """(out, stdout, sets) of the shared block: test_block_e2e's small learner and two actors,
+    1 200 steps; the default card with Stage B and C, the evaluations and the arms cut to a few
+    episodes, and the arm on the online replay too."""
+    from test_block_e2e import SMALL, _hil
     from test_budgets import _write_card
 
     tmp = tmp_path_factory.mktemp("shared-block")
     card = _write_card(tmp / "card.toml", eval_episodes=4, supervised_episodes=3, competence_episodes=3,
                        run='["residual-zero", "calibration", "tuning", "dataset", "offline", "offline-replay"]')
-    sets = [x for s in SHARED_BLOCK_SETS for x in ("--set", s)]
-    r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(tmp / "block"), "--card",
-                        str(card), *sets], capture_output=True, text=True, timeout=900,
-                       env={**os.environ, "PYTHONSAFEPATH": "1"})
+    sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4", "block.select_checkpoints=3",
+                                "block.select_episodes=2", "operator.mode=scripted"] for x in ("--set", s)]
+    r = _hil("block", "run", "--out", str(tmp / "block"), "--card", str(card), *sets, timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return tmp / "block", card, r.stdout, sets
+    return tmp / "block", r.stdout, sets

@@ -49,7 +49,7 @@ def _shrunk(card_text: str) -> str:
 @pytest.mark.slow
 @pytest.mark.xdist_group("shared_block")
 def test_block_run_two_actors_and_learner(shared_block):
-    out, _, stdout, sets = shared_block
+    out, stdout, sets = shared_block
     assert "card sets cell.slice = tight-offset" in stdout  # the config's slice was overridden, visibly
     assert (out / "report" / "report.json").exists() and "report:" in stdout
     sel = json.loads((out / "summary.json").read_text())["checkpoints"]

@@ -68,7 +68,7 @@ def test_block_report_has_every_field_and_hil_report_reproduces_it_from_mcap(sha
 
     # residual on the skill: on tight-offset the supervisor takes over in about half the episodes
     shutil.copytree(shared_block[0], tmp_path / "run")  # `hil report` and the tampering below write into it
-    printed = [line.split()[1].rstrip(":") for line in shared_block[2].splitlines() if line.startswith("verdict ")]
+    printed = [line.split()[1].rstrip(":") for line in shared_block[1].splitlines() if line.startswith("verdict ")]
     first = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
     assert all(k in first for k in REPORT_FIELDS) and first["verdict"] in ("PROMOTE", "REVISE", "NO_RL")
     assert [first["verdict"]] == printed  # the console said what the report says
