@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import subprocess
 import sys
 import tempfile
@@ -190,6 +191,10 @@ def main() -> None:
     ap.add_argument("--baseline-rev", default="3af0481", help="git revision whose learner/rlpd.py is 'before'")
     ap.add_argument("--no-peer", action="store_true", help="skip Stable-Baselines3")
     args = ap.parse_args()
+    # The compile probe's decisions go to a folder of this run: the bench measures "as configured"
+    # afresh each time, and its probe (first calls beside other variants) must not decide for the
+    # user's blocks (learner.compiled remembers a "slower" per host in $HIL_DATA_DIR).
+    os.environ["HIL_DATA_DIR"] = tempfile.mkdtemp(prefix="hil-bench-learner-")
     print(host_line(), flush=True)
     block = load_config(ROOT / "hil" / "configs" / "block.toml").learner
     store = _store()
