@@ -153,6 +153,20 @@ def _prior_status(out: Path) -> dict:
     return prior if isinstance(prior, dict) else {}
 
 
+def _carry_on(prior: dict, records: dict) -> dict:
+    """The predecessor's counters to go on from, checked against its closed records: an
+    episode recorded after its last status snapshot (a snapshot lost to a full disk or a kill)
+    ran, was sent from the outbox's spool, and was charged; without this its steps would run
+    again, past the actor's quota. `records` is `episode_counts` of the episodes folder."""
+    prior = {k: v for k, v in prior.items() if k not in ("final", "records")}  # recounted at the end
+    missed = records["quota_steps"] - int(prior.get("steps", 0))
+    if missed > 0:  # every step is charged, E-stop and hold steps too; only these count to the quota
+        prior["steps"] = records["quota_steps"]
+        prior["metered_ticks"] = max(int(prior.get("metered_ticks", 0)), records["steps"])
+        prior["unsnapshotted_steps"] = int(prior.get("unsnapshotted_steps", 0)) + missed
+    return prior
+
+
 def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, bus: Bus | None = None,
               transport: Transport | None = None, drain_timeout_s: float = 60.0, stop=None,
               report_records: bool = False) -> dict:
@@ -163,7 +177,7 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     torch.set_num_threads(cfg.actor.torch_threads)
     transport = transport or open_transport(cfg.transport, bus, principal=f"actor:{actor_id}")
     loop = build_actor(cfg, actor_id, out, seed, transport)
-    prior = {k: v for k, v in _prior_status(out).items() if k not in ("final", "records")}  # recounted at the end
+    prior = _carry_on(_prior_status(out), episode_counts(Path(out) / "episodes"))
     link = loop.hooks.find(LearnerLink)
     # A predecessor killed between holding its episode's batch and closing the episode's record:
     # that batch was never published; dropped (its number reused) unless the record is closed.
@@ -221,8 +235,9 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
 
 
 def episode_counts(folder: Path) -> dict:
-    """This actor's records: steps of closed episodes, steps of files cut short, files, closed files."""
-    counts = {"steps": 0, "partial_steps": 0, "episodes": 0, "closed": 0}
+    """This actor's records: steps of closed episodes (and of those, the ones that count to the
+    quota: not E-stop or hold), steps of files cut short, files, closed files."""
+    counts = {"steps": 0, "quota_steps": 0, "partial_steps": 0, "episodes": 0, "closed": 0}
     for f in sorted(Path(folder).glob("ep-*.mcap")):
         rows, record = read_episode(f)
         counts["episodes"] += 1
@@ -230,6 +245,7 @@ def episode_counts(folder: Path) -> dict:
             counts["partial_steps"] += len(rows)
         else:
             counts["steps"] += len(rows)
+            counts["quota_steps"] += sum(r.get("authority") not in ("estop", "hold") for r in rows)
             counts["closed"] += 1
     return counts
 

@@ -61,12 +61,15 @@ class BudgetKeeper:
             return next((h for h in halts if h is not None), None)
         u = self.used
         if isinstance(rec, StepCharge):
-            if rec.tick <= self.last_tick.get(rec.actor, 0):
+            gap = rec.tick - self.last_tick.get(rec.actor, 0)
+            if gap <= 0:
                 return None  # a resent charge: each tick counts once
             self.last_tick[rec.actor] = rec.tick
             if self.halt is not None:
                 return None  # past the halt: counted as overshoot, not metered
-            u["env_steps"] += 1
+            # Ticks skipped (gap > 1) ran under a keeper whose record of them was lost (a full
+            # disk, a kill between snapshots): each tick is one control step, so they count.
+            u["env_steps"] += gap
             u["episodes"] += rec.step == 1
             u["contact_cycles"] += rec.contact_onset
             u["force_impulse_ns"] += rec.force_n * rec.period_s
@@ -133,7 +136,8 @@ class BudgetKeeper:
     def restore(self, status: dict) -> None:
         """Carry on from a predecessor's status.json (a restarted keeper or a resumed block):
         its meters, human time, ticks and halt. Steps charged after its last snapshot (at most
-        `_SNAPSHOT_S` of them) were metered by nobody."""
+        `_SNAPSHOT_S` of them) are counted as environment steps when the actor's next charge
+        skips their ticks; their other meters (force, contact) are lost."""
         for row in status.get("meters", []):
             if row.get("meter") in self.used:
                 self.used[row["meter"]] = float(row["used"])

@@ -109,3 +109,23 @@ def test_a_step_charge_lost_before_the_keeper_listens_is_resent_and_metered():
         stop["v"] = True
         keeper.join(timeout=10)
     assert result["s"]["meters"][0] == {"meter": "env_steps", "used": 1, "limit": BIG["env_steps"], "unit": "steps"}
+
+
+def test_steps_recorded_after_the_last_status_snapshots_are_neither_run_again_nor_left_unmetered(tmp_path: Path):
+    # A full disk can fail the actor's and the keeper's status writes while an episode's record
+    # still closes. The records are the truth: the next incarnation must not run those steps
+    # again past its quota, and the keeper must meter them when the actor's ticks skip ahead.
+    base = load_card(DEFAULT_CARD)
+    card = replace(base, budget=replace(base.budget, **BIG))
+    cfg = load_config(overrides=["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50",
+                                 "learner.utd=1", "learner.batch_size=32", "learner.hidden=[32, 32]"])
+    run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 60, 0)], card=card)
+    assert count_mcap_steps(tmp_path / "a0")[0] == 60
+    (tmp_path / "a0" / "status.json").unlink()  # as if no snapshot of either had been written
+    (tmp_path / "keeper" / "status.json").unlink()
+    counters, statuses = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 90, 0)], card=card)
+    steps, episodes, closed = count_mcap_steps(tmp_path / "a0")
+    assert steps == 90 and closed == episodes  # 30 more, not 90 more
+    assert statuses[0]["steps"] == 90 and statuses[0]["unsnapshotted_steps"] == 60
+    used = {m["meter"]: m["used"] for m in run_in_process_block.keeper["meters"]}
+    assert used["env_steps"] == 90  # the 60 the lost snapshot had metered, counted at the skip

@@ -29,7 +29,8 @@ _ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "hold_steps": ("hold_steps
                    "faults_injected": ("faults_injected", {}), "reset_violations": ("reset_violations", 0),
                    "classifier_disagreement": ("classifier_disagreement", 0), "bus_refused": ("bus_refused", {}),
                "intervention_labels": ("intervention_labels", 0), "saturated_labels": ("saturated_labels", 0),
-               "supervisor_view": ("supervisor_view", {}), "live_view": ("live_view", {})}
+               "supervisor_view": ("supervisor_view", {}), "live_view": ("live_view", {}),
+               "unsnapshotted_steps": ("unsnapshotted_steps", 0)}  # recorded after a lost status snapshot
 
 
 def _actors(out: Path) -> tuple[dict, list, list]:
