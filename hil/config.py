@@ -185,6 +185,13 @@ class BlockConfig:
     # `hil block run --card` overrides it.
     card: str = ""
     arm_workers: int = 1  # the card's cheaper arms, this many at once in worker processes (≤ the cores)
+    # With arm_workers > 1: the arms whose data exist before training (every route but the
+    # RL-dependent offline-replay) start with training, niced, on the cores the learner leaves
+    # to the actors, instead of after it (hil.app.arms.start_independent_arms).
+    arms_beside_training: bool = True
+    # The block's evaluations (baseline, checkpoint selection, candidate, Stage B) split over
+    # this many processes (capped at the host's cores; same episodes, seeds and files as one).
+    eval_workers: int = 2
     # During training the learner runs on learner.torch_threads cores of its own and every other
     # block process on the rest (hil.proc.cpu_layout), when the host has a core left over.
     pin_learner: bool = True
@@ -203,6 +210,8 @@ class BlockConfig:
     remote_lost_s: float = 120.0
 
     def __post_init__(self) -> None:
+        if self.eval_workers < 1:
+            raise ConfigError(f"block.eval_workers must be ≥ 1, got {self.eval_workers}")
         if self.arm_workers < 1:
             raise ConfigError(f"block.arm_workers must be ≥ 1, got {self.arm_workers}")
         if not 0 <= self.seed <= 999:  # hil.seeds.MAX_BLOCK_SEED: each block seed owns its training and demo seeds

@@ -204,6 +204,40 @@ def test_arms_in_worker_processes_write_the_same_records_as_in_series(tmp_path):
     assert records[2]["residual-zero"]["status"] == "ok" and records[2]["offline"]["status"] == "failed"
 
 
+def test_arms_whose_data_exist_start_beside_training_niced_and_the_rest_after_it(tmp_path):
+    import json
+    import os
+
+    from hil.actors.evaluate import evaluate
+    from hil.app.arms import BESIDE_TRAINING_LOG, finish_arms, start_arms, start_independent_arms
+    from hil.app.stages import BlockState
+    from hil.proc import cpu_layout
+
+    ctx = _ctx(tmp_path, episodes=2, run=("residual-zero", "offline-replay"))
+    evaluate(ctx.cfg, "", ctx.card.failure_slice, 2, seed_range("evaluation").start, tmp_path / "eval" / "baseline")
+    cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=2))
+    lines = []
+    state = start_independent_arms(BlockState(cfg, tmp_path, tmp_path / "card.toml", lines.append, card=ctx.card))
+    flight = state.arms_in_flight
+    assert list(flight.futures) == ["residual-zero"]  # offline-replay needs the online block's replay
+    assert "beside training" in lines[-1]
+    flight.futures["residual-zero"].result(timeout=120)
+    [worker] = flight.pools[0]._processes.values()
+    assert os.getpriority(os.PRIO_PROCESS, worker.pid) >= os.getpriority(os.PRIO_PROCESS, 0) + 10
+    layout = cpu_layout(cfg.learner.torch_threads)
+    if layout:  # off the learner's core
+        assert os.sched_getaffinity(worker.pid) == set(layout["others"])
+    assert "arm residual-zero: done" in (tmp_path / BESIDE_TRAINING_LOG).read_text()
+    state = start_arms(state)
+    assert list(state.arms_in_flight.futures) == ["residual-zero", "offline-replay"]
+    assert os.sched_getaffinity(worker.pid) == os.sched_getaffinity(0)  # training is over: every core
+    state = finish_arms(state)
+    assert state.arms_in_flight is None
+    assert any(line.startswith("arm residual-zero (beside training): done") for line in lines), lines
+    assert json.loads((tmp_path / "arms" / "residual-zero" / "arm.json").read_text())["status"] == "ok"
+    assert json.loads((tmp_path / "arms" / "offline-replay" / "arm.json").read_text())["status"] == "failed"  # no replay
+
+
 def _row(arm, route, rate, cost, n=200, dv=0.0):
     return {"arm": arm, "route": route, "status": "ok", "rate": rate, "successes": round(rate * n), "episodes": n,
             "cost": cost, "delta_v": dv, "defect_class": {"calibration": "calibration", "tuning": "controller",
@@ -292,7 +326,7 @@ def test_arms_still_running_when_a_block_fails_are_stopped_not_waited_for(tmp_pa
     ctx = _ctx(tmp_path, episodes=200, run=("residual-zero", "calibration"))  # minutes in series
     cfg = replace(ctx.cfg, block=replace(ctx.cfg.block, arm_workers=2))
     flight = start_arms(BlockState(cfg, tmp_path, tmp_path / "card.toml", lambda m: None, card=ctx.card)).arms_in_flight
-    processes = list(flight.pool._processes.values()) if flight.pool._processes else []
+    processes = list(flight.pools[0]._processes.values()) if flight.pools[0]._processes else []
     assert processes
     t0 = time.monotonic()
     flight.abort()

@@ -1,8 +1,9 @@
-"""The block's stages for the cheaper arms (`[arms]` in the card): after training, every
-pre-registered route runs on the block's data (`hil.budgets.arms.runners`), in worker
-processes beside the candidate's evaluations (`start_arms`, `finish_arms`), and is scored
-like the RL candidate (`hil.budgets.arms.table`). `hil arm run ROUTE --run DIR` runs one on
-its own.
+"""The block's stages for the cheaper arms (`[arms]` in the card): every pre-registered route
+runs on the block's data (`hil.budgets.arms.runners`) in worker processes — those whose data
+exist before training from its start, beside it (`start_independent_arms`), the RL-dependent
+ones after it, beside the candidate's evaluations (`start_arms`) — and `finish_arms` collects
+them; each is scored like the RL candidate (`hil.budgets.arms.table`). `hil arm run ROUTE
+--run DIR` runs one on its own.
 """
 
 from __future__ import annotations
@@ -13,10 +14,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hil.app.console import progress
+from hil.budgets.arms.routes import ROUTES
 from hil.budgets.arms.runners import ArmContext, failed_record, run_arm, write_records
 from hil.config import HilConfig
+from hil.proc import die_with_parent
 
-__all__ = ["ArmsInFlight", "arm_context", "run_arms", "start_arms", "finish_arms"]
+__all__ = ["ArmsInFlight", "BESIDE_TRAINING_LOG", "arm_context", "run_arms", "start_independent_arms",
+           "start_arms", "finish_arms"]
 
 
 def arm_context(run_dir: Path, out: Path, cfg: HilConfig, card, echo=print, seed: int = 0) -> ArmContext:
@@ -32,28 +36,55 @@ def _arm_worker(run_dir: Path, cfg: HilConfig, card, seed: int, route: str) -> l
     return run_arm(arm_context(run_dir, run_dir, cfg, card, lambda m: print(m, flush=True), seed), route)
 
 
+def _beside_training(parent_pid: int, cpus: list[int], log: Path) -> None:
+    """A worker started with training: it dies with the block, yields to the actors (nice 10)
+    on the cores the learner leaves them, and writes its lines to `log`, not over the
+    training's progress line."""
+    die_with_parent(parent_pid)
+    os.nice(10)
+    if cpus:
+        os.sched_setaffinity(0, set(cpus))
+    log.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
 # Submission order for the workers, longest first (the fifteenth session's main job, in workers
 # beside the candidate's evaluations, AVX2 host: tuning ~120 s at 4 generations, offline's two
 # fits and evaluations ~155, calibration ~85, dataset ~73, residual-zero ~32), so that the last
 # one to finish is a short one.
 _LONGEST_FIRST = ("tuning", "offline-replay", "offline", "calibration", "dataset", "residual-zero")
+BESIDE_TRAINING_LOG = "arms/beside-training.log"  # in the block's folder
 
 
 @dataclass
 class ArmsInFlight:
-    """Arms running in worker processes while the block's own evaluations go on (not frozen:
-    it owns the pool). `finish_arms` waits for them; `abort` stops them when the block fails."""
+    """Arms running in worker processes while the block goes on (not frozen: it owns the
+    pools). `finish_arms` waits for them; `abort` stops them when the block fails."""
 
-    pool: object  # concurrent.futures.ProcessPoolExecutor
+    pools: list  # concurrent.futures.ProcessPoolExecutor, one per start
     futures: dict  # route -> Future[list[dict]]
     started: float
     torch_threads: int  # this process's, restored when the arms are done
+    beside_training: tuple[str, ...] = ()  # the routes started with training (their lines are in a log)
 
     def abort(self) -> None:
-        for process in list(getattr(self.pool, "_processes", {}).values()):
-            process.terminate()  # a failed block must not wait minutes for arms nobody will read
-        self.pool.shutdown(wait=False, cancel_futures=True)
+        for pool in self.pools:
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()  # a failed block must not wait minutes for arms nobody will read
+            pool.shutdown(wait=False, cancel_futures=True)
         _set_torch_threads(self.torch_threads)
+
+    def release(self) -> None:
+        """Training is over: the workers started beside it may use every core."""
+        for pool in self.pools:
+            for process in list(getattr(pool, "_processes", {}).values()):
+                try:
+                    os.sched_setaffinity(process.pid, os.sched_getaffinity(0))
+                except OSError:  # it just ended
+                    pass
 
 
 def _set_torch_threads(n: int) -> int:
@@ -64,44 +95,88 @@ def _set_torch_threads(n: int) -> int:
     return before
 
 
-def _announce(s, workers: int) -> None:
-    plan = s.card.arms
-    s.echo(f"arms: {', '.join(plan.run)} on {s.card.failure_slice} ({s.card.eval_episodes} evaluation episodes each"
-           + (f", {workers} at a time in worker processes, beside the candidate's evaluations)" if workers > 1 else ")"))
+def _announce(s, workers: int, routes, when: str = "beside the candidate's evaluations", pooled: bool = False) -> None:
+    pool = f", {workers} at a time in worker processes" if workers > 1 else ", in a worker process" if pooled else ""
+    s.echo(f"arms: {', '.join(routes)} on {s.card.failure_slice} ({s.card.eval_episodes} evaluation episodes each"
+           + (f"{pool}, {when})" if pool else ")"))
+
+
+def _ordered(routes) -> list[str]:
+    return sorted(routes, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
+
+
+def _pool(workers: int, initializer, initargs):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer,
+                               initargs=initargs)
+
+
+def start_independent_arms(s):
+    """The stage before training: with `block.arm_workers` > 1 and `block.arms_beside_training`,
+    the arms whose data exist already (demos, the baseline's evaluation, the person's
+    corrections of the baseline they collect themselves: every route that is not RL-dependent)
+    start in worker processes now and run through training. The learner keeps its own core;
+    the workers, niced, share the actors' cores (`hil.proc.cpu_layout`), where the actors
+    mostly wait for the learner. Their records are the same as after training."""
+    from hil.proc import cpu_layout
+
+    routes = [r for r in s.card.arms.run if not ROUTES[r].rl_dependent]
+    workers = min(s.cfg.block.arm_workers, len(routes))
+    if s.cfg.block.arm_workers <= 1 or not routes or not s.cfg.block.arms_beside_training:
+        return s  # one worker: every arm in series after training
+    layout = cpu_layout(s.cfg.learner.torch_threads) if s.cfg.block.pin_learner else None
+    _announce(s, workers, routes, f"beside training, niced, lines in {BESIDE_TRAINING_LOG}", pooled=True)
+    pool = _pool(workers, _beside_training, (os.getpid(), (layout or {}).get("others", []),
+                                             s.out / BESIDE_TRAINING_LOG))
+    futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route)
+               for route in _ordered(routes)}
+    return replace(s, arms_in_flight=ArmsInFlight([pool], futures, time.monotonic(), _set_torch_threads(1),
+                                                  tuple(routes)))
 
 
 def start_arms(s):
     """The block stage after training: with `block.arm_workers` > 1, every arm the card
-    pre-registers starts in worker processes on the block's data, while the main process
-    selects, evaluates and stages the RL candidate; `finish_arms` collects them. Arms are
-    independent (each writes its own folders), so their records are the same as in series."""
+    pre-registers and `start_independent_arms` did not start begins in worker processes on
+    the block's data, while the main process selects, evaluates and stages the RL candidate;
+    `finish_arms` collects them. Arms are independent (each writes its own folders), so their
+    records are the same as in series."""
     plan = s.card.arms
-    workers = min(s.cfg.block.arm_workers, len(plan.run))
-    if workers <= 1:
+    flight = s.arms_in_flight
+    if flight is not None:
+        flight.release()
+    routes = [r for r in plan.run if flight is None or r not in flight.futures]
+    workers = min(s.cfg.block.arm_workers, len(routes))
+    if flight is None and workers <= 1:
         return s  # finish_arms runs them in series
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    _announce(s, workers)
-    order = sorted(plan.run, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
-    from hil.proc import die_with_parent
-
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
-                               initargs=(os.getpid(),))
-    futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route) for route in order}
-    # One torch thread here while the workers run: with more busy threads than cores, a
-    # second OpenMP thread spins waiting for a descheduled peer (evaluation ran 2-4x slower).
-    return replace(s, arms_in_flight=ArmsInFlight(pool, futures, time.monotonic(), _set_torch_threads(1)))
+    if not routes:
+        return s
+    _announce(s, workers, routes, pooled=True)
+    pool = _pool(workers, die_with_parent, (os.getpid(),))
+    futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route)
+               for route in _ordered(routes)}
+    if flight is None:
+        # One torch thread here while the workers run: with more busy threads than cores, a
+        # second OpenMP thread spins waiting for a descheduled peer (evaluation ran 2-4x slower).
+        return replace(s, arms_in_flight=ArmsInFlight([pool], futures, time.monotonic(), _set_torch_threads(1)))
+    flight.pools.append(pool)
+    flight.futures.update(futures)
+    return s
 
 
 def finish_arms(s):
-    """Wait for the arms `start_arms` started (or, with one worker, run them here in series);
-    a worker that died leaves a failed record, and the block goes on."""
+    """Wait for the arms `start_independent_arms` and `start_arms` started (or, with one
+    worker, run them here in series); a worker that died leaves a failed record, and the
+    block goes on."""
     plan = s.card.arms
+    if s.eval_worker is not None:  # the block's evaluations are done: its core goes to the arms
+        s.eval_worker.close()
+        s = replace(s, eval_worker=None)
     flight = getattr(s, "arms_in_flight", None)
     if flight is None:
         if plan.run:
-            _announce(s, 1)
+            _announce(s, 1, plan.run)
             ctx = arm_context(s.out, s.out, s.cfg, s.card, s.echo, s.cfg.block.seed)
             for route in plan.run:
                 run_arm(ctx, route)
@@ -109,11 +184,17 @@ def finish_arms(s):
     try:
         for route, future in flight.futures.items():
             try:
-                future.result()
+                records = future.result()
             except Exception as exc:  # noqa: BLE001 - a worker that died: the arm failed, the block goes on
                 write_records(s.out, [failed_record(route, route, exc, flight.started)], s.echo)
+                continue
+            if route in flight.beside_training:  # its own lines went to the log
+                for rec in records:
+                    s.echo(f"arm {rec['name']} (beside training): " + (
+                        f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok" else f"FAILED — {rec['reason']}"))
     finally:
-        flight.pool.shutdown(wait=True)
+        for pool in flight.pools:
+            pool.shutdown(wait=True)
         _set_torch_threads(flight.torch_threads)
     return replace(s, arms_in_flight=None)
 

@@ -30,8 +30,9 @@ STAGES = (
     stages.admit_classifier,
     stages.record_demos,
     stages.freeze_config,
+    arms.start_independent_arms,  # the arms whose data exist already, in workers beside training
     stages.train,  # processes, supervision, halt
-    arms.start_arms,  # the card's cheaper arms on the block's data, in workers beside the next four
+    arms.start_arms,  # the rest of the card's arms (RL-dependent), in workers beside the next four
     stages.select_candidate,  # evaluate
     stages.evaluate_candidate,
     stages.regression,  # Stage B
@@ -93,6 +94,8 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         signal.signal(signal.SIGTERM, old_term)
         if state.arms_in_flight is not None:  # a stage failed while arms ran: stop them
             state.arms_in_flight.abort()
+        if state.eval_worker is not None:
+            state.eval_worker.close()
     name = "stage_timings-resumed.json" if resume else "stage_timings.json"
     (state.out / name).write_text(json.dumps(timings, indent=1))
     echo("stages (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items() if v >= 1.0))

@@ -4,8 +4,10 @@
               NO_RL on stale chunks or action semantics), check_feasibility (NO_RL when
               even a perfect candidate cannot pay for the plan), admit_classifier (and the
               card's reward version), record_demos, freeze_config
-    train     train: the processes, supervision, the halt
-    evaluate  the card's cheaper arms start in worker processes (`hil.app.arms.start_arms`)
+    train     the card's arms whose data exist already start in worker processes beside
+              training (`hil.app.arms.start_independent_arms`); train: the processes,
+              supervision, the halt
+    evaluate  the RL-dependent arms start in worker processes (`hil.app.arms.start_arms`)
               while select_candidate (validation seeds), evaluate_candidate (evaluation
               seeds), regression (Stage B: stress and every other slice) and shadow (Stage C)
               run here; `hil.app.arms.finish_arms` collects them
@@ -64,6 +66,7 @@ class BlockState:
     report_path: Path | None = None
     finished: bool = False  # a stage ended the block (NO_RL before training)
     arms_in_flight: object = None  # hil.app.arms.ArmsInFlight between start_arms and finish_arms
+    eval_worker: object = None  # hil.app.beside.EvalWorker: a share of each evaluation (until finish_arms)
 
     def result(self) -> dict:
         """What `run_block` returns: the summary, the verdict and the report's path."""
@@ -133,17 +136,26 @@ def freeze_card(s: BlockState) -> BlockState:
     return replace(s, cfg=cfg, card=card, card_file_sha=sha)
 
 
+def with_eval_worker(s: BlockState) -> BlockState:
+    """The state with its evaluation worker started (`hil.app.beside`; none on one core or
+    with block.eval_workers = 1)."""
+    from hil.app.beside import EvalWorker
+
+    return s if s.eval_worker is not None else replace(s, eval_worker=EvalWorker.start(s.cfg))
+
+
 def evaluate_baseline(s: BlockState) -> BlockState:
     """The baseline on the failure slice; if it already meets the KPI: NO_RL, no training budget spent."""
-    from hil.actors.evaluate import evaluate
+    from hil.app.beside import evaluate_split
     from hil.budgets.card import card_hash
 
     card = s.card
     s.echo(f"card {card.id} v{card.version} ({card_hash(card)[:12]}): evaluating the baseline on "
            f"{card.failure_slice} ({card.eval_episodes} episodes) ...")
     t0 = time.monotonic()
-    baseline = evaluate(s.cfg, card.baseline, card.failure_slice, card.eval_episodes,
-                        out_dir=s.out / "eval" / "baseline")
+    s = with_eval_worker(s)
+    baseline = evaluate_split(s.eval_worker, s.cfg, card.baseline, card.failure_slice, card.eval_episodes,
+                              seed_range("evaluation").start, s.out / "eval" / "baseline")
     s = replace(s, baseline_eval_s=time.monotonic() - t0)
     s.echo(f"baseline {baseline.rate:.2f} [{baseline.ci95[0]:.2f}, {baseline.ci95[1]:.2f}] "
            f"(KPI {card.thresholds.kpi_success:.2f})")
@@ -353,9 +365,10 @@ def select_candidate(s: BlockState) -> BlockState:
     """The best of `block.select_checkpoints` streamed checkpoints (evenly spaced, the final one
     included) on `block.select_episodes` validation seeds; ties go to the later one. Late
     checkpoints can be worse than earlier ones, so the final one is not taken on trust."""
-    from hil.actors.evaluate import evaluate
+    from hil.app.beside import evaluate_split
 
     cfg = s.cfg
+    s = with_eval_worker(s)
     s.echo(f"choosing the candidate among the streamed checkpoints, then evaluating it on {cfg.cell.slice} "
            f"({cfg.block.eval_episodes} episodes, the baseline's seeds) ...")
     policies = sorted((s.out / "learner" / "checkpoints").glob("policy-*.safetensors"))
@@ -367,7 +380,8 @@ def select_candidate(s: BlockState) -> BlockState:
     idx = sorted({round(i * (len(policies) - 1) / (k - 1)) for i in range(k)})
     rows = []
     for i in idx:
-        r = evaluate(cfg, str(policies[i]), cfg.cell.slice, cfg.block.select_episodes, seed0=VALIDATION_SEED0)
+        r = evaluate_split(s.eval_worker, cfg, str(policies[i]), cfg.cell.slice, cfg.block.select_episodes,
+                           VALIDATION_SEED0)
         rows.append({"checkpoint": str(policies[i]), "validation_success": r.rate})
     best = max(range(len(rows)), key=lambda j: (rows[j]["validation_success"], j))
     s.echo("checkpoint selection on validation seeds: " + ", ".join(
@@ -378,13 +392,15 @@ def select_candidate(s: BlockState) -> BlockState:
 
 def evaluate_candidate(s: BlockState) -> BlockState:
     """The candidate on the baseline's evaluation seeds (DIR/eval/candidate, scored blinded later)."""
-    from hil.actors.evaluate import evaluate
+    from hil.app.beside import evaluate_split
 
     if not s.candidate_file:
         return s
     cfg = s.cfg
-    s = replace(s, candidate=evaluate(cfg, s.candidate_file, cfg.cell.slice, cfg.block.eval_episodes,
-                                      out_dir=s.out / "eval" / "candidate"))
+    s = with_eval_worker(s)
+    s = replace(s, candidate=evaluate_split(s.eval_worker, cfg, s.candidate_file, cfg.cell.slice,
+                                            cfg.block.eval_episodes, seed_range("evaluation").start,
+                                            s.out / "eval" / "candidate"))
     _watched(s, "candidate", s.candidate_file)
     return s
 
@@ -411,6 +427,7 @@ def regression(s: BlockState) -> BlockState:
     in batches of `thresholds.regression_batch` until the paired difference settles
     non-inferiority either way or `thresholds.regression_episodes` per arm are spent."""
     from hil.actors.evaluate import evaluate
+    from hil.app.beside import both
     from hil.budgets.stage_b import STAGE_B_DIR, settled, stress_folder
     from hil.cell.randomization import STRESS_FACTORS, load_manifest
 
@@ -427,6 +444,7 @@ def regression(s: BlockState) -> BlockState:
     s.echo(f"Stage B: {len(STRESS_FACTORS)} stress factors on {s.card.failure_slice} and {len(others)} other slices, "
            f"baseline and candidate on the same seeds, {th.regression_batch} at a time up to "
            f"{th.regression_episodes} (simulation) ...")
+    s = with_eval_worker(s)
     t0, spent = time.monotonic(), 0
     seed0 = seed_range("regression").start
     for folder, slice_name, sampling, margin in runs:
@@ -434,9 +452,10 @@ def regression(s: BlockState) -> BlockState:
         done = 0
         while done < th.regression_episodes and not (done and settled(s.out / STAGE_B_DIR / folder, margin)):
             n = min(th.regression_batch, th.regression_episodes - done)
-            for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)):
-                evaluate(run_cfg, policy, slice_name, n, seed0=seed0 + done, out_dir=s.out / STAGE_B_DIR / folder / arm,
-                         episode0=done)
+            baseline, candidate = ((evaluate, (run_cfg, policy, slice_name, n, seed0 + done,
+                                               s.out / STAGE_B_DIR / folder / arm), {"episode0": done})
+                                   for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)))
+            both(s.eval_worker, baseline, candidate)  # the pair side by side: the batch settles when both are in
             done += n
         spent += 2 * done
     s.echo(f"Stage B: {spent} episodes in {time.monotonic() - t0:.0f} s")
