@@ -236,8 +236,9 @@ def _machinery(r: dict) -> str:
     lr = r.get("learner") or {}
     if lr.get("updates"):
         speed = f" at {lr['updates_per_s']:.0f}/s" if lr.get("updates_per_s") else ""
-        mode = "compiled" if lr.get("compiled") else ("eager: " + lr["compile_fallback"] if lr.get("compile_fallback")
-                                                      else "eager")
+        isa = f", {lr['compile_isa']} kernels" if lr.get("compile_isa") else ""
+        mode = f"compiled{isa}" if lr.get("compiled") else ("eager: " + lr["compile_fallback"]
+                                                           if lr.get("compile_fallback") else "eager")
         layout = lr.get("cpu_layout") or {}
         where = (f", on CPU {','.join(map(str, layout['learner']))} of its own" if layout.get("learner") else "")
         parts.append(f"learner {lr['updates']} critic updates{speed} (UTD achieved {lr.get('utd_achieved', 0):.2f}, "

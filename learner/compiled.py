@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -34,7 +35,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["CompiledLoss", "compiler_missing", "decisions_file"]
+__all__ = ["CompiledLoss", "compiler_missing", "decisions_file", "vector_isa"]
 log = logging.getLogger("hil.learner")
 _TIMED_CALLS = 5  # forward-and-backward pairs per variant when deciding compiled or eager
 
@@ -68,6 +69,41 @@ def use_fresh_inductor_cache() -> str:
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
     clear_caches()
     return folder
+
+
+def _shadows_operator(entry: str) -> bool:
+    """Whether a sys.path entry holds a module named `operator` ('' is the working folder)."""
+    folder = Path(entry or ".")
+    return (folder / "operator.py").is_file() or (folder / "operator" / "__init__.py").is_file()
+
+
+def vector_isa() -> str:
+    """The vector instruction set inductor writes its CPU kernels for ("avx2", "avx512", or
+    "INVALID_VEC_ISA": scalar kernels, about 3x slower here).
+
+    Inductor finds it by loading a test library in a child `python -c` whose PYTHONPATH is
+    this process's sys.path. Where that path holds hil's repository root (its top-level
+    `operator/` folder) or the working folder is that root, the child's `import operator`
+    finds hil's folder before the standard library's, the child fails, and inductor falls
+    back to scalar kernels without a word: the compiled critic loss took 10.3 ms per
+    forward-and-backward so against 3.5 ms with vector kernels (AMD EPYC family 25 model 1).
+    So the child gets a path without such entries and PYTHONSAFEPATH; inductor caches the
+    answer for the process."""
+    saved = {k: os.environ.get(k) for k in ("PYTHONSAFEPATH", "TORCH_CUSTOM_PYTHONPATH")}
+    os.environ["PYTHONSAFEPATH"] = "1"
+    os.environ["TORCH_CUSTOM_PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and not _shadows_operator(p))
+    try:
+        from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+        return str(pick_vec_isa())
+    except Exception as exc:  # noqa: BLE001 - a torch without this module: say so, compile anyway
+        return f"unknown ({type(exc).__name__})"
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def decisions_file() -> Path:
@@ -140,12 +176,14 @@ class CompiledLoss:
         self.fallback = ""  # why this loss runs eager ('' while compiled, or when never asked)
         self.speedup = 0.0  # eager / compiled forward-and-backward time, once measured
         self.fresh_cache = ""  # the fresh inductor cache a failed first compilation moved to
+        self.isa = ""  # the vector instruction set of the compiled kernels (`vector_isa`)
         self._probed = False
         if enabled:
             missing = compiler_missing()
             if missing:
                 self._fall_back(missing)
             else:
+                self.isa = vector_isa()
                 try:
                     self.compiled = torch.compile(fn, dynamic=False)
                 except Exception as exc:  # noqa: BLE001 - any failure means eager

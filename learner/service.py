@@ -288,6 +288,7 @@ class LearnerService:
             "compiled": self.agent.critic_loss.active and self.agent.actor_loss.active,
             "compile_fallback": self.agent.critic_loss.fallback or self.agent.actor_loss.fallback,
             "compile_speedup": round(self.agent.critic_loss.speedup, 3),  # eager / compiled, critic loss
+            "compile_isa": self.agent.critic_loss.isa,  # the compiled kernels' vector instructions
             **self.agent.gemm.as_status(),  # whose matrix products the critic ran, and both timings where measured
         }
 

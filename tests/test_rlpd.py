@@ -281,3 +281,35 @@ def test_an_unknown_gemm_is_refused_by_the_config():
 
     with pytest.raises(ConfigError, match="learner.gemm must be auto, torch or openblas"):
         LearnerConfig(gemm="blis")
+
+
+def test_inductor_writes_vector_kernels_when_run_from_the_repository_root():
+    # The repository's top-level operator/ folder shadows the standard library's `operator` in
+    # inductor's ISA probe child when the root is on sys.path or is the working folder: it then
+    # wrote scalar kernels, 3x slower, and the compile probe dropped them as "slower".
+    import platform
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pytest
+
+    from hil.learner.compiled import compiler_missing
+
+    if platform.machine() not in ("x86_64", "AMD64") or compiler_missing():
+        pytest.skip("the x86 vector ISA probe needs x86 and a C++ compiler")
+    root = Path(__file__).resolve().parent.parent
+    probe = ("import sys; sys.path.insert(0, {root!r}); sys.path.insert(0, '')\n"
+             "from torch._inductor.cpu_vec_isa import pick_vec_isa\n"
+             "{call}\n"
+             "print(pick_vec_isa())")
+    plain = subprocess.run([sys.executable, "-c", probe.format(root=str(root), call="")], cwd=root,
+                           capture_output=True, text=True, timeout=300)
+    ours = subprocess.run([sys.executable, "-c", probe.format(
+        root=str(root), call="from hil.learner.compiled import vector_isa; vector_isa()")], cwd=root,
+        capture_output=True, text=True, timeout=300)
+    assert ours.returncode == 0, ours.stderr[-2000:]
+    assert "INVALID" not in ours.stdout.strip().splitlines()[-1], ours.stdout
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    if " avx2" in flags:
+        assert plain.stdout.strip().splitlines()[-1] == "INVALID_VEC_ISA"  # the trap is real, not assumed

@@ -6,7 +6,7 @@ driver) on loopback. The stub presses T (takeover) and, 0.35 s later, H (handbac
 `--every` seconds. Latency = the actor's `human_recovery` event (first operator action
 sent to the controller) − the teleop's pygame key event, both on the wall clock.
 
-    python bench/operator.py [--takeovers 40] [--every 0.73] [--json out.json]
+    python bench/takeover.py [--takeovers 40] [--every 0.73] [--json out.json]
 """
 
 from __future__ import annotations
