@@ -35,7 +35,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["CompiledLoss", "compiler_missing", "decisions_file", "vector_isa"]
+__all__ = ["CompiledLoss", "clean_inductor_subprocesses", "compiler_missing", "decisions_file", "vector_isa"]
 log = logging.getLogger("hil.learner")
 _TIMED_CALLS = 5  # forward-and-backward pairs per variant when deciding compiled or eager
 
@@ -72,38 +72,62 @@ def use_fresh_inductor_cache() -> str:
 
 
 def _shadows_operator(entry: str) -> bool:
-    """Whether a sys.path entry holds a module named `operator` ('' is the working folder)."""
-    folder = Path(entry or ".")
+    """Whether a sys.path entry ('' is the working folder) holds hil's top-level `operator/`
+    package or another `operator` that is not the standard library's."""
+    folder = Path(entry or ".").resolve()
+    if folder == Path(os.__file__).resolve().parent:
+        return False  # the standard library's own operator.py
     return (folder / "operator.py").is_file() or (folder / "operator" / "__init__.py").is_file()
 
 
-def vector_isa() -> str:
-    """The vector instruction set inductor writes its CPU kernels for ("avx2", "avx512", or
-    "INVALID_VEC_ISA": scalar kernels, about 3x slower here).
+def clean_inductor_subprocesses() -> None:
+    """Give inductor's child processes a path on which `operator` is the standard library's.
 
-    Inductor finds it by loading a test library in a child `python -c` whose PYTHONPATH is
-    this process's sys.path. Where that path holds hil's repository root (its top-level
-    `operator/` folder) or the working folder is that root, the child's `import operator`
-    finds hil's folder before the standard library's, the child fails, and inductor falls
-    back to scalar kernels without a word: the compiled critic loss took 10.3 ms per
-    forward-and-backward so against 3.5 ms with vector kernels (AMD EPYC family 25 model 1).
-    So the child gets a path without such entries and PYTHONSAFEPATH; inductor caches the
-    answer for the process."""
-    saved = {k: os.environ.get(k) for k in ("PYTHONSAFEPATH", "TORCH_CUSTOM_PYTHONPATH")}
+    Inductor starts children of its own: the probe that finds the vector instruction set (a
+    `python -c` that loads a test library) and the workers that build its C++ kernels. Their
+    PYTHONPATH is this process's sys.path, and a `-c` child also puts its working folder
+    first. Where either holds hil's repository root (its top-level `operator/` folder), the
+    child's `import operator` finds hil's folder, the probe fails, and the kernels are built
+    without vector instructions, with no message: the compiled critic loss took 10.3 ms per
+    forward-and-backward so, against 3.5 ms (AMD EPYC family 25 model 1, AVX2), and the
+    learner then measured compilation "slower" and ran eager. So, for this process's
+    lifetime: PYTHONSAFEPATH (no working folder on a child's path) and TORCH_CUSTOM_PYTHONPATH
+    without such entries. The block's processes already run with PYTHONSAFEPATH."""
     os.environ["PYTHONSAFEPATH"] = "1"
     os.environ["TORCH_CUSTOM_PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and not _shadows_operator(p))
+
+
+def vector_isa() -> str:
+    """The vector instruction set inductor writes its CPU kernels for ("avx2", "avx512", ...;
+    "INVALID_VEC_ISA" means scalar kernels), found with `clean_inductor_subprocesses`."""
+    clean_inductor_subprocesses()
     try:
         from torch._inductor.cpu_vec_isa import pick_vec_isa
 
         return str(pick_vec_isa())
     except Exception as exc:  # noqa: BLE001 - a torch without this module: say so, compile anyway
         return f"unknown ({type(exc).__name__})"
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+
+
+def use_own_inductor_cache() -> None:
+    """Inductor's kernels in a cache of the learner's own, one per host and torch
+    ($HIL_DATA_DIR/inductor/...), unless the user chose one (TORCHINDUCTOR_CACHE_DIR).
+
+    Inductor's shared default cache (/tmp/torchinductor_$USER) served scalar kernels built by
+    an earlier process whose ISA probe had failed (see `clean_inductor_subprocesses`) to
+    later processes with a working probe: the same losses ran 0.6x or 1.5x eager depending
+    on what had run before on the machine; a fresh cache gave 1.5x every time."""
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    from torch._inductor.utils import clear_caches
+
+    chosen = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "")
+    if chosen and os.path.abspath(chosen) != os.path.abspath(default_cache_dir()):
+        return  # the user's (or a fresh one after a failed build): inductor sets its default itself
+
+    from hil.budgets.owners import data_dir
+
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(data_dir() / "inductor" / f"{_host()}-torch{torch.__version__}")
+    clear_caches()  # inductor's in-process memo of the old folder
 
 
 def decisions_file() -> Path:
@@ -183,6 +207,7 @@ class CompiledLoss:
             if missing:
                 self._fall_back(missing)
             else:
+                use_own_inductor_cache()
                 self.isa = vector_isa()
                 try:
                     self.compiled = torch.compile(fn, dynamic=False)

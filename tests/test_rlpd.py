@@ -303,11 +303,14 @@ def test_inductor_writes_vector_kernels_when_run_from_the_repository_root():
              "from torch._inductor.cpu_vec_isa import pick_vec_isa\n"
              "{call}\n"
              "print(pick_vec_isa())")
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONSAFEPATH", "TORCH_CUSTOM_PYTHONPATH")}
     plain = subprocess.run([sys.executable, "-c", probe.format(root=str(root), call="")], cwd=root,
-                           capture_output=True, text=True, timeout=300)
+                           capture_output=True, text=True, timeout=300, env=env)
     ours = subprocess.run([sys.executable, "-c", probe.format(
         root=str(root), call="from hil.learner.compiled import vector_isa; vector_isa()")], cwd=root,
-        capture_output=True, text=True, timeout=300)
+        capture_output=True, text=True, timeout=300, env=env)
     assert ours.returncode == 0, ours.stderr[-2000:]
     assert "INVALID" not in ours.stdout.strip().splitlines()[-1], ours.stdout
     flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""

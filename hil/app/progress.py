@@ -20,10 +20,11 @@ from dataclasses import dataclass, field
 
 __all__ = ["TrainingProgress", "AFTER_TRAINING_PER_BASELINE_EVAL"]
 
-# The stages after training (selection, evaluation, Stage B, Stage C, the arms, the report) took
-# 14.4× the baseline's 200-episode evaluation in the default block (202 s against 14 s, AMD EPYC
-# family 26 model 2, 2 cores): the estimate scales with the host through that evaluation.
-AFTER_TRAINING_PER_BASELINE_EVAL = 14.4
+# The stages after training (selection, evaluation, Stage B, Stage C, what is left of the arms,
+# the report) took 8× the baseline's 200-episode evaluation in the default block (72 s against
+# 9 s, both split over two processes, the arms beside training; AMD EPYC family 25 model 1,
+# AVX2, 2 cores): the estimate scales with the host through that evaluation.
+AFTER_TRAINING_PER_BASELINE_EVAL = 8.0
 
 
 @dataclass
