@@ -146,10 +146,11 @@ def _host() -> str:
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()[:16]
 
 
-def decision_key(name: str, args: tuple, params: list[torch.nn.Parameter]) -> str:
+def decision_key(name: str, args: tuple, params: list[torch.nn.Parameter], variant: str = "") -> str:
+    """`variant`: what else the compiled graph depends on (the critic's matmul backend)."""
     shapes = [tuple(a.shape) if isinstance(a, torch.Tensor) else None for a in args]
     parts = [_host(), torch.__version__, str(torch.get_num_threads()), name, repr(shapes),
-             repr([tuple(p.shape) for p in params])]
+             repr([tuple(p.shape) for p in params])] + ([variant] if variant else [])
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:24]
 
 
@@ -194,8 +195,9 @@ class CompiledLoss:
     `min_speedup` times as fast."""
 
     def __init__(self, fn: Callable[..., Any], name: str, enabled: bool,
-                 params: Callable[[], list[torch.nn.Parameter]], min_speedup: float = 0.0) -> None:
+                 params: Callable[[], list[torch.nn.Parameter]], min_speedup: float = 0.0, variant: str = "") -> None:
         self.fn, self.name, self.params, self.min_speedup = fn, name, params, min_speedup
+        self.variant = variant  # part of the remembered decision's key
         self.compiled: Callable[..., Any] | None = None
         self.fallback = ""  # why this loss runs eager ('' while compiled, or when never asked)
         self.speedup = 0.0  # eager / compiled forward-and-backward time, once measured
@@ -225,7 +227,7 @@ class CompiledLoss:
         log.warning("learner: torch.compile of the %s loss fell back to eager mode (%s)", self.name, self.fallback)
 
     def _probe(self, args: tuple) -> None:
-        key = decision_key(self.name, args, self.params()) if self.min_speedup > 0.0 else ""
+        key = decision_key(self.name, args, self.params(), self.variant) if self.min_speedup > 0.0 else ""
         known = _load_decisions().get(key) if key else None
         if known and known.get("speedup", 0.0) < self.min_speedup:  # measured on this host before
             self.speedup = known["speedup"]

@@ -93,15 +93,22 @@ class RLPDAgent:
         self.act_dim = act_dim
         params = lambda: [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]  # noqa: E731
         self.gemm = self._choose_gemm()
-        self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params, cfg.compile_min_speedup)
-        self.actor_loss = CompiledLoss(self._actor_loss, "actor", cfg.compile, params, cfg.compile_min_speedup)
+        variant = f"gemm={self.gemm.name}"
+        self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params, cfg.compile_min_speedup, variant)
+        self.actor_loss = CompiledLoss(self._actor_loss, "actor", cfg.compile, params, cfg.compile_min_speedup, variant)
         self.target_entropy = -act_dim / 2.0
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.critic_updates = 0
 
     def _choose_gemm(self) -> GemmChoice:
         """learner.gemm, with "auto" timed on one critic forward-and-backward at the block's sizes
-        (inputs from a generator of its own: the agent's random streams are untouched)."""
+        (inputs from a generator of its own: the agent's random streams are untouched). With
+        `compile`, "auto" is torch's: inductor fuses around aten's batched matmul, but OpenBLAS's
+        products are opaque calls it cannot trace (a block that took them, 1 % faster eager,
+        measured its compiled losses 0.88x eager and ran eager at 120 updates/s instead of 160)."""
+        if self.cfg.compile and self.cfg.gemm == "auto":
+            self.critic.baddbmm = self.target.baddbmm = BACKENDS["torch"]
+            return GemmChoice("torch", "auto", {})
         if self.cfg.gemm != "torch":
             limit_openblas_threads(torch.get_num_threads())
         g = torch.Generator().manual_seed(12345)

@@ -316,3 +316,12 @@ def test_inductor_writes_vector_kernels_when_run_from_the_repository_root():
     flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     if " avx2" in flags:
         assert plain.stdout.strip().splitlines()[-1] == "INVALID_VEC_ISA"  # the trap is real, not assumed
+
+
+def test_a_compiled_learner_takes_torchs_products_without_timing_openblas():
+    # OpenBLAS's products are opaque to inductor: a block whose "auto" chose them (1 % faster
+    # eager) measured its compiled losses slower than eager and ran eager.
+    agent = RLPDAgent(6, 2, replace(LearnerConfig(), hidden=(16, 16), batch_size=32, gemm="auto", compile=True))
+    assert agent.gemm.name == "torch" and agent.gemm.timings_ms == {}
+    eager = RLPDAgent(6, 2, replace(LearnerConfig(), hidden=(16, 16), batch_size=32, gemm="auto", compile=False))
+    assert set(eager.gemm.timings_ms) == {"torch", "openblas"}  # eager still times both
