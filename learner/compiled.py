@@ -8,8 +8,8 @@ machine. The learner runs eager from then on, and says so in one warning line, w
   inductor cache (a shared cache left by another machine or torch build has been seen to
   hold kernels that no longer build: "'at::vec' has not been declared");
 - the compiled forward-and-backward, timed against eager's on the first update's inputs,
-  is not `learner.compile_min_speedup` times as fast. Inductor's CPU kernels depend on the
-  processor: the same losses ran 1.7x eager on one host and 0.6x on another (NOTES.md).
+  is not `learner.compile_min_speedup` times as fast (1.4-1.7x on the development hosts;
+  the 0.6x once seen was scalar kernels, see `clean_inductor_subprocesses`).
 Compilation never fails a block.
 
 A measured "slower" is remembered per host ($HIL_DATA_DIR/compile-decisions.json, keyed by

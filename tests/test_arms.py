@@ -490,3 +490,23 @@ def test_the_cheaper_arms_collect_their_own_corrections_of_the_baseline_and_pay_
     with pytest.raises(BlockError, match="interventions exist only because the online block ran"):
         stages.freeze_card(stages.BlockState(load_config(), tmp_path / "run", f, echo=lambda *a: None))
     assert load_card(f).arms.offline.sources == ("demos", "interventions")  # an older block's card still loads
+
+
+def test_an_arm_is_charged_the_core_minutes_it_used_not_its_wall_clock(tmp_path, monkeypatch):
+    # Beside training an arm runs niced and takes longer for the same work: its price must not
+    # depend on where it ran.
+    import time
+
+    from hil.budgets.arms import runners
+
+    ctx = _ctx(tmp_path, episodes=2)
+
+    def waits(c):
+        t0 = time.monotonic()
+        time.sleep(0.6)  # wall-clock without compute, as when preempted
+        return [c.record("residual-zero", "residual-zero", runners._zero_costs(), t0)]
+
+    monkeypatch.setitem(runners.RUNNERS, "residual-zero", waits)
+    [rec] = runners.run_arm(ctx, "residual-zero")
+    assert rec["wall_s"] >= 0.6 and rec["compute_share"] < 0.5
+    assert rec["costs"]["compute_min"] < 0.5 * rec["wall_s"] / 60.0

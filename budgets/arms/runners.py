@@ -378,12 +378,19 @@ def failed_record(name: str, route: str, exc: BaseException, t0: float) -> dict:
 
 def run_arm(ctx: ArmContext, route: str) -> list[dict]:
     """Run one route; its records are written whether it ran or failed."""
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), time.process_time()
     ctx.echo(f"arm {route}: running ...")
     try:
         records = RUNNERS[route](ctx)
     except (ValueError, RuntimeError, OSError, CodecError, ConfigError, KeyError, IndexError) as exc:
         records = [failed_record(route, route, exc, t0)]
+    # Compute is charged in core-minutes: an arm that ran beside training, niced, took twice
+    # the wall-clock for the same work, and its price must not depend on where it was run.
+    share = min(1.0, (time.process_time() - cpu0) / max(1e-9, time.monotonic() - t0))
+    for rec in records:
+        if rec.get("costs"):
+            rec["costs"]["compute_min"] *= share
+            rec["compute_share"] = round(share, 3)  # of one core, over the route's run
     write_records(ctx.out, records, ctx.echo)
     return records
 
