@@ -223,7 +223,7 @@ def test_arms_whose_data_exist_start_beside_training_niced_and_the_rest_after_it
     assert "beside training" in lines[-1]
     flight.futures["residual-zero"].result(timeout=120)
     [worker] = flight.pools[0]._processes.values()
-    assert os.getpriority(os.PRIO_PROCESS, worker.pid) >= os.getpriority(os.PRIO_PROCESS, 0) + 10
+    assert os.getpriority(os.PRIO_PROCESS, worker.pid) >= min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10)
     layout = cpu_layout(cfg.learner.torch_threads)
     if layout:  # off the learner's core
         assert os.sched_getaffinity(worker.pid) == set(layout["others"])
