@@ -26,7 +26,7 @@ from hil.config import ConfigError, HilConfig, load_config
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
            "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES", "PIDS_FILE", "start_ticks",
-           "alive_from_earlier_run"]
+           "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
 LAUNCHER_ENV = "HIL_LAUNCHER_PID"  # the launcher that started this block process
@@ -50,6 +50,28 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> None:
         return
     if os.getppid() != parent_pid:
         os._exit(1)
+
+
+def spawn_pool(workers: int, initializer: Callable, initargs: tuple):
+    """A ProcessPoolExecutor of `workers` spawned processes (a fresh interpreter each: no
+    forked torch or zenoh state), each set up by `initializer(*initargs)`."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer,
+                               initargs=initargs)
+
+
+def pool_processes(pool) -> list:
+    """The live worker processes of a ProcessPoolExecutor (none once it is shut down)."""
+    return list((getattr(pool, "_processes", None) or {}).values())
+
+
+def stop_pool(pool) -> None:
+    """Stop a pool now: its workers terminated, its queued calls cancelled, nothing waited for."""
+    for process in pool_processes(pool):
+        process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def host_cores() -> int:

@@ -83,10 +83,9 @@ def _shadows_operator(entry: str) -> bool:
 def clean_inductor_subprocesses() -> None:
     """Give inductor's child processes a path on which `operator` is the standard library's.
 
-    Inductor starts children of its own: the probe that finds the vector instruction set (a
-    `python -c` that loads a test library) and the workers that build its C++ kernels. Their
-    PYTHONPATH is this process's sys.path, and a `-c` child also puts its working folder
-    first. Where either holds hil's repository root (its top-level `operator/` folder), the
+    Inductor starts children of its own (the probe that finds the vector instruction set, a
+    `python -c` that loads a test library, among them). Their PYTHONPATH is this process's
+    sys.path, and a `-c` child also puts its working folder first. Where either holds hil's repository root (its top-level `operator/` folder), the
     child's `import operator` finds hil's folder, the probe fails, and the kernels are built
     without vector instructions, with no message: the compiled critic loss took 10.3 ms per
     forward-and-backward so, against 3.5 ms (AMD EPYC family 25 model 1, AVX2), and the
@@ -113,16 +112,16 @@ def use_own_inductor_cache() -> None:
     """Inductor's kernels in a cache of the learner's own, one per host and torch
     ($HIL_DATA_DIR/inductor/...), unless the user chose one (TORCHINDUCTOR_CACHE_DIR).
 
-    Inductor's shared default cache (/tmp/torchinductor_$USER) served scalar kernels built by
-    an earlier process whose ISA probe had failed (see `clean_inductor_subprocesses`) to
-    later processes with a working probe: the same losses ran 0.6x or 1.5x eager depending
-    on what had run before on the machine; a fresh cache gave 1.5x every time."""
+    With inductor's shared default cache (/tmp/torchinductor_$USER), after processes whose ISA
+    probe had failed (see `clean_inductor_subprocesses`) had used it, the same losses ran
+    0.6x or 1.5x eager depending on what a process had imported first (how the old entries
+    were picked up was not pinned down); a fresh cache gave 1.4-1.6x every time."""
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
     from torch._inductor.utils import clear_caches
 
     chosen = os.environ.get("TORCHINDUCTOR_CACHE_DIR", "")
     if chosen and os.path.abspath(chosen) != os.path.abspath(default_cache_dir()):
-        return  # the user's (or a fresh one after a failed build): inductor sets its default itself
+        return  # the user's choice, or the fresh one `use_fresh_inductor_cache` moved to
 
     from hil.budgets.owners import data_dir
 

@@ -27,7 +27,8 @@ from hil.codec import CodecError
 from hil.config import ConfigError, HilConfig, to_dict
 from hil.seeds import seed_range
 
-__all__ = ["ArmContext", "RUNNERS", "ARMS_DIR", "run_arm", "failed_record", "write_records", "observation_agreement"]
+__all__ = ["ArmContext", "RUNNERS", "ARMS_DIR", "run_arm", "failed_record", "record_line", "write_records",
+           "observation_agreement"]
 
 ARMS_DIR = "arms"
 
@@ -400,5 +401,10 @@ def write_records(out: Path, records: list[dict], echo: Callable[[str], None]) -
         folder = out / ARMS_DIR / rec["name"]
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "arm.json").write_text(json.dumps(rec, indent=1, default=float))
-        echo(f"arm {rec['name']}: " + (f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok"
-                                      else f"FAILED — {rec['reason']}"))
+        echo(record_line(rec))
+
+
+def record_line(rec: dict, where: str = "") -> str:
+    """The console line of one arm's record: done in N s, or FAILED and why."""
+    return f"arm {rec['name']}{where}: " + (f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok"
+                                             else f"FAILED — {rec['reason']}")

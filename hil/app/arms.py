@@ -15,9 +15,9 @@ from pathlib import Path
 
 from hil.app.console import progress
 from hil.budgets.arms.routes import ROUTES
-from hil.budgets.arms.runners import ArmContext, failed_record, run_arm, write_records
+from hil.budgets.arms.runners import ArmContext, failed_record, record_line, run_arm, write_records
 from hil.config import HilConfig
-from hil.proc import die_with_parent
+from hil.proc import die_with_parent, pool_processes, spawn_pool, stop_pool
 
 __all__ = ["ArmsInFlight", "BESIDE_TRAINING_LOG", "arm_context", "run_arms", "start_independent_arms",
            "start_arms", "finish_arms"]
@@ -72,15 +72,13 @@ class ArmsInFlight:
 
     def abort(self) -> None:
         for pool in self.pools:
-            for process in list(getattr(pool, "_processes", {}).values()):
-                process.terminate()  # a failed block must not wait minutes for arms nobody will read
-            pool.shutdown(wait=False, cancel_futures=True)
+            stop_pool(pool)  # a failed block must not wait minutes for arms nobody will read
         _set_torch_threads(self.torch_threads)
 
     def release(self) -> None:
         """Training is over: the workers started beside it may use every core."""
         for pool in self.pools:
-            for process in list(getattr(pool, "_processes", {}).values()):
+            for process in pool_processes(pool):
                 try:
                     os.sched_setaffinity(process.pid, os.sched_getaffinity(0))
                 except OSError:  # it just ended
@@ -105,14 +103,6 @@ def _ordered(routes) -> list[str]:
     return sorted(routes, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
 
 
-def _pool(workers: int, initializer, initargs):
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer,
-                               initargs=initargs)
-
-
 def start_independent_arms(s):
     """The stage before training: with `block.arm_workers` > 1 and `block.arms_beside_training`,
     the arms whose data exist already (demos, the baseline's evaluation, the person's
@@ -128,7 +118,7 @@ def start_independent_arms(s):
         return s  # one worker: every arm in series after training
     layout = cpu_layout(s.cfg.learner.torch_threads) if s.cfg.block.pin_learner else None
     _announce(s, workers, routes, f"beside training, niced, lines in {BESIDE_TRAINING_LOG}", pooled=True)
-    pool = _pool(workers, _beside_training, (os.getpid(), (layout or {}).get("others", []),
+    pool = spawn_pool(workers, _beside_training, (os.getpid(), (layout or {}).get("others", []),
                                              s.out / BESIDE_TRAINING_LOG))
     futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route)
                for route in _ordered(routes)}
@@ -153,7 +143,7 @@ def start_arms(s):
     if not routes:
         return s
     _announce(s, workers, routes, pooled=True)
-    pool = _pool(workers, die_with_parent, (os.getpid(),))
+    pool = spawn_pool(workers, die_with_parent, (os.getpid(),))
     futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route)
                for route in _ordered(routes)}
     if flight is None:
@@ -190,8 +180,7 @@ def finish_arms(s):
                 continue
             if route in flight.beside_training:  # its own lines went to the log
                 for rec in records:
-                    s.echo(f"arm {rec['name']} (beside training): " + (
-                        f"done in {rec['wall_s']:.0f} s" if rec["status"] == "ok" else f"FAILED — {rec['reason']}"))
+                    s.echo(record_line(rec, " (beside training)"))
     finally:
         for pool in flight.pools:
             pool.shutdown(wait=True)

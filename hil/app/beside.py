@@ -14,7 +14,6 @@ deterministic), so the records are the same files as in series.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -22,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.config import HilConfig
-from hil.proc import die_with_parent, host_cores
+from hil.proc import die_with_parent, host_cores, spawn_pool, stop_pool
 from hil.stats import SuccessRow, wilson_interval
 
 __all__ = ["EvalWorker", "evaluate_split", "both", "merge_rows"]
@@ -47,8 +46,7 @@ class EvalWorker:
     def start(cls, cfg: HilConfig) -> EvalWorker | None:
         if min(cfg.block.eval_workers, host_cores()) <= 1:
             return None
-        pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_one_thread,
-                                   initargs=(os.getpid(),))
+        pool = spawn_pool(1, _one_thread, (os.getpid(),))
         pool.submit(int).result()  # started now (imports, ~3 s), not at the first evaluation
         return cls(pool)
 
@@ -57,9 +55,7 @@ class EvalWorker:
         return self.pool.submit(fn, *args, **kwargs)
 
     def close(self) -> None:
-        for process in list(getattr(self.pool, "_processes", {}).values()):
-            process.terminate()  # nothing of its is owed once the block stops asking
-        self.pool.shutdown(wait=False, cancel_futures=True)
+        stop_pool(self.pool)  # nothing of its is owed once the block stops asking
 
 
 def both(worker: EvalWorker | None, first: Call, second: Call) -> tuple:
