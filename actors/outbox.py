@@ -57,6 +57,7 @@ class Outbox:
     spool: Path | None = None
     restored: int = 0  # batches taken back from the spool at start
     held: dict[int, tuple[_Entry, int]] = field(default_factory=dict)  # seq → (batch, episode), not yet published
+    last_ack_at: float = float("-inf")  # our clock when the learner's last ack came
 
     def __post_init__(self) -> None:
         if self.spool is None:
@@ -69,7 +70,7 @@ class Outbox:
             pass
         for f in sorted(self.spool.glob("seq-*.bin")):
             _, seq, size = f.stem.split("-")
-            # sent_at 0: re-sent at the first tick unless the learner's ack says it arrived
+            # sent_at 0: re-sent at the first tick after an ack that does not count it as arrived
             self.pending[int(seq)] = _Entry(f.read_bytes(), int(size), 0.0)
             self.seq = max(self.seq, int(seq))
         for f in sorted(self.spool.glob("held-*.bin")):
@@ -146,6 +147,7 @@ class Outbox:
                 self._spool_file(s, entry.size).unlink(missing_ok=True)
         restarted = self.learner is not None and ack.learner != self.learner
         self.learner = ack.learner
+        self.last_ack_at = self.clock()
         self.arrived = ack.arrived.get(self.actor, 0)
         self.learner_received, self.learner_covered = ack.received, ack.covered
         if restarted:  # a new learner incarnation lost whatever it had not persisted
@@ -163,11 +165,17 @@ class Outbox:
         return n
 
     def tick(self) -> None:
-        """Re-send batches that have not arrived `resend_after_s` after their last send (lost in transit)."""
-        now = self.clock()
+        """Re-send batches lost in transit: those that an ack which came `resend_after_s` or more
+        after their last send still does not count as arrived.
+
+        Silence is not loss: a learner busy in one long update (its first, compiled one took
+        25-45 s) acks nothing meanwhile, and re-sending every batch every `resend_after_s`
+        then made a healthy block send 1.1-1.2x its transitions. A learner that restarted says
+        so in its next ack (a new incarnation: everything pending goes again, `on_ack`)."""
         for s in sorted(self.pending):
             e = self.pending[s]
-            if s > self.arrived and now - e.sent_at > self.resend_after_s:
+            if s > self.arrived and self.last_ack_at - e.sent_at >= self.resend_after_s:
+                now = self.clock()
                 self.publish(e.payload)
                 e.sent_at, e.sends = now, e.sends + 1
                 self.resent_batches += 1

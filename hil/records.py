@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import orjson
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
@@ -193,6 +194,15 @@ class EpisodeWriter:
         self.closed = True
 
 
+def _decode(data: bytes) -> Any:
+    """One message's JSON: orjson (the report reads every evaluation step: stdlib json was half of
+    its time), and the stdlib where orjson refuses what Python's json.dumps writes (NaN, Infinity)."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+
+
 def read_topics(path: Path) -> dict[str, list[dict[str, Any]]]:
     """topic → messages in file order; a truncated file yields every complete message before the cut."""
     out: dict[str, list[dict[str, Any]]] = {}
@@ -200,7 +210,7 @@ def read_topics(path: Path) -> dict[str, list[dict[str, Any]]]:
         reader = NonSeekingReader(f, validate_crcs=True)
         try:
             for _, channel, message in reader.iter_messages(log_time_order=False):
-                out.setdefault(channel.topic, []).append(json.loads(message.data))
+                out.setdefault(channel.topic, []).append(_decode(message.data))
         except (McapError, EOFError, ValueError):
             pass  # truncated: keep every complete message before the cut
     return out

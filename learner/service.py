@@ -267,6 +267,11 @@ class LearnerService:
         self.ack()
 
     def ack(self) -> None:
+        """What is persisted and what has arrived, as of now: the inbox is drained first, so an
+        ack sent after a long update (the first, compiled one) does not report the arrivals of
+        before it as all there is (the actors re-send what an ack a few seconds after their send
+        still lacks)."""
+        self.drain()
         arrived = {a: self.replay.contiguous_seq(a) for a in self.replay.seqs}
         updates = self.agent.critic_updates
         covered = self.lc.warmup_transitions + updates / max(1, self.lc.utd)  # what the updates pay for

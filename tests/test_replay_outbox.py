@@ -87,13 +87,20 @@ def test_outbox_forgets_persisted_and_resends_after_learner_restart():
     assert sent[-2:] == [b"batch2", b"batch3"] and box.resent_batches == 2
 
 
-def test_outbox_resends_what_never_arrived():
+def test_outbox_resends_what_an_ack_after_the_timeout_lacks_and_not_while_the_learner_is_silent():
     sent = []
     clock = [0.0]
     box = Outbox("a0", sent.append, resend_after_s=1.0, clock=lambda: clock[0])
     box.send(lambda seq: b"x", 5)
     box.on_ack(Ack("L1", {}, {}, 0, 0))
-    clock[0] = 2.0
+    clock[0] = 30.0  # the learner is busy (its first, compiled update): no ack since the send
+    box.tick()
+    assert sent == [b"x"] and box.resent_batches == 0
+    box.on_ack(Ack("L1", {}, {}, 0, 0))  # it acks again, 30 s after the send, without the batch: lost
+    box.tick()
+    assert sent == [b"x", b"x"] and box.resent_batches == 1
+    clock[0] = 30.5
+    box.on_ack(Ack("L1", {}, {}, 0, 0))  # half a second after the re-send: not yet due again
     box.tick()
     assert sent == [b"x", b"x"]
 
