@@ -51,3 +51,65 @@ def test_without_a_worker_both_calls_run_here_in_order():
     assert EvalWorker.start(load_config(overrides=["block.eval_workers=1"])) is None
     assert both(None, (order.append, ("first",), {}), (order.append, ("second",), {})) == (None, None)
     assert order == ["first", "second"]
+
+
+def test_stage_b_with_the_baseline_run_ahead_writes_the_same_episodes_and_leaves_no_ahead_folder(tmp_path):
+    """Stage B's baseline batches queued beside training (`start_baseline_batches`) and moved into
+    place by the stage: the same files, step for step, as the stage running them itself; the
+    batches past the stopping rule's cap are gone."""
+    import os
+    from dataclasses import replace as dc_replace
+
+    from hil.app import stages
+    from hil.app.arms import ArmsInFlight
+    from hil.app.regression import AHEAD_DIR, regression, start_baseline_batches
+    from hil.budgets.card import DEFAULT_CARD, load_card
+    from hil.budgets.stage_b import STAGE_B_DIR
+    from hil.proc import die_with_parent, spawn_pool
+
+    card = load_card(DEFAULT_CARD)
+    card = dc_replace(card, thresholds=dc_replace(card.thresholds, regression_episodes=2, regression_batch=1))
+    cfg = load_config(overrides=["cell.slice=tight-offset", "block.eval_workers=2"])
+    runs = {}
+    for name in ("here", "ahead"):
+        out = tmp_path / name
+        state = stages.BlockState(cfg, out, DEFAULT_CARD, echo=lambda *a: None, card=card, candidate_file="")
+        pool = None
+        if name == "ahead":
+            pool = spawn_pool(1, die_with_parent, (os.getpid(),))
+            state = start_baseline_batches(dc_replace(state, arms_in_flight=ArmsInFlight(
+                [pool], {}, 0.0, 1, beside_training=("calibration",))))
+            assert len(state.stage_b_ahead) == 2 * 11  # 2 episodes in batches of 1, 7 factors + 4 slices
+        try:
+            # the approved baseline against itself: every batch is reached up to the cap
+            state = regression(dc_replace(state, candidate_file=str(_zero_residual(tmp_path / "zero.safetensors"))))
+        finally:
+            if state.eval_worker is not None:
+                state.eval_worker.close()
+            if pool is not None:
+                pool.shutdown()
+        runs[name] = out / STAGE_B_DIR
+        assert not (out / AHEAD_DIR).exists()
+    folders = sorted(p.relative_to(runs["here"]) for p in runs["here"].glob("*/*"))
+    assert folders == sorted(p.relative_to(runs["ahead"]) for p in runs["ahead"].glob("*/*")) and len(folders) == 22
+    for folder in folders:
+        a, b = _steps(runs["here"] / folder), _steps(runs["ahead"] / folder)
+        assert sorted(a) == sorted(b) == ["ep-000001.mcap", "ep-000002.mcap"], folder
+        for name in a:
+            assert a[name] == b[name], (folder, name)
+
+
+def _zero_residual(path):
+    from dataclasses import asdict
+
+    import torch
+
+    from hil.policy import PolicyNet, save_policy
+
+    if not path.exists():
+        net = PolicyNet(33, 4, (8,))
+        with torch.no_grad():
+            net.mean.weight.zero_()
+            net.mean.bias.zero_()
+        save_policy(path, net, 1, {"actor": asdict(load_config(overrides=["actor.mode=residual"]).actor)})
+    return path

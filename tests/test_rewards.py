@@ -35,7 +35,9 @@ def classifiers(tmp_path_factory):
     # false positives under the camera-shift challenge sat at or over the 5 % limit (training seeds 0-2).
     data = collect_frames(cfg, ("nominal", "tight", "tight-offset"), 40, seed=0)
     good, good_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01))
-    weak, weak_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01,
+    # The weak one is weak by its data (it never sees a partial insertion or a near miss as a
+    # negative), not by its training time: 4 epochs, a third of the fixture's time it took at 12.
+    weak, weak_card = train_classifier(data, TrainConfig(epochs=4, target_fpr=0.01,
                                                          exclude_categories=("near_miss", "partial", "almost")))
     paths = {"good": save_classifier(good, good_card, tmp / "good.safetensors"),
              "weak": save_classifier(weak, weak_card, tmp / "weak.safetensors")}

@@ -7,6 +7,7 @@ from pathlib import Path
 import torch
 
 from hil.app import stages
+from hil.app.regression import regression
 from hil.budgets.card import DEFAULT_CARD, load_card
 from hil.budgets.evidence import shadow_stage
 from hil.budgets.stage_b import paired_difference, regression_stage
@@ -34,7 +35,7 @@ def test_stage_b_catches_a_residual_that_breaks_the_nominal_slice(tmp_path):
     cfg = load_config(overrides=["cell.slice=tight-offset", "actor.residual_alpha=[1.0, 1.0, 1.0, 1.0]"])
     bad = _pushing_residual(tmp_path / "bad.safetensors")
     state = stages.BlockState(cfg, tmp_path, DEFAULT_CARD, echo=lambda *a: None, card=card, candidate_file=str(bad))
-    stages.regression(state)
+    regression(state)
     th = card.thresholds
     b = regression_stage(tmp_path, card.failure_slice, lambda d: blinded_evaluation(d, th.peak_force_n, 0.1),
                          th.regression_margin, th.stress_margin)
@@ -59,7 +60,7 @@ def test_stage_b_reports_an_underpowered_slice_and_the_n_it_needs(tmp_path):
     zero = tmp_path / "zero.safetensors"
     save_policy(zero, net, 1, {"actor": asdict(load_config(overrides=["actor.mode=residual"]).actor)})
     state = stages.BlockState(cfg, tmp_path, DEFAULT_CARD, echo=lambda *a: None, card=card, candidate_file=str(zero))
-    stages.regression(state)
+    regression(state)
     th = card.thresholds
     b = regression_stage(tmp_path, card.failure_slice, lambda d: blinded_evaluation(d, th.peak_force_n, 0.1),
                          th.regression_margin, th.stress_margin)

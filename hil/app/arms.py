@@ -9,6 +9,7 @@ them; each is scored like the RL candidate (`hil.budgets.arms.table`). `hil arm 
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -49,6 +50,8 @@ def _beside_training(parent_pid: int, cpus: list[int], log: Path) -> None:
     os.dup2(fd, 1)
     os.dup2(fd, 2)
     os.close(fd)
+    sys.stdout.reconfigure(line_buffering=True)  # every line on disk as it is written: the worker
+    sys.stderr.reconfigure(line_buffering=True)  # is terminated, not waited for, once its arms are in
 
 
 # Submission order for the workers, longest first (the fifteenth session's main job, in workers
@@ -182,8 +185,10 @@ def finish_arms(s):
                 for rec in records:
                     s.echo(record_line(rec, " (beside training)"))
     finally:
+        # Every arm's records are in (or the block is stopping): the workers are stopped, not
+        # waited for. An idle worker took ~3 s to exit by itself, and finish_arms waited 10 s.
         for pool in flight.pools:
-            pool.shutdown(wait=True)
+            stop_pool(pool)
         _set_torch_threads(flight.torch_threads)
     return replace(s, arms_in_flight=None)
 

@@ -14,7 +14,7 @@ import signal
 import time
 from pathlib import Path
 
-from hil.app import arms, stages
+from hil.app import arms, regression, stages
 from hil.app.processes import BlockError
 from hil.config import load_config
 
@@ -31,11 +31,12 @@ STAGES = (
     stages.record_demos,
     stages.freeze_config,
     arms.start_independent_arms,  # the arms whose data exist already, in workers beside training
+    regression.start_baseline_batches,  # Stage B's baseline batches, in the same workers after them
     stages.train,  # processes, supervision, halt
     arms.start_arms,  # the rest of the card's arms (RL-dependent), in workers beside the next four
     stages.select_candidate,  # evaluate
     stages.evaluate_candidate,
-    stages.regression,  # Stage B
+    regression.regression,  # Stage B
     stages.shadow,  # Stage C
     arms.finish_arms,  # (the attribution table)
     stages.summarise,  # report

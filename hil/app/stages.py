@@ -9,7 +9,8 @@
               supervision, the halt
     evaluate  the RL-dependent arms start in worker processes (`hil.app.arms.start_arms`)
               while select_candidate (validation seeds), evaluate_candidate (evaluation
-              seeds), regression (Stage B: stress and every other slice) and shadow (Stage C)
+              seeds), regression (Stage B: stress and every other slice, `hil.app.regression`)
+              and shadow (Stage C)
               run here; `hil.app.arms.finish_arms` collects them
     report    summarise, check_card_unchanged, report (Stage A, the support audit, the
               ledger, the verdict; Stage D's trial card on PROMOTE), visualise
@@ -67,6 +68,7 @@ class BlockState:
     finished: bool = False  # a stage ended the block (NO_RL before training)
     arms_in_flight: object = None  # hil.app.arms.ArmsInFlight between start_arms and finish_arms
     eval_worker: object = None  # hil.app.beside.EvalWorker: a share of each evaluation (until finish_arms)
+    stage_b_ahead: object = None  # {(folder, episodes done): Future}: Stage B's baseline batches beside training
 
     def result(self) -> dict:
         """What `run_block` returns: the summary, the verdict and the report's path."""
@@ -419,47 +421,6 @@ def _watched(s: BlockState, name: str, policy: str) -> None:
                            s.card.arms.supervised_episodes, s.out / SUPERVISED_DIR / name, seed=s.cfg.block.seed)
     s.echo(f"{name} watched by the person model: {n} takeovers in {s.card.arms.supervised_episodes} episodes "
            f"({time.monotonic() - t0:.0f} s)")
-
-
-def regression(s: BlockState) -> BlockState:
-    """Stage B: baseline and candidate on the same seeds, on the failure slice under each held-out
-    stress factor alone and on every other slice of the manifest (DIR/eval-stages/B/<slice>/<arm>/),
-    in batches of `thresholds.regression_batch` until the paired difference settles
-    non-inferiority either way or `thresholds.regression_episodes` per arm are spent."""
-    from hil.actors.evaluate import evaluate
-    from hil.app.beside import both
-    from hil.budgets.stage_b import STAGE_B_DIR, settled, stress_folder
-    from hil.cell.randomization import STRESS_FACTORS, load_manifest
-
-    if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress factors)"):
-        return s
-    cfg, th = s.cfg, s.card.thresholds
-    manifest = load_manifest(cfg.cell.manifest or None)
-    # Slices with a part tolerance hold other parts (another experiment's): only a card whose
-    # failure slice has one is regressed on them too.
-    parted = bool(manifest.slice(s.card.failure_slice).part_tolerance) if s.card.failure_slice in manifest.slices else False
-    others = [n for n, spec in manifest.slices.items() if n != s.card.failure_slice and (parted or not spec.part_tolerance)]
-    runs = ([(stress_folder(s.card.failure_slice, f), s.card.failure_slice, f"stress:{f}", th.stress_margin)
-             for f in STRESS_FACTORS] + [(n, n, cfg.cell.sampling, th.regression_margin) for n in others])
-    s.echo(f"Stage B: {len(STRESS_FACTORS)} stress factors on {s.card.failure_slice} and {len(others)} other slices, "
-           f"baseline and candidate on the same seeds, {th.regression_batch} at a time up to "
-           f"{th.regression_episodes} (simulation) ...")
-    s = with_eval_worker(s)
-    t0, spent = time.monotonic(), 0
-    seed0 = seed_range("regression").start
-    for folder, slice_name, sampling, margin in runs:
-        run_cfg = replace(cfg, cell=replace(cfg.cell, sampling=sampling))
-        done = 0
-        while done < th.regression_episodes and not (done and settled(s.out / STAGE_B_DIR / folder, margin)):
-            n = min(th.regression_batch, th.regression_episodes - done)
-            baseline, candidate = ((evaluate, (run_cfg, policy, slice_name, n, seed0 + done,
-                                               s.out / STAGE_B_DIR / folder / arm), {"episode0": done})
-                                   for arm, policy in (("baseline", s.card.baseline), ("candidate", s.candidate_file)))
-            both(s.eval_worker, baseline, candidate)  # the pair side by side: the batch settles when both are in
-            done += n
-        spent += 2 * done
-    s.echo(f"Stage B: {spent} episodes in {time.monotonic() - t0:.0f} s")
-    return s
 
 
 def _not_the_cell(s: BlockState, what: str) -> bool:
