@@ -12,6 +12,7 @@ Variants (each over --seeds seeds; every point of every seed is evaluated on the
     python bench/learning.py [--config CONFIG] [--variants bc,nominal,rlpd,residual,sb3] [--seeds 3] [--steps 20000]
                              [--sb3-steps 60000] [--eval-episodes 200] [--out bench-out/learning]
                              [--reuse]  (re-evaluate the finished blocks under --out, train nothing)
+                             [--milestones 12500,15000,20000]  (where each block is evaluated)
 
 The best variant so far (0.92 at 20 k over six seeds: the nominal skill with its spiral
 search and the 8 mm impedance-target clip, both defaults since the eighth session; NOTES.md),
@@ -42,8 +43,11 @@ from hil.safety import SafetyLayer
 EVAL_SEED0 = 700_000  # shared by all seeds and variants; disjoint from demos (4242) and training streams
 
 
+MILESTONES: list[int] = []  # --milestones: env steps at which every block is evaluated (default: fractions of --steps)
+
+
 def _milestones(total: int) -> list[int]:
-    return sorted({int(total * f) for f in (0.125, 0.25, 0.5, 0.75, 1.0)})
+    return sorted(m for m in MILESTONES if m <= total) or sorted({int(total * f) for f in (0.125, 0.25, 0.5, 0.75, 1.0)})
 
 
 def run_bc(cfg, demos: Path, out: Path, seeds: int, episodes: int) -> list[dict]:
@@ -200,7 +204,11 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--out", type=Path, default=Path("bench-out/learning"))
     ap.add_argument("--reuse", action="store_true", help="re-evaluate the blocks already under --out")
+    ap.add_argument("--milestones", default="",
+                    help="comma-separated env steps to evaluate each block at (default: 1/8, 1/4, 1/2, 3/4 and all "
+                         "of --steps); with --reuse, a budget's before and after from the same blocks")
     args = ap.parse_args()
+    MILESTONES[:] = [int(x) for x in args.milestones.split(",") if x.strip()]
     args.out.mkdir(parents=True, exist_ok=True)
     from hil.budgets.card import DEFAULT_CARD, load_card
 

@@ -43,7 +43,7 @@ def _shrunk(card_text: str) -> str:
             .replace("validation_probes = 10", "validation_probes = 1").replace("steps = 2000", "steps = 30")
             .replace("min_transitions = 1000", "min_transitions = 100")
             .replace("min_transitions = 500", "min_transitions = 100").replace("batch_size = 256", "batch_size = 32")
-            .replace("watched_episodes = 300", "watched_episodes = 4"))
+            .replace("watched_episodes = 300", "watched_episodes = 4").replace("epochs = 60", "epochs = 3"))
 
 
 @pytest.mark.slow
