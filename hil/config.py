@@ -54,6 +54,9 @@ __all__ = [
 DEFAULT_CONFIG_DIR = Path(__file__).parent / "configs"
 
 
+ROSTER_PERIOD_GUARD_S = 2.0  # a few of the launcher's roster periods (hil.signing.ROSTER_PERIOD_S = 0.5)
+
+
 @dataclass(frozen=True)
 class TransportConfig:
     """zenoh session. Peer mode on loopback with explicit endpoints needs nothing else
@@ -75,6 +78,14 @@ class TransportConfig:
     # This run of the block (hil.freshness): the launcher sets a fresh one on every start and
     # resume; "" = no launcher (no roster to wait for).
     run: str = ""
+    # A launched process that hears no roster from its launcher for this long stops (s): the
+    # launcher's heartbeat, for the processes no parent-death signal reaches (remote actors).
+    launcher_lost_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not self.launcher_lost_s > ROSTER_PERIOD_GUARD_S:
+            raise ConfigError(f"transport.launcher_lost_s must be more than {ROSTER_PERIOD_GUARD_S} s (the launcher "
+                              f"announces its roster every 0.5 s), got {self.launcher_lost_s}")
 
 
 @dataclass(frozen=True)

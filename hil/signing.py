@@ -45,7 +45,6 @@ MAGIC = b"HS2"
 NO_RUN = bytes(8)  # a bus without a launcher (tests, Stage C's own bus)
 ROSTER_PERIOD_S = 0.5
 ROSTER_LAG_S = 1.0  # floors announced as they stood this long ago
-LAUNCHER_LOST_S = 60.0  # a launched process with no roster for this long stops (SIGTERM to itself)
 MAX_HELD = 100_000  # messages held before the first roster; beyond it the oldest are refused
 log = logging.getLogger("hil.signing")
 PUBLIC_FILE = "public.json"
@@ -176,7 +175,7 @@ class SignedTransport:
 
     def __init__(self, inner, signer: Signer, verifier: Verifier,
                  authority: Callable[[str, bytes], tuple[str, ...]], roster_key: str = "",
-                 announces: bool = False) -> None:
+                 announces: bool = False, launcher_lost_s: float = 60.0) -> None:
         self.inner, self.signer, self.verifier, self.authority = inner, signer, verifier, authority
         self.freshness = Freshness(signer.run)
         self.refused: Counter = Counter()
@@ -186,6 +185,7 @@ class SignedTransport:
         self._holding = bool(roster_key) and not announces
         self._closed = threading.Event()
         self.roster_key = roster_key
+        self.launcher_lost_s = launcher_lost_s  # with no roster for this long, the process stops (SIGTERM to itself)
         self.last_roster = time.monotonic()
         if self._holding:
             inner.subscribe(roster_key, _RosterInbox(self))
@@ -277,7 +277,7 @@ class SignedTransport:
     def _watch_launcher(self) -> None:
         while not self._closed.wait(1.0):
             silent = time.monotonic() - self.last_roster
-            if silent > LAUNCHER_LOST_S:
+            if silent > self.launcher_lost_s:
                 log.error("no word from the block's launcher for %.0f s: stopping", silent)
                 os.kill(os.getpid(), signal.SIGTERM)
                 return

@@ -158,7 +158,7 @@ def open_transport(cfg: TransportConfig, bus: Bus | None = None, principal: str 
         run = bytes.fromhex(cfg.run) if cfg.run else NO_RUN
         return SignedTransport(inner, load_signer(cfg.keyring, principal, run), load_verifier(cfg.keyring),
                                Keys(cfg.block).senders, roster_key=Keys(cfg.block).roster if cfg.run else "",
-                               announces=principal == "launcher")
+                               announces=principal == "launcher", launcher_lost_s=cfg.launcher_lost_s)
     except BaseException:
         inner.close()
         raise

@@ -42,6 +42,15 @@ def _in(ns, argv):
     return (["ip", "netns", "exec", ns] if ns else []) + argv
 
 
+def _small_card() -> str:
+    return (DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 4")
+            .replace("supervised_episodes = 40", "supervised_episodes = 2")
+            .replace("competence_episodes = 50", "competence_episodes = 2")
+            .replace("regression_episodes = 60", "regression_episodes = 1")
+            .replace("shadow_episodes = 20", "shadow_episodes = 1").replace(
+                'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+
+
 @pytest.mark.slow
 def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp_path):
     made = _netns()
@@ -49,12 +58,7 @@ def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp
     router = f"tcp/{address}:{free_ports(1)[0]}"
     out = tmp_path / "block"
     card = tmp_path / "card.toml"
-    card.write_text(DEFAULT_CARD.read_text().replace("eval_episodes = 200", "eval_episodes = 4")
-                    .replace("supervised_episodes = 40", "supervised_episodes = 2")
-                    .replace("competence_episodes = 50", "competence_episodes = 2")
-                    .replace("regression_episodes = 60", "regression_episodes = 1")
-                    .replace("shadow_episodes = 20", "shadow_episodes = 1").replace(
-                        'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
+    card.write_text(_small_card())
     demo_signed(card)
     sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
             "learner.hidden=[64, 64]", "block.actors=0", "block.remote_actors=2", "block.total_env_steps=800",
@@ -106,3 +110,50 @@ def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp
         assert list((tmp_path / f"host-{rid}" / "records" / "episodes").glob("ep-*.mcap"))  # records on its host
     assert not list((out / "actors").glob("*/episodes"))  # none on the launcher's host
     assert summary["bus_refused"]["total"] == 0
+
+
+@pytest.mark.slow
+def test_a_remote_actor_stops_by_itself_when_its_launcher_is_killed(tmp_path):
+    """No parent-death signal reaches an actor on another host: the launcher's roster is its
+    heartbeat, and `transport.launcher_lost_s` after the last one the actor stops, in one line."""
+    router = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    out = tmp_path / "block"
+    card = tmp_path / "card.toml"
+    card.write_text(_small_card())
+    demo_signed(card)
+    sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
+            "learner.hidden=[64, 64]", "block.actors=0", "block.remote_actors=1", "block.total_env_steps=20000",
+            f'block.router_listen="{router}"', "transport.launcher_lost_s=4"]
+    launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card",
+                                 str(card), *[x for s in sets for x in ("--set", s)]],
+                                stdout=open(tmp_path / "launcher.log", "w"), stderr=subprocess.STDOUT, env=ENV)
+    host = tmp_path / "host"
+    host.mkdir()
+    actor = None
+    try:
+        deadline = time.monotonic() + 180
+        while not (out / "join" / "r0.json").is_file():
+            assert launcher.poll() is None and time.monotonic() < deadline, (tmp_path / "launcher.log").read_text()
+            time.sleep(0.2)
+        shutil.copy(out / "join" / "r0.json", host / "join.json")
+        os.chmod(host / "join.json", 0o600)
+        actor = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "actor", "--join", router, "--credentials",
+                                  str(host / "join.json"), "--out", str(host / "records")],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV, cwd=host)
+        while not list((host / "records" / "episodes").glob("ep-*.mcap")):  # it is running episodes
+            assert actor.poll() is None and time.monotonic() < deadline, actor.stdout.read()[-3000:]
+            time.sleep(0.2)
+        time.sleep(1.0)
+        launcher.kill()  # SIGKILL: nothing of the launcher says goodbye
+        launcher.wait()
+        killed = time.monotonic()
+        text, _ = actor.communicate(timeout=60)
+        stopped_after = time.monotonic() - killed
+    finally:
+        for p in (launcher, actor):
+            if p is not None and p.poll() is None:
+                p.kill()
+    assert "no word from the block's launcher" in text, text[-3000:]
+    assert 4.0 <= stopped_after < 20.0, (stopped_after, text[-2000:])
+    assert actor.returncode == 3 and "NOT all persisted" in text  # its learner went with the launcher
+    assert "Traceback" not in text, text[-3000:]
