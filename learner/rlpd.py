@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from hil.config import LearnerConfig
+from hil.learner.adam_step import LeanAdamStep
 from hil.learner.compiled import CompiledLoss
 from hil.learner.gemm import BACKENDS, GemmChoice, choose_gemm, limit_openblas_threads
 from hil.policy import PolicyNet
@@ -88,6 +89,9 @@ class RLPDAgent:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
+        # The same kernel on the same state, without Optimizer.step's Python (~7 % of an update)
+        self._actor_step, self._critic_step, self._alpha_step = (
+            LeanAdamStep(self.actor_opt), LeanAdamStep(self.critic_opt), LeanAdamStep(self.alpha_opt))
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.target.parameters())
         self.act_dim = act_dim
@@ -174,7 +178,7 @@ class RLPDAgent:
         loss = self.critic_loss(*self.critic_inputs(b))
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
-        self.critic_opt.step()
+        self._critic_step.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, self.cfg.tau)
         self.critic_updates += 1
@@ -190,11 +194,11 @@ class RLPDAgent:
                 p.requires_grad_(True)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
-        self.actor_opt.step()
+        self._actor_step.step()
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self.alpha_opt.step()
+        self._alpha_step.step()
         if self.policy_ema is not None:
             with torch.no_grad():
                 torch._foreach_lerp_(list(self.policy_ema.parameters()), list(self.actor.parameters()),

@@ -325,3 +325,30 @@ def test_a_compiled_learner_takes_torchs_products_without_timing_openblas():
     assert agent.gemm.name == "torch" and agent.gemm.timings_ms == {}
     eager = RLPDAgent(6, 2, replace(LearnerConfig(), hidden=(16, 16), batch_size=32, gemm="auto", compile=False))
     assert set(eager.gemm.timings_ms) == {"torch", "openblas"}  # eager still times both
+
+
+def test_the_lean_adam_step_leaves_every_weight_and_moment_as_the_optimizer_does_to_the_bit():
+    """`LeanAdamStep` calls Adam's fused kernel on the optimizer's own state: the same bits as
+    `Optimizer.step`, also after the state is saved and loaded again (new state tensors)."""
+    import numpy as np
+
+    cfg = replace(LearnerConfig(), hidden=(32, 32), batch_size=32, utd=2, compile=False, policy_ema=0.1)
+    lean, plain = RLPDAgent(6, 2, cfg, seed=3), RLPDAgent(6, 2, cfg, seed=3)
+    for step in (plain._actor_step, plain._critic_step, plain._alpha_step):
+        step.applies = False  # Optimizer.step itself
+    assert lean._critic_step.applies and lean._actor_step.applies and lean._alpha_step.applies
+
+    def run(agent, first):
+        for i in range(first, first + 3):
+            torch.manual_seed(100 + i)
+            agent.update(lambda: _batch(seed=i))
+
+    for agent in (lean, plain):
+        run(agent, 0)
+        tensors, meta = agent.state_tensors()
+        agent.load_state_tensors(tensors, meta)  # the optimizers' state tensors are new ones now
+        run(agent, 3)
+    a, b = lean.state_tensors()[0], plain.state_tensors()[0]
+    assert sorted(a) == sorted(b) and any("exp_avg_sq" in k for k in a)
+    assert all(np.array_equal(a[k], b[k]) for k in a), [k for k in a if not np.array_equal(a[k], b[k])]
+    assert int(lean.critic_opt.state[lean.critic.weights[0]]["step"]) == 12  # 6 updates × UTD 2
