@@ -219,6 +219,11 @@ class CompiledLoss:
     def active(self) -> bool:
         return self.compiled is not None
 
+    @property
+    def probed(self) -> bool:
+        """Whether the first compiled call (compilation, probe, timing) has happened."""
+        return self._probed
+
     def _fall_back(self, why: str | BaseException) -> None:
         if isinstance(why, BaseException):
             why = _reason(why)

@@ -115,12 +115,7 @@ class RLPDAgent:
             return GemmChoice("torch", "auto", {})
         if self.cfg.gemm != "torch":
             limit_openblas_threads(torch.get_num_threads())
-        g = torch.Generator().manual_seed(12345)
-        n, d = self.cfg.batch_size, self.actor.trunk[0].in_features
-        inputs = (torch.randn(n, d, generator=g), torch.rand(n, self.act_dim, generator=g) * 2 - 1,
-                  torch.randn(n, generator=g), torch.randn(n, d, generator=g), torch.full((n,), self.cfg.gamma),
-                  None if self.cfg.subset >= self.cfg.ensemble else torch.arange(self.cfg.subset),
-                  torch.randn(n, self.act_dim, generator=g))
+        inputs = self._stand_in_critic_inputs(torch.Generator().manual_seed(12345))
 
         def forward_backward(fn) -> None:
             self.critic.baddbmm = self.target.baddbmm = fn
@@ -131,6 +126,44 @@ class RLPDAgent:
         choice = choose_gemm(self.cfg.gemm, forward_backward)
         self.critic.baddbmm = self.target.baddbmm = BACKENDS[choice.name]
         return choice
+
+    def _stand_in_critic_inputs(self, g: torch.Generator) -> tuple[torch.Tensor | None, ...]:
+        """The critic loss's inputs at the batch's shapes and dtypes (`critic_inputs`), drawn
+        from `g`: the agent's own random streams are untouched."""
+        n, d = self.cfg.batch_size, self.actor.trunk[0].in_features
+        return (torch.randn(n, d, generator=g), torch.rand(n, self.act_dim, generator=g) * 2 - 1,
+                torch.randn(n, generator=g), torch.randn(n, d, generator=g), torch.full((n,), self.cfg.gamma),
+                None if self.cfg.subset >= self.cfg.ensemble else torch.arange(self.cfg.subset),
+                torch.randn(n, self.act_dim, generator=g))
+
+    @property
+    def compiles(self) -> bool:
+        """Whether a loss still owes its first compiled call (compilation, probe, timing)."""
+        return any(loss.active and not loss.probed for loss in (self.critic_loss, self.actor_loss))
+
+    def warm_up(self) -> None:
+        """Compile, probe and time both losses now, on stand-in inputs of the batch's shapes, so
+        that the first update does not wait for it (the learner runs this while the actors start:
+        20-45 s on a 2-core host). No weight, optimizer state, gradient or random stream changes."""
+        if not self.compiles:
+            return
+        g = torch.Generator().manual_seed(54321)
+        critic_in = self._stand_in_critic_inputs(g)
+        self.critic_loss(*critic_in)
+        self._with_critic_frozen(lambda: self.actor_loss(critic_in[0], torch.randn(critic_in[0].shape[0], self.act_dim,
+                                                                                  generator=g)))
+        for p in [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]:
+            p.grad = None
+
+    def _with_critic_frozen(self, fn: Callable[[], Any]) -> Any:
+        """fn() with the critic's weights out of autograd: the actor's loss needs dQ/da only."""
+        for p in self._critic_params:
+            p.requires_grad_(False)
+        try:
+            return fn()
+        finally:
+            for p in self._critic_params:
+                p.requires_grad_(True)
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
         self.actor.set_normalization(mean, std)
@@ -185,13 +218,8 @@ class RLPDAgent:
         return loss.detach()
 
     def actor_step(self, b: Batch) -> dict[str, float]:
-        for p in self._critic_params:  # the actor's loss needs dQ/da, not the critic's weight gradients
-            p.requires_grad_(False)
-        try:
-            actor_loss, logp = self.actor_loss(b["obs"], torch.randn(b["obs"].shape[0], self.act_dim))
-        finally:
-            for p in self._critic_params:
-                p.requires_grad_(True)
+        actor_loss, logp = self._with_critic_frozen(
+            lambda: self.actor_loss(b["obs"], torch.randn(b["obs"].shape[0], self.act_dim)))
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self._actor_step.step()

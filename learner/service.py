@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -90,6 +91,19 @@ class LearnerService:
 
             self.view = ViewLog.live(cfg.viz.live, cfg.transport.block, "learner")
         self.stopping = False
+        # Compile the losses while the actors start (their first 200 transitions took ~15 s of a
+        # block, the compilation 20-45 s more): meanwhile the loop drains, acks and beats.
+        self._warming = None
+        if self.agent.compiles:
+            self._warming = threading.Thread(target=self.agent.warm_up, name="hil-compile", daemon=True)
+            self._warming.start()
+
+    @property
+    def warming(self) -> bool:
+        """Whether the losses are still being compiled (no update may run meanwhile)."""
+        if self._warming is not None and not self._warming.is_alive():
+            self._warming = None
+        return self._warming is not None
 
     # -- resume ------------------------------------------------------------------------------
     def _resume(self) -> None:
@@ -196,7 +210,7 @@ class LearnerService:
             if now - self._last_beat >= 0.25:
                 self.beat()
             return metrics
-        owed = self.updates_owed()
+        owed = 0 if self.warming else self.updates_owed()
         if owed > 0 and not self.normalized:
             self._normalize_once()
         for _ in range(min(max_updates, max(0, owed) // self.lc.utd)):

@@ -48,3 +48,35 @@ def test_a_caught_up_learner_persists_and_acks_once_the_actors_go_quiet(tmp_path
         now[0] = t
         service.step()
     assert service.replay.has_pending and all(p.get("a0", 0) <= 1 for p in drained_acks())
+
+
+def test_while_the_losses_compile_the_learner_acks_and_beats_but_does_not_update(tmp_path, monkeypatch):
+    """The compiled losses are warmed up in a thread of their own while the actors start; the
+    loop goes on draining and acking (no silence that would look like loss), and the first
+    update waits for the compilation to end."""
+    import threading
+
+    from hil.learner.rlpd import RLPDAgent
+    from hil.learner.service import LearnerService
+    from hil.transport import Bus
+
+    release, started = threading.Event(), threading.Event()
+    monkeypatch.setattr(RLPDAgent, "compiles", property(lambda self: True))
+    monkeypatch.setattr(RLPDAgent, "warm_up", lambda self: (started.set(), release.wait(30)))
+    cfg = load_config(overrides=["learner.warmup_transitions=2", "learner.utd=1", "learner.batch_size=4",
+                                 "learner.hidden=[8, 8]"])
+    bus = Bus()
+    service = LearnerService(cfg, tmp_path / "learner", bus.transport(), 33, 4)
+    acks: queue.Queue = queue.Queue()
+    bus.transport().subscribe(service.keys.acks, acks)
+    assert started.wait(10) and service.warming
+    bus.transport().publish(service.keys.transitions("a0"), _batch(service.reward_version, 1).to_bytes())
+    service._last_beat = -1.0
+    service.step()
+    assert service.replay.received == 5 and service.agent.critic_updates == 0  # owed, but compiling
+    _, payload = acks.get(timeout=5)
+    assert Ack.from_bytes(payload).arrived["a0"] == 1  # acked meanwhile: the actor re-sends nothing
+    release.set()
+    service._warming.join(5)
+    service.step()
+    assert not service.warming and service.agent.critic_updates > 0

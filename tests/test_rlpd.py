@@ -109,6 +109,17 @@ def test_compiled_and_eager_updates_give_the_same_numbers_on_a_fixed_batch():
     def still_compiled():
         assert compiled.critic_loss.active and compiled.actor_loss.active, compiled.critic_loss.fallback
 
+    # The learner warms the compiled losses up before its first update (while the actors start):
+    # nothing of the agent's may change, neither weights nor gradients nor a random stream.
+    rng, weights = torch.get_rng_state(), [p.detach().clone() for p in compiled.critic.parameters()]
+    generator = compiled.generator.get_state()
+    assert compiled.compiles
+    compiled.warm_up()
+    assert not compiled.compiles and compiled.critic_loss.probed and compiled.actor_loss.probed
+    assert torch.equal(torch.get_rng_state(), rng) and torch.equal(compiled.generator.get_state(), generator)
+    assert all(torch.equal(a, b) for a, b in zip(weights, compiled.critic.parameters()))
+    assert all(p.grad is None for p in [*compiled.critic.parameters(), *compiled.actor.parameters()])
+    assert all(p.requires_grad for p in compiled.critic.parameters())
     _assert_same_updates(eager, compiled, steps=3, noise_seed=100, after_each=still_compiled)
 
 
