@@ -124,6 +124,9 @@ def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: 
         if (policy.obs_dim, policy.act_dim) != (obs_dim, act_dim):
             raise ValueError(f"{policy_file}: policy is {policy.obs_dim}→{policy.act_dim}, "
                              f"mode {ac.mode!r} needs {obs_dim}→{act_dim}")
+        # One pass now: a network's first one is slow (allocation, kernel choice; tens of ms on a
+        # loaded host) and in the first step it would miss Π_C's deadline and be held.
+        policy.act(np.zeros(obs_dim, np.float32))
     slot = PolicySlot(obs_dim, act_dim, cfg.transport.max_message_bytes, policy, version)
     return env, safety, base, slot
 

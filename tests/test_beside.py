@@ -10,6 +10,9 @@ from hil.records import read_episode
 from hil.seeds import seed_range
 
 _TIMING = ("action_age_s", "queue_delay_s", "chunk_latency_s")  # wall-clock measurements, not the episode
+# An action later than Π_C's deadline (wall clock) is held: on a loaded host a policy's first,
+# slow inference changed an episode by timing, not by where it ran. Here no step is late.
+NO_DEADLINE = "cell.safety.deadline_s=5.0"
 
 
 def _steps(folder):
@@ -25,7 +28,7 @@ def test_an_evaluation_split_over_a_worker_writes_the_same_episodes_as_one_proce
     from hil.actors.evaluate import evaluate
     from hil.app.beside import EvalWorker, evaluate_split
 
-    cfg = load_config(overrides=["cell.slice=tight-offset", "block.eval_workers=2"])
+    cfg = load_config(overrides=["cell.slice=tight-offset", "block.eval_workers=2", NO_DEADLINE])
     worker = EvalWorker.start(cfg)
     if worker is None:
         pytest.skip("one core: no worker")
@@ -69,7 +72,7 @@ def test_stage_b_with_the_baseline_run_ahead_writes_the_same_episodes_and_leaves
 
     card = load_card(DEFAULT_CARD)
     card = dc_replace(card, thresholds=dc_replace(card.thresholds, regression_episodes=2, regression_batch=1))
-    cfg = load_config(overrides=["cell.slice=tight-offset", "block.eval_workers=2"])
+    cfg = load_config(overrides=["cell.slice=tight-offset", "block.eval_workers=2", NO_DEADLINE])
     runs = {}
     for name in ("here", "ahead"):
         out = tmp_path / name

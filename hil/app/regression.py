@@ -8,8 +8,9 @@ The baseline's batches depend on nothing that training produces. With the arms b
 training, `start_baseline_batches` queues every batch the stage could ask for in the same
 niced workers (after the arms), into DIR/ahead/B/; when the stage reaches a batch it moves
 those files into place and runs only the candidate's batch, split over two processes. An
-episode's record depends only on its seed, so the files are the ones the stage would have
-written itself (tested); the batches the stopping rule never reached are deleted.
+episode's record depends only on its seed (and on no action missing Π_C's wall-clock
+deadline, where or whenever it runs), so the files are the ones the stage would have written
+itself (tested); the batches the stopping rule never reached are deleted.
 """
 
 from __future__ import annotations
