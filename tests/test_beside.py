@@ -65,7 +65,7 @@ def test_stage_b_with_the_baseline_run_ahead_writes_the_same_episodes_and_leaves
 
     from hil.app import stages
     from hil.app.arms import ArmsInFlight
-    from hil.app.regression import AHEAD_DIR, regression, start_baseline_batches
+    from hil.app.regression import AHEAD_DIR, regression, start_baseline_batches, stop_baseline_batches
     from hil.budgets.card import DEFAULT_CARD, load_card
     from hil.budgets.stage_b import STAGE_B_DIR
     from hil.proc import die_with_parent, spawn_pool
@@ -76,13 +76,17 @@ def test_stage_b_with_the_baseline_run_ahead_writes_the_same_episodes_and_leaves
     runs = {}
     for name in ("here", "ahead"):
         out = tmp_path / name
-        state = stages.BlockState(cfg, out, DEFAULT_CARD, echo=lambda *a: None, card=card, candidate_file="")
+        lines = []
+        state = stages.BlockState(cfg, out, DEFAULT_CARD, echo=lines.append, card=card, candidate_file="")
         pool = None
         if name == "ahead":
             pool = spawn_pool(1, die_with_parent, (os.getpid(),))
             state = start_baseline_batches(dc_replace(state, arms_in_flight=ArmsInFlight(
                 [pool], {}, 0.0, 1, beside_training=("calibration",))))
             assert len(state.stage_b_ahead) == 2 * 11  # 2 episodes in batches of 1, 7 factors + 4 slices
+            for future in list(state.stage_b_ahead.values())[:-3]:
+                future.result()  # training ends when all but the last three are done
+            state = stop_baseline_batches(state)
         try:
             # the approved baseline against itself: every batch is reached up to the cap
             state = regression(dc_replace(state, candidate_file=str(_zero_residual(tmp_path / "zero.safetensors"))))
@@ -93,6 +97,9 @@ def test_stage_b_with_the_baseline_run_ahead_writes_the_same_episodes_and_leaves
                 pool.shutdown()
         runs[name] = out / STAGE_B_DIR
         assert not (out / AHEAD_DIR).exists()
+        if name == "ahead":  # the moved ones and those still running, whose files it waited for
+            taken = int(next(line for line in lines if "episodes in" in line).split("(")[1].split()[0])
+            assert 19 <= taken <= 22, lines
     folders = sorted(p.relative_to(runs["here"]) for p in runs["here"].glob("*/*"))
     assert folders == sorted(p.relative_to(runs["ahead"]) for p in runs["ahead"].glob("*/*")) and len(folders) == 22
     for folder in folders:

@@ -33,6 +33,7 @@ STAGES = (
     arms.start_independent_arms,  # the arms whose data exist already, in workers beside training
     regression.start_baseline_batches,  # Stage B's baseline batches, in the same workers after them
     stages.train,  # processes, supervision, halt
+    regression.stop_baseline_batches,  # those not started: dropped (Stage B runs what it needs)
     arms.start_arms,  # the rest of the card's arms (RL-dependent), in workers beside the next four
     stages.select_candidate,  # evaluate
     stages.evaluate_candidate,

@@ -6,8 +6,10 @@ per arm are spent.
 
 The baseline's batches depend on nothing that training produces. With the arms beside
 training, `start_baseline_batches` queues every batch the stage could ask for in the same
-niced workers (after the arms), into DIR/ahead/B/; when the stage reaches a batch it moves
-those files into place and runs only the candidate's batch, split over two processes. An
+niced workers (after the arms; every run's first batch first), into DIR/ahead/B/;
+`stop_baseline_batches` drops those not started when training ends; when the stage reaches a
+batch it moves those files into place and runs only the candidate's batch, split over two
+processes. An
 episode's record depends only on its seed (and on no action missing Π_C's wall-clock
 deadline, where or whenever it runs), so the files are the ones the stage would have written
 itself (tested); the batches the stopping rule never reached are deleted.
@@ -24,7 +26,7 @@ from pathlib import Path
 
 from hil.seeds import seed_range
 
-__all__ = ["AHEAD_DIR", "regression", "start_baseline_batches", "stage_b_runs"]
+__all__ = ["AHEAD_DIR", "regression", "start_baseline_batches", "stop_baseline_batches", "stage_b_runs"]
 
 AHEAD_DIR = "ahead/B"  # in the block's folder, while Stage B has not used them
 
@@ -52,10 +54,12 @@ def stage_b_runs(s) -> list[tuple[str, str, str, float]]:
 
 
 def _batches(s):
-    """(folder, slice, sampling, done, n) for every batch up to the cap."""
+    """(folder, slice, sampling, done, n) for every batch up to the cap, every run's first batch
+    first (the stopping rule may need no second: what training leaves time for is the likeliest)."""
     th = s.card.thresholds
-    for folder, slice_name, sampling, _ in stage_b_runs(s):
-        for done in range(0, th.regression_episodes, th.regression_batch):
+    runs = stage_b_runs(s)
+    for done in range(0, th.regression_episodes, th.regression_batch):
+        for folder, slice_name, sampling, _ in runs:
             yield folder, slice_name, sampling, done, min(th.regression_batch, th.regression_episodes - done)
 
 
@@ -80,6 +84,16 @@ def start_baseline_batches(s):
         ahead[(folder, done)] = pool.submit(fn, *args, **kwargs)
     s.echo(f"Stage B: the baseline's {len(ahead)} batches queued beside training, after the arms")
     return replace(s, stage_b_ahead=ahead)
+
+
+def stop_baseline_batches(s):
+    """The stage after training: the queued batches not started yet are dropped (after training
+    they would only compete with the block's own evaluations; the stage runs what it needs)."""
+    ahead = getattr(s, "stage_b_ahead", None) or {}
+    dropped = sum(future.cancel() for future in ahead.values())
+    if dropped:
+        s.echo(f"Stage B: {len(ahead) - dropped} of the baseline's batches ran beside training, {dropped} dropped")
+    return replace(s, stage_b_ahead={k: f for k, f in ahead.items() if not f.cancelled()}) if ahead else s
 
 
 def _take_ahead(future: Future | None, src: Path, dest: Path) -> bool:
