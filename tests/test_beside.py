@@ -56,6 +56,7 @@ def test_without_a_worker_both_calls_run_here_in_order():
     assert order == ["first", "second"]
 
 
+@pytest.mark.slow  # 2 × 44 real episodes and a worker process: ~25 s
 def test_stage_b_with_the_baseline_run_ahead_writes_the_same_episodes_and_leaves_no_ahead_folder(tmp_path):
     """Stage B's baseline batches queued beside training (`start_baseline_batches`) and moved into
     place by the stage: the same files, step for step, as the stage running them itself; the
