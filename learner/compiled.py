@@ -85,8 +85,9 @@ def clean_inductor_subprocesses() -> None:
 
     Inductor starts children of its own (the probe that finds the vector instruction set, a
     `python -c` that loads a test library, among them). Their PYTHONPATH is this process's
-    sys.path, and a `-c` child also puts its working folder first. Where either holds hil's repository root (its top-level `operator/` folder), the
-    child's `import operator` finds hil's folder, the probe fails, and the kernels are built
+    sys.path, and a `-c` child also puts its working folder first. Where either holds hil's
+    repository root (its top-level `operator/` folder), the child's `import operator` finds
+    hil's folder, the probe fails, and the kernels are built
     without vector instructions, with no message: the compiled critic loss took 10.3 ms per
     forward-and-backward so, against 3.5 ms (AMD EPYC family 25 model 1, AVX2), and the
     learner then measured compilation "slower" and ran eager. So, for this process's

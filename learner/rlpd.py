@@ -96,6 +96,7 @@ class RLPDAgent:
         self._target_params = list(self.target.parameters())
         self.act_dim = act_dim
         params = lambda: [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]  # noqa: E731
+        self._loss_params = params
         self.gemm = self._choose_gemm()
         variant = f"gemm={self.gemm.name}"
         self.critic_loss = CompiledLoss(self._critic_loss, "critic", cfg.compile, params, cfg.compile_min_speedup, variant)
@@ -152,7 +153,7 @@ class RLPDAgent:
         self.critic_loss(*critic_in)
         self._with_critic_frozen(lambda: self.actor_loss(critic_in[0], torch.randn(critic_in[0].shape[0], self.act_dim,
                                                                                   generator=g)))
-        for p in [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]:
+        for p in self._loss_params():
             p.grad = None
 
     def _with_critic_frozen(self, fn: Callable[[], Any]) -> Any:

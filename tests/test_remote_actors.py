@@ -51,6 +51,16 @@ def _small_card() -> str:
                 'run = ["residual-zero", "calibration", "tuning", "dataset", "offline"]', "run = []"))
 
 
+def _launch_remote_block(out, card, router: str, remote: int, steps: int, extra: list[str], **popen) -> subprocess.Popen:
+    """`hil block run` of a block whose `remote` actors join through its router, a small learner."""
+    sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
+            "learner.hidden=[64, 64]", "block.actors=0", f"block.remote_actors={remote}",
+            f"block.total_env_steps={steps}", f'block.router_listen="{router}"', *extra]
+    return subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card",
+                             str(card), *[x for s in sets for x in ("--set", s)]],
+                            stderr=subprocess.STDOUT, env=ENV, **popen)
+
+
 @pytest.mark.slow
 def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp_path):
     made = _netns()
@@ -60,12 +70,8 @@ def test_two_actors_join_through_the_router_and_an_anonymous_peer_is_refused(tmp
     card = tmp_path / "card.toml"
     card.write_text(_small_card())
     demo_signed(card)
-    sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
-            "learner.hidden=[64, 64]", "block.actors=0", "block.remote_actors=2", "block.total_env_steps=800",
-            "block.select_checkpoints=2", "block.select_episodes=2", f'block.router_listen="{router}"']
-    launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card",
-                                 str(card), *[x for s in sets for x in ("--set", s)]],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    launcher = _launch_remote_block(out, card, router, 2, 800, ["block.select_checkpoints=2", "block.select_episodes=2"],
+                                    stdout=subprocess.PIPE, text=True)
     remote = []
     try:
         deadline = time.monotonic() + 180
@@ -121,12 +127,8 @@ def test_a_remote_actor_stops_by_itself_when_its_launcher_is_killed(tmp_path):
     card = tmp_path / "card.toml"
     card.write_text(_small_card())
     demo_signed(card)
-    sets = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=1", "learner.batch_size=64",
-            "learner.hidden=[64, 64]", "block.actors=0", "block.remote_actors=1", "block.total_env_steps=20000",
-            f'block.router_listen="{router}"', "transport.launcher_lost_s=4"]
-    launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card",
-                                 str(card), *[x for s in sets for x in ("--set", s)]],
-                                stdout=open(tmp_path / "launcher.log", "w"), stderr=subprocess.STDOUT, env=ENV)
+    launcher = _launch_remote_block(out, card, router, 1, 20000, ["transport.launcher_lost_s=4"],
+                                    stdout=open(tmp_path / "launcher.log", "w"))
     host = tmp_path / "host"
     host.mkdir()
     actor = None

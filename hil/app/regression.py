@@ -31,12 +31,6 @@ __all__ = ["AHEAD_DIR", "regression", "start_baseline_batches", "stop_baseline_b
 AHEAD_DIR = "ahead/B"  # in the block's folder, while Stage B has not used them
 
 
-def _not_the_cell(s) -> bool:
-    from hil import ENV_ID
-
-    return s.cfg.actor.env_id != ENV_ID
-
-
 def stage_b_runs(s) -> list[tuple[str, str, str, float]]:
     """(folder, slice, sampling, margin) per run: each stress factor on the failure slice, then
     every other slice of the manifest (slices with a part tolerance hold other parts: only a
@@ -74,8 +68,10 @@ def _call(s, policy: str, sampling: str, slice_name: str, done: int, n: int, out
 def start_baseline_batches(s):
     """The stage before training: queue Stage B's baseline batches in the workers that run the
     arms beside training (none without them, on a stock Gymnasium env or on a resume)."""
+    from hil import ENV_ID
+
     flight = s.arms_in_flight
-    if flight is None or not flight.beside_training or _not_the_cell(s):
+    if flight is None or not flight.beside_training or s.cfg.actor.env_id != ENV_ID:
         return s
     pool, ahead = flight.pools[0], {}
     for folder, slice_name, sampling, done, n in _batches(s):
@@ -114,15 +110,11 @@ def _take_ahead(future: Future | None, src: Path, dest: Path) -> bool:
 def regression(s):
     """Stage B (see the module's doc)."""
     from hil.app.beside import both, evaluate_split
-    from hil.app.stages import with_eval_worker
+    from hil.app.stages import _not_the_cell, with_eval_worker
     from hil.budgets.stage_b import STAGE_B_DIR, settled
     from hil.cell.randomization import STRESS_FACTORS
 
-    if not s.candidate_file:
-        return s
-    if _not_the_cell(s):
-        s.echo(f"Stage B (the cell's slices and stress factors): not applicable to {s.cfg.actor.env_id} "
-               "(the report says so)")
+    if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress factors)"):
         return s
     th = s.card.thresholds
     runs = stage_b_runs(s)
