@@ -50,13 +50,13 @@ def shared_block(tmp_path_factory):
     """(out, stdout, sets) of the shared block: test_block_e2e's small learner and two actors,
     1 200 steps; the default card with Stage B and C, the evaluations and the arms cut to a few
     episodes, and the arm on the online replay too."""
-    from test_block_e2e import SMALL, _hil
+    from test_block_e2e import BLOCK_SMALL, _hil
     from test_budgets import _write_card
 
     tmp = tmp_path_factory.mktemp("shared-block")
     card = _write_card(tmp / "card.toml", eval_episodes=4, supervised_episodes=3, competence_episodes=3,
                        run='["residual-zero", "calibration", "tuning", "dataset", "offline", "offline-replay"]')
-    sets = [x for s in SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4", "block.select_checkpoints=3",
+    sets = [x for s in BLOCK_SMALL + ["block.total_env_steps=1200", "block.demo_episodes=4", "block.select_checkpoints=3",
                                 "block.select_episodes=2", "operator.mode=scripted"] for x in ("--set", s)]
     r = _hil("block", "run", "--out", str(tmp / "block"), "--card", str(card), *sets, timeout=900)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

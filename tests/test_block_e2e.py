@@ -22,6 +22,9 @@ from conftest import demo_signed
 SMALL = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
          "learner.checkpoint_every_updates=80", "learner.utd=1", "learner.batch_size=64",
          "learner.hidden=[64, 64]", "block.eval_episodes=3", "block.actors=2"]
+# SMALL for `hil block run`: the card names the slice and the evaluation size, and a --set that
+# contradicts the card is refused.
+BLOCK_SMALL = [s for s in SMALL if not s.startswith(("cell.slice=", "block.eval_episodes="))]
 ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 
 
@@ -153,7 +156,7 @@ def test_sigterm_to_the_launcher_stops_every_block_process(tmp_path):
     card = tmp_path / "card.toml"  # a small card: the default one evaluates its baseline on 200 episodes first
     card.write_text(_shrunk(DEFAULT_CARD.read_text()))
     demo_signed(card)
-    sets = [x for s in SMALL + ["block.total_env_steps=200000"] for x in ("--set", s)]
+    sets = [x for s in BLOCK_SMALL + ["block.total_env_steps=200000"] for x in ("--set", s)]
     launcher = subprocess.Popen([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card",
                                  str(card), *sets],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)

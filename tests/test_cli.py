@@ -39,6 +39,11 @@ def test_help_names_every_subcommand_and_each_explains_its_flags(capsys):
         assert done.value.code == 0, (words, out)
         for flag in flags:
             assert flag in out, (words, flag)
+        assert "%%" not in out, words  # a description is printed as written, not %-formatted
+        sub = build_parser()._subparsers._group_actions[0].choices[words[0]]
+        if len(words) > 1:
+            sub = sub._subparsers._group_actions[0].choices[words[1]]
+        assert sub.add_help is False or sub.description, f"`hil {' '.join(words)}` has no description"
 
 
 @pytest.mark.slow
@@ -93,6 +98,25 @@ def test_operator_help_lists_the_teleop_keys(capsys):
     out = capsys.readouterr().out
     for key in ("takeover", "handback", "E-stop", "clear E-stop", "scripted", "stub"):
         assert key in out
+
+
+def test_a_set_that_contradicts_the_card_is_refused_in_one_line_naming_both(tmp_path):
+    gym_card = "budgets/cards/gym.toml"
+    for sets, card, named in ((["cell.slice=nominal"], None, ("cell.slice='nominal'", "'tight-offset'")),
+                              (["actor.env_id=InvertedPendulum-v5"], gym_card,
+                               ("actor.env_id='InvertedPendulum-v5'", "'Pendulum-v1'"))):
+        out = tmp_path / sets[0].split("=")[0]
+        r = _hil("block", "run", "--out", str(out), *(["--card", card] if card else []),
+                 *[x for s in sets for x in ("--set", s)], "--set", "block.eval_episodes=200")
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 1 and len(lines) == 1, r.stderr[-2000:]
+        assert "contradicts card" in lines[0] and all(n in lines[0] for n in named), lines[0]
+        assert not out.exists()  # refused before the baseline's evaluation and before the folder
+
+
+def test_block_run_takes_its_config_as_an_option_too(tmp_path):
+    r = _hil("block", "run", "hil/configs/block.toml", "--config", "hil/configs/gym.toml", "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "two configs given" in r.stderr
 
 
 def test_a_bad_viz_value_is_refused_before_anything_runs(tmp_path):

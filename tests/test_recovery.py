@@ -20,9 +20,9 @@ ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
 # The learner's updates pace the actors (flow control), so an episode lasts seconds and an
 # open episode file has reached the disk when the test kills its writer: ~30 env steps/s on a
 # 2-core AVX2 host, ~60 on an AVX-512 one (a 256-wide learner at UTD 4 took 2.3x as long).
-SETS = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=2",
+SETS = ["actor.mode=residual", "learner.warmup_transitions=100", "learner.utd=2",
         "learner.batch_size=256", "learner.hidden=[128, 128]", "learner.checkpoint_every_updates=200",
-        "actor.max_lead_steps=40", "block.actors=2", "block.eval_episodes=2", "block.select_checkpoints=2",
+        "actor.max_lead_steps=40", "block.actors=2", "block.select_checkpoints=2",
         "block.select_episodes=2", "block.restart_backoff_s=0.5"]
 
 

@@ -86,9 +86,9 @@ def test_the_live_stream_holds_the_same_entities_as_the_offline_view(tmp_path):
     demo_signed(card)
     sink = _sink(port, live_rrd)
     try:
-        sets = ["cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=100",
+        sets = ["actor.mode=residual", "learner.warmup_transitions=100",
                 "learner.checkpoint_every_updates=80", "learner.utd=1", "learner.batch_size=64",
-                "learner.hidden=[64, 64]", "block.eval_episodes=3", "block.actors=1", "block.total_env_steps=400",
+                "learner.hidden=[64, 64]", "block.actors=1", "block.total_env_steps=400",
                 "viz.camera_every=5", "operator.mode=scripted"]
         r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(run), "--card", str(card),
                             "--viz", f"live=rerun+http://127.0.0.1:{port}/proxy",

@@ -75,7 +75,8 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
         todo = STAGES[STAGES.index(stages.train):]
     else:
         cfg = load_config(config, overrides or [])
-        state = stages.BlockState(cfg, Path(out), card_path or configured_card(cfg.block.card), echo, viz)
+        state = stages.BlockState(cfg, Path(out), card_path or configured_card(cfg.block.card), echo, viz,
+                                  overridden=tuple(item.split("=", 1)[0].strip() for item in overrides or ()))
         todo = STAGES
     timings = {}
     stage = todo[0]

@@ -98,21 +98,33 @@ def add_card_commands(sub) -> None:
                                       "before any block may run under it; an edited card needs new signatures. "
                                       "Keys and the registry live in $HIL_DATA_DIR (default ~/.local/share/hil).")
     csub = card.add_subparsers(dest="card_command", required=True, metavar="ACTION")
-    sign = csub.add_parser("sign", help="sign a card as one of its owners (rewrites its signatures section)")
+    sign = csub.add_parser("sign", help="sign a card as one of its owners (rewrites its signatures section)",
+                           description="Sign the card's content hash (everything but its signatures section) "
+                                       "with your Ed25519 key for OWNER's role and write the signature into the "
+                                       "card. Prints which owners still have to sign this version.")
     sign.add_argument("card", type=Path)
     sign.add_argument("--owner", required=True, choices=OWNER_ROLES)
     sign.add_argument("--key", type=Path, default=None, help="private key file (default: your newest key for the role)")
     sign.add_argument("--demo", action="store_true", help="sign with the shipped demo key (simulation only; "
                                                          "reports say 'demo key')")
     sign.set_defaults(handler=_sign)
-    verify = csub.add_parser("verify", help="check every owner's signature; exit 1 if a block would refuse the card")
+    verify = csub.add_parser("verify", help="check every owner's signature; exit 1 if a block would refuse the card",
+                             description="Check each owner's signature on the card's content hash against the "
+                                         "keys trusted for that role on this machine; one line per owner. Exits 1 "
+                                         "when a block would refuse the card.")
     verify.add_argument("card", type=Path)
     verify.set_defaults(handler=_verify)
-    keygen = csub.add_parser("keygen", help="make an owner key pair and trust it for that role on this machine")
+    keygen = csub.add_parser("keygen", help="make an owner key pair and trust it for that role on this machine",
+                             description="Make an Ed25519 key pair for an owner role: the private key in "
+                                         "$HIL_DATA_DIR/keys (mode 0600), the public half added to this machine's "
+                                         "trusted keys for that role.")
     keygen.add_argument("--owner", required=True, choices=OWNER_ROLES)
     keygen.add_argument("--name", required=True, help="the owner's name, as cards name them")
     keygen.set_defaults(handler=_keygen)
-    hist = csub.add_parser("history", help="the card's recorded changes and its earlier versions' blocks")
+    hist = csub.add_parser("history", help="the card's recorded changes and its earlier versions' blocks",
+                           description="Print the card's history section and, from this machine's card registry, "
+                                       "every earlier version of the same card id with the blocks it ran and "
+                                       "their verdicts.")
     hist.add_argument("card", type=Path)
     hist.set_defaults(handler=_history)
 
@@ -120,9 +132,11 @@ def add_card_commands(sub) -> None:
                            description="Review a bounded-trial card: its reviewer signs the body; until then it "
                                        "reads 'awaiting review'. No hil command runs a trial.")
     tsub = trial.add_subparsers(dest="trial_command", required=True, metavar="ACTION")
-    review = tsub.add_parser("review", help="sign DIR/trial-card.toml as its reviewer")
+    review = tsub.add_parser("review", help="sign DIR/trial-card.toml as its reviewer",
+                             description="Sign a PROMOTE's bounded-trial card (DIR/trial-card.toml) as the reviewer "
+                                         "the card names; until then the trial card reads 'awaiting review'.")
     review.add_argument("trial_card", type=Path)
     review.add_argument("--owner", required=True, choices=OWNER_ROLES)
-    review.add_argument("--key", type=Path, default=None)
-    review.add_argument("--demo", action="store_true")
+    review.add_argument("--key", type=Path, default=None, help="private key file (default: your newest key for the role)")
+    review.add_argument("--demo", action="store_true", help="sign with the shipped demo key (simulation only)")
     review.set_defaults(handler=_review)

@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
         "check", help="env checker, determinism, tracking, and the nominal skill's success table",
         description="Run gymnasium's env checker, the seeded-reset determinism check and the controller "
                     "tracking check, then the nominal skill (through the safety projection) on each slice. "
-                    "Prints a success table with 95%% Wilson intervals. Exits 1 when a check fails: "
+                    "Prints a success table with 95% Wilson intervals. Exits 1 when a check fails: "
                     "API, determinism, tracking, nominal-slice success below --min-nominal-success, or the "
                     "failure slice not measurably below the nominal slice.")
     _add_config_args(check)
@@ -158,6 +158,12 @@ def _verdict(name: str, ok: bool, detail: str):
     return CheckResult(name, ok, detail)
 
 
+def _calibration_mm(sigma) -> str:
+    """A calibration level's 1σ (x, y in m, yaw in rad) in the units a person reads: mm and mrad."""
+    x, y, yaw = sigma
+    return f"x {x * 1000:.2g} mm, y {y * 1000:.2g} mm, yaw {yaw * 1000:.3g} mrad"
+
+
 def _cell_slices(args) -> int:
     from hil.cell.randomization import load_manifest
     from hil.config import load_config
@@ -165,15 +171,16 @@ def _cell_slices(args) -> int:
     cfg = load_config(args.config, args.overrides).cell
     m = load_manifest(cfg.manifest or None)
     print(f"manifest: {m.source}")
-    print(f"{'parameter':<18} {'nominal':>9} {'σ meas.':>9} {'ext.':>9} {'dist.':>10}  {'train band':>22}  stress")
+    print(f"{'parameter':<18} {'unit':>4} {'nominal':>9} {'σ meas.':>9} {'ext.':>9} {'dist.':>10}  {'train band':>22}  stress")
     for p in m.params.values():
         band = f"[{p.band[0]:.4g}, {p.band[1]:.4g}]"
-        print(f"{p.name:<18} {p.nominal:>9.4g} {p.uncertainty:>9.4g} {p.extension:>9.4g} {p.distribution:>10}  "
-              f"{band:>22}  [{p.stress[0]:.4g}, {p.stress[1]:.4g}]")
+        print(f"{p.name:<18} {p.unit or '?':>4} {p.nominal:>9.4g} {p.uncertainty:>9.4g} {p.extension:>9.4g} "
+              f"{p.distribution:>10}  {band:>22}  [{p.stress[0]:.4g}, {p.stress[1]:.4g}]")
     print("slices:")
     for s in m.slices.values():
         print(f"  {s.name:<16} clearance {s.clearance_bin} ({m.clearance_bins[s.clearance_bin] * 1000:.1f} mm), "
-              f"calibration error σ {s.calibration_level} {m.calibration_levels[s.calibration_level]}")
+              f"calibration error σ {s.calibration_level} ({_calibration_mm(m.calibration_levels[s.calibration_level])})"
+              + (f", part {s.part_tolerance}" if s.part_tolerance else ""))
     return 0
 
 

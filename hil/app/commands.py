@@ -17,6 +17,12 @@ __all__ = ["add_commands"]
 def _block_run(args) -> int:
     from hil.app.block import BlockError, run_block
 
+    if args.config_option is not None:
+        if args.config_file is not None and args.config_file != args.config_option:
+            print(f"hil block run: two configs given ({args.config_file} and --config {args.config_option}); "
+                  "name one", file=sys.stderr)
+            return 2
+        args.config_file = args.config_option
     if args.resume is not None and (args.config_file or args.overrides or args.card or args.out):
         print("hil block run: --resume DIR takes no CONFIG, --set, --card or --out: a stopped block goes on "
               "under its own frozen config and card", file=sys.stderr)
@@ -79,7 +85,7 @@ def _bc_train(args) -> int:
     from hil.learner.bc import BCConfig, train_bc
 
     manifest = train_bc(args.demos, args.out, BCConfig(epochs=args.epochs or 60, seed=args.seed),
-                        progress=progress("epoch"))
+                        progress=progress("epoch", lambda v: f"  validation MSE {v[0]:.4f}"))
     m = manifest["metrics"]
     print(f"BC policy {args.out}: {m['transitions']} transitions from {m['episodes']} episodes, "
           f"val MSE {m['val_mse']:.4f}, data {manifest['data_hash'][:12]}")
@@ -97,7 +103,8 @@ def _act_train(args) -> int:
                         epochs=args.epochs or ACTConfig.epochs, seed=args.seed)
     except ValueError as exc:
         raise SystemExit(f"hil bc train --policy act: {exc}") from None
-    manifest = train_act(args.demos, args.out, act, cfg.cell, init=args.init, progress=progress("epoch"))
+    manifest = train_act(args.demos, args.out, act, cfg.cell, init=args.init,
+                         progress=progress("epoch", lambda v: f"  validation L1 {v[0]:.4f}"))
     m = manifest["metrics"]
     sha = file_sha256(Path(args.out))
     print(f"ACT policy {args.out}: chunk {act.chunk}, horizon {act.horizon}"
@@ -133,12 +140,15 @@ def _add_block_command(sub) -> None:
                           description="Freeze the experiment card, evaluate the baseline (NO_RL at once if it "
                                       "meets the card's KPI), then start the learner, the budget keeper, N actors "
                                       "and their operators as separate processes on one zenoh session config "
-                                      "(peer mode, loopback); show progress; stop cleanly on completion, a budget "
+                                      "(transport.*: peer mode on loopback by default, client mode against a zenoh router for actors on other "
+                                      "hosts); show progress; stop cleanly on completion, a budget "
                                       "halt, Ctrl-C or SIGTERM; restart a process that dies (block.restarts); "
                                       "write DIR/summary.json and DIR/report/report.{md,json} with the verdict "
                                       "(PROMOTE / REVISE / NO_RL). --resume DIR continues a stopped block.")
     run.add_argument("config_file", type=Path, nargs="?", default=None, metavar="CONFIG",
                      help="block config TOML (default: built-in defaults)")
+    run.add_argument("--config", dest="config_option", type=Path, default=None, metavar="CONFIG",
+                     help="the same as the positional CONFIG, as every other command spells it")
     run.add_argument("--out", type=Path, default=None,
                      help="output folder, never overwritten (default: runs/block-<date>-<time>)")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -206,7 +216,7 @@ def add_commands(sub, add_config_args) -> None:
 
     ev = sub.add_parser("eval", help="evaluate a checkpoint on named slices",
                         description="Run a policy file deterministically through Π_C on each slice and print "
-                                    "the evaluator's success table with 95%% Wilson intervals. Without a "
+                                    "the evaluator's success table with 95% Wilson intervals. Without a "
                                     "checkpoint, evaluates the nominal skill.")
     add_config_args(ev)
     ev.add_argument("checkpoint", nargs="?", default="", help="policy .safetensors (BC or RLPD)")

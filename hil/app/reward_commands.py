@@ -78,14 +78,22 @@ def add_reward_commands(sub, add_config_args) -> None:
     reward = sub.add_parser("reward", help="the learned success classifier: collect, train, challenge",
                             description="Labeled frames, the success classifier and its false-positive challenge.")
     rsub = reward.add_subparsers(dest="reward_command", required=True, metavar="STEP")
-    c = rsub.add_parser("collect", help="labeled front/wrist frames from nominal-skill rollouts (evaluator labels)")
+    c = rsub.add_parser("collect", help="labeled front/wrist frames from nominal-skill rollouts (evaluator labels)",
+                       description="Roll the nominal skill out on each slice and save the front and wrist camera "
+                                   "frames, each with the independent evaluator's success label and a category "
+                                   "(success, reset, partial, near_miss, free, almost), to one .safetensors file "
+                                   "for `hil reward train`.")
     add_config_args(c)
     c.add_argument("--out", type=Path, required=True, help="frames file (.safetensors)")
     c.add_argument("--episodes", type=int, default=40, help="episodes per slice (default 40)")
     c.add_argument("--slices", default="nominal,tight,tight-offset")
     c.add_argument("--seed", type=int, default=0)
     c.set_defaults(handler=_collect)
-    t = rsub.add_parser("train", help="train the CNN; threshold for reward.target_fpr on a held-out split")
+    t = rsub.add_parser("train", help="train the CNN; threshold for reward.target_fpr on a held-out split",
+                       description="Train the success classifier (a small CNN on the front and wrist frames) on "
+                                   "frames from `hil reward collect`, choose its threshold on a held-out split for "
+                                   "the config's reward.target_fpr, and write the weights (.safetensors) with a "
+                                   "card (.card.json: data hash, threshold, held-out rates per category).")
     add_config_args(t)
     t.add_argument("--data", type=Path, required=True, help="frames from `hil reward collect`")
     t.add_argument("--out", type=Path, required=True, help="classifier file (.safetensors) + .card.json")
@@ -94,7 +102,12 @@ def add_reward_commands(sub, add_config_args) -> None:
     t.add_argument("--exclude", default="", help="categories left out of training and threshold choice, e.g. near_miss,partial,almost "
                                                  "(to build a deliberately weak classifier)")
     t.set_defaults(handler=_train)
-    ch = rsub.add_parser("challenge", help="the false-positive challenge table; admits or refuses the classifier")
+    ch = rsub.add_parser("challenge", help="the false-positive challenge table; admits or refuses the classifier",
+                        description="Build the false-positive challenge set (held-out seeds, partial insertions, "
+                                    "near misses, the reset pose, and shifted cameras, changed lighting and "
+                                    "occlusion), score the classifier on it and print the false-positive rate per "
+                                    "category with 95% Wilson intervals. Exits 1 when the classifier is refused: "
+                                    "a block would not accept it as its reward.")
     add_config_args(ch)
     ch.add_argument("classifier", type=Path)
     ch.add_argument("--episodes", type=int, default=10, help="rollouts per challenge slice (default 10)")

@@ -52,6 +52,7 @@ class BlockState:
     card_path: Path
     echo: Callable[[str], None] = print
     viz: str | None = None
+    overridden: tuple[str, ...] = ()  # config keys the user set with --set (a card may not replace them)
     card: object = None  # hil.budgets.card.ExperimentCard, frozen
     card_file_sha: str = ""  # SHA-256 of the card file's bytes at the freeze
     baseline: object = None  # hil.stats.SuccessRow on the failure slice
@@ -105,11 +106,19 @@ def freeze_card(s: BlockState) -> BlockState:
                          f"`hil card sign {s.card_path} --owner ROLE`")
     cfg = s.cfg
     for field_name, mine, theirs in (("actor.env_id", cfg.actor.env_id, card.env_id),
+                                     ("actor.success_from", cfg.actor.success_from, card.env_success),
+                                     ("actor.success_return", cfg.actor.success_return, card.success_return),
                                      ("cell.slice", cfg.cell.slice, card.failure_slice),
                                      ("block.baseline", cfg.block.baseline, card.baseline),
                                      ("block.eval_episodes", cfg.block.eval_episodes, card.eval_episodes)):
-        if mine != theirs:
-            s.echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
+        if mine == theirs:
+            continue
+        if field_name in s.overridden:  # the user asked for it on this command line: never replace it silently
+            raise BlockError(f"--set {field_name}={mine!r} contradicts card {s.card_path}, which sets {theirs!r}: "
+                             f"drop the --set, or run a card that says {mine!r} (--card)")
+        if field_name.startswith("actor.success"):  # the card owns the success rule: nothing to say
+            continue
+        s.echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
     cfg = replace(cfg, cell=replace(cfg.cell, slice=card.failure_slice),
                   actor=replace(cfg.actor, env_id=card.env_id, success_from=card.env_success,
                                 success_return=card.success_return),

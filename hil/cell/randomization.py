@@ -41,6 +41,7 @@ class ParamSpec:
     distribution: str
     stress: tuple[float, float]
     observability: str = ""
+    unit: str = ""  # printed by `hil cell slices`; "-" = dimensionless
 
     @property
     def band(self) -> tuple[float, float]:
@@ -208,6 +209,7 @@ def _param(name: str, raw: dict) -> ParamSpec:
         distribution=str(raw["distribution"]),
         stress=(float(raw["stress"][0]), float(raw["stress"][1])),
         observability=str(raw.get("observability", "")),
+        unit=str(raw.get("unit", "")),
     )
     if spec.distribution not in _DISTRIBUTIONS:
         raise ConfigError(f"manifest param {name}: distribution must be one of {_DISTRIBUTIONS}")
