@@ -14,7 +14,7 @@ from hil.cell import NominalSkill
 from hil.chunking import ChunkExecution, ChunkExecutor, is_chunk_policy, load_chunk_policy
 from hil import ENV_ID
 from hil.config import HilConfig
-from hil.policy import load_policy, policy_dims
+from hil.policy import load_policy, make_stock_env, policy_dims
 from hil.safety import SafetyLayer
 
 __all__ = ["make_env", "make_components", "dims", "chunk_executor", "chunk_execution_of", "base_source",
@@ -28,16 +28,13 @@ def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
         return gym.make(ENV_ID, config=cell, disable_env_checker=True)
     if cfg.actor.mode != "policy":
         raise ValueError(f"env {cfg.actor.env_id!r}: residual and nominal modes need the insertion cell's skill")
-    try:
-        env = gym.make(cfg.actor.env_id)
-    except (gym.error.Error, ImportError, ModuleNotFoundError) as exc:  # unknown id, missing extras
-        raise ValueError(f"actor.env_id {cfg.actor.env_id!r}: {exc}") from None
-    return GenericEnvAdapter(env, cfg.actor.success_from, cfg.actor.success_return)
+    env = make_stock_env(cfg.actor.env_id, cfg.actor.env_kwargs)
+    return GenericEnvAdapter(env, cfg.actor.success_from, cfg.actor.success_return, cfg.actor.env_id)
 
 
 def dims(cfg: HilConfig) -> tuple[int, int]:
     """(policy observation size, action size) for this config."""
-    return policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock)
+    return policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock, cfg.actor.env_kwargs)
 
 
 def chunk_execution_of(cfg: HilConfig, manifest: dict) -> ChunkExecution:

@@ -242,7 +242,9 @@ class ActorLoop:
         if self.cfg.mode == "nominal":
             return np.zeros(n, np.float32)
         if self.slot.policy is None:
-            if self.cfg.mode == "policy" and self.stats.steps < self.cfg.random_steps:
+            # Exploration before the first checkpoint, in training only: an evaluation (deterministic)
+            # of "no policy" is the zero action it is reported as.
+            if self.cfg.mode == "policy" and not self.deterministic and self.stats.steps < self.cfg.random_steps:
                 return self.rng.uniform(-1, 1, n).astype(np.float32)
             return np.zeros(n, np.float32)  # residual zero: the base acts alone until a checkpoint
         return self.slot.policy.act(pobs, deterministic=self.deterministic, generator=self.torch_gen)

@@ -189,7 +189,8 @@ class ExperimentCard:
     hypothesis: str = ""
     failure_slice: str = "tight-offset"  # a slice of the cell's manifest, or a label for a stock env
     # The env under test: the insertion cell, or a stock Gymnasium env id with the success rule
-    # its episodes are judged by (env_success: "is_success" from info, or "return" ≥ success_return).
+    # its episodes are judged by (env_success: an info key such as "is_success" or "succeed", or
+    # "return": the episode's return ≥ success_return).
     env_id: str = ENV_ID
     env_success: str = "is_success"
     success_return: float = 0.0
@@ -246,8 +247,9 @@ def validate_card(card: ExperimentCard, manifest=None, where: str = "card") -> N
     if sha and not card.baseline:
         refuse("baseline_sha256 is set but no baseline file is named")
     if card.env_id != ENV_ID:
-        if card.env_success not in ("is_success", "return"):
-            refuse(f"env_success must be 'is_success' or 'return', got {card.env_success!r}")
+        if not card.env_success.strip() or any(ch.isspace() for ch in card.env_success):
+            refuse(f"env_success must name the info key the env reports success in (is_success, succeed, …) "
+                   f"or be 'return', got {card.env_success!r}")
         if card.bins or card.arms.run:
             refuse(f"env {card.env_id!r}: clearance bins and the cheaper arms are the insertion cell's; "
                    "a stock env's card leaves bins and arms.run empty")

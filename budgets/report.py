@@ -303,7 +303,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
                  "hypothesis": card.hypothesis, "failure_slice": card.failure_slice,
                  "owners": {k: getattr(card.owners, k) for k in ("task", "safety", "learning", "reset", "stop")},
                  **card_provenance(card)},
-        "baseline": _baseline_record(run_dir, card), "diagnosis": diagnosis,
+        "env": _env_record(card, cfg), "baseline": _baseline_record(run_dir, card), "diagnosis": diagnosis,
         "verdict": verdict, "reasons": reasons, "revise": changes,
         "reward_version": summary.get("reward", {}).get("version", ""), "halt_reason": halt_reason,
         "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
@@ -323,6 +323,15 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     report["safety_outside_policy"] = safety_evidence(run_dir, cfg.transport.block if cfg is not None else "")
     report["checklist"] = computed_checklist(report, run_dir)
     return report
+
+
+def _env_record(card, cfg) -> dict:
+    """The env under test: the cell, or a stock env with its gym.make kwargs and success rule."""
+    if card.env_id == ENV_ID:
+        return {"id": ENV_ID, "kwargs": {}, "success": "the independent evaluator"}
+    rule = (f"episode return ≥ {card.success_return:g}" if card.env_success == "return"
+            else f"info[{card.env_success!r}]")
+    return {"id": card.env_id, "kwargs": dict(cfg.actor.env_kwargs) if cfg is not None else {}, "success": rule}
 
 
 def seal_evidence(run_dir: Path) -> Path:

@@ -315,6 +315,10 @@ def report_markdown(r: dict, plots: list[str]) -> str:
         lines += ["", "Change for the next block:"] + [f"- {x}" for x in r["revise"]]
     if r.get("tampered"):
         lines += ["", f"**Evidence changed since the block:** {', '.join(r['tampered'][:10])}"]
+    env = r.get("env", {})
+    if env and env.get("kwargs") is not None and env.get("success") != "the independent evaluator":
+        kwargs = ", ".join(f"{k}={v!r}" for k, v in env["kwargs"].items())
+        lines += ["", f"Env: {env['id']}" + (f" ({kwargs})" if kwargs else "") + f"; success: {env['success']}."]
     lines += ["", f"Baseline: {r.get('baseline', {}).get('label', 'the nominal skill')}."] + _diagnosis(r)
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
                   f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}."

@@ -91,8 +91,11 @@ class TransportConfig:
 @dataclass(frozen=True)
 class ActorConfig:
     env_id: str = ENV_ID
-    # Success of an episode in a stock Gymnasium env (the card states it): "is_success" (the
-    # env's info flag) or "return" (the episode's return reaches success_return).
+    # Keyword arguments of a stock env's `gym.make(env_id, **env_kwargs)`, e.g.
+    # `[actor.env_kwargs]` / `image_obs = true`. The insertion cell takes its own from [cell].
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Success of an episode in a stock Gymnasium env (the card states it): an info key the env
+    # sets ("is_success", "succeed", …) or "return" (the episode's return reaches success_return).
     success_from: str = "is_success"
     success_return: float = 0.0
     mode: str = "policy"  # "policy" | "residual" | "nominal" (no learning: the skill alone)
@@ -119,6 +122,9 @@ class ActorConfig:
     episode_clock: bool = False
 
     def __post_init__(self) -> None:
+        if self.env_kwargs and self.env_id == ENV_ID:
+            raise ConfigError(f"actor.env_kwargs {sorted(self.env_kwargs)}: the insertion cell takes its settings "
+                              "from [cell]; env_kwargs are for a stock env (actor.env_id)")
         if self.residual_base not in ("nominal", "bc", "act"):
             raise ConfigError(f"actor.residual_base must be nominal, bc or act, got {self.residual_base!r}")
         if self.chunk_horizon < 0:

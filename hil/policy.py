@@ -26,7 +26,7 @@ from hil.codec import CodecError, safetensors_metadata
 from hil.messages import CheckpointMessage
 
 __all__ = ["PolicyNet", "one_torch_thread", "policy_from_message", "save_policy", "load_policy", "atomic_write_bytes",
-           "policy_obs_dim", "policy_dims", "LOG_STD_MIN", "LOG_STD_MAX"]
+           "policy_obs_dim", "policy_dims", "make_stock_env", "LOG_STD_MIN", "LOG_STD_MAX"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 RESIDUAL_EXTRA = 8  # residual policies also see the base action (4) and the skill phase (one-hot 4)
@@ -38,16 +38,32 @@ def policy_obs_dim(state_dim: int, mode: str, episode_clock: bool = False) -> in
     return state_dim + (RESIDUAL_EXTRA if mode == "residual" else 0) + int(episode_clock)
 
 
-def policy_dims(mode: str, env_id: str = ENV_ID, episode_clock: bool = False) -> tuple[int, int]:
-    """(policy observation size, action size) for an actor mode on an env."""
+def make_stock_env(env_id: str, env_kwargs: dict | None = None):
+    """`gym.make(env_id, **env_kwargs)` for a stock env; any failure there is one ValueError line
+    naming the env (an unknown id, a missing extra, a kwarg the env does not take, its own error)."""
+    import gymnasium as gym
+
+    try:
+        return gym.make(env_id, **dict(env_kwargs or {}))
+    except Exception as exc:  # noqa: BLE001 - the user's env and its constructor: any exception is theirs
+        first = (str(exc).strip().splitlines() or [""])[0]
+        kwargs = f" with env_kwargs {dict(env_kwargs)}" if env_kwargs else ""
+        raise ValueError(f"actor.env_id {env_id!r}{kwargs}: gym.make raised {type(exc).__name__}: {first} "
+                         f"(the env failed, not hil)") from None
+
+
+def policy_dims(mode: str, env_id: str = ENV_ID, episode_clock: bool = False,
+                env_kwargs: dict | None = None) -> tuple[int, int]:
+    """(policy observation size, action size) for an actor mode on an env; a stock env's
+    observation size is its state's (`hil.env_spaces`: images are not flattened into it)."""
     if env_id != ENV_ID:
         if episode_clock:
             raise ValueError(f"actor.episode_clock needs the insertion cell's horizon, not env {env_id!r}")
-        import gymnasium as gym
+        from hil.env_spaces import split_observation_space
 
-        env = gym.make(env_id)
+        env = make_stock_env(env_id, env_kwargs)
         try:
-            return int(gym.spaces.flatdim(env.observation_space)), int(np.prod(env.action_space.shape))
+            return split_observation_space(env.observation_space).state_dim, int(np.prod(env.action_space.shape))
         finally:
             env.close()
     from hil.cell.env import STATE_DIM

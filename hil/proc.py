@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 from hil.config import ConfigError, HilConfig, load_config
+from hil.env_spaces import ENV_FAILED, EnvFailure
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
@@ -35,7 +36,8 @@ PIDS_FILE = "pids.json"  # DIR/pids.json: the launcher and every process it star
 # restarting into them): a full disk or quota, a read-only or forbidden folder, a missing module.
 UNRECOVERABLE = {errno.ENOSPC: 74, errno.EDQUOT: 74, errno.EROFS: 73, errno.EACCES: 77, errno.EPERM: 77}
 MISSING_DEPENDENCY = 69
-FAULT_NAMES = {74: "disk full", 73: "read-only file system", 77: "permission denied", 69: "missing dependency"}
+FAULT_NAMES = {74: "disk full", 73: "read-only file system", 77: "permission denied", 69: "missing dependency",
+               ENV_FAILED: "env failed"}
 _PR_SET_PDEATHSIG = 1
 
 
@@ -195,6 +197,9 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     except ImportError as exc:
         _say(f"{prog}: a dependency is missing: {exc}")
         return MISSING_DEPENDENCY
+    except EnvFailure as exc:  # the user's env raised: the launcher stops the block with this line
+        _say(f"{prog}: {exc}")
+        return ENV_FAILED
 
 
 def _say(line: str) -> None:

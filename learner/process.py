@@ -23,7 +23,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
     """Serve until the launcher's halt (or `stop()`: a signal in a process of its own);
     returns the final counters. A keeper halt stops the updates (and writes a checkpoint),
     but the learner keeps persisting what the actors still send."""
-    obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock)
+    obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock, cfg.actor.env_kwargs)
     demos = None
     if cfg.block.demos:
         horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0

@@ -129,3 +129,138 @@ def test_a_stock_gymnasium_env_runs_through_hil_block_run(tmp_path):
     assert report["verdict"] in ("REVISE", "NO_RL")  # a stock env is never promoted
     assert report["stages"]["A"]["pass"]  # the env's rewards and masks reach replay unchanged
     assert "not applicable to Pendulum-v1" in r.stdout
+
+
+# Envs a user brings in their own module, the way LeRobot's HIL-SERL envs come: gym imports
+# `hiltest_envs` from the env id in every process of a block.
+TESTS = Path(__file__).parent
+BYO_ENV = {**__import__("os").environ, "PYTHONSAFEPATH": "1", "PYTHONPATH": str(TESTS)}
+
+
+def test_a_dict_observation_keeps_its_images_as_frames_and_flattens_the_rest():
+    import hiltest_envs  # noqa: F401 - registers the envs
+    from hil.actors.generic import GenericEnvAdapter
+    from hil.env_spaces import split_observation_space
+
+    env = GenericEnvAdapter(gym.make("hiltest/ReachDict-v0", image_obs=True), "succeed")
+    assert env.image_names == ("pixels/front",)
+    assert env.observation_space["state"].shape == (3,)  # agent_pos (2) + clock (1): no pixel in the state
+    obs, _ = env.reset(seed=3)
+    assert obs["pixels/front"].shape == (32, 32, 3) and obs["pixels/front"].dtype == np.uint8
+    assert obs["pixels/front"].max() == 255  # the agent's dot, as the env drew it
+    np.testing.assert_array_equal(obs["state"][:2], env.unwrapped.x.astype(np.float32))
+    channels_first = gym.spaces.Dict({"cam": gym.spaces.Box(0, 255, (3, 16, 24), np.uint8),
+                                      "tiny": gym.spaces.Box(0, 255, (4,), np.uint8)})
+    split = split_observation_space(channels_first)
+    assert split.image_names == ("cam",) and split.state_dim == 4  # 4 bytes are a vector, not a picture
+    frame = split.split({"cam": np.zeros((3, 16, 24), np.uint8), "tiny": np.arange(4, dtype=np.uint8)})
+    assert frame["cam"].shape == (16, 24, 3) and frame["state"].tolist() == [0, 1, 2, 3]
+
+
+def test_env_kwargs_reach_gym_make_and_success_comes_from_the_named_info_key():
+    from hil.actors.build import dims, make_env
+
+    base = ["actor.env_id=hiltest_envs:hiltest/ReachDict-v0", "actor.success_from=succeed"]
+    cfg = load_config(overrides=[*base, "actor.env_kwargs.reward_type=sparse", "actor.env_kwargs.radius=5.0"])
+    assert cfg.actor.env_kwargs == {"reward_type": "sparse", "radius": 5.0} and dims(cfg) == (3, 2)
+    env = make_env(cfg)
+    env.reset(seed=0)
+    _, reward, terminated, _, info = env.step(np.zeros(2, np.float32))
+    assert reward == 1.0 and terminated and info["record"].verdict.success  # radius 5: any start succeeds
+    with pytest.raises(ValueError, match="gym.make raised TypeError.*the env failed, not hil"):
+        make_env(load_config(overrides=[*base, "actor.env_kwargs.no_such_kwarg=1"]))
+    typo = make_env(load_config(overrides=[base[0], "actor.success_from=suceed"]))
+    typo.reset(seed=0)
+    for _ in range(20):
+        typo.step(np.zeros(2, np.float32))
+    with pytest.raises(ValueError, match=r"set no info\['suceed'\] in a whole episode \(its info keys: succeed"):
+        typo.reset(seed=1)  # never silently judged a failure for ever
+    from hil.config import ConfigError
+
+    with pytest.raises(ConfigError, match="env_kwargs are for a stock env"):
+        load_config(overrides=["actor.env_kwargs.image_obs=true"])
+
+
+def _byo_card(tmp_path: Path, env_id: str) -> Path:
+    from conftest import demo_signed
+
+    text = (TESTS.parent / "budgets" / "cards" / "gym.toml").read_text()
+    text = text[:text.index("[[signatures]]")]
+    card = tmp_path / "card.toml"
+    card.write_text(text.replace('env_id = "Pendulum-v1"', f'env_id = "{env_id}"')
+                    .replace('env_success = "return"', 'env_success = "succeed"')
+                    .replace('failure_slice = "pendulum"', 'failure_slice = "reach"')
+                    .replace("eval_episodes = 20", "eval_episodes = 10"))
+    return demo_signed(card)
+
+
+def _byo_config(tmp_path: Path, env_id: str) -> Path:
+    config = tmp_path / "config.toml"
+    config.write_text((TESTS.parent / "hil" / "configs" / "gym.toml").read_text()
+                      .replace('env_id = "Pendulum-v1"', f'env_id = "{env_id}"\nsuccess_from = "succeed"\n'
+                               'env_kwargs = { image_obs = true, reward_type = "dense" }')
+                      .replace("random_steps = 1000", "random_steps = 300")
+                      .replace("warmup_transitions = 1000", "warmup_transitions = 200")
+                      .replace("eval_episodes = 20", "eval_episodes = 10"))
+    return config
+
+
+def test_an_env_that_fails_stops_the_block_in_one_line_at_its_first_step_or_in_an_actor(tmp_path):
+    import subprocess
+    import sys
+
+    env_id = "hiltest_envs:hiltest/BrokenStep-v0"
+    out = tmp_path / "block"
+    r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", str(_byo_config(tmp_path, env_id)),
+                        "--card", str(_byo_card(tmp_path, env_id)), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, env=BYO_ENV)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode != 0 and len(lines) == 1, r.stderr[-3000:]
+    assert env_id in lines[0] and "AttributeError" in lines[0] and "no attribute 'qM'" in lines[0]
+    assert "the env failed, not hil" in lines[0] and "Traceback" not in r.stdout + r.stderr
+    env_id = "hiltest_envs:hiltest/BrokenOnMove-v0"  # the baseline passes; the actor fails once it explores
+    out = tmp_path / "moved"
+    r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", str(_byo_config(tmp_path, env_id)),
+                        "--card", str(_byo_card(tmp_path, env_id)), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, env=BYO_ENV)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(lines) == 1, r.stdout[-2000:] + r.stderr[-3000:]
+    assert lines[0].startswith("hil block run: a0 stopped: env 'hiltest_envs:hiltest/BrokenOnMove-v0' raised "
+                               "RuntimeError in its step 1: the contact solver diverged (the env failed, not hil)")
+    assert not (out / "restarts.jsonl").exists()  # no restart: it would fail alike
+
+
+@pytest.mark.slow
+def test_a_dict_observation_env_with_an_info_success_key_runs_through_hil_block_run(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+
+    env_id = "hiltest_envs:hiltest/ReachDict-v0"
+    out = tmp_path / "block"
+    r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", str(_byo_config(tmp_path, env_id)),
+                        "--card", str(_byo_card(tmp_path, env_id)), "--out", str(out),
+                        "--set", "block.total_env_steps=600"],
+                       capture_output=True, text=True, timeout=600, env=BYO_ENV)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["transitions"]["match"] and summary["transitions"]["received_deduplicated"] == 600
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["env"] == {"id": env_id, "kwargs": {"image_obs": True, "reward_type": "dense"},
+                             "success": "info['succeed']"}
+    assert "Env: " + env_id + " (image_obs=True, reward_type='dense'); success: info['succeed']" in (
+        out / "report" / "report.md").read_text()
+    assert report["success"]["reach"]["baseline"]["successes"] == 0  # the zero action never reaches the origin
+    files = sorted((out / "actors").rglob("*.mcap"))
+    steps = [s for f in files for s in read_episode(f)[0]]
+    assert {len(s["obs"]) for s in steps} == {3}  # the state alone: 32×32×3 pixels are not flattened into it
+    judged = [s for f in sorted((out / "eval" / "candidate").rglob("*.mcap")) for s in read_episode(f)[0]]
+    succeeded = [s for s in judged if s["success"]]
+    assert len(succeeded) == report["success"]["reach"]["candidate"]["successes"] > 0  # the learner reaches it
+    assert all(s["terminated"] for s in succeeded)  # info["succeed"] (which ends the env's episode) was read
+    reader = make_reader(open(files[0], "rb"))
+    frames = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/camera"])]
+    assert len(frames) == len(read_episode(files[0])[0])  # one frame a step (record_frames_every = 1)
+    assert {f["frame_id"] for f in frames} == {"pixels/front"} and {(f["width"], f["height"]) for f in frames} == {(32, 32)}

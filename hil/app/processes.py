@@ -263,6 +263,10 @@ class BlockProcesses:
         fault = FAULT_NAMES.get(rc)
         if fault is None:
             return
+        if fault == "env failed":  # the process's last line names the env and its exception
+            said = [line for line in self.procs[name].tail(5).splitlines() if "the env failed, not hil" in line]
+            raise BlockError(f"{name} stopped: " + (said[-1].split(": ", 1)[-1] if said else f"exit {rc}")
+                             + f"; records so far are in {self.out}")
         args = self.args.get(name, [])
         folder = Path(args[args.index("--out") + 1]) if "--out" in args else self.out
         try:

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
+from hil import ENV_ID
 from hil.app.processes import BlockError, BlockProcesses
 from hil.proc import alive_from_earlier_run
 from hil.config import ConfigError, HilConfig, config_hash, to_toml
@@ -111,7 +112,7 @@ def freeze_card(s: BlockState) -> BlockState:
                                      ("cell.slice", cfg.cell.slice, card.failure_slice),
                                      ("block.baseline", cfg.block.baseline, card.baseline),
                                      ("block.eval_episodes", cfg.block.eval_episodes, card.eval_episodes)):
-        if mine == theirs:
+        if mine == theirs or (field_name == "cell.slice" and card.env_id != ENV_ID):  # a stock env's slice is a label
             continue
         if field_name in s.overridden:  # the user asked for it on this command line: never replace it silently
             raise BlockError(f"--set {field_name}={mine!r} contradicts card {s.card_path}, which sets {theirs!r}: "
