@@ -38,4 +38,7 @@ q=""; [ "${1:-}" = "--quiet" ] && q="-q"
 # torch is pinned to 2.13.0: on this project's machines that is the CPU build on local
 # disk; an unpinned torch would pull a multi-gigabyte CUDA build.
 .venv/bin/python -m pip install $q -e ".[test]"
+# gym-hil (LeRobot's HIL-SERL envs), a peer env the tests run: without its dependencies, which pin
+# MuJoCo < 3.9 and would replace hil's 4.0.1 (hil.gym_hil adapts its one changed call).
+.venv/bin/python -m pip install $q --no-deps gym-hil==0.1.14
 .venv/bin/python -c "import hil, torch, mujoco, zenoh, mcap, rerun, pygame, gymnasium; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
