@@ -9,13 +9,21 @@ E-stop first. Every change is an `AuthorityEvent` on the actor's timeline:
 
 E-stop latches and revokes operator authority; only the safety-operator role clears
 it. Human time is charged by role in cell time (`HumanCharge`).
+
+While an operator holds authority, a step without a fresh command is a "hold" (zero motion,
+kept out of replay and out of the intervention quota): a person who holds still, or whose
+last message was a `watch`, holds the cell; only an operator that sends nothing at all for
+`silent_hold_steps` steps loses the takeover. A person's takeover (teleop, stub) lasts until
+they hand back, across an episode's end (`takeover_continues`); a scripted supervisor's ends
+with its episode. `notices()` says, in words, what was refused or ended lately, for the
+window.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 
 import numpy as np
@@ -28,6 +36,14 @@ from hil.messages import ALLOWED_ROLES, OperatorMessage
 
 __all__ = ["AuthorityGate"]
 log = logging.getLogger("hil.actor")
+
+# Why the actor refused an operator message, in a person's words (the window shows them).
+_REFUSALS = {"stale": "it arrived too late (older than operator.deadline_s)",
+             "future_stamp": "its clock is ahead of the actor's", "out_of_order": "it came out of order",
+             "role": "this role may not send it", "not_latched": "no E-stop is latched",
+             "estopped": "the E-stop is latched (the safety operator clears it first)",
+             "already_held": "an operator already holds this actor",
+             "no_authority": "you hold no takeover on this actor (T takes over)"}
 
 
 class AuthorityGate:
@@ -48,8 +64,11 @@ class AuthorityGate:
         self._action: np.ndarray | None = None
         self._action_stamp = 0.0
         self._recovered = False
-        self._silent = 0  # steps in a row the holding operator sent no fresh command
+        self._silent = 0  # steps in a row the holding operator sent nothing at all
+        self._holder_seen = 0.0  # stamp of the holding operator's newest message (any kind)
         self._takeover_step = 0
+        self._carried_steps = 0  # steps of this takeover in episodes already ended
+        self._notices: deque[str] = deque(maxlen=4)  # refusals and ends in words, newest last
         self._view_px, self._view_stamp = 0, 0.0  # the last view request (`wants_view`)
         self._records: list[AuthorityEvent | HumanCharge] = []
         self.episode, self.step, self.cell_time_s = 0, 0, 0.0
@@ -99,9 +118,10 @@ class AuthorityGate:
         if self.estop:
             return "estop", None
         if self.holder == "operator":
-            if self._action is None or self.clock() - self._action_stamp > self.cfg.deadline_s:
+            now = self.clock()
+            if self._action is None or now - self._action_stamp > self.cfg.deadline_s:
                 self.counts["operator_hold_steps"] += 1
-                self._silent += 1
+                self._silent = 0 if now - self._holder_seen <= self.cfg.deadline_s else self._silent + 1
                 if self._silent >= self.cfg.silent_hold_steps:
                     self.counts["silent_releases"] += 1
                     self._release(f"operator silent for {self._silent} steps")
@@ -118,9 +138,26 @@ class AuthorityGate:
         return out
 
     def end_episode(self) -> None:
-        """The episode ended under operator authority: the takeover ends with it (charged)."""
-        if self.holder == "operator":
+        """The episode ended under operator authority. A person keeps it into the next episode
+        (`takeover_continues`, charged when they hand back); a script's takeover ends here."""
+        if self.holder != "operator":
+            return
+        if self.cfg.person_at_window:
+            self._carried_steps += self.step - self._takeover_step
+            self._takeover_step = 0
+            self.counts["takeovers_across_episodes"] += 1
+            self._event("takeover_continues", "actor", self.id, -1, self.clock(),
+                        f"episode {self.episode} ended; {self._sender} still holds authority (H hands back)")
+            self._notice(f"episode {self.episode} ended: you still hold the cell (H hands back)")
+        else:
             self._release("episode end")
+
+    def notices(self) -> tuple[str, ...]:
+        """The latest refusals and ends in words ("step 41: H refused: ..."), newest last."""
+        return tuple(self._notices)
+
+    def _notice(self, text: str) -> None:
+        self._notices.append(f"ep {self.episode} step {self.step}: {text}")
 
     # -- validation and effects ------------------------------------------------------------------
     def _validate(self, msg: OperatorMessage) -> OperatorMessage | None:
@@ -143,6 +180,7 @@ class AuthorityGate:
 
     def _reject(self, msg: OperatorMessage, reason: str) -> None:
         self.counts[f"rejected_{reason}"] += 1
+        self._notice(f"{msg.kind} refused: {_REFUSALS.get(reason, reason)}")
         self.rejections.add("operator", CodecError(reason, f"{msg.kind} seq {msg.seq} from {msg.sender} ({msg.role})"))
         self._event("rejected", msg.role, msg.sender, msg.seq, msg.stamp, f"{reason}: {msg.kind}")
 
@@ -152,6 +190,10 @@ class AuthorityGate:
         return self._view_px if self._view_px and self.clock() - self._view_stamp <= within_s else 0
 
     def _apply(self, msg: OperatorMessage) -> bool:
+        if self.holder == "operator" and msg.sender == self._sender:
+            self._holder_seen = max(self._holder_seen, msg.stamp)
+            if msg.kind == "watch":  # the holder has no command now: hold still, not the last one
+                self._action = None
         if msg.view:
             self._view_px, self._view_stamp = msg.view, self.clock()
         k = msg.kind
@@ -183,6 +225,7 @@ class AuthorityGate:
             self._event("intervention_request", msg.role, msg.sender, msg.seq, msg.stamp)
             self.holder, self._sender, self._role = "operator", msg.sender, msg.role
             self._action, self._recovered, self._takeover_step, self._silent = None, False, self.step, 0
+            self._holder_seen, self._carried_steps = msg.stamp, 0
             self.counts["takeovers"] += 1
             self._event("controller_acceptance", "actor", self.id, -1, self.clock(), "operator holds authority")
             # The actor computes a policy proposal only inside the step, so at most the one
@@ -203,7 +246,10 @@ class AuthorityGate:
         return False  # watch
 
     def _release(self, why: str) -> None:
-        steps = self.step - self._takeover_step
+        steps = self._carried_steps + self.step - self._takeover_step
+        self._carried_steps = 0
+        if why != "handback":
+            self._notice(f"takeover ended: {why}")
         period = self.cell_time_s / self.step if self.step else 0.1
         self._charge(self._role, steps * period + self.cfg.takeover_overhead_s, "takeover")
         self.holder, self._action = "policy", None

@@ -54,6 +54,7 @@ class OperatorLink(ActorHook):
         self.view: dict[str, np.ndarray] = {}  # the last view rendered (the live view reuses it)
         self.view_step: tuple[int, int] = (-1, -1)  # (episode, step) it shows
         self.view_marks: dict = {}
+        self._last_shown: tuple | None = None  # (episode, step, state, phase) of the last state shown in an episode
 
     # -- as an actor hook -----------------------------------------------------------------------
     def begin(self, start: EpisodeStart) -> EpisodeStart:
@@ -96,7 +97,7 @@ class OperatorLink(ActorHook):
         show = lambda: self._publish_state(step.episode, t, step.state, step.base.phase, step.frames,  # noqa: E731
                                            step.base.action, alpha)
         show()
-        if self.cfg.lockstep:
+        if self.cfg.in_lockstep:
             gate.wait_reply(t, self.cfg.reply_timeout_s, show)
         else:
             # Realtime: wait for the tick, but a takeover or E-stop preempts the wait, so the
@@ -116,7 +117,10 @@ class OperatorLink(ActorHook):
         gate = self.gate
         true_state = self.cell.true_state() if self.cell is not None else state
         authority = "estop" if gate.estop else gate.holder
-        px = gate.wants_view() if self.viewable is not None and t >= 0 else 0
+        # Between episodes (t < 0) only an E-stop shows the cell: it holds still, as last seen.
+        px = gate.wants_view() if self.viewable is not None and (t >= 0 or gate.estop) else 0
+        if t >= 0:
+            self._last_shown = (episode, t, state, phase)
         marks: dict = {}
         if px:
             if self.view_step != (episode, t) or next(iter(self.view.values())).shape[0] != px:
@@ -132,7 +136,7 @@ class OperatorLink(ActorHook):
         t0 = time.perf_counter()
         msg = ActorState(self.id, episode, t, phase, authority, gate.estop, wrist_force_n(state), time.time(),
                          state, true_state, frames, tuple(float(v) for v in base_action), float(alpha),
-                         self.last_proposal, self.last_sent, self.force_limit_n, marks)
+                         self.last_proposal, self.last_sent, self.force_limit_n, marks, gate.notices())
         self.transport.publish(self.keys.state(self.id), msg.to_bytes())
         self.publish_s += time.perf_counter() - t0
 
@@ -140,7 +144,9 @@ class OperatorLink(ActorHook):
         """Between episodes under a latched E-stop: keep showing the state until the safety
         operator clears it (True) or the wait runs out (False: the actor halts)."""
         deadline = self.clock() + self.cfg.estop_wait_s
-        state = np.zeros(STATE_DIM, np.float32)  # no episode running: nothing to show but the E-stop
+        # Step -1 of the coming episode (between episodes), showing the cell as it was left, still:
+        # its last state and its cameras (a person must see it to clear the stop).
+        state = self._last_shown[2] if self._last_shown else np.zeros(STATE_DIM, np.float32)
         while self.gate.estop and self.clock() < deadline and not self.halted():
             self.gate.at(episode, 0, 0.0)
             self._publish_state(episode, -1, state, "estop", {})

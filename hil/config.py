@@ -311,9 +311,15 @@ class OperatorConfig:
     # are its E-stop clears accepted on a signed block. Anyone may press the E-stop.
     safety_credential: bool = False
     script: str = ""  # JSON-lines event script for mode "stub"
-    # lockstep: the actor waits for the operator's reply to each state (simulation speed);
-    # otherwise the actor steps at the control rate on the wall clock (a person at a cell).
+    # lockstep: the actor waits for the operator's reply to each state (simulation speed), for
+    # scripted supervisors and stub scripts. A person's window (mode "teleop") always runs the
+    # cell at its control rate on the wall clock, whatever this says (`in_lockstep`).
     lockstep: bool = True
+    # Who sits at this operator's window, by the name the card's owners use. When it is the
+    # card's safety owner (owners.safety), the launcher hands this operator the safety
+    # operator's credential: the person can clear an E-stop from the window.
+    person: str = ""
+    safety_owner: str = ""  # the card's safety owner, set by the launcher (the window says who clears an E-stop)
     reply_timeout_s: float = 2.0  # lockstep: give up waiting for a reply after this long
     deadline_s: float = 0.25  # operator messages older than this (wall clock) are stale
     # An operator holding authority that sends no fresh command leaves the cell in a safe hold
@@ -329,6 +335,17 @@ class OperatorConfig:
     estop_clear_s: float = 30.0  # human cell time to inspect and clear an E-stop
     estop_wait_s: float = 60.0  # an actor waits this long (wall) for an E-stop clear, then halts
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    @property
+    def in_lockstep(self) -> bool:
+        """The actor waits for a reply to each state: never with a person at the window."""
+        return self.lockstep and self.mode != "teleop"
+
+    @property
+    def person_at_window(self) -> bool:
+        """A person supervises (teleop, or the stub that stands in for one): a takeover lasts
+        until they hand back, across an episode's end."""
+        return self.mode in ("teleop", "stub")
 
     def __post_init__(self) -> None:
         if not 0 <= self.view_px <= 256:

@@ -20,6 +20,7 @@ __all__ = ["AUTHORITY_EVENTS", "AuthorityEvent", "HumanCharge", "RewardEvent", "
 AUTHORITY_EVENTS = (
     "intervention_request", "controller_acceptance", "policy_queue_purge", "human_recovery",
     "handback_request", "handback_approval", "estop", "estop_clear", "label", "rejected", "reply_timeout",
+    "takeover_continues",  # an episode ended under a person's takeover: they still hold authority
 )
 
 

@@ -25,6 +25,7 @@ __all__ = ["first_seq", "supervisor_message", "TransitionBatch", "Ack", "Heartbe
            "transition_spec", "MAX_BATCH", "KINDS", "ROLES", "ALLOWED_ROLES", "OperatorMessage", "ActorState"]
 
 MAX_BATCH = 4096
+MAX_NOTICES = 8  # an actor state's notices for the window
 _FLAGS = ("terminated", "truncated", "intervened", "success")
 
 
@@ -353,6 +354,8 @@ class ActorState:
     sent: tuple[float, ...] = ()
     force_limit_n: float = 0.0
     marks: dict[str, dict[str, tuple[float, float]]] = field(default_factory=dict)
+    # What the actor refused or ended lately, in words, newest last (the window shows them).
+    notices: tuple[str, ...] = ()
 
     def to_bytes(self) -> bytes:
         return encode("actor_state", {"actor": self.actor, "episode": self.episode, "step": self.step,
@@ -362,7 +365,8 @@ class ActorState:
                                       "proposal": [float(v) for v in self.proposal],
                                       "sent": [float(v) for v in self.sent], "force_limit_n": self.force_limit_n,
                                       "marks": {c: {k: [float(u), float(v)] for k, (u, v) in d.items()}
-                                                for c, d in self.marks.items()}},
+                                                for c, d in self.marks.items()},
+                                      "notices": list(self.notices)},
                       {"state": self.state.astype(np.float32), "true_state": self.true_state.astype(np.float32),
                        **self.images})
 
@@ -379,10 +383,14 @@ class ActorState:
         if len(base) != 4 or not all(math.isfinite(v) for v in (*base, alpha)):
             raise CodecError("bad_meta", "base_action must be 4 finite numbers and alpha finite")
         proposal, sent, limit, marks = _view_meta(m, cams)
+        notices = m.get("notices", [])
+        if not (isinstance(notices, list) and len(notices) <= MAX_NOTICES
+                and all(isinstance(n, str) and len(n) <= 300 for n in notices)):
+            raise CodecError("bad_meta", f"notices must be at most {MAX_NOTICES} strings of ≤ 300 characters")
         return cls(str(m["actor"]), int(m["episode"]), int(m["step"]), str(m["phase"]), str(m["authority"]),
                    bool(m["estop"]), float(m["force_n"]), float(m["stamp"]), msg.tensors["state"],
                    msg.tensors["true_state"], {c: msg.tensors[c] for c in cams}, base, alpha, proposal, sent, limit,
-                   marks)
+                   marks, tuple(notices))
 
 
 def _view_meta(m: dict, cams: tuple[str, ...]):

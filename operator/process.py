@@ -56,6 +56,8 @@ class _Supervisor:
             out["joystick"] = self.core.joystick_note
             out["key_events"] = self.core.key_events
             out["kinds"] = {k: sum(m.kind == k for m in self.core.sent) for k in {m.kind for m in self.core.sent}}
+            out["refused_here"] = dict(self.core.counts)  # keys the window refused before the bus, by kind
+            out["refusals_shown"] = list(self.core.refusals)
         return out
 
 
@@ -132,6 +134,7 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
     sup = _supervisor(cfg, actor_id, mode, sender, script)
     view = _live_view(viz, cfg, actor_id)
     period = 1.0 / cfg.cell.control_hz
+    lockstep = oc.lockstep and mode != "teleop"  # a person's window runs at the control rate
     sent = replies = 0
     last_state: ActorState | None = None
     last_seen = next_tick = time.monotonic()
@@ -142,7 +145,7 @@ def run_operator(cfg: HilConfig, actor_id: str, mode: str, out: Path | None = No
             now = time.monotonic()
             if incoming:
                 last_seen = now
-            if not oc.lockstep:  # realtime: one tick per control period, on the newest state
+            if not lockstep:  # realtime: one tick per control period, on the newest state
                 if now < next_tick:
                     last_state = incoming[-1] if incoming else last_state
                     continue

@@ -7,7 +7,7 @@ Keys (one person may hold every role; each message carries the role it is sent i
     T  takeover (intervention actor)        H  handback (intervention actor)
     arrows  move x / y    PgUp / PgDn  move z    Q / E  yaw     (while holding authority)
     Y  label success (reward labeler)       N  label failure (reward labeler)
-    SPACE  E-stop (safety operator)         C  clear E-stop (safety operator)
+    SPACE  E-stop (anyone)                  C  clear E-stop (the safety operator only)
     ESC / window close: quit
 
 Joystick (when connected): left stick x / y, right stick vertical z, buttons
@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +138,8 @@ class TeleopCore:
         self.sent: list[OperatorMessage] = []
         self.key_events: list[tuple[float, str]] = []  # (wall time of the pygame event, key) for latency
         self.view_px = 0  # camera size asked of the actor in every message (the window sets it)
+        self.refusals: deque[str] = deque(maxlen=3)  # keys refused here, before the bus, in words
+        self.counts: Counter[str] = Counter()
 
     def _msg(self, kind: str, role: str, reply_to: int, action=None, label: str = "",
              stamp_shift: float = 0.0, seq_shift: int = 0) -> OperatorMessage:
@@ -172,7 +175,11 @@ class TeleopCore:
                 self.key_events.append((self.clock(), _BUTTONS[ev.button]))
                 out.extend(self._command(_BUTTONS[ev.button], reply_to))
         if self.holding and not any(m.kind == "handback" for m in out):
-            out.append(self._msg("action", "intervention_actor", reply_to, self._action()))
+            action = self._action()
+            # No key held, no stick moved: a watch, so the actor holds the cell still (a hold
+            # step: out of replay and of the quota) instead of recording zero motion as a lesson.
+            out.append(self._msg("action", "intervention_actor", reply_to, action) if any(action) else
+                       self._msg("watch", "intervention_actor", reply_to))
         if not out and state is not None:  # lockstep: every state gets a reply
             out.append(self._msg("watch", "supervisor", reply_to))
         return out
@@ -181,6 +188,12 @@ class TeleopCore:
         if name not in _COMMANDS:
             return []
         kind, role = _COMMANDS[name]
+        if kind == "estop_clear" and not self.cfg.safety_credential:  # the bus would refuse it: say why here
+            owner = self.cfg.safety_owner or "the card's safety owner"
+            self.refusals.append(f"C refused: only the safety operator ({owner}) clears an E-stop; this window "
+                                 f"is {self.cfg.person or 'unnamed'} (operator.person)")
+            self.counts["refused_estop_clear"] += 1
+            return []
         if kind == "takeover":
             self.holding = True
         elif kind == "handback":

@@ -6,9 +6,11 @@ Layout (scaled to `operator.window_size`, default 1000 × 600 px):
                  red E-stop (and a red frame round the window while it is latched)
     cameras      front and wrist at `operator.view_px`, scaled to fit, with the calibration's
                  hole estimate (yellow cross) and the tool point (cyan ring) where they project
-    right column episode, step, phase; the wrist-force trace with the protective-stop limit
-                 (red line); the policy's proposed motion beside the sent one (arrows in x-y,
-                 bars for z and yaw); the budget left; the key map
+    right column episode, step, phase; who may clear a latched E-stop; the wrist-force trace,
+                 scaled to the forces seen, with the protective-stop limit (red line, or its
+                 value when it lies off the scale); the policy's proposed motion beside the
+                 sent one (arrows in x-y, bars for z and yaw, and their numbers); what was
+                 refused or ended lately and why; the budget left; the key map
 
 The actor renders the cameras only while an operator asks for them (`OperatorMessage.view`).
 Works offscreen under SDL's dummy driver; `save(path)` writes what is on screen as PNG.
@@ -33,7 +35,8 @@ _BG, _PANEL, _TEXT, _DIM = (24, 26, 30), (40, 43, 50), (235, 235, 235), (150, 15
 _LIMIT, _TRACE, _PROPOSAL, _SENT = (230, 50, 50), (120, 200, 255), (255, 160, 40), (240, 240, 240)
 _ESTIMATE, _TCP = (255, 230, 0), (0, 230, 230)
 _KEYS = ("T take over   H hand back", "arrows x/y   PgUp/PgDn z   Q/E yaw", "Y / N label success / failure",
-         "SPACE E-stop   C clear E-stop", "ESC quit")
+         "SPACE E-stop   C clear E-stop (safety operator)", "ESC quit")
+_NOTICE = (255, 190, 90)
 
 
 class TeleopWindow:
@@ -73,7 +76,9 @@ class TeleopWindow:
             title += " (YOU)"
         self._text(title, (12, banner_h // 2), self.big, _TEXT, anchor="midleft")
         if state is not None:
-            self._text(f"actor {state.actor}   episode {state.episode}   step {state.step}", (w - 12, banner_h // 2),
+            where = (f"step {state.step}" if state.step >= 0 else
+                     "before it starts" + (": the E-stop holds the cell" if state.estop else ""))
+            self._text(f"actor {state.actor}   episode {state.episode}   {where}", (w - 12, banner_h // 2),
                        self.font, _TEXT, anchor="midright")
         cams_w = int(w * 0.62)
         side = min((cams_w - 36) // 2, h - banner_h - 70)
@@ -125,8 +130,8 @@ class TeleopWindow:
         limit = state.force_limit_n if state is not None and state.force_limit_n > 0 else 0.0
         y = self._text(f"phase: {phase}", (x, y), self.font, _TEXT) + 4
         latched = state is not None and state.estop
-        y = self._text("E-stop: LATCHED (C clears, safety operator)" if latched else "E-stop: clear (SPACE latches)",
-                       (x, y), self.font, AUTHORITY_COLORS["estop"] if latched else _DIM) + 4
+        y = self._text(self._estop_line(latched, core), (x, y), self.font,
+                       AUTHORITY_COLORS["estop"] if latched else _DIM) + 4
         y = self._text(f"wrist force {force:5.1f} N" + (f"   stop at {limit:.0f} N" if limit else ""),
                        (x, y), self.font, _LIMIT if limit and force > 0.8 * limit else _TEXT) + 6
         plot_h = max(60, h // 5)
@@ -135,22 +140,68 @@ class TeleopWindow:
         y = trace.bottom + 8
         arrows_h = max(70, h // 5)
         self._arrows(state, self.pg.Rect(x, y, width, arrows_h))
-        y += arrows_h + 8
-        y = self._text(self.budget_line, (x, y), self.font, _TEXT) + 2
+        y += arrows_h + 4
+        for label, action, color in (("proposal", state.proposal if state else (), _PROPOSAL),
+                                     ("sent", state.sent if state else (), _SENT)):
+            if action:
+                y = self._text(f"{label:<8} " + "  ".join(f"{n} {v:+.2f}" for n, v in zip(("x", "y", "z", "yaw"), action)),
+                               (x, y), self.small, color) + 1
+        y += 4
+        for notice in self.notices(state, core)[-3:]:
+            for line in self._wrapped(notice, width):
+                y = self._text(line, (x, y), self.small, _NOTICE) + 1
+        y = self._text(self.budget_line, (x, y + 2), self.font, _TEXT) + 2
         if core is not None:
             y = self._text(core.joystick_note, (x, y), self.small, _DIM) + 6
         for line in _KEYS:
             y = self._text(line, (x, y), self.small, _DIM) + 1
 
+    def _wrapped(self, text: str, width: int) -> list[str]:
+        """`text` in lines that fit `width` px in the small font (words kept whole)."""
+        lines, line = [], ""
+        for word in text.split():
+            trial = f"{line} {word}".strip()
+            if line and self.small.size(trial)[0] > width:
+                lines.append(line)
+                line = word
+            else:
+                line = trial
+        return lines + ([line] if line else [])
+
+    @staticmethod
+    def notices(state: ActorState | None, core) -> list[str]:
+        """What was refused or ended lately, and why: the actor's words, then this window's."""
+        return [*(state.notices if state is not None else ()), *(core.refusals if core is not None else ())]
+
+    @staticmethod
+    def _estop_line(latched: bool, core) -> str:
+        if not latched:
+            return "E-stop: clear (SPACE latches)"
+        cfg = getattr(core, "cfg", None)
+        if cfg is not None and cfg.safety_credential:
+            return "E-stop: LATCHED. C clears it (you are the safety operator)"
+        return f"E-stop: LATCHED. Only {getattr(cfg, 'safety_owner', '') or 'the safety operator'} clears it"
+
+    def force_scale(self, limit: float) -> float:
+        """The trace's full scale (N): the forces seen, with room above; never under 0.5 N, so
+        contact at a few tenths of a newton shows, and the limit only when it is in reach."""
+        peak = max(self.forces, default=0.0)
+        top = max(peak * 1.25, 0.5)
+        return limit * 1.1 if limit and limit <= top * 1.5 else top
+
     def _force_trace(self, rect, limit: float) -> None:
         pg, screen = self.pg, self.screen
         pg.draw.rect(screen, _PANEL, rect)
-        top = max(limit * 1.25, max(self.forces, default=0.0) * 1.1, 10.0)
+        top = self.force_scale(limit)
         to_y = lambda f: rect.bottom - 2 - (rect.height - 4) * min(f, top) / top  # noqa: E731
-        if limit:
+        self._text(f"{top:.2g} N", (rect.right - 4, rect.top + 3), self.small, _DIM, anchor="topright")
+        if limit and limit <= top:
             ly = int(to_y(limit))
             pg.draw.line(screen, _LIMIT, (rect.left, ly), (rect.right, ly), 2)
             self._text(f"{limit:.0f} N protective stop", (rect.right - 4, ly - 2), self.small, _LIMIT, anchor="bottomright")
+        elif limit:
+            self._text(f"protective stop at {limit:.0f} N (off scale, {limit / top:.0f}x)", (rect.right - 4, rect.top + 18),
+                       self.small, _LIMIT, anchor="topright")
         if len(self.forces) >= 2:
             n = self.forces.maxlen
             pts = [(rect.left + rect.width * i / (n - 1), to_y(f)) for i, f in enumerate(self.forces)]

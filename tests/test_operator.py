@@ -159,7 +159,7 @@ def test_estop_in_one_step_and_stub_rejections_are_deterministic(tmp_path: Path)
              {"step": 8, "key": "space"},  # E-stop: step 9 is held and the episode ends
              {"step": -1, "episode": 2, "key": "c"}]  # the safety role clears it before episode 2
     script.write_text("\n".join(json.dumps(x) for x in lines))
-    cfg = _stub_cfg(script)
+    cfg = _stub_cfg(script, "operator.safety_credential=true")  # this window may clear the E-stop
     runs = []
     for k in range(2):
         out = tmp_path / f"run{k}"
@@ -168,7 +168,8 @@ def test_estop_in_one_step_and_stub_rejections_are_deterministic(tmp_path: Path)
         steps = topics[STEP_TOPIC]
         assert [s["authority"] for s in steps][-1] == "estop" and len(steps) == 9 and steps[-1]["terminated"]
         assert steps[-1]["sent"] == [0.0, 0.0, 0.0, 0.0]
-        assert [s["step"] for s in steps if s["intervened"]] == [4, 5, 6, 7, 8]
+        assert not any(s["intervened"] for s in steps)  # a takeover with no key held: hold steps, no lesson
+        assert [s["step"] for s in steps if s["authority"] == "hold"] == [4, 5, 6, 7, 8]
         assert statuses[0]["estop_steps"] == 1 and statuses[0]["episodes"] >= 2  # cleared, then went on
         runs.append([(e["step"], e["kind"], e["detail"]) for e in topics[AUTHORITY_TOPIC]])
         assert statuses[0]["operator"]["rejected_stale"] == 1

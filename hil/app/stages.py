@@ -120,6 +120,13 @@ def freeze_card(s: BlockState) -> BlockState:
         if field_name.startswith("actor.success"):  # the card owns the success rule: nothing to say
             continue
         s.echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
+    # The person at the window is the safety operator when the card names them so: their window
+    # gets the credential that clears an E-stop; every window learns who that person is.
+    named_safety = bool(cfg.operator.person.strip()) and cfg.operator.person.strip() == card.owners.safety.strip()
+    if named_safety and not cfg.operator.safety_credential:
+        s.echo(f"operator.person {cfg.operator.person!r} is the card's safety owner: their window clears E-stops")
+    cfg = replace(cfg, operator=replace(cfg.operator, safety_owner=card.owners.safety,
+                                        safety_credential=cfg.operator.safety_credential or named_safety))
     cfg = replace(cfg, cell=replace(cfg.cell, slice=card.failure_slice),
                   actor=replace(cfg.actor, env_id=card.env_id, success_from=card.env_success,
                                 success_return=card.success_return),
