@@ -147,7 +147,7 @@ class ActorLoop:
             if authority == "estop":
                 self.cell.protective_stop("E-stop (operator)")
             policy_action = np.zeros(self.safety.act_dim, np.float32)
-            proposal = np.zeros(4, np.float32)
+            proposal = np.zeros(self.safety.act_dim, np.float32)
         elif authority == "operator":
             proposal = step.operator_action
             if self.residual:

@@ -50,8 +50,9 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
     env, safety, base, slot = make_components(cfg)
     keys = Keys(cfg.transport.block)
     cell = cell_of(env)
-    if cfg.operator.mode != "none" and cell is None:
-        raise ValueError("operators supervise the insertion cell only (operator.mode must be 'none')")
+    if cfg.operator.mode == "scripted" and cell is None:
+        raise ValueError("the scripted supervisor watches the insertion cell's geometry; on a stock env a person "
+                         "supervises (operator.mode = 'teleop' or 'stub')")
     if cfg.reward.classifier and set(CAMERAS) - set(cfg.cell.cameras.names):
         raise ValueError("reward.classifier needs cell.cameras.names = [\"front\", \"wrist\"]")
     halt = HaltListener(transport, keys, slot.rejections)
@@ -72,7 +73,8 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
         hooks.append(OperatorLink(actor_id, gate, cfg.operator, transport, keys, events, cell, period,
                                   halted=loop.halt_requested, service=link.service,
                                   residual_alpha=cfg.actor.residual_alpha if cfg.actor.mode == "residual" else (),
-                                  viewable=viewable_cell_of(env), force_limit_n=cfg.cell.safety.force_limit_n))
+                                  viewable=viewable_cell_of(env),
+                                  force_limit_n=cfg.cell.safety.force_limit_n if cell is not None else 0.0))
     if cell is not None:
         hooks.append(ResetSide(actor_id, cfg, env, cell, events, transport, keys, seed))
     if cfg.reward.classifier:

@@ -55,6 +55,7 @@ class OperatorLink(ActorHook):
         self.view_step: tuple[int, int] = (-1, -1)  # (episode, step) it shows
         self.view_marks: dict = {}
         self._last_shown: tuple | None = None  # (episode, step, state, phase) of the last state shown in an episode
+        self._last_base: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # the last base action shown (its length: the action's)
 
     # -- as an actor hook -----------------------------------------------------------------------
     def begin(self, start: EpisodeStart) -> EpisodeStart:
@@ -113,9 +114,13 @@ class OperatorLink(ActorHook):
         return authority, action
 
     def _publish_state(self, episode: int, t: int, state: np.ndarray, phase: str,
-                       frames: dict[str, np.ndarray], base_action=(0.0, 0.0, 0.0, 0.0), alpha: float = -1.0) -> None:
+                       frames: dict[str, np.ndarray], base_action=None, alpha: float = -1.0) -> None:
         gate = self.gate
         true_state = self.cell.true_state() if self.cell is not None else state
+        if base_action is None:  # between episodes: the action interface the last step had
+            base_action = self._last_base
+        self._last_base = tuple(float(v) for v in base_action)
+        frames = {k: v for k, v in frames.items() if k in VIEW_CAMERAS}  # the window's cameras; a stock env's stay in MCAP
         authority = "estop" if gate.estop else gate.holder
         # Between episodes (t < 0) only an E-stop shows the cell: it holds still, as last seen.
         px = gate.wants_view() if self.viewable is not None and (t >= 0 or gate.estop) else 0
@@ -134,7 +139,8 @@ class OperatorLink(ActorHook):
                 self.view_step = (episode, t)
             frames, marks = {**frames, **self.view}, self.view_marks
         t0 = time.perf_counter()
-        msg = ActorState(self.id, episode, t, phase, authority, gate.estop, wrist_force_n(state), time.time(),
+        force = wrist_force_n(state) if self.cell is not None else 0.0  # a stock env has no wrist
+        msg = ActorState(self.id, episode, t, phase, authority, gate.estop, force, time.time(),
                          state, true_state, frames, tuple(float(v) for v in base_action), float(alpha),
                          self.last_proposal, self.last_sent, self.force_limit_n, marks, gate.notices())
         self.transport.publish(self.keys.state(self.id), msg.to_bytes())
@@ -146,7 +152,7 @@ class OperatorLink(ActorHook):
         deadline = self.clock() + self.cfg.estop_wait_s
         # Step -1 of the coming episode (between episodes), showing the cell as it was left, still:
         # its last state and its cameras (a person must see it to clear the stop).
-        state = self._last_shown[2] if self._last_shown else np.zeros(STATE_DIM, np.float32)
+        state = self._last_shown[2] if self._last_shown else np.zeros(STATE_DIM if self.cell else 0, np.float32)
         while self.gate.estop and self.clock() < deadline and not self.halted():
             self.gate.at(episode, 0, 0.0)
             self._publish_state(episode, -1, state, "estop", {})

@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from hil.cell.layout import STATE_DIM
 from hil.codec import CodecError, MessageSpec, TensorSpec, decode, encode
 
 __all__ = ["first_seq", "supervisor_message", "TransitionBatch", "Ack", "Heartbeat", "CheckpointMessage", "TrainingFreeze", "KeeperAck", "Halt",
@@ -26,6 +25,8 @@ __all__ = ["first_seq", "supervisor_message", "TransitionBatch", "Ack", "Heartbe
 
 MAX_BATCH = 4096
 MAX_NOTICES = 8  # an actor state's notices for the window
+MAX_ACTION_DIM = 32  # an operator's action: the cell's 4, or a stock env's Box (flattened)
+MAX_STATE_DIM = 4096  # an actor state's vector: the cell's 25, or a stock env's state
 _FLAGS = ("terminated", "truncated", "intervened", "success")
 
 
@@ -271,7 +272,7 @@ class OperatorMessage:
     role: str  # one of ROLES
     kind: str  # one of KINDS
     reply_to: int = -1  # the actor step whose state this answers (lockstep), -1 = unsolicited
-    action: tuple[float, float, float, float] | None = None  # normalized (4,), kind "action"
+    action: tuple[float, ...] | None = None  # normalized: the cell's (4,) or a stock env's (n,), kind "action"
     label: str = ""  # "success" | "failure", kind "label"
     view: int = 0  # camera images of this size (px, square) wanted in the actor's states; 0 = none
 
@@ -291,8 +292,8 @@ class OperatorMessage:
             raise CodecError("bad_role", f"operator role {role!r}")
         action = m["action"]
         if kind == "action":
-            if not isinstance(action, list) or len(action) != 4:
-                raise CodecError("bad_action", "an action message needs 4 numbers")
+            if not isinstance(action, list) or not 1 <= len(action) <= MAX_ACTION_DIM:
+                raise CodecError("bad_action", f"an action message needs 1..{MAX_ACTION_DIM} numbers (the cell's 4)")
             try:
                 action = tuple(float(v) for v in action)
             except (TypeError, ValueError) as exc:
@@ -315,11 +316,12 @@ class OperatorMessage:
 
 
 _STATE_META = ("actor", "episode", "step", "phase", "authority", "estop", "force_n", "stamp")
-_VECTORS = {"state": TensorSpec("float32", (STATE_DIM,)), "true_state": TensorSpec("float32", (STATE_DIM,))}
+# The cell's states are 25 long (hil.cell.layout); a stock env's its own length (both the same).
+_VECTORS = {"state": TensorSpec("float32", ("n",)), "true_state": TensorSpec("float32", ("n",))}
 _IMAGE = TensorSpec("uint8", ("h", "w", 3))
 # One spec per camera set a state may carry: none, front, wrist, both.
 _STATE_SPECS = {cams: MessageSpec("actor_state", {**_VECTORS, **{c: _IMAGE for c in cams}}, _STATE_META,
-                                  {"h": 256, "w": 256})
+                                  {"h": 256, "w": 256, "n": MAX_STATE_DIM})
                 for cams in ((), ("front",), ("wrist",), ("front", "wrist"))}
 
 
@@ -327,7 +329,7 @@ _STATE_SPECS = {cams: MessageSpec("actor_state", {**_VECTORS, **{c: _IMAGE for c
 class ActorState:
     """What a supervisor sees after step `step` of an episode (0 = just reset).
 
-    `state` is the policy's view (25,) float32; `true_state` the same layout with the
+    `state` is the policy's view (25,) float32 (a stock env's own length); `true_state` the same layout with the
     fixture at its true pose (what a person looking at the cell sees)."""
 
     actor: str
@@ -380,9 +382,9 @@ class ActorState:
             alpha = float(m.get("alpha", -1.0))
         except (TypeError, ValueError) as exc:
             raise CodecError("bad_meta", str(exc)) from exc
-        if len(base) != 4 or not all(math.isfinite(v) for v in (*base, alpha)):
-            raise CodecError("bad_meta", "base_action must be 4 finite numbers and alpha finite")
-        proposal, sent, limit, marks = _view_meta(m, cams)
+        if not 1 <= len(base) <= MAX_ACTION_DIM or not all(math.isfinite(v) for v in (*base, alpha)):
+            raise CodecError("bad_meta", f"base_action must be 1..{MAX_ACTION_DIM} finite numbers and alpha finite")
+        proposal, sent, limit, marks = _view_meta(m, cams, len(base))
         notices = m.get("notices", [])
         if not (isinstance(notices, list) and len(notices) <= MAX_NOTICES
                 and all(isinstance(n, str) and len(n) <= 300 for n in notices)):
@@ -393,9 +395,9 @@ class ActorState:
                    marks, tuple(notices))
 
 
-def _view_meta(m: dict, cams: tuple[str, ...]):
-    """The supervisor-view fields of a state's meta, checked: () or 4 finite numbers for each
-    action, a finite limit, and marks only for cameras the state carries (2 finite numbers each)."""
+def _view_meta(m: dict, cams: tuple[str, ...], act_dim: int = 4):
+    """The supervisor-view fields of a state's meta, checked: () or `act_dim` finite numbers for
+    each action, a finite limit, and marks only for cameras the state carries (2 finite numbers each)."""
     try:
         proposal = tuple(float(v) for v in m.get("proposal", ()))
         sent = tuple(float(v) for v in m.get("sent", ()))
@@ -411,6 +413,6 @@ def _view_meta(m: dict, cams: tuple[str, ...]):
     except (TypeError, ValueError, IndexError, KeyError) as exc:
         raise CodecError("bad_meta", str(exc)) from exc
     values = (*proposal, *sent, limit, *(c for d in marks.values() for uv in d.values() for c in uv))
-    if len(proposal) not in (0, 4) or len(sent) not in (0, 4) or not all(math.isfinite(v) for v in values):
-        raise CodecError("bad_meta", "proposal and sent must be 4 finite numbers (or absent), the rest finite")
+    if len(proposal) not in (0, act_dim) or len(sent) not in (0, act_dim) or not all(math.isfinite(v) for v in values):
+        raise CodecError("bad_meta", f"proposal and sent must be {act_dim} finite numbers (or absent), the rest finite")
     return proposal, sent, limit, marks

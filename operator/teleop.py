@@ -10,6 +10,9 @@ Keys (one person may hold every role; each message carries the role it is sent i
     SPACE  E-stop (anyone)                  C  clear E-stop (the safety operator only)
     ESC / window close: quit
 
+A stock env's Box action of n dims: its first four dims on the arrows, PgUp/PgDn and Q/E,
+then 1/2, 3/4, 5/6, 7/8, 9/0, U/I, J/K, M/, (minus/plus); the window shows the map.
+
 Joystick (when connected): left stick x / y, right stick vertical z, buttons
 0 takeover, 1 handback, 2 E-stop, 3 clear E-stop.
 
@@ -34,15 +37,35 @@ from pathlib import Path
 from hil.config import OperatorConfig
 from hil.messages import ActorState, OperatorMessage, first_seq
 
-__all__ = ["KEY_HELP", "StubScript", "StubEvent", "TeleopCore", "load_stub_script"]
+__all__ = ["KEY_HELP", "StubScript", "StubEvent", "TeleopCore", "load_stub_script", "key_map", "key_map_lines"]
 
 KEY_HELP = __doc__.split("Keys", 1)[1].split("Stub script", 1)[0]
 
 _COMMANDS = {"t": ("takeover", "intervention_actor"), "h": ("handback", "intervention_actor"),
              "y": ("label", "reward_labeler"), "n": ("label", "reward_labeler"),
              "space": ("estop", "safety_operator"), "c": ("estop_clear", "safety_operator")}
-_MOVES = {"right": (0, 1.0), "left": (0, -1.0), "up": (1, 1.0), "down": (1, -1.0),
-          "page up": (2, 1.0), "page down": (2, -1.0), "q": (3, 1.0), "e": (3, -1.0)}
+# A stock env's Box action of n dims: the cell's four pairs for its first four, then these
+# (minus, plus) pairs: up to 4 + 8 = 12 dims from the keyboard.
+_EXTRA_PAIRS = (("1", "2"), ("3", "4"), ("5", "6"), ("7", "8"), ("9", "0"), ("u", "i"), ("j", "k"), ("m", ","))
+_CELL_PAIRS = (("left", "right"), ("down", "up"), ("page down", "page up"), ("e", "q"))
+
+
+def key_map(act_dim: int) -> tuple[tuple[int, str, str], ...]:
+    """((action index, minus key, plus key), ...) for an action of `act_dim` dims, generated from
+    the space: the cell's arrows, PgUp/PgDn and Q/E first, then digit and letter pairs."""
+    pairs = (_CELL_PAIRS + _EXTRA_PAIRS)[:act_dim]
+    if act_dim > len(pairs):
+        raise ValueError(f"keyboard teleop drives at most {len(pairs)} action dims, the env has {act_dim}")
+    return tuple((i, minus, plus) for i, (minus, plus) in enumerate(pairs))
+
+
+def key_map_lines(act_dim: int) -> list[str]:
+    """The key map in words for the window: the cell's axes by name, a stock env's as a0, a1, …"""
+    if act_dim == 4:
+        return ["arrows x/y   PgUp/PgDn z   Q/E yaw"]
+    short = {"left": "Left", "right": "Right", "down": "Down", "up": "Up", "page down": "PgDn", "page up": "PgUp"}
+    items = [f"a{i} {short.get(m, m.upper())}/{short.get(p, p.upper())}" for i, m, p in key_map(act_dim)]
+    return ["   ".join(items[k:k + 3]) for k in range(0, len(items), 3)]
 _BUTTONS = {0: "t", 1: "h", 2: "space", 3: "c"}
 
 
@@ -139,6 +162,7 @@ class TeleopCore:
         self.key_events: list[tuple[float, str]] = []  # (wall time of the pygame event, key) for latency
         self.view_px = 0  # camera size asked of the actor in every message (the window sets it)
         self.refusals: deque[str] = deque(maxlen=3)  # keys refused here, before the bus, in words
+        self.act_dim = 4  # until the first state says otherwise
         self.counts: Counter[str] = Counter()
 
     def _msg(self, kind: str, role: str, reply_to: int, action=None, label: str = "",
@@ -153,6 +177,8 @@ class TeleopCore:
         """Read this tick's pygame events; the messages to publish (lockstep: always ≥ 1)."""
         pg = self.pg
         reply_to = state.step if state is not None else -1
+        if state is not None:
+            self.act_dim = len(state.base_action)  # the actor's action interface: the cell's 4 or the env's n
         if state is not None and state.authority != "operator" and self.holding and state.step > 0:
             self.holding = False  # the actor ended the takeover (E-stop, episode end)
         out: list[OperatorMessage] = []
@@ -201,14 +227,17 @@ class TeleopCore:
         label = {"y": "success", "n": "failure"}.get(name, "")
         return [self._msg(kind, role, reply_to, label=label, stamp_shift=stamp_shift, seq_shift=seq_shift)]
 
-    def _action(self) -> tuple[float, float, float, float]:
-        a = [0.0, 0.0, 0.0, 0.0]
+    def _action(self) -> tuple[float, ...]:
+        a = [0.0] * self.act_dim
+        moves = {m: (i, -1.0) for i, m, _ in key_map(self.act_dim)} | {p: (i, 1.0) for i, _, p in key_map(self.act_dim)}
         for name in self.held:
-            if name in _MOVES:
-                i, sign = _MOVES[name]
+            if name in moves:
+                i, sign = moves[name]
                 a[i] += sign * self.cfg.teleop_speed
         if self.joystick is not None:  # left stick x / y, right stick vertical z; screen y points down
             for axis, i, sign in ((0, 0, 1.0), (1, 1, -1.0), (3, 2, -1.0)):
+                if i >= self.act_dim:
+                    continue
                 v = self.joystick.get_axis(axis) if axis < self.joystick.get_numaxes() else 0.0
                 a[i] += sign * self.cfg.teleop_speed * v if abs(v) > 0.1 else 0.0
         return tuple(max(-1.0, min(1.0, v)) for v in a)  # type: ignore[return-value]

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.messages import ActorState
+from hil.operator.teleop import key_map_lines
 
 __all__ = ["TeleopWindow", "AUTHORITY_COLORS"]
 
@@ -105,8 +106,9 @@ class TeleopWindow:
             pg.draw.rect(screen, _PANEL, rect)
             img = images.get(name)
             if img is None:
-                self._text("no camera view yet" if state is None else "camera not rendered (no view asked, or no cell)",
-                           rect.center, self.small, _DIM, anchor="center")
+                why = ("no camera view yet" if state is None else "camera not rendered (no view asked)"
+                       if state.force_limit_n else "no cell camera (a stock env's frames go to MCAP)")
+                self._text(why, rect.center, self.small, _DIM, anchor="center")
             else:
                 surf = pg.surfarray.make_surface(np.ascontiguousarray(img.swapaxes(0, 1)))
                 screen.blit(pg.transform.smoothscale(surf, (side, side)), rect)
@@ -132,20 +134,25 @@ class TeleopWindow:
         latched = state is not None and state.estop
         y = self._text(self._estop_line(latched, core), (x, y), self.font,
                        AUTHORITY_COLORS["estop"] if latched else _DIM) + 4
-        y = self._text(f"wrist force {force:5.1f} N" + (f"   stop at {limit:.0f} N" if limit else ""),
-                       (x, y), self.font, _LIMIT if limit and force > 0.8 * limit else _TEXT) + 6
-        plot_h = max(60, h // 5)
-        trace = self.pg.Rect(x, y, width, plot_h)
-        self._force_trace(trace, limit)
-        y = trace.bottom + 8
+        if state is not None and not limit:  # no protective-stop limit: not the cell, no wrist sensor
+            y = self._text("no wrist force sensor (a stock env)", (x, y), self.font, _DIM) + 8
+        else:
+            y = self._text(f"wrist force {force:5.1f} N" + (f"   stop at {limit:.0f} N" if limit else ""),
+                           (x, y), self.font, _LIMIT if limit and force > 0.8 * limit else _TEXT) + 6
+            plot_h = max(60, h // 5)
+            trace = self.pg.Rect(x, y, width, plot_h)
+            self._force_trace(trace, limit)
+            y = trace.bottom + 8
         arrows_h = max(70, h // 5)
         self._arrows(state, self.pg.Rect(x, y, width, arrows_h))
         y += arrows_h + 4
         for label, action, color in (("proposal", state.proposal if state else (), _PROPOSAL),
                                      ("sent", state.sent if state else (), _SENT)):
             if action:
-                y = self._text(f"{label:<8} " + "  ".join(f"{n} {v:+.2f}" for n, v in zip(("x", "y", "z", "yaw"), action)),
-                               (x, y), self.small, color) + 1
+                names = ("x", "y", "z", "yaw") if len(action) == 4 else tuple(f"a{i}" for i in range(len(action)))
+                text = f"{label:<8} " + "  ".join(f"{n} {v:+.2f}" for n, v in zip(names, action))
+                for line in self._wrapped(text, width):
+                    y = self._text(line, (x, y), self.small, color) + 1
         y += 4
         for notice in self.notices(state, core)[-3:]:
             for line in self._wrapped(notice, width):
@@ -153,7 +160,8 @@ class TeleopWindow:
         y = self._text(self.budget_line, (x, y + 2), self.font, _TEXT) + 2
         if core is not None:
             y = self._text(core.joystick_note, (x, y), self.small, _DIM) + 6
-        for line in _KEYS:
+        act_dim = core.act_dim if core is not None else 4
+        for line in (_KEYS[0], *key_map_lines(act_dim), *_KEYS[2:]):
             y = self._text(line, (x, y), self.small, _DIM) + 1
 
     def _wrapped(self, text: str, width: int) -> list[str]:
@@ -213,6 +221,9 @@ class TeleopWindow:
         square (x right, y up, full scale = 1), z and yaw as bars beside it."""
         pg, screen = self.pg, self.screen
         pg.draw.rect(screen, _PANEL, rect)
+        if state is not None and state.proposal and len(state.proposal) != 4:  # a stock env's action: one bar pair per dim
+            self._bars(state, rect)
+            return
         side = rect.height - 8
         square = pg.Rect(rect.left + 4, rect.top + 4, side, side)
         pg.draw.rect(screen, (70, 74, 82), square, 1)
@@ -237,6 +248,21 @@ class TeleopWindow:
             bx += 40
         self._text("proposal", (bx + 4, rect.top + 6), self.small, _PROPOSAL)
         self._text("sent", (bx + 4, rect.top + 24), self.small, _SENT)
+
+    def _bars(self, state: ActorState, rect) -> None:
+        """A stock env's proposal (orange) and sent action (white), one pair of bars per dim."""
+        pg, screen = self.pg, self.screen
+        n = len(state.proposal)
+        step = max(16, (rect.width - 90) // max(1, n))
+        mid, half = rect.centery, (rect.height - 24) / 2
+        for i in range(n):
+            x = rect.left + 10 + i * step
+            for j, (action, color) in enumerate(((state.proposal, _PROPOSAL), (state.sent, _SENT))):
+                if len(action) == n:
+                    pg.draw.line(screen, color, (x + j * 7, mid), (x + j * 7, mid - action[i] * half), 6)
+            self._text(f"a{i}", (x + 3, rect.bottom - 2), self.small, _DIM, anchor="midbottom")
+        self._text("proposal", (rect.right - 70, rect.top + 6), self.small, _PROPOSAL)
+        self._text("sent", (rect.right - 70, rect.top + 24), self.small, _SENT)
 
     def save(self, path: Path) -> Path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

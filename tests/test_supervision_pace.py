@@ -117,3 +117,36 @@ def test_a_person_window_runs_the_cell_at_its_control_rate():
     assert cfg.operator.lockstep and not cfg.operator.in_lockstep  # lockstep is for scripts
     assert load_config(overrides=["operator.mode=stub"]).operator.in_lockstep
     assert not replace(cfg.operator, mode="scripted", lockstep=False).in_lockstep
+
+
+def test_a_person_takes_over_a_stock_env_with_a_key_map_generated_from_its_action_space(tmp_path, display):
+    import hiltest_envs  # noqa: F401 - registers the env in this process
+
+    from hil.operator.teleop import key_map, key_map_lines
+
+    assert key_map_lines(2) == ["a0 Left/Right   a1 Down/Up"]
+    assert [m + "/" + p for _, m, p in key_map(6)][4:] == ["1/2", "3/4"]  # past the cell's four: digit pairs
+    with pytest.raises(ValueError, match="at most 12"):
+        key_map(13)
+    script = _script(tmp_path, [
+        {"step": 3, "key": "t"}, {"step": 3, "key": "right", "action": "down"},
+        {"step": 8, "key": "right", "action": "up"}, {"step": 8, "key": "up", "action": "down"},
+        {"step": 10, "key": "up", "action": "up"}, {"step": 6, "screenshot": "stock.png"}, {"step": 12, "key": "h"}])
+    cfg = load_config(overrides=[
+        "actor.env_id=hiltest_envs:hiltest/ReachDict-v0", "actor.env_kwargs.radius=0.001", "actor.success_from=succeed",
+        "actor.mode=policy", "learner.warmup_transitions=50", "learner.utd=1", "learner.batch_size=32",
+        "learner.hidden=[32, 32]", "operator.mode=stub", f"operator.script={script}", "operator.window=true"])
+    counters, statuses = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 40, 0)])
+    steps = read_topics(sorted((tmp_path / "a0" / "episodes").glob("*.mcap"))[0])[STEP_TOPIC]
+    by_step = {s["step"]: s for s in steps}
+    assert [s["step"] for s in steps if s["intervened"]] == [4, 5, 6, 7, 8, 9, 10]
+    assert all(by_step[t]["proposal"] == [0.5, 0.0] for t in range(4, 9))  # Right: a0 up by teleop_speed
+    assert all(by_step[t]["proposal"] == [0.0, 0.5] for t in (9, 10))  # Up: a1
+    for t in range(4, 9):  # the env moved as told: 0.5 of its ±0.3 action range, 0.15 a step in x
+        assert by_step[t]["next_obs"][0] - by_step[t]["obs"][0] == pytest.approx(0.15, abs=1e-5)
+    assert [by_step[t]["authority"] for t in (11, 12, 13)] == ["hold", "hold", "policy"]
+    assert counters["intervened"] == 7
+    img = _png(tmp_path / "operators" / "a0" / "screens" / "stock.png")
+    assert img.shape == (600, 1000, 3)
+    bars = img[130:260, 628:900]  # where the cell's force trace would be: the action bars, one pair per dim
+    assert _near(bars, (255, 160, 40), tol=20) > 100 and _near(bars, (240, 240, 240), tol=10) > 100
