@@ -1,11 +1,16 @@
-"""The report's PNG plots, from the run's MCAP files (matplotlib, Agg backend).
+"""The report's PNG plots, from the run's records (matplotlib, Agg backend).
 
-    success.png       evaluator success against env steps: training episodes (supervised,
-                      rolling), the final candidate and the baseline with 95 % intervals
-    interventions.png intervention rate (operator steps / steps) against env steps
-    force_events.png  peak-force events per episode against env steps
-    budget.png        burn-down: fraction of each meter's limit used against env steps
-    attribution.png   every arm's success (95 %) against its cost in ΔV units (★: the row the verdict rests on)
+    success.png        evaluator success against env steps: training episodes (rolling; "under
+                       supervision" only when a supervisor watched), the baseline's 95 % band,
+                       the card's KPI, and the candidate's evaluation with its interval
+    checkpoints.png    each evaluated checkpoint against env steps and wall-clock (plots_eval)
+    learner.png        critic and actor loss, α and Q(s, π(s)) against updates (plots_eval)
+    interventions.png  intervention rate against env steps, and by fifth of the block as bars
+    force_events.png   peak-force events per episode against env steps
+    force_hist.png     wrist force per step, baseline against candidate (plots_eval)
+    stage_b.png        Stage B's slices and stress factors, baseline beside candidate (plots_eval)
+    budget.png         burn-down: fraction of each meter's limit used against env steps
+    attribution.png    every arm's success against its cost, and its ΔV (plots_eval)
 """
 
 from __future__ import annotations
@@ -18,7 +23,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hil import ENV_ID  # noqa: E402
 from hil.budgets.card import ExperimentCard  # noqa: E402
+from hil.budgets.plots_eval import (attribution_figure, checkpoints_figure, force_hist_figure,  # noqa: E402
+                                    learner_figure, learner_rows, stage_b_figure)
 from hil.budgets.timeline import training_timeline  # noqa: E402
 
 __all__ = ["write_plots"]
@@ -29,6 +37,11 @@ def _rolling(x: np.ndarray, w: int) -> np.ndarray:
         return x
     w = max(1, min(w, len(x)))
     return np.convolve(x, np.ones(w) / w, mode="valid")
+
+
+def _window(n: int, w: int) -> int:
+    """The rolling window: `w` episodes, or a third of a short block's (a curve, not one point)."""
+    return max(1, min(w, n // 3 if n < 3 * w else w))
 
 
 def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: float = 0.1) -> list[Path]:
@@ -42,34 +55,67 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
 
     def save(fig, name):
         fig.tight_layout()
-        fig.savefig(out / name, dpi=90)
+        fig.savefig(out / name, dpi=90, bbox_inches="tight")  # a legend below the axes stays in
         plt.close(fig)
         paths.append(out / name)
 
     arms = report["success"][card.failure_slice]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    iv = report.get("interventions", {})
+    supervised = bool(iv.get("supervisor") or iv.get("takeovers") or "supervision" in report.get("human_minutes_by_role", {}))
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    base = arms.get("baseline")
+    if base:
+        ax.axhspan(base["ci95"][0], base["ci95"][1], color="tab:blue", alpha=0.15,
+                   label=f"baseline 95 % ({base['rate']:.2f}, n={base['episodes']})")
+    ax.axhline(card.thresholds.kpi_success, color="k", ls="--", lw=1, label=f"KPI {card.thresholds.kpi_success:.2f}")
     if len(rows):
-        ax.plot(x[w - 1:] if len(x) >= w else x[-1:], _rolling(np.array([r["success"] for r in rows], float), w),
-                label=f"training episodes (supervised, rolling {w})", color="0.6")
+        win = _window(len(rows), w)
+        ax.plot(x[win - 1:], _rolling(np.array([r["success"] for r in rows], float), win), color="0.45",
+                label=f"training episodes ({'under supervision, ' if supervised else ''}rolling {win})")
     end = x[-1] if len(x) else 0
-    for name, color in (("baseline", "tab:blue"), ("candidate", "tab:red")):
-        a = arms.get(name)
-        if a:
-            ax.errorbar([end if name == "candidate" else 0], [a["rate"]],
-                        yerr=[[a["rate"] - a["ci95"][0]], [a["ci95"][1] - a["rate"]]], fmt="o", color=color,
-                        capsize=4, label=f"{name} (evaluator, n={a['episodes']})")
-    ax.set(xlabel="env steps", ylabel="evaluator success", ylim=(-0.02, 1.02), title=card.failure_slice)
+    cand = arms.get("candidate")
+    if cand:
+        ax.errorbar([end], [cand["rate"]], yerr=[[cand["rate"] - cand["ci95"][0]], [cand["ci95"][1] - cand["rate"]]],
+                    fmt="D", color="tab:red", capsize=4, label=f"candidate (evaluation, n={cand['episodes']})")
+    ax.set(xlabel="env steps", ylabel="evaluator success", ylim=(-0.02, 1.02),
+           title=f"success on {card.failure_slice}: training against the evaluations")
     ax.legend(fontsize=7)
     save(fig, "success.png")
 
-    for name, key, ylabel in (("interventions.png", "operator_steps", "intervention rate"),
-                              ("force_events.png", "peaks", f"peak-force events (> {card.thresholds.peak_force_n:.0f} N) / ep")):
-        fig, ax = plt.subplots(figsize=(6, 3))
-        if len(rows):
-            y = np.array([r[key] / max(1, r["steps"]) if key == "operator_steps" else r[key] for r in rows], float)
-            ax.plot(x[w - 1:] if len(x) >= w else x[-1:], _rolling(y, w))
-        ax.set(xlabel="env steps", ylabel=ylabel)
-        save(fig, name)
+    metrics = learner_rows(run_dir)
+    save(checkpoints_figure(plt, report, card, metrics), "checkpoints.png")
+    if metrics:
+        save(learner_figure(plt, metrics), "learner.png")
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.2), gridspec_kw={"width_ratios": [1.6, 1]})
+    if len(rows):
+        y = np.array([r["operator_steps"] / max(1, r["steps"]) for r in rows], float)
+        win = _window(len(rows), w)
+        ax.plot(x[win - 1:], _rolling(y, win))
+    ax.set(xlabel="env steps", ylabel="operator steps / steps", title="intervention rate (rolling)")
+    fifths = report.get("interventions", {}).get("by_steps", [])
+    if fifths:
+        bx.bar(range(1, len(fifths) + 1), [f["rate"] for f in fifths], color="tab:orange")
+        trend = report["interventions"].get("trend") or {}
+        bx.set_title("by fifth of the block" + (f": {trend['direction']}, slope {trend['slope']:+.3f}"
+                                                 if trend.get("slope") is not None else ""), fontsize=9)
+    else:
+        bx.text(0.5, 0.5, "no supervisor", transform=bx.transAxes, ha="center", color="0.4")
+    bx.set(xlabel="fifth", ylabel="intervention rate")
+    save(fig, "interventions.png")
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    if len(rows):
+        win = _window(len(rows), w)
+        ax.plot(x[win - 1:], _rolling(np.array([r["peaks"] for r in rows], float), win), color="tab:red")
+    ax.set(xlabel="env steps", ylabel="events / episode (rolling)",
+           title=f"peak-force events (> {card.thresholds.peak_force_n:.0f} N) in training")
+    save(fig, "force_events.png")
+    stock_env = card.env_id != ENV_ID  # no wrist: its force is zero throughout
+    for name, figure in (("force_hist.png", None if stock_env else force_hist_figure(plt, run_dir, card)),
+                         ("stage_b.png", stage_b_figure(plt, report))):
+        if figure is not None:
+            save(figure, name)
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     b = card.budget
@@ -90,22 +136,7 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
         ax.legend(fontsize=6, ncol=2)
     save(fig, "budget.png")
 
-    table = report.get("attribution")
-    ok = [r for r in (table or {}).get("rows", []) if r["status"] == "ok"]
-    if ok:
-        fig, ax = plt.subplots(figsize=(6, 3.8))
-        for r in ok:
-            cost = max(r["cost"], 0.1)  # log axis: a free route sits at 0.1
-            ax.errorbar([cost], [r["rate"]], yerr=[[r["rate"] - r["ci95"][0]], [r["ci95"][1] - r["rate"]]],
-                        fmt="*" if r.get("best") else "o", ms=12 if r.get("best") else 6, capsize=3,
-                        color="tab:red" if r["route"] == "online" else None)
-            ax.annotate(r["arm"], (cost, r["rate"]), textcoords="offset points", xytext=(5, 4), fontsize=7)
-        base = arms.get("baseline")
-        if base:
-            ax.axhline(base["rate"], color="tab:blue", lw=0.8, ls=":", label="baseline")
-        ax.axhline(card.thresholds.kpi_success, color="k", lw=0.8, ls="--", label="KPI")
-        ax.set(xscale="log", xlabel=f"cost ({card.delta_v.unit}; log)", ylabel="evaluator success",
-               ylim=(-0.02, 1.02), title="attribution: success against cost")
-        ax.legend(fontsize=7)
-        save(fig, "attribution.png")
+    figure = attribution_figure(plt, report, card)
+    if figure is not None:
+        save(figure, "attribution.png")
     return paths

@@ -219,6 +219,7 @@ class RLPDAgent:
         return loss.detach()
 
     def actor_step(self, b: Batch) -> dict[str, float]:
+        alpha = self.log_alpha.exp().item()  # the temperature the loss below uses
         actor_loss, logp = self._with_critic_frozen(
             lambda: self.actor_loss(b["obs"], torch.randn(b["obs"].shape[0], self.act_dim)))
         self.actor_opt.zero_grad(set_to_none=True)
@@ -232,7 +233,10 @@ class RLPDAgent:
             with torch.no_grad():
                 torch._foreach_lerp_(list(self.policy_ema.parameters()), list(self.actor.parameters()),
                                      self.cfg.policy_ema)
-        return {"actor_loss": actor_loss.item(), "alpha": self.log_alpha.exp().item(), "entropy": -logp.mean().item()}
+        loss, mean_logp = actor_loss.item(), logp.mean().item()
+        # Q(s, π(s)), the ensemble's mean on the batch: the loss is mean(α·log π − Q)
+        return {"actor_loss": loss, "alpha": self.log_alpha.exp().item(), "entropy": -mean_logp,
+                "q_policy": alpha * mean_logp - loss}
 
     def update(self, sample: Callable[[], Batch]) -> dict[str, float]:
         """`utd` critic updates, then one actor/temperature update; each on a fresh batch.

@@ -85,6 +85,7 @@ class LearnerService:
         self._last_ckpt_updates = self.agent.critic_updates
         self._last_beat = 0.0
         self.last_metrics: dict = {}  # the last update's losses (metrics.jsonl, the live view)
+        self._started = time.monotonic()  # wall-clock origin of metrics.jsonl's since_start_s
         self.view = None  # hil.viewlog.ViewLog when the block streams a live view (viz.live)
         if cfg.viz.live:
             from hil.viewlog import ViewLog
@@ -258,7 +259,8 @@ class LearnerService:
         """One line of learner/metrics.jsonl per checkpoint (the rerun view's learner series,
         live and afterwards): wall stamp, updates, transitions, UTD achieved, version, losses."""
         received = self.replay.received
-        row = {"stamp": time.time(), "updates": self.agent.critic_updates, "received": received,
+        row = {"stamp": time.time(), "since_start_s": round(time.monotonic() - self._started, 2),
+               "updates": self.agent.critic_updates, "received": received,
                "utd_achieved": self.agent.critic_updates / max(1, received - self.lc.warmup_transitions),
                "version": self.version, **{k: float(v) for k, v in self.last_metrics.items()}}
         with open(self.out / "metrics.jsonl", "a") as f:
