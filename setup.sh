@@ -4,6 +4,7 @@
 # in .venv, and hil with its pinned dependencies (torch 2.13.0, the CPU build).
 #   ./setup.sh          install everything
 #   ./setup.sh --quiet  same, with less pip output
+#   ./setup.sh --tests  also the outside readers the tests check hil's exports with
 set -euo pipefail
 cd "$(dirname "$0")"
 # The repo root holds operator/ (hil.operator): keep the current directory off
@@ -33,7 +34,12 @@ if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
   exit 1
 fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-q=""; [ "${1:-}" = "--quiet" ] && q="-q"
+q=""
+tests=0
+for arg in "$@"; do
+  if [ "$arg" = "--quiet" ]; then q="-q"; fi
+  if [ "$arg" = "--tests" ]; then tests=1; fi
+done
 .venv/bin/python -m pip install $q --upgrade pip
 # torch is pinned to 2.13.0: on this project's machines that is the CPU build on local
 # disk; an unpinned torch would pull a multi-gigabyte CUDA build.
@@ -42,3 +48,18 @@ q=""; [ "${1:-}" = "--quiet" ] && q="-q"
 # MuJoCo < 3.9 and would replace hil's 4.0.1 (hil.gym_hil adapts its one changed call).
 .venv/bin/python -m pip install $q --no-deps gym-hil==0.1.14
 .venv/bin/python -c "import hil, torch, mujoco, zenoh, mcap, rerun, pygame, gymnasium; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
+
+# --tests: also the outside reader the LeRobot export is checked with, in an environment of its
+# own (.venv-lerobot): the lerobot-dataset package (LeRobot's LeRobotDataset, split out) pins
+# numpy < 2.3 and packaging < 26, which hil's environment is past. It imports torchvision, whose
+# PyPI builds need CUDA's torch; 0.15.2 (without its pin) is the newest whose Python code,
+# the only part the reader uses (transforms.ToTensor), imports without its compiled operators.
+if [ "$tests" = 1 ]; then
+  [ -x .venv-lerobot/bin/python ] || "$PY" -m venv .venv-lerobot
+  .venv-lerobot/bin/python -m pip install $q --upgrade pip
+  .venv-lerobot/bin/python -m pip install $q torch==2.13.0 lerobot-dataset==0.4.4
+  .venv-lerobot/bin/python -m pip install $q --no-deps torchvision==0.15.2
+  reader="$(pwd)/.venv-lerobot/bin/python"
+  (cd /tmp && PYTHONSAFEPATH=1 "$reader" -W ignore -c \
+    "import ledataset.datasets.lerobot_dataset; print('setup: ok, the LeRobot reader (lerobot-dataset 0.4.4)')")
+fi

@@ -21,7 +21,7 @@ SUBCOMMANDS = {
     ("reward", "train"): ("--data", "--out", "--exclude"), ("reward", "challenge"): ("--episodes", "--set-file"),
     ("arm", "run"): ("--run", "--out", "--card", "--seed", "--set"), ("actor",): ("--id", "--steps", "--seed"), ("learner",): ("--out",), ("operator",): ("--mode", "--actor", "--script"),
     ("card", "sign"): ("--owner", "--key", "--demo"), ("card", "verify"): (), ("card", "keygen"): ("--owner", "--name"),
-    ("card", "history"): (), ("trial", "review"): ("--owner", "--key", "--demo"),
+    ("card", "history"): (), ("trial", "review"): ("--owner", "--key", "--demo"), ("export", "lerobot"): (),
 }
 
 

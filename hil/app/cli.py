@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  reward collect    labeled front/wrist frames for the success classifier\n"
                "  reward train      train the classifier; threshold for the target false-positive rate\n"
                "  reward challenge  the false-positive challenge set; admits or refuses the classifier\n"
-               "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n",
+               "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n"
+               "  export lerobot  a block's demos and interventions as a LeRobotDataset (v3.0)\n",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from hil.app.commands import add_commands

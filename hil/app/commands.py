@@ -238,6 +238,9 @@ def add_commands(sub, add_config_args) -> None:
     add_reward_commands(sub, add_config_args)
     add_arm_commands(sub, add_config_args)
     add_card_commands(sub)
+    from hil.app.export_commands import add_export_commands
+
+    add_export_commands(sub)
     op = sub.add_parser("operator", help="attach a supervisor (scripted, teleop, stub) to an actor", add_help=False)
     op.set_defaults(handler=lambda a: __import__("hil.operator.process", fromlist=["main"]).main(a.rest))
     op.add_argument("rest", nargs=argparse.REMAINDER)
