@@ -182,13 +182,26 @@ class Events:
     keys: object | None = None
     writer: object | None = None  # the recorder opens and closes it
     log: list = field(default_factory=list)
+    # Records emitted between episodes (an E-stop's clear and its human charge): written into the
+    # next episode's file when the recorder opens it, so the report charges them.
+    pending: list = field(default_factory=list)
 
-    def emit(self, records: Sequence, t_ns: int | None = None, record: bool = True) -> None:
-        """`record` False: between episodes (nothing to write into), log and publish only."""
+    def emit(self, records: Sequence, t_ns: int | None = None, record: bool = True, defer: bool = False) -> None:
+        """`record` False: log and publish only. `defer`: with no file open (between episodes),
+        keep them for the next episode's file."""
         for rec in records:
             self.log.append(rec)
             if record and self.writer is not None:
                 self.writer.write_event(rec, int(rec.cell_time_s * 1e9) if t_ns is None else t_ns)
+            elif record and defer:
+                self.pending.append(rec)
             if self.transport is not None:
                 self.transport.publish(self.keys.events(self.actor), encode_event(rec))
+
+    def flush_pending(self) -> None:
+        """Write the between-episodes records into the file just opened, at its start."""
+        if self.writer is not None:
+            for rec in self.pending:
+                self.writer.write_event(rec, 0)
+            self.pending = []
 

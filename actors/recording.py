@@ -42,6 +42,7 @@ class Recorder(ActorHook):
     def begin(self, start: EpisodeStart) -> EpisodeStart:
         self.writer = EpisodeWriter(self.out_dir / f"ep-{start.episode:06d}.mcap")
         self.events.writer = self.writer
+        self.events.flush_pending()
         return start
 
     def after(self, step: StepDone) -> StepDone:

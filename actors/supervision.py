@@ -158,7 +158,7 @@ class OperatorLink(ActorHook):
             self._publish_state(episode, -1, state, "estop", {})
             self.gate.poll(block_s=0.05)
             self.service()
-        self.events.emit(self.gate.drain_records(), record=False)
+        self.events.emit(self.gate.drain_records(), defer=True)  # into the next episode's file: the clear, its charge
         return not self.gate.estop
 
     def counters(self) -> dict:

@@ -150,3 +150,37 @@ def test_a_person_takes_over_a_stock_env_with_a_key_map_generated_from_its_actio
     assert img.shape == (600, 1000, 3)
     bars = img[130:260, 628:900]  # where the cell's force trace would be: the action bars, one pair per dim
     assert _near(bars, (255, 160, 40), tol=20) > 100 and _near(bars, (240, 240, 240), tol=10) > 100
+
+
+@pytest.mark.slow
+def test_on_a_signed_block_the_cards_safety_owner_clears_the_estop_from_their_window(tmp_path):
+    """`hil block run` over the signed zenoh bus: operator.person names the card's safety owner,
+    so the launcher hands that window the safety credential, and its C clears the E-stop."""
+    import os
+    import subprocess
+    import sys
+
+    from hil.budgets.card import load_card
+    from test_recovery import SETS, _card
+
+    card = _card(tmp_path)
+    owner = load_card(card).owners.safety
+    script = _script(tmp_path, [{"step": 5, "key": "space"}, {"step": -1, "episode": 2, "key": "c"}])
+    sets = [*SETS, "block.actors=1", "block.total_env_steps=300", "operator.mode=stub", f"operator.script={script}",
+            f'operator.person="{owner}"', "operator.window=false", "operator.estop_wait_s=20.0"]
+    out = tmp_path / "block"
+    r = subprocess.run([sys.executable, "-m", "hil.app.cli", "block", "run", "--out", str(out), "--card", str(card),
+                        *[x for s in sets for x in ("--set", s)]], capture_output=True, text=True, timeout=900,
+                       env={**os.environ, "PYTHONSAFEPATH": "1"})
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert f"operator.person '{owner}' is the card's safety owner" in r.stdout
+    issued = json.loads((out / "keys" / "issued.json").read_text())
+    assert issued["operator a0"] == ["safety:a0"]  # the safety operator's credential, by name
+    events = [e for f in sorted((out / "actors" / "a0" / "episodes").glob("*.mcap"))
+              for e in read_topics(f).get(AUTHORITY_TOPIC, [])]
+    kinds = [(e["kind"], e["role"]) for e in events if e["kind"] in ("estop", "estop_clear")]
+    assert kinds == [("estop", "safety_operator"), ("estop_clear", "safety_operator")]
+    status = json.loads((out / "operators" / "a0" / "status.json").read_text())
+    assert status["refused_here"] == {} and not status["bus_refused"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["transitions"]["received_deduplicated"] == 300  # cleared: the block ran to its end

@@ -120,6 +120,9 @@ def freeze_card(s: BlockState) -> BlockState:
         if field_name.startswith("actor.success"):  # the card owns the success rule: nothing to say
             continue
         s.echo(f"card sets {field_name} = {theirs} (the config said {mine!r})")
+    if card.env_id != ENV_ID and cfg.operator.mode == "scripted":
+        raise BlockError(f"operator.mode = 'scripted' watches the insertion cell's geometry; {card.env_id} has none: "
+                         "a person supervises a stock env (operator.mode = 'teleop', or 'stub' with a script)")
     # The person at the window is the safety operator when the card names them so: their window
     # gets the credential that clears an E-stop; every window learns who that person is.
     named_safety = bool(cfg.operator.person.strip()) and cfg.operator.person.strip() == card.owners.safety.strip()
