@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from hil.env_spaces import EnvFailure, split_observation_space
+from hil.env_spaces import EnvFailure, EnvProblem, split_observation_space
 
 __all__ = ["GenericEnvAdapter", "EnvRewardTerms", "EnvVerdict", "EnvStepInfo", "EnvFailure", "RETURN_SUCCESS"]
 
@@ -111,7 +111,7 @@ class GenericEnvAdapter(gym.Wrapper):
         in env_success would otherwise judge every episode a failure, silently)."""
         if self._episode_done and self.success_from != RETURN_SUCCESS and not self._key_seen:
             keys = ", ".join(k for k in getattr(self, "_last_info_keys", ()) if k != "record") or "none"
-            raise ValueError(f"env {self.env_id!r} set no info[{self.success_from!r}] in a whole episode "
+            raise EnvProblem(f"env {self.env_id!r} set no info[{self.success_from!r}] in a whole episode "
                              f"(its info keys: {keys}): the card's env_success must name the key the env "
                              f"reports success in, or be 'return'")
 

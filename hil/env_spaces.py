@@ -16,15 +16,19 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ObservationSplit", "split_observation_space", "MIN_IMAGE_SIDE", "EnvFailure", "ENV_FAILED"]
+__all__ = ["ObservationSplit", "split_observation_space", "MIN_IMAGE_SIDE", "EnvFailure", "EnvProblem", "ENV_FAILED"]
 
 ENV_FAILED = 78  # a block process's exit code when the user's env raised: a restart would fail alike
 
 MIN_IMAGE_SIDE = 8  # px: a smaller uint8 array is a vector of bytes, not a picture
 
 
-class EnvFailure(ValueError):
-    """The user's env raised inside reset or step: not a defect of hil, and no restart fixes it."""
+class EnvProblem(ValueError):
+    """The user's env cannot run as the card says; no restart of a block process fixes it."""
+
+
+class EnvFailure(EnvProblem):
+    """The user's env raised inside reset or step: not a defect of hil."""
 
     def __init__(self, env_id: str, where: str, exc: BaseException) -> None:
         first = (str(exc).strip().splitlines() or [""])[0]

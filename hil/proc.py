@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 from hil.config import ConfigError, HilConfig, load_config
-from hil.env_spaces import ENV_FAILED, EnvFailure
+from hil.env_spaces import ENV_FAILED, EnvProblem
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
@@ -197,7 +197,7 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     except ImportError as exc:
         _say(f"{prog}: a dependency is missing: {exc}")
         return MISSING_DEPENDENCY
-    except EnvFailure as exc:  # the user's env raised: the launcher stops the block with this line
+    except EnvProblem as exc:  # the user's env: the launcher stops the block with this line
         _say(f"{prog}: {exc}")
         return ENV_FAILED
 

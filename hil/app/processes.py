@@ -263,8 +263,8 @@ class BlockProcesses:
         fault = FAULT_NAMES.get(rc)
         if fault is None:
             return
-        if fault == "env failed":  # the process's last line names the env and its exception
-            said = [line for line in self.procs[name].tail(5).splitlines() if "the env failed, not hil" in line]
+        if fault == "env failed":  # the process's last line names the env and what went wrong
+            said = [line for line in self.procs[name].tail(5).splitlines() if line.startswith("hil ") and ": env " in line]
             raise BlockError(f"{name} stopped: " + (said[-1].split(": ", 1)[-1] if said else f"exit {rc}")
                              + f"; records so far are in {self.out}")
         args = self.args.get(name, [])
