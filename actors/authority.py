@@ -11,8 +11,8 @@ E-stop latches and revokes operator authority; only the safety-operator role cle
 it. Human time is charged by role in cell time (`HumanCharge`).
 
 While an operator holds authority, a step without a fresh command is a "hold" (zero motion,
-kept out of replay and out of the intervention quota): a person who holds still, or whose
-last message was a `watch`, holds the cell; only an operator that sends nothing at all for
+kept out of replay and out of the intervention quota): a person who holds still (its window sends
+`hold`), holds the cell; only an operator that sends nothing at all for
 `silent_hold_steps` steps loses the takeover. A person's takeover (teleop, stub) lasts until
 they hand back, across an episode's end (`takeover_continues`); a scripted supervisor's ends
 with its episode. `notices()` says, in words, what was refused or ended lately, for the
@@ -180,7 +180,8 @@ class AuthorityGate:
 
     def _reject(self, msg: OperatorMessage, reason: str) -> None:
         self.counts[f"rejected_{reason}"] += 1
-        self._notice(f"{msg.kind} refused: {_REFUSALS.get(reason, reason)}")
+        if msg.kind != "hold":  # a window's holds go on for a tick or two after a takeover ends: no notice each
+            self._notice(f"{msg.kind} refused: {_REFUSALS.get(reason, reason)}")
         self.rejections.add("operator", CodecError(reason, f"{msg.kind} seq {msg.seq} from {msg.sender} ({msg.role})"))
         self._event("rejected", msg.role, msg.sender, msg.seq, msg.stamp, f"{reason}: {msg.kind}")
 
@@ -190,9 +191,12 @@ class AuthorityGate:
         return self._view_px if self._view_px and self.clock() - self._view_stamp <= within_s else 0
 
     def _apply(self, msg: OperatorMessage) -> bool:
-        if self.holder == "operator" and msg.sender == self._sender:
+        # Only the holder's own actions and holds keep its takeover alive: a restarted operator
+        # under the same name, which does not know it held authority, only watches, and the
+        # takeover ends as silent.
+        if self.holder == "operator" and msg.sender == self._sender and msg.kind in ("action", "hold"):
             self._holder_seen = max(self._holder_seen, msg.stamp)
-            if msg.kind == "watch":  # the holder has no command now: hold still, not the last one
+            if msg.kind == "hold":  # the holder commands no motion now: hold still, not its last action
                 self._action = None
         if msg.view:
             self._view_px, self._view_stamp = msg.view, self.clock()
@@ -232,7 +236,7 @@ class AuthorityGate:
             # for this step is pending; it is dropped, never sent.
             self._event("policy_queue_purge", "actor", self.id, -1, self.clock(), "pending policy proposal dropped")
             return True
-        if k in ("action", "handback") and (self.holder != "operator" or msg.sender != self._sender):
+        if k in ("action", "hold", "handback") and (self.holder != "operator" or msg.sender != self._sender):
             self._reject(msg, "no_authority")
             return False
         if k == "action":
@@ -243,7 +247,7 @@ class AuthorityGate:
             self._event("handback_request", msg.role, msg.sender, msg.seq, msg.stamp)
             self._release("handback")
             return True
-        return False  # watch
+        return False  # watch, or hold (applied above)
 
     def _release(self, why: str) -> None:
         steps = self._carried_steps + self.step - self._takeover_step

@@ -7,8 +7,10 @@
    checked against those files (loss must be zero).
 2. ingest: the same 4 processes flood 100-transition batches; transitions/s ingested; then a
    block's bus with 1, 2, 4 and 8 flooding actors.
-   Both also over the signed bus (`hil.signing`: Ed25519 per message, as a launcher's block
-   runs), interleaved in the same rounds: the cost of signing as a ratio.
+   Both also over the signed bus (`hil.signing`: Ed25519 per message), and over a block's
+   bus as a launcher runs it ("star": signed, every process a client of the launcher's
+   authenticating router, which runs in a process of its own), interleaved in the same
+   rounds: the cost of each as a ratio.
 3. checkpoint swap: this process publishes policies of ~0.3 MB and ~3 MB; an actor-side
    process polls its PolicySlot (as at every step boundary) and reports publish→swap latency.
 
@@ -189,10 +191,10 @@ def learner_side(phase: str, seconds: float, out: Path, n_actors: int = 4) -> di
         tr = _RawReceiver(endpoints["raw"], inbox)
     else:
         endpoints.pop("raw")  # zenoh peers connect to every endpoint they are given
-        if star:  # the launcher's router, in this process beside the learner (as in a block: one more hop)
+        if star:  # the launcher's router, in a process of its own as a block's launcher holds it (one more hop)
             endpoints = {"router": endpoints["learner"]}
-            router = ZenohTransport(TransportConfig(mode="router", listen=(endpoints["router"],), shared_memory=SHM,
-                                                    block=BLOCK, keyring=os.environ["HIL_BENCH_KEYRING"]), "launcher")
+            router = _spawn("router", endpoints, "router", seconds + 30, out)
+            router.stdout.readline()  # "listening": its endpoint is up
         tr = _transport("learner", endpoints, signed, star)
         tr.subscribe(Keys(BLOCK).all_transitions, inbox)
     settle_gc()  # as the learner process does
@@ -219,7 +221,8 @@ def learner_side(phase: str, seconds: float, out: Path, n_actors: int = 4) -> di
             p.wait(timeout=60)
         tr.close()
         if router is not None:
-            router.close()
+            router.terminate()
+            router.wait(timeout=30)
     lat = np.array(latencies) * 1e3
     result = {"phase": tag, "received": store.received, "duplicates": store.duplicates,
               "bus_refused": sum(tr.counts().values()) if signed else 0}
@@ -271,6 +274,16 @@ def main() -> None:
     ap.add_argument("--endpoints", default="{}")
     ap.add_argument("--out", default="")
     args, _ = ap.parse_known_args()
+    if args.role == "router":  # the launcher's side of a block's bus: its zenoh router, nothing else
+        router = ZenohTransport(TransportConfig(mode="router", listen=(json.loads(args.endpoints)["router"],),
+                                                shared_memory=SHM, block=BLOCK,
+                                                keyring=os.environ["HIL_BENCH_KEYRING"]), "launcher")
+        print("listening", flush=True)
+        try:
+            time.sleep(args.seconds)
+        finally:
+            router.close()
+        return
     if args.role != "main":
         actor_main(args.role, json.loads(args.endpoints), args.phase, args.seconds, Path(args.out))
         return

@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 from hil import ENV_ID  # noqa: E402
 from hil.budgets.card import ExperimentCard  # noqa: E402
 from hil.budgets.plots_eval import (attribution_figure, checkpoints_figure, force_hist_figure,  # noqa: E402
-                                    learner_figure, learner_rows, stage_b_figure)
+                                    learner_figure, learner_rows, stage_b_figure, yerr)
 from hil.budgets.timeline import training_timeline  # noqa: E402
 
 __all__ = ["write_plots"]
@@ -75,7 +75,7 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
     end = x[-1] if len(x) else 0
     cand = arms.get("candidate")
     if cand:
-        ax.errorbar([end], [cand["rate"]], yerr=[[cand["rate"] - cand["ci95"][0]], [cand["ci95"][1] - cand["rate"]]],
+        ax.errorbar([end], [cand["rate"]], yerr=yerr(cand),
                     fmt="D", color="tab:red", capsize=4, label=f"candidate (evaluation, n={cand['episodes']})")
     ax.set(xlabel="env steps", ylabel="evaluator success", ylim=(-0.02, 1.02),
            title=f"success on {card.failure_slice}: training against the evaluations")

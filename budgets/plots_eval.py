@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["checkpoints_figure", "learner_figure", "force_hist_figure", "stage_b_figure", "attribution_figure",
-           "learner_rows"]
+           "learner_rows", "yerr"]
 
 _BASE, _CAND = "tab:blue", "tab:red"
 
@@ -41,9 +41,14 @@ def _version(path: str) -> int | None:
     return int(stem.rsplit("-", 1)[1]) if "-" in stem and stem.rsplit("-", 1)[1].isdigit() else None
 
 
+def yerr(a: dict) -> list[list[float]]:
+    """matplotlib's asymmetric error bar of a rate and its 95 % interval (never negative: a rate
+    rounded at an interval's end)."""
+    return [[max(0.0, a["rate"] - a["ci95"][0])], [max(0.0, a["ci95"][1] - a["rate"])]]
+
+
 def _interval(ax, a: dict, x: float, color: str, label: str, marker: str = "o") -> None:
-    ax.errorbar([x], [a["rate"]], yerr=[[a["rate"] - a["ci95"][0]], [a["ci95"][1] - a["rate"]]], fmt=marker,
-                color=color, capsize=4, ms=8, label=label)
+    ax.errorbar([x], [a["rate"]], yerr=yerr(a), fmt=marker, color=color, capsize=4, ms=8, label=label)
 
 
 def checkpoints_figure(plt, report: dict, card, metrics: list[dict]):
@@ -135,8 +140,8 @@ def stage_b_figure(plt, report: dict):
     x = np.arange(len(names))
     for k, (arm, color) in enumerate((("baseline", _BASE), ("candidate", _CAND))):
         rates = np.array([rows[n][arm]["rate"] for n in names])
-        lo = rates - np.array([rows[n][arm]["ci95"][0] for n in names])
-        hi = np.array([rows[n][arm]["ci95"][1] for n in names]) - rates
+        lo = np.maximum(0.0, rates - np.array([rows[n][arm]["ci95"][0] for n in names]))
+        hi = np.maximum(0.0, np.array([rows[n][arm]["ci95"][1] for n in names]) - rates)
         ax.bar(x + (k - 0.5) * 0.38, rates, 0.38, yerr=[lo, hi], capsize=2, color=color,
                label=f"{arm} (n={rows[names[0]][arm]['episodes']} per slice)")
     labels = [rows[n]["factor"] and f"stress:\n{rows[n]['factor']}" or n for n in names]
@@ -159,7 +164,7 @@ def attribution_figure(plt, report: dict, card):
     for i, r in enumerate(order):
         c = colors(i % 10)
         best = bool(r.get("best"))
-        ax.errorbar([r["cost"]], [r["rate"]], yerr=[[r["rate"] - r["ci95"][0]], [r["ci95"][1] - r["rate"]]],
+        ax.errorbar([r["cost"]], [r["rate"]], yerr=yerr(r),
                     fmt="*" if best else "o", ms=14 if best else 7, capsize=3, color=c,
                     markeredgecolor="k" if best else c, label=r["arm"] + (" ★ (the verdict's row)" if best else ""))
         bx.barh(i, r.get("delta_v", 0.0), color=c, edgecolor="k" if best else c, lw=1.5 if best else 0.5)

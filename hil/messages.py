@@ -233,7 +233,8 @@ class Halt:
 
 
 # watch: "I have seen state `reply_to` and have nothing to do" (lets a lockstep actor go on).
-KINDS = ("watch", "takeover", "action", "handback", "label", "estop", "estop_clear")
+# hold: "I hold authority and command no motion now" (a person at the window with no key held).
+KINDS = ("watch", "takeover", "action", "hold", "handback", "label", "estop", "estop_clear")
 
 
 def supervisor_message(sender: str, seq: int, stamp: float, kind: str, reply_to: int, action=None) -> "OperatorMessage":
@@ -252,6 +253,7 @@ ROLES = ("dataset_source", "reward_labeler", "supervisor", "intervention_actor",
 ALLOWED_ROLES: dict[str, frozenset[str]] = {
     "watch": frozenset(ROLES),
     "takeover": frozenset({"supervisor", "intervention_actor"}),
+    "hold": frozenset({"supervisor", "intervention_actor"}),
     "action": frozenset({"supervisor", "intervention_actor", "dataset_source"}),
     "handback": frozenset({"supervisor", "intervention_actor"}),
     "label": frozenset({"reward_labeler", "supervisor"}),

@@ -202,10 +202,10 @@ class TeleopCore:
                 out.extend(self._command(_BUTTONS[ev.button], reply_to))
         if self.holding and not any(m.kind == "handback" for m in out):
             action = self._action()
-            # No key held, no stick moved: a watch, so the actor holds the cell still (a hold
+            # No key held, no stick moved: "hold", so the actor holds the cell still (a hold
             # step: out of replay and of the quota) instead of recording zero motion as a lesson.
             out.append(self._msg("action", "intervention_actor", reply_to, action) if any(action) else
-                       self._msg("watch", "intervention_actor", reply_to))
+                       self._msg("hold", "intervention_actor", reply_to))
         if not out and state is not None:  # lockstep: every state gets a reply
             out.append(self._msg("watch", "supervisor", reply_to))
         return out
