@@ -24,7 +24,7 @@ from hil.policy import atomic_write_bytes
 from hil.rewards.frames import CATEGORIES, FrameSet
 
 __all__ = ["RewardCNN", "TrainConfig", "ModelCard", "train_classifier", "save_classifier", "load_classifier",
-           "choose_threshold", "file_sha256"]
+           "choose_threshold", "file_sha256", "augment"]
 
 
 class RewardCNN(nn.Module):
@@ -52,6 +52,32 @@ class RewardCNN(nn.Module):
         return torch.sigmoid(self(self.prepare(images))).numpy()
 
 
+def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int, jitter: float) -> torch.Tensor:
+    """Training-time augmentation of a batch (B, 2·3, H, W) in [0, 1], each camera of each sample
+    on its own: a random shift of up to ±`shift_px` (replicate-padded, then cropped back: DrQ's
+    shift, for a camera mounted a few millimetres off), then brightness ×U(1 ± jitter), contrast
+    ×U(1 ± jitter/2) and a per-channel gain ×U(1 ± jitter/4) (for lighting). Never at inference."""
+    b, c, h, w = x.shape
+    out = torch.empty_like(x)
+    if shift_px > 0:
+        padded = nn.functional.pad(x, (shift_px,) * 4, mode="replicate")
+        dy, dx = rng.integers(0, 2 * shift_px + 1, (2, b, c // 3))
+        for i in range(b):
+            for k in range(c // 3):
+                out[i, 3 * k:3 * k + 3] = padded[i, 3 * k:3 * k + 3, dy[i, k]:dy[i, k] + h, dx[i, k]:dx[i, k] + w]
+    else:
+        out.copy_(x)
+    if jitter > 0:
+        n = b * (c // 3)
+        v = out.view(n, 3, h, w)
+        mean = v.mean(dim=(1, 2, 3), keepdim=True)
+        bright = torch.from_numpy(rng.uniform(1 - jitter, 1 + jitter, (n, 1, 1, 1)).astype(np.float32))
+        contrast = torch.from_numpy(rng.uniform(1 - jitter / 2, 1 + jitter / 2, (n, 1, 1, 1)).astype(np.float32))
+        gain = torch.from_numpy(rng.uniform(1 - jitter / 4, 1 + jitter / 4, (n, 3, 1, 1)).astype(np.float32))
+        v.sub_(mean).mul_(contrast).add_(mean).mul_(bright * gain).clamp_(0, 1)
+    return out
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     epochs: int = 8
@@ -62,6 +88,10 @@ class TrainConfig:
     exclude_categories: tuple[str, ...] = ()  # e.g. ("near_miss", "partial") for a deliberately weak model
     seed: int = 0
     width: int = 16
+    # Training-time augmentation (`augment`): random shifts of up to this many px per camera, and
+    # colour jitter of this strength; 0 and 0.0 = none (the first waves' classifier).
+    shift_px: int = 4
+    jitter: float = 0.4
 
 
 @dataclass(frozen=True)
@@ -114,7 +144,9 @@ def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[R
         for i in range(0, n, cfg.batch_size):
             idx = order[i:i + cfg.batch_size]
             x = RewardCNN.prepare(train.images[idx])
-            if rng.random() < 0.5:  # brightness jitter: the lighting category is not in training
+            if cfg.shift_px or cfg.jitter:  # the challenge's shifted cameras and lights are not in training
+                x = augment(x, rng, cfg.shift_px, cfg.jitter)
+            elif rng.random() < 0.5:  # the first waves' brightness jitter alone
                 x = (x * float(rng.uniform(0.7, 1.3))).clamp_(0, 1)
             loss = loss_fn(model(x), y[idx])
             opt.zero_grad()

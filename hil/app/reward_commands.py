@@ -36,7 +36,8 @@ def _train(args) -> int:
     cfg = load_config(args.config, args.overrides)
     data = FrameSet.load(args.data)
     tc = TrainConfig(epochs=args.epochs, target_fpr=cfg.reward.target_fpr, seed=args.seed,
-                     exclude_categories=tuple(c for c in args.exclude.split(",") if c))
+                     exclude_categories=tuple(c for c in args.exclude.split(",") if c),
+                     shift_px=args.shift_px, jitter=args.jitter)
     model, card = train_classifier(data, tc, progress=_progress("epoch"))
     save_classifier(model, card, args.out)
     h = card.held_out
@@ -75,6 +76,8 @@ def _challenge(args) -> int:
 
 
 def add_reward_commands(sub, add_config_args) -> None:
+    from hil.rewards.classifier import TrainConfig
+
     reward = sub.add_parser("reward", help="the learned success classifier: collect, train, challenge",
                             description="Labeled frames, the success classifier and its false-positive challenge.")
     rsub = reward.add_subparsers(dest="reward_command", required=True, metavar="STEP")
@@ -99,6 +102,10 @@ def add_reward_commands(sub, add_config_args) -> None:
     t.add_argument("--out", type=Path, required=True, help="classifier file (.safetensors) + .card.json")
     t.add_argument("--epochs", type=int, default=8)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--shift-px", type=int, default=TrainConfig.shift_px,
+                   help=f"training augmentation: random shift per camera of up to N px (default {TrainConfig.shift_px}; 0 = none)")
+    t.add_argument("--jitter", type=float, default=TrainConfig.jitter,
+                   help=f"training augmentation: colour jitter strength (default {TrainConfig.jitter}; 0 = none)")
     t.add_argument("--exclude", default="", help="categories left out of training and threshold choice, e.g. near_miss,partial,almost "
                                                  "(to build a deliberately weak classifier)")
     t.set_defaults(handler=_train)
