@@ -58,17 +58,17 @@ def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int, jitter: fl
     shift, for a camera mounted a few millimetres off), then brightness ×U(1 ± jitter), contrast
     ×U(1 ± jitter/2) and a per-channel gain ×U(1 ± jitter/4) (for lighting). Never at inference."""
     b, c, h, w = x.shape
-    out = torch.empty_like(x)
+    n = b * (c // 3)  # one image per sample and camera
     if shift_px > 0:
-        padded = nn.functional.pad(x, (shift_px,) * 4, mode="replicate")
-        dy, dx = rng.integers(0, 2 * shift_px + 1, (2, b, c // 3))
-        for i in range(b):
-            for k in range(c // 3):
-                out[i, 3 * k:3 * k + 3] = padded[i, 3 * k:3 * k + 3, dy[i, k]:dy[i, k] + h, dx[i, k]:dx[i, k] + w]
+        padded = nn.functional.pad(x, (shift_px,) * 4, mode="replicate").view(n, 3, h + 2 * shift_px, w + 2 * shift_px)
+        dy, dx = (torch.from_numpy(v) for v in rng.integers(0, 2 * shift_px + 1, (2, n)))
+        rows = (dy[:, None] + torch.arange(h))[:, None, :, None]  # (n, 1, h, 1): each image's own crop
+        cols = (dx[:, None] + torch.arange(w))[:, None, None, :]
+        out = padded[torch.arange(n)[:, None, None, None], torch.arange(3)[None, :, None, None], rows, cols]
+        out = out.reshape(b, c, h, w)
     else:
-        out.copy_(x)
+        out = x.clone()
     if jitter > 0:
-        n = b * (c // 3)
         v = out.view(n, 3, h, w)
         mean = v.mean(dim=(1, 2, 3), keepdim=True)
         bright = torch.from_numpy(rng.uniform(1 - jitter, 1 + jitter, (n, 1, 1, 1)).astype(np.float32))
