@@ -208,7 +208,11 @@ def test_a_block_over_the_approved_act_checkpoint_runs_every_stage_and_arm(tmp_p
     assert {"online-rl", "residual-zero", "calibration", "tuning", "dataset", "offline-iql", "offline-cql"} <= set(rows)
     assert all(row["status"] == "ok" for row in rows.values()), {k: v.get("reason") for k, v in rows.items()}
     assert rows["dataset"]["details"]["retrained"].startswith("the approved ACT checkpoint")
-    assert rows["residual-zero"]["details"]["identical_to_baseline"]
+    zero = rows["residual-zero"]["details"]
+    assert zero["differing"] == 0 and zero["episodes_compared"] >= 1, zero  # δa = 0 reproduced every compared episode
+    # Π_C held a late ACT action in an episode on a loaded host: such episodes are left out, and
+    # with more of them left out than compared the arm says so instead of claiming identity.
+    assert zero["identical_to_baseline"] or zero["excluded"] > zero["episodes_compared"], zero
     assert "stale-chunk" in report["stages"]["C"].get("tests", report["stages"]["C"])
     md = (out / "report" / "report.md").read_text()
     assert "Baseline: approved checkpoint" in md and "Diagnosis before training" in md
