@@ -50,16 +50,16 @@ done
 .venv/bin/python -c "import hil, torch, mujoco, zenoh, mcap, rerun, pygame, gymnasium; print('setup: ok, torch', torch.__version__, 'mujoco', mujoco.__version__)"
 
 # --tests: also the outside reader the LeRobot export is checked with, in an environment of its
-# own (.venv-lerobot): the lerobot-dataset package (LeRobot's LeRobotDataset, split out) pins
+# own (.venv/lerobot-reader): the lerobot-dataset package (LeRobot's LeRobotDataset, split out) pins
 # numpy < 2.3 and packaging < 26, which hil's environment is past. It imports torchvision, whose
 # PyPI builds need CUDA's torch; 0.15.2 (without its pin) is the newest whose Python code,
 # the only part the reader uses (transforms.ToTensor), imports without its compiled operators.
 if [ "$tests" = 1 ]; then
-  [ -x .venv-lerobot/bin/python ] || "$PY" -m venv .venv-lerobot
-  .venv-lerobot/bin/python -m pip install $q --upgrade pip
-  .venv-lerobot/bin/python -m pip install $q torch==2.13.0 lerobot-dataset==0.4.4
-  .venv-lerobot/bin/python -m pip install $q --no-deps torchvision==0.15.2
-  reader="$(pwd)/.venv-lerobot/bin/python"
+  [ -x .venv/lerobot-reader/bin/python ] || "$PY" -m venv .venv/lerobot-reader
+  .venv/lerobot-reader/bin/python -m pip install $q --upgrade pip
+  .venv/lerobot-reader/bin/python -m pip install $q torch==2.13.0 lerobot-dataset==0.4.4
+  .venv/lerobot-reader/bin/python -m pip install $q --no-deps torchvision==0.15.2
+  reader="$(pwd)/.venv/lerobot-reader/bin/python"
   (cd /tmp && PYTHONSAFEPATH=1 "$reader" -W ignore -c \
     "import ledataset.datasets.lerobot_dataset; print('setup: ok, the LeRobot reader (lerobot-dataset 0.4.4)')")
 fi

@@ -1,4 +1,4 @@
-"""Run by the outside reader's own Python (.venv-lerobot: the lerobot-dataset package, LeRobot's
+"""Run by the outside reader's own Python (.venv/lerobot-reader: the lerobot-dataset package, LeRobot's
 LeRobotDataset): load a dataset hil exported and print what LeRobot sees, as JSON.
 
     python lerobot_reader.py ROOT [CHUNK]   CHUNK: also query action chunks of that many steps

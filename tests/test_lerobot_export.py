@@ -1,6 +1,6 @@
 """`hil export lerobot`: a block's demos and interventions as a LeRobotDataset, read back by a
 reader nobody here wrote: the lerobot-dataset package (LeRobot's LeRobotDataset), in an
-environment of its own (./setup.sh --tests builds .venv-lerobot), through a DataLoader and
+environment of its own (./setup.sh --tests builds .venv/lerobot-reader), through a DataLoader and
 with action chunks as an ACT-style trainer asks for them."""
 
 import json
@@ -16,9 +16,9 @@ from hil.config import load_config, to_toml
 from hil.records import read_topics
 
 REPO = Path(__file__).parent.parent
-READER = REPO / ".venv-lerobot" / "bin" / "python"
+READER = REPO / ".venv" / "lerobot-reader" / "bin" / "python"
 ENV = {**os.environ, "PYTHONSAFEPATH": "1"}
-pytestmark = pytest.mark.skipif(not READER.exists(), reason="./setup.sh --tests builds the LeRobot reader (.venv-lerobot)")
+pytestmark = pytest.mark.skipif(not READER.exists(), reason="./setup.sh --tests builds the LeRobot reader (.venv/lerobot-reader)")
 
 
 def _hil(*args, timeout=600):
