@@ -264,6 +264,38 @@ def swap_side(hidden: list[int], seconds: float, out: Path) -> dict:
             "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99))}
 
 
+def latency_rounds(n_rounds: int, seconds: float, out: Path) -> tuple[dict, list[dict]]:
+    """Interleaved rounds, raw TCP then zenoh, so both see the same machine noise: the ratio
+    is the figure that means something on a shared VM; the raw p99 is this machine's floor.
+    Returns the pooled latency figures (ms) and each round's result."""
+    rounds: dict[str, list[dict]] = {"raw": [], "latency": [], "signed": [], "star": []}
+    for k in range(n_rounds):
+        for phase in ("raw", "latency", "signed", "star"):
+            (out / f"r{k}").mkdir(exist_ok=True)
+            r = learner_side(phase, seconds, out / f"r{k}")
+            rounds[phase].append(r)
+            print(f"round {k + 1} {({'raw': 'raw TCP', 'latency': 'zenoh  ', 'star': 'star   '}).get(phase, 'signed ')}: p50 {r['p50_ms']:.2f} ms, "
+                  f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.1f} ms; received {r['received']} vs MCAP steps "
+                  f"{r['mcap_steps']} (lost {r['lost']})", flush=True)
+    pooled = {ph: np.concatenate([r["latencies_ms"] for r in rs]) for ph, rs in rounds.items()}
+    q = {ph: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for ph, v in pooled.items()}
+    lat = {"zenoh_p50_ms": q["latency"][0], "zenoh_p99_ms": q["latency"][1], "raw_p50_ms": q["raw"][0],
+           "raw_p99_ms": q["raw"][1], "p99_ratio": q["latency"][1] / q["raw"][1],
+           "signed_p50_ms": q["signed"][0], "signed_p99_ms": q["signed"][1],
+           "signed_over_zenoh_p99": q["signed"][1] / q["latency"][1],
+           "star_p50_ms": q["star"][0], "star_p99_ms": q["star"][1], "star_over_zenoh_p99": q["star"][1] / q["latency"][1],
+           "lost": sum(r["lost"] for rs in rounds.values() for r in rs)}
+    print(f"latency (4 actors x 40 batches/s x 25 transitions, {n_rounds} rounds pooled, sent→ingested): "
+          f"zenoh p50 {lat['zenoh_p50_ms']:.2f} / p99 {lat['zenoh_p99_ms']:.2f} ms; raw TCP p50 {lat['raw_p50_ms']:.2f} / "
+          f"p99 {lat['raw_p99_ms']:.2f} ms; p99 ratio zenoh/raw {lat['p99_ratio']:.2f}; lost {lat['lost']}")
+    print(f"signed bus (Ed25519 per message): p50 {lat['signed_p50_ms']:.2f} / p99 {lat['signed_p99_ms']:.2f} ms; "
+          f"p99 signed/unsigned {lat['signed_over_zenoh_p99']:.2f}")
+    print(f"a block's bus (signed, through the authenticating router): p50 {lat['star_p50_ms']:.2f} / p99 "
+          f"{lat['star_p99_ms']:.2f} ms; p99 star/unsigned mesh {lat['star_over_zenoh_p99']:.2f}")
+    per_round = [{k: v for k, v in r.items() if k != "latencies_ms"} for rs in rounds.values() for r in rs]
+    return lat, per_round
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=5.0)
@@ -295,32 +327,7 @@ def main() -> None:
     principals = block_principals([f"a{i}" for i in range(8)])
     os.environ["HIL_BENCH_KEYRING"] = str(generate_block_keys(out / "keys", principals))
     write_users(out / "keys", principals)
-    # Interleaved rounds, raw TCP then zenoh, so both see the same machine noise: the ratio
-    # is the figure that means something on a shared VM; the raw p99 is this machine's floor.
-    rounds: dict[str, list[dict]] = {"raw": [], "latency": [], "signed": [], "star": []}
-    for k in range(args.rounds):
-        for phase in ("raw", "latency", "signed", "star"):
-            (out / f"r{k}").mkdir(exist_ok=True)
-            r = learner_side(phase, args.seconds, out / f"r{k}")
-            rounds[phase].append(r)
-            print(f"round {k + 1} {({'raw': 'raw TCP', 'latency': 'zenoh  ', 'star': 'star   '}).get(phase, 'signed ')}: p50 {r['p50_ms']:.2f} ms, "
-                  f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.1f} ms; received {r['received']} vs MCAP steps "
-                  f"{r['mcap_steps']} (lost {r['lost']})", flush=True)
-    pooled = {ph: np.concatenate([r["latencies_ms"] for r in rs]) for ph, rs in rounds.items()}
-    q = {ph: (float(np.percentile(v, 50)), float(np.percentile(v, 99))) for ph, v in pooled.items()}
-    lat = {"zenoh_p50_ms": q["latency"][0], "zenoh_p99_ms": q["latency"][1], "raw_p50_ms": q["raw"][0],
-           "raw_p99_ms": q["raw"][1], "p99_ratio": q["latency"][1] / q["raw"][1],
-           "signed_p50_ms": q["signed"][0], "signed_p99_ms": q["signed"][1],
-           "signed_over_zenoh_p99": q["signed"][1] / q["latency"][1],
-           "star_p50_ms": q["star"][0], "star_p99_ms": q["star"][1], "star_over_zenoh_p99": q["star"][1] / q["latency"][1],
-           "lost": sum(r["lost"] for rs in rounds.values() for r in rs)}
-    print(f"latency (4 actors x 40 batches/s x 25 transitions, {args.rounds} rounds pooled, sent→ingested): "
-          f"zenoh p50 {lat['zenoh_p50_ms']:.2f} / p99 {lat['zenoh_p99_ms']:.2f} ms; raw TCP p50 {lat['raw_p50_ms']:.2f} / "
-          f"p99 {lat['raw_p99_ms']:.2f} ms; p99 ratio zenoh/raw {lat['p99_ratio']:.2f}; lost {lat['lost']}")
-    print(f"signed bus (Ed25519 per message): p50 {lat['signed_p50_ms']:.2f} / p99 {lat['signed_p99_ms']:.2f} ms; "
-          f"p99 signed/unsigned {lat['signed_over_zenoh_p99']:.2f}")
-    print(f"a block's bus (signed, through the authenticating router): p50 {lat['star_p50_ms']:.2f} / p99 "
-          f"{lat['star_p99_ms']:.2f} ms; p99 star/unsigned mesh {lat['star_over_zenoh_p99']:.2f}")
+    lat, per_round = latency_rounds(args.rounds, args.seconds, out)
     ing = learner_side("ingest", 2.0, out)
     print(f"ingest (4 actors flooding 100-transition batches): {ing['transitions_per_s']:.0f} transitions/s decoded, "
           f"de-duplicated and stored; received {ing['received']}/{ing['expected']} (lost {ing['lost']})")
@@ -340,7 +347,6 @@ def main() -> None:
         print(f"checkpoint {s['megabytes']:.2f} MB: publish→swap p50 {s['p50_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms "
               f"({s['swapped']}/{s['published']} swapped)")
     if args.json:
-        per_round = [{k: v for k, v in r.items() if k != "latencies_ms"} for rs in rounds.values() for r in rs]
         Path(args.json).write_text(json.dumps({"latency": lat, "rounds": per_round, "ingest": ing,
                                                "signed_ingest": signed_ing, "star_ingest": star_ing,
                                                "star_ingest_by_actors": by_actors, "swap": swaps},

@@ -44,21 +44,8 @@ def _window(n: int, w: int) -> int:
     return max(1, min(w, n // 3 if n < 3 * w else w))
 
 
-def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: float = 0.1) -> list[Path]:
-    out = Path(run_dir) / "report"
-    out.mkdir(parents=True, exist_ok=True)
-    rows = training_timeline(run_dir, card.thresholds.peak_force_n, period_s,
-                             "supervision" in report.get("human_minutes_by_role", {}))
-    x = np.array([r["cum_steps"] for r in rows], float)
-    w = 20
-    paths = []
-
-    def save(fig, name):
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=90, bbox_inches="tight")  # a legend below the axes stays in
-        plt.close(fig)
-        paths.append(out / name)
-
+def _success_figure(card: ExperimentCard, report: dict, rows: list[dict], x: np.ndarray, w: int):
+    """Training episodes' rolling success beside the baseline's band, the KPI and the candidate."""
     arms = report["success"][card.failure_slice]
     iv = report.get("interventions", {})
     supervised = bool(iv.get("supervisor") or iv.get("takeovers") or "supervision" in report.get("human_minutes_by_role", {}))
@@ -80,13 +67,11 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
     ax.set(xlabel="env steps", ylabel="evaluator success", ylim=(-0.02, 1.02),
            title=f"success on {card.failure_slice}: training against the evaluations")
     ax.legend(fontsize=7)
-    save(fig, "success.png")
+    return fig
 
-    metrics = learner_rows(run_dir)
-    save(checkpoints_figure(plt, report, card, metrics), "checkpoints.png")
-    if metrics:
-        save(learner_figure(plt, metrics), "learner.png")
 
+def _interventions_figure(report: dict, rows: list[dict], x: np.ndarray, w: int):
+    """The rolling intervention rate, and the rate by fifth of the block as bars."""
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.2), gridspec_kw={"width_ratios": [1.6, 1]})
     if len(rows):
         y = np.array([r["operator_steps"] / max(1, r["steps"]) for r in rows], float)
@@ -102,21 +87,21 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
     else:
         bx.text(0.5, 0.5, "no supervisor", transform=bx.transAxes, ha="center", color="0.4")
     bx.set(xlabel="fifth", ylabel="intervention rate")
-    save(fig, "interventions.png")
+    return fig
 
+
+def _force_events_figure(card: ExperimentCard, rows: list[dict], x: np.ndarray, w: int):
     fig, ax = plt.subplots(figsize=(6, 3))
     if len(rows):
         win = _window(len(rows), w)
         ax.plot(x[win - 1:], _rolling(np.array([r["peaks"] for r in rows], float), win), color="tab:red")
     ax.set(xlabel="env steps", ylabel="events / episode (rolling)",
            title=f"peak-force events (> {card.thresholds.peak_force_n:.0f} N) in training")
-    save(fig, "force_events.png")
-    stock_env = card.env_id != ENV_ID  # no wrist: its force is zero throughout
-    for name, figure in (("force_hist.png", None if stock_env else force_hist_figure(plt, run_dir, card)),
-                         ("stage_b.png", stage_b_figure(plt, report))):
-        if figure is not None:
-            save(figure, name)
+    return fig
 
+
+def _budget_figure(card: ExperimentCard, rows: list[dict], x: np.ndarray):
+    """Burn-down: each meter's cumulative use as a fraction of the card's limit."""
     fig, ax = plt.subplots(figsize=(6, 3.5))
     b = card.budget
     cum = {"env_steps": x, "episodes": np.arange(1, len(rows) + 1, dtype=float),
@@ -134,9 +119,34 @@ def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: flo
     ax.set(xlabel="env steps", ylabel="fraction of limit used", title="budget burn-down")
     if len(rows):
         ax.legend(fontsize=6, ncol=2)
-    save(fig, "budget.png")
+    return fig
 
-    figure = attribution_figure(plt, report, card)
-    if figure is not None:
-        save(figure, "attribution.png")
+
+def write_plots(run_dir: Path, card: ExperimentCard, report: dict, period_s: float = 0.1) -> list[Path]:
+    """Write every plot the records allow under `run_dir/report`; returns the PNGs' paths."""
+    out = Path(run_dir) / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    rows = training_timeline(run_dir, card.thresholds.peak_force_n, period_s,
+                             "supervision" in report.get("human_minutes_by_role", {}))
+    x = np.array([r["cum_steps"] for r in rows], float)
+    w = 20  # episodes in a rolling window
+    metrics = learner_rows(run_dir)
+    stock_env = card.env_id != ENV_ID  # no wrist: its force is zero throughout
+    figures = [("success.png", _success_figure(card, report, rows, x, w)),
+               ("checkpoints.png", checkpoints_figure(plt, report, card, metrics)),
+               ("learner.png", learner_figure(plt, metrics) if metrics else None),
+               ("interventions.png", _interventions_figure(report, rows, x, w)),
+               ("force_events.png", _force_events_figure(card, rows, x, w)),
+               ("force_hist.png", None if stock_env else force_hist_figure(plt, run_dir, card)),
+               ("stage_b.png", stage_b_figure(plt, report)),
+               ("budget.png", _budget_figure(card, rows, x)),
+               ("attribution.png", attribution_figure(plt, report, card))]
+    paths = []
+    for name, fig in figures:
+        if fig is None:
+            continue
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=90, bbox_inches="tight")  # a legend below the axes stays in
+        plt.close(fig)
+        paths.append(out / name)
     return paths

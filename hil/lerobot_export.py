@@ -94,20 +94,8 @@ def _image_stats(images: list[np.ndarray]) -> dict:
     return {"min": per(np.min), "max": per(np.max), "mean": per(np.mean), "std": per(np.std), "count": [len(images)]}
 
 
-def export_lerobot(run_dir: Path, out: Path, fps: int, state_names: list[str] | None = None,
-                   progress=None) -> LeRobotExport:
-    """Write the LeRobotDataset; `out` must not exist yet (nothing is overwritten)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    run_dir, out = Path(run_dir), Path(out)
-    if out.exists():
-        raise ValueError(f"{out} exists: choose a new folder (an export never overwrites)")
-    episodes = list(_episodes_of(run_dir))
-    if not episodes:
-        raise ValueError(f"{run_dir}: no demo episodes (demos/*.mcap) and no intervened steps to export")
-    cams = sorted(set.intersection(*[set(fr.get(int(round(s["cell_time_s"] * 1e9)), {})) for _, steps, fr in episodes
-                                     for s in steps]))
+def _columns(episodes: list, cams: list[str], fps: int, progress=None):
+    """Every step as a row of the data file's columns; the cameras' frames by camera; the episodes' rows."""
     cols: dict[str, list] = {k: [] for k in ("observation.state", "action", "next.reward", "next.done", "next.success",
                                             "complementary_info.is_intervention", "timestamp", "frame_index",
                                             "episode_index", "index", "task_index")}
@@ -137,6 +125,14 @@ def export_lerobot(run_dir: Path, out: Path, fps: int, state_names: list[str] | 
                      "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         if progress:
             progress(e + 1, len(episodes))
+    return cols, images, rows
+
+
+def _write_data(path: Path, cols: dict, images: dict) -> None:
+    """data/chunk-000/file-000.parquet: fixed-size float lists, scalars, and PNG-encoded images."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     state_dim, act_dim = len(cols["observation.state"][0]), len(cols["action"][0])
     f32 = pa.float32()
     arrays = {
@@ -149,37 +145,63 @@ def export_lerobot(run_dir: Path, out: Path, fps: int, state_names: list[str] | 
         **{k: pa.array(cols[k], pa.int64()) for k in ("frame_index", "episode_index", "index", "task_index")},
     }
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    for c in cams:
-        arrays[f"observation.images.{c}"] = pa.array([{"bytes": _png(img), "path": None} for img in images[c]],
+    for c, frames in images.items():
+        arrays[f"observation.images.{c}"] = pa.array([{"bytes": _png(img), "path": None} for img in frames],
                                                      image_type)
-    (out / "data" / "chunk-000").mkdir(parents=True)
-    pq.write_table(pa.table(arrays), out / _DATA)
-    (out / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist(rows), out / _EPISODES)
-    _write_tasks(out / "meta" / "tasks.parquet")
+    path.parent.mkdir(parents=True)
+    pq.write_table(pa.table(arrays), path)
+
+
+def _info(cols: dict, images: dict, episodes: int, frames: int, fps: int, state_names: list[str] | None) -> dict:
+    """meta/info.json: the format's version, totals, paths and every feature's dtype and shape."""
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    act_dim = len(cols["action"][0])
     features = {
-        "observation.state": {"dtype": "float32", "shape": [state_dim], "names": state_names or None},
+        "observation.state": {"dtype": "float32", "shape": [len(cols["observation.state"][0])],
+                              "names": state_names or None},
         "action": {"dtype": "float32", "shape": [act_dim],
                    "names": ["dx", "dy", "dz", "dyaw"] if act_dim == 4 else None},
         "next.reward": scalar("float32"), "next.done": scalar("bool"), "next.success": scalar("bool"),
         "complementary_info.is_intervention": scalar("bool"),
-        **{f"observation.images.{c}": {"dtype": "image", "shape": list(images[c][0].shape),
-                                      "names": ["height", "width", "channels"]} for c in cams},
+        **{f"observation.images.{c}": {"dtype": "image", "shape": list(fr[0].shape),
+                                      "names": ["height", "width", "channels"]} for c, fr in images.items()},
         "timestamp": scalar("float32"), **{k: scalar("int64") for k in ("frame_index", "episode_index", "index",
                                                                           "task_index")},
     }
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": "hil-insertion-cell", "total_episodes": len(rows),
-            "total_frames": index, "total_tasks": len(TASKS), "chunks_size": 1000, "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 200, "fps": int(fps), "splits": {"train": f"0:{len(rows)}"},
+    return {"codebase_version": CODEBASE_VERSION, "robot_type": "hil-insertion-cell", "total_episodes": episodes,
+            "total_frames": frames, "total_tasks": len(TASKS), "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200, "fps": int(fps), "splits": {"train": f"0:{episodes}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
             "features": features}
+
+
+def export_lerobot(run_dir: Path, out: Path, fps: int, state_names: list[str] | None = None,
+                   progress=None) -> LeRobotExport:
+    """Write the LeRobotDataset; `out` must not exist yet (nothing is overwritten)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    run_dir, out = Path(run_dir), Path(out)
+    if out.exists():
+        raise ValueError(f"{out} exists: choose a new folder (an export never overwrites)")
+    episodes = list(_episodes_of(run_dir))
+    if not episodes:
+        raise ValueError(f"{run_dir}: no demo episodes (demos/*.mcap) and no intervened steps to export")
+    cams = sorted(set.intersection(*[set(fr.get(int(round(s["cell_time_s"] * 1e9)), {})) for _, steps, fr in episodes
+                                     for s in steps]))
+    cols, images, rows = _columns(episodes, cams, fps, progress)
+    _write_data(out / _DATA, cols, images)
+    (out / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows), out / _EPISODES)
+    _write_tasks(out / "meta" / "tasks.parquet")
+    frames = len(cols["index"])
+    info = _info(cols, images, len(rows), frames, fps, state_names)
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     stats = {k: _stats(np.asarray(cols[k], np.float64)) for k in cols}
     stats.update({f"observation.images.{c}": _image_stats(images[c]) for c in cams})
     (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=1))
     kinds = [k for k, _, _ in episodes]
-    return LeRobotExport(out, len(rows), index, kinds.count("demo"), kinds.count("intervention"), tuple(cams))
+    return LeRobotExport(out, len(rows), frames, kinds.count("demo"), kinds.count("intervention"), tuple(cams))
 
 
 def _write_tasks(path: Path) -> None:

@@ -218,8 +218,9 @@ class _Wire:
         self.session.close()
 
 
-@__import__("pytest").mark.slow
-def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_resumed_run(tmp_path):
+def _capture_a_first_run(tmp_path, out):
+    """Run a block, capture its bus and a signed halt of it, and stop it mid-training (SIGTERM).
+    Returns the run's transport config as a client, its keys, the capture and the halt."""
     import json
     import signal
     from dataclasses import replace
@@ -227,9 +228,8 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
     from hil.config import load_config
     from hil.signing import load_signer
 
-    from test_recovery import SETS, _card, _cleanup, _pid
+    from test_recovery import SETS, _card, _cleanup
 
-    out = tmp_path / "block"
     sets = SETS + ["block.total_env_steps=2000", "operator.mode=scripted"]
     launcher = _launch(["--out", str(out), "--card", str(_card(tmp_path)), *[x for s in sets for x in ("--set", s)]])
     try:
@@ -248,6 +248,19 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
         launcher.communicate(timeout=120)
     finally:
         _cleanup(out, launcher)
+    return run1, client, keys, [*first_run, halt1]
+
+
+def _attack_the_resumed_run(out, run1, client, keys, old_messages):
+    """Resume the block; replay the old run's messages and the new run's own into it; publish as
+    a1 under a0's name; listen as a1. Returns (console text, return code, attack time, keys a1 heard)."""
+    import json
+    from dataclasses import replace
+
+    from hil.transport import ZenohTransport
+
+    from test_recovery import _cleanup, _pid
+
     resumed = _launch(["--resume", str(out)])
     try:
         run2 = _run_id(out, resumed, other_than=run1)
@@ -259,15 +272,13 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
         router = json.loads((out / "endpoints.json").read_text())["router"]  # a new port in the new run
         client = replace(client, connect=(router,))
         wire = _Wire(client, keys)
-        wire.replay([*first_run, halt1])  # into the resumed run
+        wire.replay(old_messages)  # into the resumed run
         wire.replay(wire.capture())  # and this run's own, heard and sent again
         # a1's own credentials (what its join file holds), naming a0:
         a1 = open_transport(replace(client, run=run2), principal="actor:a1")
-        from hil.transport import ZenohTransport
-
         listener = ZenohTransport(replace(client, run=""), principal="actor:a1")  # and reading everything
         heard_by_a1: queue.Queue = queue.Queue()
-        listener.subscribe(f"hil/{cfg.transport.block}/**", heard_by_a1)
+        listener.subscribe(f"hil/{keys.block}/**", heard_by_a1)
         time.sleep(1.0)
         a1.publish(keys.transitions("a1"), _batch("a0"))
         a1.publish(keys.freeze, TrainingFreeze("a0", 10**6, True, "ambiguity").to_bytes())
@@ -277,13 +288,24 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
         listener.close()
         wire.close()
         attacked = time.time()
-        a0_status = out / "actors" / "a0" / "status.json"
         assert _pid(out, "hil.actors", "a0"), "a0 ended before the attack"
         text, _ = resumed.communicate(timeout=600)
     finally:
         _cleanup(out, resumed)
-    assert resumed.returncode == 0, text[-4000:]
-    assert a0_status.stat().st_mtime > attacked  # a0's counters were written after the attack
+    return text, resumed.returncode, attacked, {key for key, _ in _drain(heard_by_a1)}
+
+
+@__import__("pytest").mark.slow
+def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_resumed_run(tmp_path):
+    import json
+
+    from hil.transport import key_matches
+
+    out = tmp_path / "block"
+    run1, client, keys, old_messages = _capture_a_first_run(tmp_path, out)
+    text, rc, attacked, heard = _attack_the_resumed_run(out, run1, client, keys, old_messages)
+    assert rc == 0, text[-4000:]
+    assert (out / "actors" / "a0" / "status.json").stat().st_mtime > attacked  # a0's counters written after it
     summary = json.loads((out / "summary.json").read_text())
     t = summary["transitions"]
     assert t["match"] and t["received_deduplicated"] == t["mcap_steps"] == 2000, t  # at its planned steps
@@ -299,9 +321,6 @@ def test_a_real_block_refuses_another_actors_name_and_replays_in_the_same_and_a_
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["halt_reason"].startswith("complete")
     # The router forwards to a1's user only what an actor host reads: nothing of a0's.
-    from hil.transport import key_matches
-
-    heard = {key for key, _ in _drain(heard_by_a1)}
     readable = keys.read_by("actor:a1")
     assert heard and all(any(key_matches(expr, key) for expr in readable) for key in heard), heard
     assert not any("/a0" in key or "/transitions/" in key or "/events/" in key for key in heard), heard
