@@ -17,7 +17,7 @@ from hil.config import HilConfig
 from hil.policy import load_policy, make_stock_env, policy_dims
 from hil.safety import SafetyLayer
 
-__all__ = ["make_env", "make_components", "dims", "chunk_executor", "chunk_execution_of", "base_source",
+__all__ = ["make_env", "make_components", "dims", "wire_dims", "chunk_executor", "chunk_execution_of", "base_source",
            "demo_base_actions", "check_chunk_layout", "semantic_scale"]
 
 
@@ -33,8 +33,23 @@ def make_env(cfg: HilConfig, slice_name: str | None = None) -> gym.Env:
 
 
 def dims(cfg: HilConfig) -> tuple[int, int]:
-    """(policy observation size, action size) for this config."""
+    """(policy observation size, action size) for this config; with `vision.encoder` the policy
+    sees proprioception and one view's image features (hil.vision)."""
+    if cfg.vision.enabled:
+        from hil.vision import image_features_of, vision_dims
+
+        return vision_dims(cfg, image_features_of(cfg))[0], 4
     return policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock, cfg.actor.env_kwargs)
+
+
+def wire_dims(cfg: HilConfig) -> tuple[int, int]:
+    """(transition observation size, action size): with `vision.encoder` every view's features
+    travel with the transition (the learner picks one at sampling time); else `dims`."""
+    if cfg.vision.enabled:
+        from hil.vision import image_features_of, vision_dims
+
+        return vision_dims(cfg, image_features_of(cfg))[2], 4
+    return dims(cfg)
 
 
 def chunk_execution_of(cfg: HilConfig, manifest: dict) -> ChunkExecution:
@@ -110,6 +125,9 @@ def demo_base_actions(cfg: HilConfig):
 
 
 def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: str = ""):
+    from hil.vision import image_features_of
+
+    vision = image_features_of(cfg)
     env = make_env(cfg, slice_name)
     obs_dim, act_dim = dims(cfg)
     safety = SafetyLayer(cfg.cell.safety, act_dim=act_dim)
@@ -121,9 +139,13 @@ def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: 
         if (policy.obs_dim, policy.act_dim) != (obs_dim, act_dim):
             raise ValueError(f"{policy_file}: policy is {policy.obs_dim}→{policy.act_dim}, "
                              f"mode {ac.mode!r} needs {obs_dim}→{act_dim}")
+        mine = vision.encoder.sha256 if vision is not None else ""
+        if policy.encoder_sha256 != mine:
+            raise ValueError(f"{policy_file}: trained on image encoder {policy.encoder_sha256[:12] or 'none'}, "
+                             f"this config's is {mine[:12] or 'none'}")
         # One pass now: a network's first one is slow (allocation, kernel choice; tens of ms on a
         # loaded host) and in the first step it would miss Π_C's deadline and be held.
         policy.act(np.zeros(obs_dim, np.float32))
-    slot = PolicySlot(obs_dim, act_dim, cfg.transport.max_message_bytes, policy, version)
+    slot = PolicySlot(obs_dim, act_dim, cfg.transport.max_message_bytes, policy, version, vision)
     return env, safety, base, slot
 

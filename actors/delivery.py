@@ -34,7 +34,8 @@ class LearnerLink(ActorHook):
                  max_lead_steps: float, rejections: Rejections, counters: Callable[[], dict],
                  hold_episodes: bool = False, flow_control: bool = True, reward_version: str = "",
                  halted: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.monotonic,
-                 spool: Path | None = None) -> None:
+                 spool: Path | None = None, encoder: str = "") -> None:
+        self.encoder = encoder  # the image encoder's sha256 (hil.vision): every batch names it
         self.id, self.transport, self.keys, self.clock = actor_id, transport, keys, clock
         self.batch_transitions, self.max_lead_steps, self.flow_control = batch_transitions, max_lead_steps, flow_control
         self.hold_episodes = hold_episodes  # with resets, an episode's transitions wait for its reset verdict
@@ -92,7 +93,7 @@ class LearnerLink(ActorHook):
                 terminated=np.array(cols[4], np.uint8), truncated=np.array(cols[5], np.uint8),
                 intervened=np.array(cols[6], np.uint8), success=np.array(cols[7], np.uint8),
                 episode=np.array(cols[8], np.int64), step=np.array(cols[9], np.int64), sent_at=time.time(),
-                reward_version=self.reward_version).to_bytes()
+                reward_version=self.reward_version, encoder=self.encoder).to_bytes()
 
         if hold:
             self.outbox.hold(payload, len(rows), int(cols[8][-1]))

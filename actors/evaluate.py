@@ -17,7 +17,7 @@ from hil.actors.build import make_components
 from hil.actors.loop import ActorLoop
 from hil.actors.recording import Recorder
 from hil import ENV_ID
-from hil.config import HilConfig
+from hil.config import HilConfig, VisionConfig
 from hil.seeds import seed_range
 from hil.chunking import is_chunk_policy
 from hil.policy import load_policy, one_torch_thread
@@ -28,16 +28,20 @@ __all__ = ["evaluate", "run_episodes", "config_for_policy", "record_demos", "rec
 
 def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
     """The actor mode a policy file was trained for, from its manifest ("" → the nominal skill, or
-    in a stock Gymnasium env, which has no skill, the zero action)."""
+    in a stock Gymnasium env, which has no skill, the zero action). Image features only for a
+    policy trained on them (its encoder must then be the config's): the skill, an ACT base and
+    every state policy (the arms') run without the encoder."""
+    state_only = replace(cfg, vision=VisionConfig())
     if not policy_file:
-        return replace(cfg, actor=replace(cfg.actor, mode="nominal" if cfg.actor.env_id == ENV_ID else "policy",
-                                          residual_base="nominal"))
+        return replace(state_only, actor=replace(cfg.actor, mode="nominal" if cfg.actor.env_id == ENV_ID else "policy",
+                                                 residual_base="nominal"))
     if is_chunk_policy(policy_file):  # an action-chunking checkpoint is a base: it acts alone
-        return replace(cfg, actor=replace(cfg.actor, mode="nominal", residual_base="act", base_checkpoint=str(policy_file)))
-    _, _, manifest = load_policy(Path(policy_file))
+        return replace(state_only, actor=replace(cfg.actor, mode="nominal", residual_base="act",
+                                                 base_checkpoint=str(policy_file)))
+    net, _, manifest = load_policy(Path(policy_file))
     actor = manifest.get("actor", {"mode": manifest.get("mode", "policy")})
     fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in actor.items() if hasattr(cfg.actor, k)}
-    return replace(cfg, actor=replace(cfg.actor, **fields))
+    return replace(cfg if net.encoder_sha256 else state_only, actor=replace(cfg.actor, **fields))
 
 
 def recording_loop(name: str, env, cfg: HilConfig, safety, base, slot, out_dir: Path | None,
@@ -124,7 +128,10 @@ def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = 
     `execution_noise` > 0: DART demos (`ExecutionNoise`)."""
     if execution_noise < 0:
         raise ValueError(f"execution noise must be ≥ 0, got {execution_noise}")
-    run_cfg = replace(cfg, actor=replace(cfg.actor, mode="nominal", residual_base="nominal"))
+    # A vision block's learner encodes the demos' frames: every step's, the reset's included.
+    frames_every = 1 if cfg.vision.enabled else cfg.actor.record_frames_every
+    run_cfg = replace(cfg, vision=VisionConfig(), actor=replace(cfg.actor, mode="nominal", residual_base="nominal",
+                                                                record_frames_every=frames_every))
     env, safety, base, slot = make_components(run_cfg)
     if execution_noise > 0:
         env = ExecutionNoise(env, execution_noise, seed)

@@ -29,6 +29,7 @@ from hil.config import ActorConfig
 from hil.records import EpisodeRecord
 from hil.residual import alpha_at, compose_residual, residual_equivalent
 from hil.safety import SafetyLayer
+from hil.vision import proprio
 
 __all__ = ["ActorLoop", "ActorStats", "EpisodeCounts", "NextFeatures"]
 log = logging.getLogger("hil.actor")
@@ -113,7 +114,7 @@ class ActorLoop:
         self.safety.reset()
         self.safety.clear_stop()  # a new episode starts after the (modelled) reset procedure
         state, base = obs["state"], self.base(obs["state"])
-        pobs = policy_obs(state, base, self.residual, self._clock_at(0))
+        pobs = self.policy_obs(obs, base, 0)
         versions, ret, t, done, counts = {self.slot.version}, 0.0, 0, None, EpisodeCounts()
         next_tick = self.clock()
         while not self.halted:
@@ -196,8 +197,17 @@ class ActorLoop:
         """The base action and policy observation after a step, from the observation as the hooks
         before `NextFeatures` left it. The skill's phase machine advances here, once per state."""
         base2 = self.base(done.obs["state"])
-        return replace(done, next_base=base2,
-                       next_pobs=policy_obs(done.obs["state"], base2, self.residual, self._clock_at(done.t)))
+        return replace(done, next_base=base2, next_pobs=self.policy_obs(done.obs, base2, done.t))
+
+    def policy_obs(self, obs: dict, base, t: int) -> np.ndarray:
+        """What the transition carries for an observation at step t: `compose.policy_obs`; with
+        image features, proprioception in place of the state and every view's features after
+        it (the policy reads the first `slot.obs_dim`: view 0)."""
+        vision = self.slot.vision
+        if vision is None:
+            return policy_obs(obs["state"], base, self.residual, self._clock_at(t))
+        head = policy_obs(proprio(obs["state"]), base, self.residual, self._clock_at(t))
+        return np.concatenate([head, vision.views(obs)])
 
     def _finish(self, episode: int, seed: int | None, t: int, done: StepDone | None, ret: float,
                 versions: set[int], counts: EpisodeCounts) -> EpisodeRecord:
@@ -228,6 +238,7 @@ class ActorLoop:
             "projection_counts": dict(self.safety.counts),
             "estop_steps": self.stats.estop_steps, "quarantined_steps": 0, "operator": {}, "operator_rejected": {},
             "reward_version": self.reward_version, "reward_events": {}, "metered_ticks": 0, "keeper_wait_s": 0.0,
+            "vision_bad_frames": self.slot.vision.bad_frames if self.slot.vision is not None else 0,
             "hold_steps": self.stats.hold_steps, "intervention_labels": self.stats.intervention_labels, "saturated_labels": self.stats.saturated_labels,
             "keeper_resent": 0, "keeper_resynced": 0, "keeper_stale_grants": 0, "keeper_lease_waits": 0, "classifier_disagreement": 0, "classifier_steps": 0,
         }
@@ -247,7 +258,8 @@ class ActorLoop:
             if self.cfg.mode == "policy" and not self.deterministic and self.stats.steps < self.cfg.random_steps:
                 return self.rng.uniform(-1, 1, n).astype(np.float32)
             return np.zeros(n, np.float32)  # residual zero: the base acts alone until a checkpoint
-        return self.slot.policy.act(pobs, deterministic=self.deterministic, generator=self.torch_gen)
+        return self.slot.policy.act(pobs[:self.slot.obs_dim], deterministic=self.deterministic,
+                                    generator=self.torch_gen)
 
 
 def _frames(obs: dict) -> dict:

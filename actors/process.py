@@ -63,7 +63,8 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
     link = LearnerLink(actor_id, transport, keys, cfg.actor.batch_transitions, cfg.actor.resend_after_s,
                        cfg.actor.max_lead_steps, slot.rejections, lambda: status(loop),
                        hold_episodes=cell is not None, flow_control=cfg.actor.mode != "nominal",
-                       reward_version=loop.reward_version, halted=loop.halt_requested, spool=out / "outbox")
+                       reward_version=loop.reward_version, halted=loop.halt_requested, spool=out / "outbox",
+                       encoder=slot.encoder_sha256)
     transport.subscribe(keys.checkpoints, slot.inbox)
     hooks = [NextFeatures(loop), link, EpisodeRelease(link),
              Recorder(actor_id, out / "episodes", events, cfg.actor.record_frames_every, loop.reward_version)]
@@ -79,7 +80,7 @@ def build_actor(cfg: HilConfig, actor_id: str, out: Path, seed: int, transport: 
         hooks.append(ResetSide(actor_id, cfg, env, cell, events, transport, keys, seed))
     if cfg.reward.classifier:
         hooks.append(ClassifierHook(ClassifierReward(cfg.reward.classifier, cfg.reward, actor_id),
-                                    cfg.cell.reward.success, events))
+                                    cfg.cell.reward.success, events, sparse=cfg.reward.sparse))
     if cfg.viz.live:
         view = ViewLog.live(cfg.viz.live, cfg.transport.block, f"actor {actor_id}")
         if view is not None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone
+from hil.actors.hooks import ActorHook, EpisodeEnd, EpisodeStart, Events, StepDone, StepStart
 from hil.records import EpisodeWriter, StepRecord, plain
 
 __all__ = ["Recorder", "step_record"]
@@ -29,7 +29,7 @@ def step_record(actor_id: str, step: StepDone, reward_version: str) -> StepRecor
 
 
 class Recorder(ActorHook):
-    RANK = {"begin": 30, "after": 40, "end": 90}  # opens after the reset; closes last
+    RANK = {"begin": 30, "before": 90, "after": 40, "end": 90}  # opens after the reset; closes last
 
     def __init__(self, actor_id: str, out_dir: Path, events: Events, frames_every: int = 0,
                  reward_version: str = "") -> None:
@@ -44,6 +44,12 @@ class Recorder(ActorHook):
         self.events.writer = self.writer
         self.events.flush_pending()
         return start
+
+    def before(self, step: StepStart) -> StepStart:
+        if self.frames_every and step.t == 0:  # the reset's frames: what the first step acts on, at time 0
+            for cam, image in step.frames.items():
+                self.writer.write_frame(cam, image, 0)
+        return step
 
     def after(self, step: StepDone) -> StepDone:
         self.last = step_record(self.id, step, self.reward_version)

@@ -40,7 +40,8 @@ class ResetSide(ActorHook):
         self.transport, self.keys = transport, keys
         self.rng = np.random.default_rng(seed + 4242)
         self.fsm = ResetFSM(actor_id)
-        self.faults = FaultInjector(cfg.resets, self.rng)
+        cams = cfg.cell.cameras
+        self.faults = FaultInjector(cfg.resets, self.rng, (cams.height, cams.width, 3) if cams.names else None)
         self.records: list[ResetRecord] = []
         self.charges: list = []
         self.next_obs: dict | None = None

@@ -2,6 +2,7 @@
 the success part of the reward, and raises reward-ambiguity events (`/hil/reward_event`).
 
 reward = shaped terms + w_success · (classifier decision − the terms' success proxy)
+reward = classifier decision (1 or 0)                  with reward.sparse (HIL-SERL's)
 """
 
 from __future__ import annotations
@@ -17,14 +18,18 @@ __all__ = ["ClassifierHook"]
 class ClassifierHook(ActorHook):
     RANK = {"after": 20, "end": 10}  # after faults changed the frames; its verdict before the reset side's
 
-    def __init__(self, model, success_weight: float, events: Events) -> None:
+    def __init__(self, model, success_weight: float, events: Events, sparse: bool = False) -> None:
         self.model, self.success_weight, self.events = model, success_weight, events  # rewards.runtime.ClassifierReward
+        self.sparse = sparse
         self.kinds: Counter[str] = Counter()
 
     def after(self, step: StepDone) -> StepDone:
         prob = self.model.probability(step.frames)
         decided = self.model.observe(step.episode, step.t, prob, step.success, step.cell_time_s)
-        reward = step.reward + self.success_weight * (float(decided) - step.record.reward_terms.success)
+        if self.sparse:
+            reward = float(decided)
+        else:
+            reward = step.reward + self.success_weight * (float(decided) - step.record.reward_terms.success)
         self._emit()
         return replace(step, reward=reward, classifier_prob=prob)
 

@@ -30,6 +30,7 @@ from hil.config import HilConfig
 from hil.policy import PolicyNet, load_policy, one_torch_thread
 from hil.safety import SafetyLayer
 from hil.seeds import seed_range
+from hil.vision import proprio
 
 __all__ = ["run_shadow", "ShadowProposer"]
 
@@ -40,15 +41,20 @@ class ShadowProposer(ActorHook):
 
     RANK = {"before": 45, "after": 35}  # after authority is settled; before the recorder
 
-    def __init__(self, cfg: HilConfig, policy: PolicyNet | None, cell) -> None:
+    def __init__(self, cfg: HilConfig, policy: PolicyNet | None, cell, vision=None) -> None:
         self.cfg, self.policy, self.cell = cfg, policy, cell
+        self.vision = vision  # hil.vision.ImageFeatures of a vision block: the candidate sees view 0
         self.safety = SafetyLayer(cfg.cell.safety)  # the candidate's own Π_C: its history is its own
         self.pending: tuple | None = None
 
     def before(self, step: StepStart) -> StepStart:
         horizon = self.cfg.cell.max_episode_steps if self.cfg.actor.episode_clock else 0
-        pobs = policy_obs(step.state, step.base, self.cfg.actor.mode == "residual",
-                          step.t / horizon if horizon else None)
+        residual, clock = self.cfg.actor.mode == "residual", step.t / horizon if horizon else None
+        if self.vision is None:
+            pobs = policy_obs(step.state, step.base, residual, clock)
+        else:
+            pobs = np.concatenate([policy_obs(proprio(step.state), step.base, residual, clock),
+                                   self.vision.views(step.frames)[:self.vision.view_dim]])
         delta = (self.policy.act(pobs, deterministic=True) if self.policy is not None
                  else np.zeros(4, np.float32))
         proposal = compose(self.cfg.actor.mode, step.base, delta, self.cfg.actor.residual_alpha)
@@ -79,7 +85,9 @@ def run_shadow(cfg: HilConfig, baseline_file: str, candidate_file: str, slice_na
     cand_cfg = config_for_policy(cfg, candidate_file)
     env, safety, base, slot = make_components(base_cfg, slice_name, baseline_file)
     policy = load_policy(Path(candidate_file))[0] if candidate_file else None
-    proposer = ShadowProposer(cand_cfg, policy, safety_cell_of(env))
+    from hil.vision import image_features_of
+
+    proposer = ShadowProposer(cand_cfg, policy, safety_cell_of(env), image_features_of(cand_cfg))
     loop = ActorLoop("shadow", env, base_cfg.actor, safety, base, slot, deterministic=True, seed=seed0)
     loop.attach([NextFeatures(loop), proposer, Recorder("shadow", out_dir, loop.events)])
     try:

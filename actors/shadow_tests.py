@@ -54,10 +54,11 @@ class _Setup:
     parts: FaultParts
     candidate: CheckpointMessage  # v1: the candidate's weights
     candidate_net: PolicyNet
+    vision: object = None  # hil.vision.ImageFeatures of a vision candidate
 
     def slot(self) -> PolicySlot:
         obs_dim, act_dim = dims(self.cfg)
-        return self.parts.slot(obs_dim, act_dim, self.cfg.transport.max_message_bytes)
+        return self.parts.slot(obs_dim, act_dim, self.cfg.transport.max_message_bytes).use_vision(self.vision)
 
 
 def _run(setup: _Setup, name: str, slot: PolicySlot, extra: Callable[[ActorLoop], list],
@@ -185,7 +186,8 @@ def rollback_test(setup: _Setup, baseline_file: str) -> dict:
     obs_dim, act_dim = dims(setup.cfg)
 
     def in_process(name: str, handover_at: int | None) -> list[dict]:
-        slot = PolicySlot(obs_dim, act_dim, setup.cfg.transport.max_message_bytes, setup.candidate_net, 1)
+        slot = PolicySlot(obs_dim, act_dim, setup.cfg.transport.max_message_bytes, setup.candidate_net, 1,
+                          setup.vision)
         hooks = [] if handover_at is None else [Handover(slot, handover_at, baseline_policy)]
         return _run(setup, name, slot, lambda loop: hooks)[0]
 
@@ -257,8 +259,10 @@ def run_fault_tests(cfg: HilConfig, baseline_file: str, candidate_file: str, sli
     net = load_policy(Path(candidate_file))[0]
     bus = FaultBus(cfg, out_dir / "bus-keys")
     try:
+        from hil.vision import image_features_of
+
         setup = _Setup(cand_cfg, slice_name, seed, out_dir, bus, parts,
-                       CheckpointMessage(1, net.architecture(), net.weights()), net)
+                       CheckpointMessage(1, net.architecture(), net.weights()), net, image_features_of(cand_cfg))
         tests = {"stale": stale_test, "reorder": reorder_test, "handoff": handoff_test,
                  "rollback": lambda st: rollback_test(st, baseline_file)}
         if cand_cfg.actor.mode == "residual" and cand_cfg.actor.residual_base == "act":

@@ -16,15 +16,26 @@ log = logging.getLogger("hil.actor")
 
 
 class PolicySlot:
+    """`obs_dim` is what the policy sees; with `vision` (hil.vision.ImageFeatures) the actor
+    computes image features and a checkpoint must name the same encoder (its sha256)."""
+
     def __init__(self, obs_dim: int, act_dim: int, max_bytes: int, policy: PolicyNet | None = None,
-                 version: int = 0) -> None:
+                 version: int = 0, vision=None) -> None:
         self.obs_dim, self.act_dim, self.max_bytes = obs_dim, act_dim, max_bytes
+        self.vision = vision
+        self.encoder_sha256 = vision.encoder.sha256 if vision is not None else ""
         self.policy, self.version = policy, version
         self.rejections = Rejections("actor")  # the actor's one count of refused messages, by reason
         self.inbox: Inbox[CheckpointMessage] = Inbox(lambda p: CheckpointMessage.from_bytes(p, max_bytes),
                                                      self.rejections)
         self.stale = 0
         self.swaps: list[tuple[int, float]] = []  # (version, publish→swap latency in s)
+
+    def use_vision(self, vision) -> "PolicySlot":
+        """The slot of an actor that computes image features (hil.vision.ImageFeatures, or None)."""
+        self.vision = vision
+        self.encoder_sha256 = vision.encoder.sha256 if vision is not None else ""
+        return self
 
     def swap_if_newer(self) -> bool:
         """Call at a step boundary: take the newest valid checkpoint waiting, if any."""
@@ -36,7 +47,12 @@ class PolicySlot:
                 log.info("rejected checkpoint v%d (have v%d)", msg.version, best)
                 continue
             try:
-                newest = (policy_from_message(msg, self.obs_dim, self.act_dim), msg)
+                net = policy_from_message(msg, self.obs_dim, self.act_dim)
+                if net.encoder_sha256 != self.encoder_sha256:
+                    raise CodecError("encoder", f"checkpoint v{msg.version} was trained on encoder "
+                                     f"{net.encoder_sha256[:12] or 'none'}, this actor runs "
+                                     f"{self.encoder_sha256[:12] or 'none'}")
+                newest = (net, msg)
             except CodecError as exc:
                 self.rejections.add(key, exc)
         if newest is None:

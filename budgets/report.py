@@ -306,6 +306,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "env": _env_record(card, cfg), "baseline": _baseline_record(run_dir, card), "diagnosis": diagnosis,
         "verdict": verdict, "reasons": reasons, "revise": changes,
         "reward_version": summary.get("reward", {}).get("version", ""), "halt_reason": halt_reason,
+        **_inputs_record(cfg),
         "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
         "candidate_checkpoint": summary.get("checkpoints", {}).get("candidate", ""),
         "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
@@ -323,6 +324,16 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     report["safety_outside_policy"] = safety_evidence(run_dir, cfg.transport.block if cfg is not None else "")
     report["checklist"] = computed_checklist(report, run_dir)
     return report
+
+
+def _inputs_record(cfg) -> dict:
+    """What the policy saw and what its reward was, in words (a stock env: its own)."""
+    if cfg is None or cfg.actor.env_id != ENV_ID:
+        return {"observation": "", "reward": ""}
+    from hil.rewards.runtime import reward_description
+    from hil.vision import observation_description
+
+    return {"observation": observation_description(cfg), "reward": reward_description(cfg)}
 
 
 def _env_record(card, cfg) -> dict:

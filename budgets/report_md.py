@@ -320,6 +320,8 @@ def report_markdown(r: dict, plots: list[str]) -> str:
         kwargs = ", ".join(f"{k}={v!r}" for k, v in env["kwargs"].items())
         lines += ["", f"Env: {env['id']}" + (f" ({kwargs})" if kwargs else "") + f"; success: {env['success']}."]
     lines += ["", f"Baseline: {r.get('baseline', {}).get('label', 'the nominal skill')}."] + _diagnosis(r)
+    if r.get("observation"):
+        lines += ["", f"Policy observations: {r['observation']}. Reward: {r['reward']}."]
     lines += ["", f"Failure slice {card['failure_slice']}; halt: {r['halt_reason']}; reward version "
                   f"{r['reward_version'] or '—'}; evidence: {r['evidence']}; {_restarts(r)}."
               + (f" {machinery[:1].upper()}{machinery[1:]}." if machinery else ""), "",

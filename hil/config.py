@@ -389,10 +389,18 @@ class RewardConfig:
     replaces the success term of the shaped reward; the evaluator still judges success."""
 
     classifier: str = ""  # an admitted classifier file; "" = reward from the terms alone
+    # HIL-SERL's reward: the classifier's success decision alone (1 or 0 a step), no shaped term
+    # and nothing computed from the true hole pose. Needs `classifier`.
+    sparse: bool = False
     target_fpr: float = 0.01  # threshold choice on held-out negatives (hil reward train)
     ambiguity_band: tuple[float, float] = (0.3, 0.7)  # a probability inside raises a reward-ambiguity event
     disagreement_window: int = 200  # steps in the rolling classifier/evaluator disagreement rate
     limits: ChallengeLimits = field(default_factory=ChallengeLimits)
+
+    def __post_init__(self) -> None:
+        if self.sparse and not self.classifier:
+            raise ConfigError("reward.sparse = true is the classifier's success alone: set reward.classifier "
+                              "to an admitted classifier file")
 
 
 @dataclass(frozen=True)
@@ -430,6 +438,30 @@ class ResetConfig:
 
 
 @dataclass(frozen=True)
+class VisionConfig:
+    """Image observations for the policy (the insertion cell's cameras through a frozen encoder).
+
+    With an encoder the policy sees the robot's proprioception and wrench (18 floats, no fixture
+    estimate) and every camera's encoder features; in residual mode the skill under it still reads
+    its estimate. The actor sends `views` feature sets per step (view 0 unshifted, the others
+    shifted by ±shift_px: DrQ); the learner picks one per sampled row."""
+
+    encoder: str = ""  # a frozen encoder file (`hil vision pretrain`); "" = state observations
+    encoder_sha256: str = ""  # when set, a file with another hash is refused before the block starts
+    views: int = 5  # 1, 5 or 9
+    shift_px: int = 4
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.encoder)
+
+    def __post_init__(self) -> None:
+        if self.views not in (1, 5, 9) or not 0 <= self.shift_px <= 16:
+            raise ConfigError(f"vision.views must be 1, 5 or 9 and vision.shift_px within 0..16, got "
+                              f"{self.views} and {self.shift_px}")
+
+
+@dataclass(frozen=True)
 class HilConfig:
     """Root of every config file."""
 
@@ -442,8 +474,17 @@ class HilConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     resets: ResetConfig = field(default_factory=ResetConfig)
     viz: VizConfig = field(default_factory=VizConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
 
     def __post_init__(self) -> None:
+        if self.vision.enabled:
+            if self.actor.env_id != ENV_ID:
+                raise ConfigError(f"vision.encoder is for the insertion cell's cameras; env {self.actor.env_id!r} "
+                                  "brings its own image observations (actor.env_kwargs)")
+            cams = self.cell.cameras
+            if not cams.names or cams.width != cams.height:
+                raise ConfigError("vision.encoder needs square cameras: set cell.cameras.names = [\"front\", "
+                                  f"\"wrist\"] (width = height), got {list(cams.names)} at {cams.width}×{cams.height}")
         sup = self.operator.supervisor
         if sup.patience_steps >= self.cell.max_episode_steps:
             raise ConfigError(f"operator.supervisor.patience_steps = {sup.patience_steps} is not shorter than an "

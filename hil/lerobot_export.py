@@ -46,17 +46,8 @@ class LeRobotExport:
 
 def _episodes_of(run_dir: Path):
     """(kind, steps, frames by cell time) for each exported episode, demos first."""
+    from hil.records import read_frames as frames_of
     from hil.records import read_topics
-
-    def frames_of(topics) -> dict[int, dict[str, np.ndarray]]:
-        out: dict[int, dict[str, np.ndarray]] = {}
-        for msg in topics.get("/hil/camera", []):
-            import base64
-
-            t = int(msg["timestamp"]["sec"]) * 1_000_000_000 + int(msg["timestamp"]["nsec"])
-            img = np.frombuffer(base64.b64decode(msg["data"]), np.uint8).reshape(msg["height"], msg["width"], 3)
-            out.setdefault(t, {})[msg["frame_id"]] = img
-        return out
 
     for f in sorted((run_dir / "demos").glob("*.mcap")):
         topics = read_topics(f)

@@ -64,6 +64,7 @@ class TransitionBatch:
     step: np.ndarray  # (n,) int64
     sent_at: float = 0.0  # sender's wall clock (s) at publish: transport latency and data age
     reward_version: str = ""  # hash of the reward spec the rewards were computed under
+    encoder: str = ""  # sha256 of the frozen image encoder whose features obs carry (hil.vision); "" = none
 
     def __len__(self) -> int:
         return int(self.reward.shape[0])
@@ -72,7 +73,7 @@ class TransitionBatch:
         tensors = {k: getattr(self, k) for k in ("obs", "next_obs", "action", "reward", "episode", "step", *_FLAGS)}
         return encode("transitions", {"actor": self.actor, "seq": self.seq, "sent_at": self.sent_at,
                                       "checkpoint_version": self.checkpoint_version,
-                                      "reward_version": self.reward_version}, tensors)
+                                      "reward_version": self.reward_version, "encoder": self.encoder}, tensors)
 
     @classmethod
     def from_bytes(cls, payload: bytes, obs_dim: int, act_dim: int, max_bytes: int = 64 << 20) -> "TransitionBatch":
@@ -82,7 +83,8 @@ class TransitionBatch:
             if not np.all(np.isfinite(t[k])):
                 raise CodecError("nonfinite", f"{k} holds NaN/inf")
         return cls(str(m["actor"]), int(m["seq"]), int(m["checkpoint_version"]), **t,
-                   sent_at=float(m.get("sent_at", 0.0)), reward_version=str(m.get("reward_version", "")))
+                   sent_at=float(m.get("sent_at", 0.0)), reward_version=str(m.get("reward_version", "")),
+                   encoder=str(m.get("encoder", "")))
 
 
 _ACK = MessageSpec("ack", {}, ("learner", "persisted", "arrived", "updates", "received", "covered"))

@@ -104,6 +104,7 @@ class PolicyNet(nn.Module):
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
+        self.encoder_sha256 = ""  # the frozen image encoder whose features it reads (hil.vision); "" = none
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
         self.obs_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
@@ -138,8 +139,11 @@ class PolicyNet(nn.Module):
         return torch.tanh(mu + log_std.exp() * noise)[0].numpy().astype(np.float32)
 
     def architecture(self) -> dict[str, Any]:
-        return {"kind": "tanh_gaussian_mlp", "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+        arch = {"kind": "tanh_gaussian_mlp", "obs_dim": self.obs_dim, "act_dim": self.act_dim,
                 "hidden": list(self.hidden)}
+        if self.encoder_sha256:
+            arch["encoder_sha256"] = self.encoder_sha256
+        return arch
 
     def weights(self) -> dict[str, np.ndarray]:
         return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.state_dict().items()}
@@ -156,6 +160,7 @@ def _build(architecture: dict[str, Any], weights: dict[str, np.ndarray]) -> Poli
             net = PolicyNet(int(architecture["obs_dim"]), int(architecture["act_dim"]), hidden)
         net.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in weights.items()}, strict=True,
                             assign=True)
+        net.encoder_sha256 = str(architecture.get("encoder_sha256", ""))
     except (KeyError, ValueError, TypeError, RuntimeError) as exc:
         raise CodecError("architecture", str(exc)) from None
     net.eval()

@@ -23,7 +23,7 @@ from mcap.writer import CompressionType, Writer
 
 from hil.events import AuthorityEvent, ControlEvent, HumanCharge, ResetEvent, ResetRecord, RewardEvent
 
-__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "plain", "read_episode", "read_topics", "count_mcap_steps", "STEP_TOPIC",
+__all__ = ["StepRecord", "EpisodeRecord", "EpisodeWriter", "plain", "read_episode", "read_frames", "read_topics", "count_mcap_steps", "STEP_TOPIC",
            "EPISODE_TOPIC", "AUTHORITY_TOPIC", "CHARGE_TOPIC", "REWARD_EVENT_TOPIC",
            "RESET_EVENT_TOPIC", "RESET_TOPIC", "CONTROL_TOPIC", "CAMERA_TOPIC"]
 
@@ -213,6 +213,18 @@ def read_topics(path: Path) -> dict[str, list[dict[str, Any]]]:
                 out.setdefault(channel.topic, []).append(_decode(message.data))
         except (McapError, EOFError, ValueError):
             pass  # truncated: keep every complete message before the cut
+    return out
+
+
+def read_frames(topics: dict[str, list]) -> dict[int, dict]:
+    """A file's camera frames by log time (ns): {t_ns: {camera: (H, W, 3) uint8}} (`read_topics`)."""
+    import numpy as np
+
+    out: dict = {}
+    for msg in topics.get(CAMERA_TOPIC, []):
+        t = int(msg["timestamp"]["sec"]) * 1_000_000_000 + int(msg["timestamp"]["nsec"])
+        img = np.frombuffer(base64.b64decode(msg["data"]), np.uint8).reshape(msg["height"], msg["width"], 3)
+        out.setdefault(t, {})[msg["frame_id"]] = img
     return out
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from hil.records import read_episode
 from hil.residual import alpha_at, phase_index, residual_equivalent, residual_features
 
-__all__ = ["demo_files", "load_demo_transitions", "data_hash"]
+__all__ = ["demo_files", "load_demo_transitions", "data_hash", "episode_image_features"]
 
 
 
@@ -41,21 +41,44 @@ def _phase_index(phase: str) -> int:
     return phase_index(phase)
 
 
-def _features(step: dict, obs_key: str, base: list[float], phase: str) -> np.ndarray:
-    return residual_features(np.asarray(step[obs_key], np.float32), np.asarray(base, np.float32), _phase_index(phase))
+def _features(step: dict, obs_key: str, base: list[float], phase: str, head=None) -> np.ndarray:
+    state = np.asarray(step[obs_key], np.float32)
+    return residual_features(state if head is None else head(state), np.asarray(base, np.float32), _phase_index(phase))
+
+
+def episode_image_features(path: Path, steps: list[dict], vision) -> np.ndarray:
+    """(N + 1, V·C·F) every view's features of each step's observation frames, then of the last
+    step's next frames (hil.vision.ImageFeatures). Needs the frames of every step and of the
+    reset (at log time 0), as the recorder writes them with record_frames_every = 1."""
+    from hil.records import read_frames, read_topics
+
+    frames = read_frames(read_topics(path))
+    times = [0] + [int(s["cell_time_s"] * 1e9) for s in steps]
+    missing = [t for t in times if not all(c in frames.get(t, {}) for c in vision.cameras)]
+    if missing:
+        raise ValueError(f"{path}: {len(missing)} of {len(times)} observations have no frames of "
+                         f"{'/'.join(vision.cameras)} (a vision block needs demos recorded with those cameras, "
+                         f"every step: actor.record_frames_every = 1)")
+    return np.stack([vision.views(frames[t]) for t in times])
 
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",
                           alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0),
-                          clock_horizon: int = 0, keep=None, base_actions=None) -> dict[str, np.ndarray]:
+                          clock_horizon: int = 0, keep=None, base_actions=None, vision=None) -> dict[str, np.ndarray]:
     """Transition arrays of demo episodes; with clock_horizon > 0 (the cell's max_episode_steps)
     obs and next_obs end with the episode clock t / clock_horizon, as the actor's do. `keep(step)`
     selects steps (the operator's, for corrections); every step by default. `base_actions(steps)`
     → (N, 4): the base under the residual along an episode, when it is not the one recorded (a
-    residual over an ACT base learns from demos the skill recorded)."""
+    residual over an ACT base learns from demos the skill recorded). With `vision`
+    (hil.vision.ImageFeatures) obs are the actor's image layout: proprioception in place of the
+    state, every view's features after the rest."""
+    head = None
+    if vision is not None:
+        from hil.vision import proprio as head
     rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "episode", "step")}
     for episode, f in enumerate(files):
         steps, _ = read_episode(f)
+        images = episode_image_features(f, steps, vision) if vision is not None and steps else None
         if mode == "residual" and base_actions is not None:
             bases = base_actions(steps)
             steps = [{**s, "base_action": bases[i]} for i, s in enumerate(steps)]
@@ -64,8 +87,8 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
                 continue
             if mode == "residual":
                 nxt = steps[i + 1] if i + 1 < len(steps) else s
-                obs = _features(s, "obs", s["base_action"], s["phase"])
-                next_obs = _features(s, "next_obs", nxt["base_action"], nxt["phase"])
+                obs = _features(s, "obs", s["base_action"], s["phase"], head)
+                next_obs = _features(s, "next_obs", nxt["base_action"], nxt["phase"], head)
                 # The label is what the skill proposed, before Π_C, as the actor labels its own
                 # steps: from `sent` it would carry the projection's clipping, which the residual
                 # then adds on top of the base and Π_C clips once more.
@@ -73,10 +96,14 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
                                              alpha_at(alpha, _phase_index(s["phase"])))
             else:
                 obs, next_obs = np.asarray(s["obs"], np.float32), np.asarray(s["next_obs"], np.float32)
+                if head is not None:
+                    obs, next_obs = head(obs), head(next_obs)
                 action = np.asarray(s["sent"], np.float32)
             if clock_horizon > 0:  # step i's obs is at clock i, its next_obs at i + 1
                 obs = np.append(obs, np.float32(i / clock_horizon))
                 next_obs = np.append(next_obs, np.float32((i + 1) / clock_horizon))
+            if images is not None:
+                obs, next_obs = np.concatenate([obs, images[i]]), np.concatenate([next_obs, images[i + 1]])
             rows["obs"].append(obs)
             rows["next_obs"].append(next_obs)
             rows["action"].append(np.asarray(action, np.float32))

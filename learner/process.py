@@ -14,6 +14,7 @@ from hil.learner.service import LearnerService
 from hil.policy import policy_dims
 from hil.proc import process_main
 from hil.transport import Bus, Transport, bus_refusals, open_transport
+from hil.vision import image_features_of, vision_dims
 
 __all__ = ["run_learner", "main"]
 
@@ -24,16 +25,20 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
     returns the final counters. A keeper halt stops the updates (and writes a checkpoint),
     but the learner keeps persisting what the actors still send."""
     obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock, cfg.actor.env_kwargs)
+    features, layout = image_features_of(cfg), None  # the encoder runs here only over the demos' frames
+    if features is not None:
+        obs_dim, head, _ = vision_dims(cfg, features)
+        layout = (head, features.view_dim, features.n_views, features.encoder.sha256)
     demos = None
     if cfg.block.demos:
         horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
         from hil.actors.build import demo_base_actions  # MuJoCo's skill and the cell's layout: only with demos
 
         demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha,
-                                      clock_horizon=horizon, base_actions=demo_base_actions(cfg))
+                                      clock_horizon=horizon, base_actions=demo_base_actions(cfg), vision=features)
     transport = transport or open_transport(cfg.transport, bus, principal="learner")
     try:
-        service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos)
+        service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos, vision=layout)
         halts = HaltListener(transport, Keys(cfg.transport.block), service.rejections)
 
         def should_stop() -> bool:

@@ -27,6 +27,7 @@ import torch
 from hil.codec import safetensors_metadata
 from hil.messages import TransitionBatch
 from hil.policy import atomic_write_bytes
+from hil.vision import select_views
 
 __all__ = ["Buffer", "ReplayStore"]
 
@@ -96,8 +97,17 @@ class Buffer:
 
 
 class ReplayStore:
+    """`obs_dim` is the stored (wire) observation's size. With `views` = (head, view, V) the rows
+    hold V image-feature views after a head of `head` floats (hil.vision): `sample` gives each
+    row's obs and next_obs one view each, drawn independently (DrQ at sampling time), so the
+    batch's observations are (B, head + view)."""
+
     def __init__(self, obs_dim: int, act_dim: int, capacity: int, interventions_to_demo: bool = True,
-                 intervention_penalty: float = 0.0) -> None:
+                 intervention_penalty: float = 0.0, views: tuple[int, int, int] | None = None) -> None:
+        if views is not None and views[0] + views[1] * views[2] != obs_dim:
+            raise ValueError(f"replay rows of {obs_dim} floats cannot hold a head of {views[0]} and "
+                             f"{views[2]} views of {views[1]}")
+        self.views = views
         self.demo = Buffer(obs_dim, act_dim, capacity)
         self.online = Buffer(obs_dim, act_dim, capacity)
         self.interventions_to_demo = interventions_to_demo
@@ -183,7 +193,12 @@ class ReplayStore:
         parts = [self.online.sample(batch_size - n_demo, rng, n_step, gamma)]
         if n_demo:
             parts.append(self.demo.sample(n_demo, rng, n_step, gamma))
-        return {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in _BATCH}
+        batch = {k: np.concatenate([p[k] for p in parts]) for k in _BATCH}
+        if self.views is not None:
+            head, view, n_views = self.views
+            for k in ("obs", "next_obs"):
+                batch[k] = select_views(batch[k], head, view, n_views, rng.integers(0, n_views, batch_size))
+        return {k: torch.from_numpy(v) for k, v in batch.items()}
 
     # -- persistence -------------------------------------------------------------------------
     @property

@@ -43,7 +43,10 @@ QUIET_PERSIST_S = 0.5
 
 class LearnerService:
     def __init__(self, cfg: HilConfig, out: Path, transport: Transport, obs_dim: int, act_dim: int,
-                 demos: dict[str, np.ndarray] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 demos: dict[str, np.ndarray] | None = None, clock: Callable[[], float] = time.monotonic,
+                 vision: tuple[int, int, int, str] | None = None) -> None:
+        """`obs_dim` is what the policy sees; with `vision` = (head, view, V, encoder sha256) the
+        transitions carry V image-feature views (hil.vision) and the replay picks one per row."""
         self.cfg, self.lc = cfg, cfg.learner
         self.out = Path(out)
         self.ckpt_dir = self.out / "checkpoints"
@@ -53,8 +56,16 @@ class LearnerService:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.set_num_threads(self.lc.torch_threads)
         self.agent = RLPDAgent(obs_dim, act_dim, self.lc, seed=self.lc.seed)
-        self.replay = ReplayStore(obs_dim, act_dim, self.lc.replay_capacity, self.lc.interventions_to_demo,
-                                  self.lc.intervention_penalty)
+        views, wire_dim, self.encoder_sha256 = None, obs_dim, ""
+        if vision is not None:
+            head, view, n_views, encoder_sha256 = vision
+            views, wire_dim = (head, view, n_views), head + view * n_views
+            self.encoder_sha256 = encoder_sha256
+            for net in (self.agent.actor, self.agent.policy_ema):
+                if net is not None:
+                    net.encoder_sha256 = encoder_sha256  # every checkpoint names the encoder it reads
+        self.replay = ReplayStore(wire_dim, act_dim, self.lc.replay_capacity, self.lc.interventions_to_demo,
+                                  self.lc.intervention_penalty, views)
         self.rng = np.random.default_rng(self.lc.seed)
         self.rejections = Rejections("learner")
         self.incarnation = uuid.uuid4().hex[:8]
@@ -79,7 +90,7 @@ class LearnerService:
         if demos is not None:
             self.replay.add_demos(demos)
         self._resume()
-        self.inbox = Inbox(lambda p: TransitionBatch.from_bytes(p, obs_dim, act_dim, cfg.transport.max_message_bytes),
+        self.inbox = Inbox(lambda p: TransitionBatch.from_bytes(p, wire_dim, act_dim, cfg.transport.max_message_bytes),
                            self.rejections).subscribe(transport, self.keys.all_transitions)
         self._last_ckpt_t = clock()
         self._last_ckpt_updates = self.agent.critic_updates
@@ -150,6 +161,11 @@ class LearnerService:
                 self.rejections.add(key, CodecError("reward_version", f"batch from {batch.actor} has reward "
                                                     f"{batch.reward_version!r}, this block {self.reward_version!r}"))
                 continue
+            if batch.encoder != self.encoder_sha256:  # features of another encoder mean other inputs
+                self.rejections.add(key, CodecError("encoder", f"batch from {batch.actor} has features of encoder "
+                                                    f"{batch.encoder[:12] or 'none'}, this block's is "
+                                                    f"{self.encoder_sha256[:12] or 'none'}"))
+                continue
             got += self.replay.ingest(batch)
         if got:
             self._last_arrival_t = self.clock()
@@ -164,7 +180,7 @@ class LearnerService:
     def _normalize_once(self) -> None:
         """Fix the observation normalization from the data at hand when updates begin."""
         src = self.replay.demo if len(self.replay.demo) else self.replay.online
-        obs = src.data["obs"][: len(src)]
+        obs = src.data["obs"][: len(src), : self.obs_dim]  # with image features: view 0, the actors' own
         self.agent.set_normalization(obs.mean(0), obs.std(0) + 1e-3)
         self.normalized = True
 

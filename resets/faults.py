@@ -7,6 +7,10 @@ would see decides the reset state:
     jam               the peg wedges 3 mm in (the hole closes on it)   → force high, no depth progress
     force_spike       a 250 N push on the peg for one step        → Π_C protective stop
     camera_freeze     black frames (frozen state without cameras) → frame / state monitor
+
+The frame monitor also catches, whatever caused them, frames of the wrong shape and frozen
+frames (the same image for `FROZEN_FRAME_STEPS` steps while the robot moved): an image
+policy never learns from such an episode (it ends, and its transitions are quarantined).
     calibration_drift fixture estimate shifted 3 mm mid-episode   → calibration probe at episode end
     reward_ambiguity  the episode's reward label is ambiguous      → reward-ambiguity state
 """
@@ -33,8 +37,11 @@ class FaultInjector:
     its physical effect and runs the detectors; `detected` names the reset state found.
     It acts on the cell only through `hil.cell.protocol.Cell`."""
 
-    def __init__(self, cfg: ResetConfig, rng: np.random.Generator) -> None:
+    FROZEN_FRAME_STEPS = 3
+
+    def __init__(self, cfg: ResetConfig, rng: np.random.Generator, frame_shape: tuple[int, ...] | None = None) -> None:
         self.cfg, self.rng = cfg, rng
+        self.frame_shape = frame_shape  # (H, W, 3) the cameras are configured for; None = not checked
         self.schedule: dict[int, str] = {}
         for item in cfg.schedule:
             ep, _, name = item.partition(":")
@@ -54,6 +61,8 @@ class FaultInjector:
         cell.clear_perturbations()
         self.detected, self.reason, self._applied, self._stuck_steps = None, "", False, 0
         self._last_dz, self._last_state = math.inf, None
+        self._last_frames: dict | None = None
+        self._same_frames = 0
         self.active = self.schedule.get(episode)
         if self.active is None:
             rates = self.cfg.faults
@@ -104,11 +113,27 @@ class FaultInjector:
         if self._stuck_steps >= c.jam_steps:
             self.detected, self.reason = "jam", f"force {force:.0f} N with no depth progress for {c.jam_steps} steps"
             return
-        frames = [v for k, v in obs.items() if k != "state"]
-        if frames and any(int(f.max()) == 0 for f in frames):
+        frames = {k: v for k, v in obs.items() if k != "state"}
+        wrong = [k for k, f in frames.items() if self.frame_shape is not None and tuple(f.shape) != self.frame_shape]
+        if wrong:
+            self.detected, self.reason = "camera_fault", (f"{wrong[0]} frame {tuple(frames[wrong[0]].shape)} is not "
+                                                          f"{self.frame_shape}")
+        elif frames and any(int(f.max()) == 0 for f in frames.values()):
             self.detected, self.reason = "camera_fault", "black frames"
         elif self._last_state is not None and np.array_equal(obs["state"], self._last_state):
             self.detected, self.reason = "camera_fault", "observation frozen"
+        elif self._frozen(frames, obs["state"]):
+            self.detected, self.reason = "camera_fault", f"frozen frames ({self.FROZEN_FRAME_STEPS} steps unchanged)"
+
+    def _frozen(self, frames: dict, state: np.ndarray) -> bool:
+        """The same frames step after step while the robot moves (> 0.1 mm a step)."""
+        last, self._last_frames = self._last_frames, {k: v.copy() for k, v in frames.items()}
+        if not frames or last is None or self._last_state is None:
+            return False
+        moved = float(np.abs(state[:3] - self._last_state[:3]).max()) > 1e-4
+        same = all(k in last and np.array_equal(v, last[k]) for k, v in frames.items())
+        self._same_frames = self._same_frames + 1 if (same and moved) else 0
+        return self._same_frames >= self.FROZEN_FRAME_STEPS
 
     def probe(self, cell: Cell) -> bool:
         """The calibration probe: touch the fixture, compare with the estimate (True = pass)."""

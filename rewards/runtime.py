@@ -23,17 +23,38 @@ from hil.rewards.challenge import admission
 from hil.rewards.classifier import file_sha256, load_classifier
 from hil.rewards.frames import CAMERAS
 
-__all__ = ["ClassifierReward", "DisagreementMonitor", "reward_version", "reward_spec"]
+__all__ = ["ClassifierReward", "DisagreementMonitor", "reward_version", "reward_spec", "reward_description",
+           "PRIVILEGED_TERMS"]
+
+
+# The shaped terms that read the true hole pose (hil.cell.reward_terms): a real cell knows neither.
+PRIVILEGED_TERMS = ("pose_progress", "depth_progress", "success")
 
 
 def reward_spec(cfg: HilConfig) -> dict:
-    """Everything that defines the reward: terms and weights, classifier hash and threshold."""
+    """Everything that defines the reward: terms and weights, classifier hash and threshold. A
+    sparse reward has no terms at all: the classifier's decision is the whole of it."""
     spec = {"terms": asdict(cfg.cell.reward), "source": "terms"}
     if cfg.reward.classifier:
         card = json.loads(Path(cfg.reward.classifier).with_suffix(".card.json").read_text())
         spec.update(source="classifier", classifier_sha256=file_sha256(Path(cfg.reward.classifier)),
                     threshold=card["threshold"])
+        if cfg.reward.sparse:
+            spec.update(source="classifier_sparse", terms={})
     return spec
+
+
+def reward_description(cfg: HilConfig) -> str:
+    """The reward a block used, in words (the report's line)."""
+    if not cfg.reward.classifier:
+        return ("shaped terms: approach and depth progress and a success proxy from the true hole pose, force, "
+                "jerk, workspace and protective-stop penalties")
+    name = Path(cfg.reward.classifier).name
+    if cfg.reward.sparse:
+        return (f"sparse: the admitted classifier's success alone ({name}, 1 or 0 a step); no shaped term, nothing "
+                "from the true hole pose")
+    return (f"shaped terms with the admitted classifier's success ({name}) in place of the success proxy; the "
+            "progress terms still read the true hole pose")
 
 
 def reward_version(cfg: HilConfig) -> str:

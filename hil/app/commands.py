@@ -238,6 +238,9 @@ def add_commands(sub, add_config_args) -> None:
     add_reward_commands(sub, add_config_args)
     add_arm_commands(sub, add_config_args)
     add_card_commands(sub)
+    from hil.app.vision_commands import add_vision_commands
+
+    add_vision_commands(sub, add_config_args)
     from hil.app.export_commands import add_export_commands
 
     add_export_commands(sub)

@@ -253,6 +253,16 @@ def check_inputs(s: BlockState) -> BlockState:
             admission(Path(cfg.reward.classifier))
         except AdmissionError as exc:
             raise BlockError(f"reward classifier refused: {exc}") from exc
+    if cfg.vision.enabled:
+        from hil.vision import VisionError, load_encoder
+
+        try:
+            enc = load_encoder(cfg.vision.encoder, cfg.vision.encoder_sha256)
+        except VisionError as exc:
+            raise BlockError(str(exc)) from None
+        # Every process of the block reads this file, and only with this hash.
+        vision = replace(cfg.vision, encoder=str(Path(cfg.vision.encoder).resolve()), encoder_sha256=enc.sha256)
+        s = replace(s, cfg=replace(cfg, vision=vision))
     return s
 
 
