@@ -135,8 +135,10 @@ def test_actor_logs_classifier_and_the_learner_refuses_other_reward_versions(cla
     from hil.budgets.viz import write_rerun
     from hil.records import CAMERA_TOPIC, read_topics
 
-    frames = [m for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap")) for m in read_topics(f)[CAMERA_TOPIC]]
-    assert len(frames) == 2 * len(steps) and {m["frame_id"] for m in frames} == {"front", "wrist"}
+    files = sorted((tmp_path / "a0" / "episodes").glob("*.mcap"))
+    frames = [m for f in files for m in read_topics(f)[CAMERA_TOPIC]]
+    # every step's next frames and each episode's reset frames (at time 0)
+    assert len(frames) == 2 * (len(steps) + len(files)) and {m["frame_id"] for m in frames} == {"front", "wrist"}
     (tmp_path / "actors").mkdir()
     (tmp_path / "a0").rename(tmp_path / "actors" / "a0")
     write_rerun(tmp_path, str(tmp_path / "v.rrd"))
