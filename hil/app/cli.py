@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  reward collect    labeled front/wrist frames for the success classifier\n"
                "  reward train      train the classifier; threshold for the target false-positive rate\n"
                "  reward challenge  the false-positive challenge set; admits or refuses the classifier\n"
+               "  vision pretrain   pretrain and freeze the image encoder of vision blocks\n"
+               "  vision show       an encoder file's sha256 and manifest\n"
                "  operator      attach a supervisor to an actor: scripted, teleop (pygame) or stub\n"
                "  export lerobot  a block's demos and interventions as a LeRobotDataset (v3.0)\n",
     )
