@@ -57,7 +57,7 @@ def step_costs(encoder: str, steps: int, rounds: int) -> dict[str, float]:
     for name, px, encode in (("state", 0, False), ("cameras 64 px", 64, False), ("cameras 64 px + encoder", 64, True),
                              ("cameras 128 px", 128, False)):
         cams = replace(base.cell.cameras, names=("front", "wrist") if px else (), width=px or 64, height=px or 64)
-        cfg = replace(base, cell=replace(base.cell, cameras=cams, slice="nominal"))
+        cfg = replace(base, vision=replace(base.vision, encoder=""), cell=replace(base.cell, cameras=cams, slice="nominal"))
         env = make_env(cfg)
         feats = ImageFeatures(enc, ("front", "wrist"), 64, base.vision.views, base.vision.shift_px) if encode else None
         variants[name] = (env, feats)
@@ -119,7 +119,7 @@ def probe_rows(cfg, encoder: str, episodes: int, first_steps: int, target) -> tu
             rows["s"].append(obs["state"])
             rows["y"].append(y)
             rows["e"].append(e)
-            obs, *_ = env.step(skill(obs["state"]).action)
+            obs, *_ = env.step(skill.act(obs["state"]))
     env.close()
     return tuple(np.asarray(rows[k], np.float64) for k in "fsye")
 
@@ -159,6 +159,9 @@ def main() -> None:
         f, s, y, ep = probe_rows(cfg, args.encoder, args.episodes, 5, target)
         print(f"{slice_name}: linear probe R² (held out by episode, {args.episodes} episodes × first 5 steps)")
         for j, name in enumerate(names):
+            if y[:, j].std() < 1e-9:
+                print(f"  {name:<22} constant on this slice: nothing to probe")
+                continue
             print(f"  {name:<22} features {probe_r2(f, y, ep)[j]:+.3f}   state (control) {probe_r2(s, y, ep)[j]:+.3f}"
                   f"   (target spread {y[:, j].std() * (1000 if 'yaw' not in name else 57.3):.2f} "
                   f"{'mm' if 'yaw' not in name else 'deg'})")

@@ -381,6 +381,10 @@ class ChallengeLimits:
     lighting: float = 0.05
     occlusion: float = 0.05
     min_tpr: float = 0.6
+    # With reward.sparse the classifier is the whole reward: a success it misses under a camera
+    # shift, a light change or an occlusion is no reward at all. Every challenge category with
+    # positives must then reach this true-positive rate (the block refuses the classifier otherwise).
+    sparse_min_tpr: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,30 @@ def test_a_block_refuses_an_unadmitted_or_changed_classifier(classifiers, tmp_pa
     assert not (tmp_path / "b1" / "eval").exists()  # not even the baseline's evaluation (minutes of cell time)
 
 
+def test_a_sparse_reward_refuses_a_classifier_that_misses_successes_in_a_challenge_category(classifiers, tmp_path):
+    import json as js
+
+    from hil.app.block import BlockError, run_block
+
+    clf = tmp_path / "clf.safetensors"
+    clf.write_bytes(classifiers["paths"]["good"].read_bytes())
+    clf.with_suffix(".card.json").write_text(classifiers["paths"]["good"].with_suffix(".card.json").read_text())
+    result = js.loads(js.dumps(classifiers["results"]["good"]))
+    for r in result["categories"].values():
+        r["tpr"] = None if r["tpr"] is None else 0.9
+    result["categories"]["camera_shift"]["tpr"] = 0.1  # admitted (FPR gates admission), yet misses shifted successes
+    write_verdict(clf, result)
+    sets = [f"reward.classifier={clf}", "reward.sparse=true"]
+    with pytest.raises(BlockError, match=r"reward.sparse.*camera_shift 0.10"):
+        run_block(None, tmp_path / "b1", sets)
+    # a floor of 0.1 lets it pass this check: the block then stops at the next input, a missing image encoder
+    with pytest.raises(BlockError, match="no such file"):
+        run_block(None, tmp_path / "b2", [*sets, "reward.limits.sparse_min_tpr=0.1",
+                                          f"vision.encoder={tmp_path / 'none.safetensors'}",
+                                          'cell.cameras.names=["front", "wrist"]'])
+    assert not (tmp_path / "b1" / "eval").exists() and not (tmp_path / "b2" / "eval").exists()
+
+
 @pytest.mark.slow
 def test_the_ambiguity_event_fires_on_a_constructed_conflict(classifiers):
     from hil.rewards.runtime import ClassifierReward

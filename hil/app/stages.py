@@ -250,9 +250,17 @@ def check_inputs(s: BlockState) -> BlockState:
         from hil.rewards.challenge import AdmissionError, admission
 
         try:
-            admission(Path(cfg.reward.classifier))
+            verdict = admission(Path(cfg.reward.classifier))
         except AdmissionError as exc:
             raise BlockError(f"reward classifier refused: {exc}") from exc
+        if cfg.reward.sparse:
+            floor = cfg.reward.limits.sparse_min_tpr
+            low = [f"{name} {r['tpr']:.2f}" for name, r in verdict["categories"].items()
+                   if r.get("tpr") is not None and r["tpr"] < floor]
+            if low:
+                raise BlockError(f"reward.sparse: the classifier is the whole reward, and its challenge TPR is below "
+                                 f"reward.limits.sparse_min_tpr = {floor:.2f} in {', '.join(low)}: a success it "
+                                 "misses there earns nothing")
     if cfg.vision.enabled:
         from hil.vision import VisionError, load_encoder
 
