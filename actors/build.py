@@ -17,7 +17,7 @@ from hil.config import HilConfig
 from hil.policy import load_policy, make_stock_env, policy_dims
 from hil.safety import SafetyLayer
 
-__all__ = ["make_env", "make_components", "dims", "wire_dims", "chunk_executor", "chunk_execution_of", "base_source",
+__all__ = ["make_env", "make_components", "dims", "chunk_executor", "chunk_execution_of", "base_source",
            "demo_base_actions", "check_chunk_layout", "semantic_scale"]
 
 
@@ -40,16 +40,6 @@ def dims(cfg: HilConfig) -> tuple[int, int]:
 
         return vision_dims(cfg, image_features_of(cfg))[0], 4
     return policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock, cfg.actor.env_kwargs)
-
-
-def wire_dims(cfg: HilConfig) -> tuple[int, int]:
-    """(transition observation size, action size): with `vision.encoder` every view's features
-    travel with the transition (the learner picks one at sampling time); else `dims`."""
-    if cfg.vision.enabled:
-        from hil.vision import image_features_of, vision_dims
-
-        return vision_dims(cfg, image_features_of(cfg))[2], 4
-    return dims(cfg)
 
 
 def chunk_execution_of(cfg: HilConfig, manifest: dict) -> ChunkExecution:
