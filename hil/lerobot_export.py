@@ -13,12 +13,14 @@ control rate: `observation.state` (the state the policy saw, float32), `action` 
 sent to the cell after the safety projection, normalized to [-1, 1]), `next.reward`,
 `next.done` (the episode ended here), `next.success` (the evaluator's verdict) and
 `complementary_info.is_intervention`; with the block's camera frames (every step recorded)
-also `observation.images.<camera>` as PNG images. Written with pyarrow; read back by the
-`lerobot-dataset` package's `LeRobotDataset` in the tests.
+also `observation.images.<camera>` as PNG images: the frames each step acted on, beside its
+state. Written with pyarrow; read back by the `lerobot-dataset` package's `LeRobotDataset` in
+the tests.
 """
 
 from __future__ import annotations
 
+import bisect
 import io
 import json
 from dataclasses import dataclass
@@ -85,6 +87,16 @@ def _image_stats(images: list[np.ndarray]) -> dict:
     return {"min": per(np.min), "max": per(np.max), "mean": per(np.mean), "std": per(np.std), "count": [len(images)]}
 
 
+def _observed_frames(step: dict, frames: dict[int, dict]) -> dict:
+    """The frames the step acted on: the newest recorded before the step's end (its previous
+    step's, or the reset's at time 0), as LeRobot pairs `observation.images.*` with
+    `observation.state`; {} when none was recorded."""
+    end_ns = step["cell_time_s"] * 1e9 - 1e6  # frames lie on whole control periods: 1 ms clears rounding
+    times = sorted(frames)
+    i = bisect.bisect_right(times, end_ns)
+    return frames[times[i - 1]] if i else {}
+
+
 def _columns(episodes: list, cams: list[str], fps: int, progress=None):
     """Every step as a row of the data file's columns; the cameras' frames by camera; the episodes' rows."""
     cols: dict[str, list] = {k: [] for k in ("observation.state", "action", "next.reward", "next.done", "next.success",
@@ -108,8 +120,9 @@ def _columns(episodes: list, cams: list[str], fps: int, progress=None):
             cols["episode_index"].append(e)
             cols["index"].append(index)
             cols["task_index"].append(task_index[kind])
+            seen = _observed_frames(s, frames)
             for c in cams:
-                images[c].append(frames[int(round(s["cell_time_s"] * 1e9))][c])
+                images[c].append(seen[c])
             index += 1
         rows.append({"episode_index": e, "tasks": [TASKS[kind]], "length": index - start, "data/chunk_index": 0,
                      "data/file_index": 0, "dataset_from_index": start, "dataset_to_index": index,
@@ -178,8 +191,7 @@ def export_lerobot(run_dir: Path, out: Path, fps: int, state_names: list[str] | 
     episodes = list(_episodes_of(run_dir))
     if not episodes:
         raise ValueError(f"{run_dir}: no demo episodes (demos/*.mcap) and no intervened steps to export")
-    cams = sorted(set.intersection(*[set(fr.get(int(round(s["cell_time_s"] * 1e9)), {})) for _, steps, fr in episodes
-                                     for s in steps]))
+    cams = sorted(set.intersection(*[set(_observed_frames(s, fr)) for _, steps, fr in episodes for s in steps]))
     cols, images, rows = _columns(episodes, cams, fps, progress)
     _write_data(out / _DATA, cols, images)
     (out / "meta" / "episodes" / "chunk-000").mkdir(parents=True)

@@ -262,5 +262,6 @@ def test_a_dict_observation_env_with_an_info_success_key_runs_through_hil_block_
     assert all(s["terminated"] for s in succeeded)  # info["succeed"] (which ends the env's episode) was read
     reader = make_reader(open(files[0], "rb"))
     frames = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/camera"])]
-    assert len(frames) == len(read_episode(files[0])[0])  # one frame a step (record_frames_every = 1)
+    # one frame a step (record_frames_every = 1) and the reset's, which the first step acted on
+    assert len(frames) == len(read_episode(files[0])[0]) + 1
     assert {f["frame_id"] for f in frames} == {"pixels/front"} and {(f["width"], f["height"]) for f in frames} == {(32, 32)}

@@ -1,6 +1,7 @@
 """The report's pictures, checked for what they show (colours where the data puts them), from a
 real block's records and from small hand-made reports whose every number is known."""
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -121,7 +122,10 @@ def test_a_blocks_report_has_every_picture_with_its_content(shared_block):
     fifths = _png(report / "interventions.png")
     row = np.abs(fifths.astype(int) - TAB["orange"]).max(-1) <= 25
     runs = max(int(np.sum(np.diff(r.astype(int)) == 1)) for r in row)  # bars side by side along one row
-    assert runs == 5  # one bar per fifth of the block
+    rates = [f["rate"] for f in json.loads((report / "report.json").read_text())["interventions"]["by_steps"]]
+    assert len(rates) == 5
+    # one bar per fifth of the block with interventions (a fifth without any has no bar to see)
+    assert sum(r >= 0.02 * max(rates) for r in rates) <= runs <= sum(r > 0 for r in rates), (runs, rates)
     hist = _png(report / "force_hist.png")
     assert _count(hist, TAB["blue"], 30) > 100 and _count(hist, TAB["red"], 30) > 100  # baseline and candidate
     stage_b = _png(report / "stage_b.png")

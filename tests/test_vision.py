@@ -29,7 +29,8 @@ def encoder_file(tmp_path):
 
 
 def _vision_cfg(encoder_file, *overrides):
-    return load_config(VISION, [f"vision.encoder={encoder_file}", *overrides])
+    """hil/configs/vision.toml with a test encoder in place of the shipped one (whose hash it pins)."""
+    return load_config(VISION, [f"vision.encoder={encoder_file}", 'vision.encoder_sha256=""', *overrides])
 
 
 def _shift_by_hand(img: np.ndarray, dy: int, dx: int) -> np.ndarray:
