@@ -94,11 +94,14 @@ def test_the_actor_sends_features_the_learner_recomputes_from_the_recorded_frame
                                  vision=slot.vision)
     np.testing.assert_allclose(rows["obs"], obs, atol=1e-5)
     np.testing.assert_allclose(rows["next_obs"][:-1], np.stack([n for _, n in sent])[:-1], atol=1e-5)
-    # the fixture estimate is nowhere in what the policy sees
-    from hil.cell.layout import FIXTURE_ESTIMATE, TCP_IN_FIXTURE
+    # the head is the recorded state's proprioception and wrench; the fixture estimate is nowhere in it
+    from hil.cell.layout import FIXTURE_ESTIMATE
+    from hil.records import read_episode
 
-    state = np.asarray(sent[0][0][:proprio_dim()])
-    assert state.shape == (18,) and FIXTURE_ESTIMATE.start >= 18 and TCP_IN_FIXTURE.start >= 18
+    recorded = np.array([s["obs"] for s in read_episode(sorted(tmp_path.glob("*.mcap"))[0])[0]], np.float32)
+    np.testing.assert_allclose(obs[:, :proprio_dim()], recorded[:, :proprio_dim()], atol=1e-6)
+    estimate = recorded[0, FIXTURE_ESTIMATE]
+    assert not np.isclose(obs[0][:, None], estimate[None, :], atol=1e-7).any()
 
 
 def test_drq_views_are_drawn_at_sampling_time_and_the_stored_rows_never_change():
