@@ -115,11 +115,11 @@ def demo_base_actions(cfg: HilConfig):
 
 
 def make_components(cfg: HilConfig, slice_name: str | None = None, policy_file: str = ""):
-    from hil.vision import image_features_of
+    from hil.vision import image_features_of, vision_dims
 
-    vision = image_features_of(cfg)
+    vision = image_features_of(cfg)  # read and hashed once here
     env = make_env(cfg, slice_name)
-    obs_dim, act_dim = dims(cfg)
+    obs_dim, act_dim = (vision_dims(cfg, vision)[0], 4) if vision is not None else dims(cfg)
     safety = SafetyLayer(cfg.cell.safety, act_dim=act_dim)
     ac = cfg.actor
     base = base_source(cfg, act_dim)

@@ -30,7 +30,8 @@ def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
     """The actor mode a policy file was trained for, from its manifest ("" → the nominal skill, or
     in a stock Gymnasium env, which has no skill, the zero action). Image features only for a
     policy trained on them (its encoder must then be the config's): the skill, an ACT base and
-    every state policy (the arms') run without the encoder."""
+    every state policy (the arms') run without the encoder. An evaluation sends no transitions,
+    so it encodes only view 0, the one the policy reads (the same features, half the encoder's work)."""
     state_only = replace(cfg, vision=VisionConfig())
     if not policy_file:
         return replace(state_only, actor=replace(cfg.actor, mode="nominal" if cfg.actor.env_id == ENV_ID else "policy",
@@ -41,7 +42,8 @@ def config_for_policy(cfg: HilConfig, policy_file: str) -> HilConfig:
     net, _, manifest = load_policy(Path(policy_file))
     actor = manifest.get("actor", {"mode": manifest.get("mode", "policy")})
     fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in actor.items() if hasattr(cfg.actor, k)}
-    return replace(cfg if net.encoder_sha256 else state_only, actor=replace(cfg.actor, **fields))
+    seen = replace(cfg, vision=replace(cfg.vision, views=1)) if net.encoder_sha256 else state_only
+    return replace(seen, actor=replace(cfg.actor, **fields))
 
 
 def recording_loop(name: str, env, cfg: HilConfig, safety, base, slot, out_dir: Path | None,

@@ -16,7 +16,6 @@ The goals: â‰¤ 2 ms per control step; within 0.05 of the skill on nominal from â
 from __future__ import annotations
 
 import argparse
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -32,13 +31,7 @@ from hil.config import load_config
 from hil.learner.act import ACTConfig, train_act
 from hil.policy import PolicyNet
 
-
-def _cpu() -> str:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    field = lambda key: next((l.split(":", 1)[1].strip() for l in out.splitlines() if l.startswith(key)), "?")  # noqa: E731
-    flags = field("Flags")
-    vec = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
-    return f"{field('Model name')} family {field('CPU family')} model {field('Model:')} ({vec}, {field('CPU(s)')} CPUs)"
+from _host import host_line
 
 
 def _timings(fn, steps: int) -> tuple[float, float]:
@@ -62,7 +55,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = load_config()
-    print(f"host: {_cpu()}, torch {torch.__version__}, 1 torch thread")
+    print(f"{host_line()}; 1 torch thread")
     with tempfile.TemporaryDirectory() as tmp:
         path = args.checkpoint
         if not path:

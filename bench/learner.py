@@ -42,6 +42,8 @@ from hil.learner.gemm import BACKENDS, limit_openblas_threads
 from hil.learner.replay import ReplayStore
 from hil.learner.rlpd import RLPDAgent
 
+from _host import host_line
+
 ROOT = Path(__file__).resolve().parent.parent
 OBS, ACT = 33, 4
 
@@ -121,20 +123,6 @@ class Sb3Runner:
             self.model.train(gradient_steps=20, batch_size=self.model.batch_size)
             steps += 20
         return steps / (time.perf_counter() - t0)
-
-
-def host_line() -> str:
-    """`lscpu`'s model name, family/model and the widest vector units, for every timing printed."""
-    try:
-        info = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return "host: lscpu unavailable"
-    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
-    flags = fields.get("Flags", "").split()
-    vec = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
-    return (f"host: {fields.get('Model name', '?').strip()} (family {fields.get('CPU family', '?').strip()}, model "
-            f"{fields.get('Model', '?').strip()}), {fields.get('CPU(s)', '?').strip()} CPUs, "
-            f"{' '.join(vec) or 'no AVX2'}; torch {torch.__version__}, {torch.backends.cpu.get_cpu_capability()}")
 
 
 def update_flops(cfg: LearnerConfig, obs: int = OBS, act: int = ACT) -> float:

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import argparse
-import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -27,17 +26,9 @@ import torch
 
 from hil.config import load_config
 
+from _host import host_line
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def host() -> str:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    model = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), "?")
-    fam = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("CPU family")), "?")
-    mdl = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model:")), "?")
-    flags = out.split("Flags:", 1)[-1]
-    vec = "AVX-512" if "avx512f" in flags else ("AVX2" if "avx2" in flags else "no AVX2")
-    return f"{model} family {fam} model {mdl}, {vec}"
 
 
 def _vision_config(encoder: str):
@@ -126,12 +117,12 @@ def probe_rows(cfg, encoder: str, episodes: int, first_steps: int, target) -> tu
 
 def probe_r2(x: np.ndarray, y: np.ndarray, ep: np.ndarray) -> list[float]:
     """Held-out R² per target column: ridge on standardized x, a fifth of the episodes held out."""
-    from hil.learner.encoder import depth_probe_r2
+    from hil.learner.encoder import ridge_r2
 
     test = ep % 5 == 0
     mu, sd = x[~test].mean(0), x[~test].std(0) + 1e-6
     xs = (x - mu) / sd
-    return [depth_probe_r2(xs[~test], y[~test, j], xs[test], y[test, j], ridge=1.0) for j in range(y.shape[1])]
+    return [ridge_r2(xs[~test], y[~test, j], xs[test], y[test, j], ridge=1.0) for j in range(y.shape[1])]
 
 
 def main() -> None:
@@ -143,7 +134,7 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=100)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print(f"host: {host()}; one torch thread")
+    print(f"{host_line()}; one torch thread")
     costs = step_costs(args.encoder, args.steps, args.rounds)
     for k, v in costs.items():
         print(f"  {k:<26} {v:7.2f} ms/step  ({v / costs['state']:.1f}× state)")

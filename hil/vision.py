@@ -208,13 +208,13 @@ def image_features_of(cfg) -> ImageFeatures | None:
     return ImageFeatures(enc, cfg.cell.cameras.names, cfg.cell.cameras.width, v.views, v.shift_px)
 
 
-def vision_dims(cfg, features: ImageFeatures | None) -> tuple[int, int, int]:
-    """(policy observation size, its non-image head's size, wire observation size) with image
-    features; the head is proprio ⊕ residual extras ⊕ clock."""
+def vision_dims(cfg, features: ImageFeatures) -> tuple[int, int]:
+    """(policy observation size, its non-image head's size) with image features; the head is
+    proprio ⊕ residual extras ⊕ clock, and a wire row adds the other views (`features.dim`)."""
     from hil.policy import policy_obs_dim
 
     head = policy_obs_dim(proprio_dim(), cfg.actor.mode, cfg.actor.episode_clock)
-    return head + features.view_dim, head, head + features.dim
+    return head + features.view_dim, head
 
 
 def observation_description(cfg) -> str:

@@ -24,7 +24,7 @@ from torch import nn
 from hil.rewards.frames import CAMERAS, FrameSet
 from hil.vision import FrameEncoder, save_encoder, shift_frames
 
-__all__ = ["PretrainConfig", "pretrain_encoder", "encode_frames", "depth_probe_r2"]
+__all__ = ["PretrainConfig", "pretrain_encoder", "encode_frames", "ridge_r2"]
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ def encode_frames(net: FrameEncoder, images: np.ndarray, batch: int = 512) -> np
     return np.concatenate(out) if out else np.zeros((0, 0), np.float32)
 
 
-def depth_probe_r2(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray,
+def ridge_r2(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray,
                    ridge: float = 1e-3) -> float:
     """R² on the test rows of a ridge regression (with bias) fitted on the train rows."""
     a = np.hstack([train_x, np.ones((len(train_x), 1))])
@@ -121,7 +121,7 @@ def pretrain_encoder(data: FrameSet, out: Path, cfg: PretrainConfig, data_file: 
     with torch.no_grad():
         val = float(np.mean([float(loss_of(test[i:i + 512], shift=False)) for i in range(0, len(test), 512)]))
     feats_train, feats_test = encode_frames(enc, data.images[train]), encode_frames(enc, data.images[test])
-    r2 = depth_probe_r2(feats_train, data.depth_m[train].astype(np.float64), feats_test,
+    r2 = ridge_r2(feats_train, data.depth_m[train].astype(np.float64), feats_test,
                         data.depth_m[test].astype(np.float64))
     manifest = {"objective": "spatial autoencoder (32×32 reconstruction of DrQ-shifted frames)",
                 "config": asdict(cfg), "cameras": list(CAMERAS[:cams]), "image_px": int(data.images.shape[2]),

@@ -27,7 +27,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
     obs_dim, act_dim = policy_dims(cfg.actor.mode, cfg.actor.env_id, cfg.actor.episode_clock, cfg.actor.env_kwargs)
     features, layout = image_features_of(cfg), None  # the encoder runs here only over the demos' frames
     if features is not None:
-        obs_dim, head, _ = vision_dims(cfg, features)
+        obs_dim, head = vision_dims(cfg, features)
         layout = (head, features.view_dim, features.n_views, features.encoder.sha256)
     demos = None
     if cfg.block.demos:
