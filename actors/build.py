@@ -58,7 +58,7 @@ def chunk_executor(cfg: HilConfig, deadline_s: float | None = None) -> ChunkExec
         raise ValueError("actor.residual_base = 'act' needs actor.base_checkpoint (an action-chunking policy file)")
     net, manifest = load_chunk_policy(path)
     check_chunk_layout(path, manifest)
-    for _ in range(3):  # torch's first passes set up its kernels (tens of ms): not on the first step's clock
+    for _ in range(3):  # first passes build the numpy snapshot and warm caches: not on the first step's clock
         net.predict(np.zeros(net.obs_dim, np.float32))
     deadline = cfg.cell.safety.deadline_s if deadline_s is None else deadline_s
     scale = semantic_scale(manifest, cfg.cell) if cfg.actor.chunk_rescale else None

@@ -45,6 +45,16 @@ def _timings(fn, steps: int) -> tuple[float, float]:
     return float(np.median(t) * 1e3), float(np.percentile(t, 99) * 1e3)
 
 
+def _torchscript(net, obs: np.ndarray):
+    """The executor's previous inference path: a frozen, inference-optimized TorchScript trace."""
+    import warnings
+
+    x = torch.as_tensor(obs).unsqueeze(0)
+    with warnings.catch_warnings(), torch.inference_mode():
+        warnings.simplefilter("ignore")
+        return torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(net.eval(), (x,), check_trace=False)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", default="budgets/cards/act/demos")
@@ -68,7 +78,12 @@ def main() -> None:
         obs = np.zeros(net.obs_dim, np.float32)
         ex = ChunkExecutor(net, chunk_execution_of(cfg, manifest), 1.0)
         mlp = PolicyNet(net.obs_dim, net.act_dim, (128, 128)).eval()
-        rows = [("chunk policy forward (1 obs → K×A)", _timings(lambda: net.predict(obs), args.steps)),
+        traced, x = _torchscript(net, obs), torch.as_tensor(obs).unsqueeze(0)
+        with torch.inference_mode():
+            rows = [("chunk policy forward (1 obs → K×A)", _timings(lambda: net.predict(obs), args.steps)),
+                    ("  the same, frozen TorchScript (before)", _timings(lambda: traced(x), args.steps)),
+                    ("  the same, eager torch", _timings(lambda: net(x), args.steps))]
+        rows += [
                 ("executor step (re-plan every step)", _timings(lambda: ex.step(obs), args.steps)),
                 ("MLP policy forward (reference)", _timings(lambda: mlp.act(obs), args.steps))]
         print(f"{'per control step':<40} {'median ms':>10} {'p99 ms':>8}")

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ import safetensors.numpy as stnp
 import torch
 from torch import nn
 
+from hil.chunk_inference import ChunkInference
 from hil.codec import CodecError, safetensors_metadata
 from hil.policy import atomic_write_bytes
 
@@ -92,23 +92,21 @@ class ChunkPolicyNet(nn.Module):
         return torch.tanh(self.head(self.decoder(queries, memory)))
 
     def train(self, mode: bool = True):
-        self._traced = None  # weights may change: the frozen trace is rebuilt at the next predict
+        self._inference = None  # weights may change: the numpy snapshot is rebuilt at the next predict
         return super().train(mode)
 
-    @torch.inference_mode()
+    def load_state_dict(self, *args, **kwargs):
+        self._inference = None
+        return super().load_state_dict(*args, **kwargs)
+
     def predict(self, obs: np.ndarray) -> np.ndarray:
-        """One observation (D,) → its chunk (K, A) float32, through a frozen TorchScript trace of
-        the eval-mode net: 0.5 ms against 1.7 ms eager per call here (bench/act.py), the same
-        numbers to 2e-7."""
-        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-        if getattr(self, "_traced", None) is None:
+        """One observation (D,) → its chunk (K, A) float32, through `ChunkInference`, the eval-mode
+        net in numpy with its constants precomputed: 0.2 ms against 0.4–0.7 ms for a frozen
+        TorchScript trace and 1.7 ms eager per call (bench/act.py), the same numbers to 2e-6."""
+        if getattr(self, "_inference", None) is None:
             self.eval()
-            with warnings.catch_warnings():  # TorchScript is deprecated in favour of torch.compile, which
-                warnings.simplefilter("ignore", DeprecationWarning)  # needs a C++ compiler and seconds to build
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks traced as constants: one shape
-                traced = torch.jit.trace(self, (x,), check_trace=False)
-                object.__setattr__(self, "_traced", torch.jit.optimize_for_inference(torch.jit.freeze(traced)))
-        return self._traced(x)[0].numpy().astype(np.float32)
+            object.__setattr__(self, "_inference", ChunkInference(self))
+        return self._inference(obs)
 
     def architecture(self) -> dict[str, Any]:
         return {"kind": KIND, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "chunk": self.chunk,

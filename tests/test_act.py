@@ -72,6 +72,35 @@ def test_a_late_chunk_is_rejected_and_the_executor_asks_again():
     assert s2.action[0] == 20.0 and ex.rejected == 1  # nothing of the late chunk was kept
 
 
+@pytest.mark.parametrize("layers, heads, memory, symlog", [(2, 4, 4, 3.0), (1, 2, 3, 0.0), (3, 8, 2, 1.0)])
+def test_the_executors_numpy_forward_equals_the_torch_module(layers, heads, memory, symlog):
+    import torch
+
+    from hil.chunking import ChunkPolicyNet
+
+    torch.manual_seed(layers)
+    net = ChunkPolicyNet(25, 4, 5, d_model=32, layers=layers, heads=heads, memory_tokens=memory, symlog=symlog)
+    with torch.no_grad():  # non-trivial norms and normalization, so folding them in is exercised
+        for name, p in net.named_parameters():
+            if "norm" in name:
+                p.add_(0.3 * torch.randn_like(p))
+    rng = np.random.default_rng(0)
+    net.set_normalization(rng.normal(size=25), rng.uniform(0.1, 2.0, size=25))
+    obs = rng.normal(size=(64, 25)).astype(np.float32) * 3.0
+    with torch.no_grad():
+        want = net.eval()(torch.from_numpy(obs)).numpy()
+    got = np.stack([net.predict(o) for o in obs])
+    assert got.dtype == np.float32 and got.shape == (64, 5, 4)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    with torch.no_grad():  # new weights: the next predict reads them, not a stale snapshot
+        net.head.bias.add_(0.5)
+    net.train(False)
+    with torch.no_grad():
+        moved = net(torch.from_numpy(obs[:1])).numpy()[0]
+    np.testing.assert_allclose(net.predict(obs[0]), moved, atol=2e-5)
+    assert np.abs(moved - want[0]).max() > 0.01
+
+
 @pytest.mark.parametrize("chunk, horizon", [(0, 1), (5, 0), (3, 5)])
 def test_bad_chunk_sizes_and_horizons_are_refused_at_load(chunk, horizon):
     from hil.learner.act import ACTConfig
@@ -271,20 +300,22 @@ def test_stage_c_over_the_act_checkpoint_holds_late_chunks_and_rolls_back_to_it(
 
 
 def test_an_action_scale_mismatch_is_diagnosed_and_converting_the_actions_gives_no_rl(tmp_path):
-    """The cell's action scale doubled against the one the demos were recorded with: each of the
-    checkpoint's actions moves twice as far. Converted into the cell's semantics it inserts again."""
+    """The cell's action scale tripled against the one the demos were recorded with: each of the
+    checkpoint's actions moves three times as far (doubled, nominal still passes 17–18 of 20). Converted into the
+    cell's semantics it inserts again."""
     from hil.actors.build import semantic_scale
     from hil.app import stages
 
-    cfg = load_config(overrides=["cell.action.scale_pos_m=0.02"])
+    cfg = load_config(overrides=["cell.action.scale_pos_m=0.03"])
     _, manifest = load_chunk_policy(CHECKPOINT)
-    assert semantic_scale(manifest, cfg.cell).tolist() == pytest.approx([0.5, 0.5, 0.5, 1.0])
+    assert semantic_scale(manifest, cfg.cell).tolist() == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0])
     card = _card(tmp_path, CHECKPOINT, _sha(CHECKPOINT), slice_name="nominal", episodes=20)
     s = stages.BlockState(cfg, tmp_path / "run", card, echo=lambda *a: None)
     for stage in (stages.freeze_card, stages.evaluate_baseline, stages.diagnose_chunks):
         s = stage(s)
     d = s.report["diagnosis"]
-    assert d["baseline"]["rate"] < 0.9 and d["horizons"] == []  # it already re-plans every step
-    assert d["semantics"]["mismatch"] == {"scale_pos_m": {"recorded": 0.01, "executed": 0.02}}
+    assert d["horizons"] == []  # it already re-plans every step
+    assert d["baseline"]["rate"] < 0.8 < d["semantics"]["converted"]["rate"]  # 12 of 20 against 20 of 20
+    assert d["semantics"]["mismatch"] == {"scale_pos_m": {"recorded": 0.01, "executed": 0.03}}
     assert d["semantics"]["fixed"] and s.report["verdict"] == "NO_RL"
     assert s.report["reasons"][0].startswith("action semantics")
