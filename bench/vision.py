@@ -76,8 +76,12 @@ def update_costs(updates: int) -> dict[str, float]:
 
     cfg = load_config(ROOT / "hil/configs/block.toml", ["learner.compile=false"])
     out = {}
-    for name, obs_dim in (("state (33)", 33), ("vision (90)", 90)):
-        agent = RLPDAgent(obs_dim, 4, cfg.learner, seed=0)
+    from hil.camera_heads import CameraLayout
+
+    heads = CameraLayout(26, 2, 32, 32)
+    for name, obs_dim, layout in (("state (33)", 33, None), ("vision (90)", 90, None),
+                                  ("vision (90), a learned head per camera", 90, heads)):
+        agent = RLPDAgent(obs_dim, 4, cfg.learner, seed=0, camera_layout=layout)
         g = torch.Generator().manual_seed(0)
         b = 256
         batch = {"obs": torch.randn(b, obs_dim, generator=g), "action": torch.rand(b, 4, generator=g) * 2 - 1,

@@ -454,6 +454,9 @@ class VisionConfig:
     encoder_sha256: str = ""  # when set, a file with another hash is refused before the block starts
     views: int = 5  # 1, 5 or 9
     shift_px: int = 4
+    # Each camera's features through its own learned Linear → LayerNorm → tanh of this size, in the
+    # actor and in every critic member, before the MLP (HIL-SERL's per-camera head); 0 = none.
+    camera_head: int = 32
 
     @property
     def enabled(self) -> bool:
@@ -463,6 +466,8 @@ class VisionConfig:
         if self.views not in (1, 5, 9) or not 0 <= self.shift_px <= 16:
             raise ConfigError(f"vision.views must be 1, 5 or 9 and vision.shift_px within 0..16, got "
                               f"{self.views} and {self.shift_px}")
+        if not 0 <= self.camera_head <= 1024:
+            raise ConfigError(f"vision.camera_head must be within 0..1024 (0 = no learned head), got {self.camera_head}")
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from hil import ENV_ID
+from hil.camera_heads import CameraHeads, CameraLayout
 from hil.codec import CodecError, safetensors_metadata
 from hil.messages import CheckpointMessage
 
@@ -86,10 +87,15 @@ def one_torch_thread():
 
 class PolicyNet(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...] = (128, 128),
-                 init_log_std: float = 0.0) -> None:
+                 init_log_std: float = 0.0, camera_layout: CameraLayout | None = None) -> None:
+        """`camera_layout`: the observation ends in image features, and each camera's go through
+        a learned head (`hil.camera_heads`) before the MLP."""
         super().__init__()
+        if camera_layout is not None and camera_layout.in_dim != obs_dim:
+            raise ValueError(f"camera layout {camera_layout} reads {camera_layout.in_dim} floats, not {obs_dim}")
+        self.camera_heads = CameraHeads(camera_layout) if camera_layout is not None else None
         layers: list[nn.Module] = []
-        last = obs_dim
+        last = obs_dim if camera_layout is None else camera_layout.out_dim
         for h in hidden:
             layers += [nn.Linear(last, h), nn.ReLU()]
             last = h
@@ -115,7 +121,8 @@ class PolicyNet(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, D) raw observations → pre-tanh mean and log-std, each (B, A)."""
-        z = self.trunk(self.normalize(obs))
+        z = self.normalize(obs)
+        z = self.trunk(z if self.camera_heads is None else self.camera_heads(z))
         return self.mean(z), self.log_std(z).clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -143,6 +150,8 @@ class PolicyNet(nn.Module):
                 "hidden": list(self.hidden)}
         if self.encoder_sha256:
             arch["encoder_sha256"] = self.encoder_sha256
+        if self.camera_heads is not None:
+            arch["camera_heads"] = self.camera_heads.layout.to_dict()
         return arch
 
     def weights(self) -> dict[str, np.ndarray]:
@@ -156,8 +165,10 @@ def _build(architecture: dict[str, Any], weights: dict[str, np.ndarray]) -> Poli
         hidden = tuple(int(h) for h in architecture["hidden"])
         if not hidden or any(h <= 0 or h > 4096 for h in hidden) or len(hidden) > 8:
             raise ValueError(f"implausible hidden sizes {hidden}")
+        heads = architecture.get("camera_heads")
+        layout = CameraLayout.from_dict(heads) if heads is not None else None
         with torch.device("meta"):  # no random init to throw away: 7 of the 9 ms a 3 MB swap cost
-            net = PolicyNet(int(architecture["obs_dim"]), int(architecture["act_dim"]), hidden)
+            net = PolicyNet(int(architecture["obs_dim"]), int(architecture["act_dim"]), hidden, camera_layout=layout)
         net.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in weights.items()}, strict=True,
                             assign=True)
         net.encoder_sha256 = str(architecture.get("encoder_sha256", ""))

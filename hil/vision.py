@@ -228,6 +228,8 @@ def observation_description(cfg) -> str:
     except VisionError:
         name, feats = f"{Path(v.encoder).name} (missing now)", "?"
     cams = cfg.cell.cameras
+    head = (f", then a learned head of {v.camera_head} per camera (Linear, LayerNorm, tanh) in the actor and in "
+            f"every critic member" if v.camera_head else "")
     return (f"images: {', '.join(cams.names)} at {cams.width} px through the frozen encoder {name}, {feats} features "
-            f"per camera; {v.views} views (DrQ shifts ±{v.shift_px} px, one drawn per sampled row); proprioception "
+            f"per camera{head}; {v.views} views (DrQ shifts ±{v.shift_px} px, one drawn per sampled row); proprioception "
             f"and wrench (18 floats); no fixture estimate (the skill under the residual still reads it)")

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hil.camera_heads import CameraHeads, CameraLayout
 from hil.config import LearnerConfig
 from hil.learner.adam_step import LeanAdamStep
 from hil.learner.compiled import CompiledLoss
@@ -36,9 +37,12 @@ Batch = dict[str, torch.Tensor]  # obs (B,D), action (B,A), reward (B,), next_ob
 class EnsembleCritic(nn.Module):
     """E independent Q(s, a) MLPs evaluated as one batched matmul chain: → (E, B)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], ensemble: int, layer_norm: bool) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], ensemble: int, layer_norm: bool,
+                 camera_layout: CameraLayout | None = None) -> None:
         super().__init__()
-        sizes = [obs_dim + act_dim, *hidden, 1]
+        # each member's own learned head per camera (hil.camera_heads) before its MLP
+        self.camera_heads = CameraHeads(camera_layout, ensemble) if camera_layout is not None else None
+        sizes = [(obs_dim if camera_layout is None else camera_layout.out_dim) + act_dim, *hidden, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         self.ln_scale = nn.ParameterList()
@@ -61,8 +65,12 @@ class EnsembleCritic(nn.Module):
         """Q of every member (E, B), or of `members` only (M,) → (M, B): the target's random
         subset needs no more."""
         pick = (lambda p: p) if members is None else (lambda p: p[members])  # noqa: E731
-        x = torch.cat([obs_n, action], -1).unsqueeze(0)
-        x = x.expand(self.ensemble if members is None else members.shape[0], -1, -1)
+        n = self.ensemble if members is None else members.shape[0]
+        if self.camera_heads is None:
+            x = torch.cat([obs_n, action], -1).unsqueeze(0).expand(n, -1, -1)
+        else:
+            obs_h = self.camera_heads(obs_n.unsqueeze(0).expand(n, -1, -1), members)
+            x = torch.cat([obs_h, action.unsqueeze(0).expand(n, -1, -1)], -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             x = self.baddbmm(pick(b), x, pick(w))
@@ -75,12 +83,16 @@ class EnsembleCritic(nn.Module):
 
 
 class RLPDAgent:
-    def __init__(self, obs_dim: int, act_dim: int, cfg: LearnerConfig, seed: int = 0) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, cfg: LearnerConfig, seed: int = 0,
+                 camera_layout: CameraLayout | None = None) -> None:
+        """`camera_layout`: image observations, each camera's features through a learned head
+        in the actor and in every critic member (hil.camera_heads)."""
         torch.manual_seed(seed)
         self.cfg = cfg
-        self.actor = PolicyNet(obs_dim, act_dim, cfg.hidden, cfg.init_log_std)
-        self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
-        self.target = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm)
+        self.obs_dim = obs_dim
+        self.actor = PolicyNet(obs_dim, act_dim, cfg.hidden, cfg.init_log_std, camera_layout)
+        self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm, camera_layout)
+        self.target = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.ensemble, cfg.layer_norm, camera_layout)
         self.target.load_state_dict(self.critic.state_dict())
         self.policy_ema = copy.deepcopy(self.actor) if cfg.policy_ema > 0 else None
         self.log_alpha = nn.Parameter(torch.tensor(float(np.log(cfg.init_temperature))))
@@ -131,7 +143,7 @@ class RLPDAgent:
     def _stand_in_critic_inputs(self, g: torch.Generator) -> tuple[torch.Tensor | None, ...]:
         """The critic loss's inputs at the batch's shapes and dtypes (`critic_inputs`), drawn
         from `g`: the agent's own random streams are untouched."""
-        n, d = self.cfg.batch_size, self.actor.trunk[0].in_features
+        n, d = self.cfg.batch_size, self.obs_dim
         return (torch.randn(n, d, generator=g), torch.rand(n, self.act_dim, generator=g) * 2 - 1,
                 torch.randn(n, generator=g), torch.randn(n, d, generator=g), torch.full((n,), self.cfg.gamma),
                 None if self.cfg.subset >= self.cfg.ensemble else torch.arange(self.cfg.subset),

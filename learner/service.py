@@ -23,6 +23,7 @@ import numpy as np
 import safetensors.numpy as stnp
 import torch
 
+from hil.camera_heads import CameraLayout
 from hil.codec import CodecError, Rejections, safetensors_metadata
 from hil.config import HilConfig, config_hash, to_dict
 from hil.inbox import Inbox
@@ -41,6 +42,15 @@ log = logging.getLogger("hil.learner")
 QUIET_PERSIST_S = 0.5
 
 
+def camera_layout_of(cfg: HilConfig, vision: tuple[int, int, int, str] | None) -> CameraLayout | None:
+    """The learned per-camera heads' layout for a vision block (`vision.camera_head` > 0)."""
+    if vision is None or cfg.vision.camera_head <= 0:
+        return None
+    head, view = vision[0], vision[1]
+    cameras = len(cfg.cell.cameras.names)
+    return CameraLayout(head, cameras, view // cameras, cfg.vision.camera_head)
+
+
 class LearnerService:
     def __init__(self, cfg: HilConfig, out: Path, transport: Transport, obs_dim: int, act_dim: int,
                  demos: dict[str, np.ndarray] | None = None, clock: Callable[[], float] = time.monotonic,
@@ -55,7 +65,7 @@ class LearnerService:
         self.keys = Keys(cfg.transport.block)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.set_num_threads(self.lc.torch_threads)
-        self.agent = RLPDAgent(obs_dim, act_dim, self.lc, seed=self.lc.seed)
+        self.agent = RLPDAgent(obs_dim, act_dim, self.lc, seed=self.lc.seed, camera_layout=camera_layout_of(cfg, vision))
         views, wire_dim, self.encoder_sha256 = None, obs_dim, ""
         if vision is not None:
             head, view, n_views, encoder_sha256 = vision

@@ -274,6 +274,51 @@ def test_the_frame_monitor_catches_frozen_and_wrong_shaped_frames(make_env):
     env.close()
 
 
+def test_each_camera_has_its_own_learned_head_in_the_actor_and_in_every_critic_member(tmp_path):
+    import torch
+
+    from hil.camera_heads import CameraHeads, CameraLayout
+    from hil.learner.rlpd import RLPDAgent
+    from hil.learner.service import camera_layout_of
+    from hil.policy import load_policy, save_policy
+
+    cfg = load_config(VISION, ["learner.compile=false", "learner.batch_size=32"])
+    layout = camera_layout_of(cfg, (26, 64, 5, "sha"))
+    assert layout == CameraLayout(26, 2, 32, 32)
+    assert camera_layout_of(load_config(VISION, ["vision.camera_head=0"]), (26, 64, 5, "sha")) is None
+    # a camera's head reads that camera's features only, and the non-image head passes untouched
+    heads = CameraHeads(layout)
+    x = torch.randn(8, 90)
+    y = heads(x)
+    moved = x.clone()
+    moved[:, 26 + 32:] += 1.0  # the wrist camera's features
+    y2 = heads(moved)
+    assert y.shape == (8, 26 + 64) and torch.equal(y[:, :26], x[:, :26])
+    assert torch.equal(y2[:, :26 + 32], y[:, :26 + 32]) and not torch.allclose(y2[:, 26 + 32:], y[:, 26 + 32:])
+    assert y[:, 26:].abs().max() <= 1.0  # tanh
+    agent = RLPDAgent(90, 4, cfg.learner, seed=0, camera_layout=layout)
+    assert agent.critic.camera_heads.weight.shape == (cfg.learner.ensemble, 2, 32, 32)
+    # a member subset reads its members' own heads: the same Q as the whole ensemble's rows
+    obs_n, a = torch.randn(16, 90), torch.rand(16, 4) * 2 - 1
+    members = torch.tensor([2, 0])
+    with torch.no_grad():
+        assert torch.allclose(agent.critic(obs_n, a, members), agent.critic(obs_n, a)[members], atol=1e-6)
+    g = torch.Generator().manual_seed(0)
+    batch = {"obs": torch.randn(32, 90, generator=g), "action": torch.rand(32, 4, generator=g) * 2 - 1,
+             "reward": torch.randn(32, generator=g), "next_obs": torch.randn(32, 90, generator=g),
+             "terminated": torch.zeros(32)}
+    before = (agent.actor.camera_heads.weight.detach().clone(), agent.critic.camera_heads.weight.detach().clone())
+    for _ in range(cfg.learner.actor_warmup_updates // cfg.learner.utd + 2):
+        agent.update(lambda: batch)
+    assert not torch.equal(before[0], agent.actor.camera_heads.weight)  # both sets of heads learn
+    assert not torch.equal(before[1], agent.critic.camera_heads.weight)
+    path = tmp_path / "p.safetensors"
+    save_policy(path, agent.published_policy, 1, {})
+    net = load_policy(path)[0]
+    o = np.random.default_rng(0).normal(size=90).astype(np.float32)
+    np.testing.assert_array_equal(net.act(o), agent.published_policy.act(o))
+
+
 @pytest.mark.slow
 def test_a_vision_block_runs_end_to_end_with_its_encoder_named_everywhere(tmp_path):
     from conftest import demo_signed
@@ -304,6 +349,8 @@ def test_a_vision_block_runs_end_to_end_with_its_encoder_named_everywhere(tmp_pa
     cand = sorted((out / "learner" / "checkpoints").glob("policy-*.safetensors"))[-1]
     net = load_policy(cand)[0]
     assert net.encoder_sha256 == sha and net.obs_dim == proprio_dim() + 8 + 64
+    # each camera's 32 features through the policy's own learned head (vision.camera_head = 32)
+    assert net.architecture()["camera_heads"] == {"head": proprio_dim() + 8, "cameras": 2, "features": 32, "out": 32}
     report = json.loads((out / "report" / "report.json").read_text())
     assert report["observation"].startswith("images: front, wrist at 64 px") and sha[:12] in report["observation"]
     assert "Policy observations: images" in (out / "report" / "report.md").read_text()
