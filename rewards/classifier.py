@@ -160,7 +160,7 @@ def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[R
     thr = choose_threshold(p[val.label == 0], cfg.target_fpr)
     counts = {c: int((train.category == i).sum()) for i, c in enumerate(CATEGORIES)}
     card = ModelCard(data.data_hash(), data.label_policy, thr, cfg.target_fpr, _rates(p, val.label, thr),
-                     {**asdict(cfg), "samples": counts}, cfg.width)
+                     {**asdict(cfg), "samples": counts, "collection": data.collection}, cfg.width)
     return model, card
 
 

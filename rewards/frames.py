@@ -35,9 +35,15 @@ from hil.config import HilConfig
 from hil.policy import atomic_write_bytes
 from hil.seeds import seed_range
 
-__all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "LABEL_POLICY", "CAMERAS"]
+__all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "collect_training_frames", "LABEL_POLICY",
+           "CAMERAS", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM"]
 
 CATEGORIES = ("success", "reset", "partial", "near_miss", "free", "almost")
+# `hil reward collect`'s camera-pose randomization (NOTES.md, the classifier's challenge): after
+# the ordinary episodes, this many more a slice with both cameras moved from their mounts by up
+# to this much on each axis (mm; the challenge's own range, on other seeds).
+SHIFTED_EPISODES = 40
+CAMERA_SHIFT_MM = 15.0
 CAMERAS = ("front", "wrist")
 LABEL_POLICY = ("labeler: hil.evaluator (independent of reward and policy), every control step; rule: success "
                 "= peg tip ≥ evaluator.success_depth_m below the fixture top, inside the hole, yaw within "
@@ -54,6 +60,7 @@ class FrameSet:
     depth_m: np.ndarray  # (N,) float32, true tip height above the fixture top (negative = in the hole)
     label_policy: str = LABEL_POLICY
     categories: tuple[str, ...] = CATEGORIES
+    collection: str = ""  # how the episodes were rolled out (slices, counts, camera randomization)
 
     def __len__(self) -> int:
         return int(self.label.shape[0])
@@ -72,7 +79,7 @@ class FrameSet:
         tensors = {k: np.ascontiguousarray(getattr(self, k)) for k in ("images", "label", "category", "episode",
                                                                        "step", "depth_m")}
         meta = {"label_policy": self.label_policy, "categories": json.dumps(list(self.categories)),
-                "data_hash": self.data_hash()}
+                "data_hash": self.data_hash(), "collection": self.collection}
         atomic_write_bytes(Path(path), stnp.save(tensors, metadata=meta))
 
     @classmethod
@@ -81,13 +88,22 @@ class FrameSet:
         t = stnp.load(data)
         meta = safetensors_metadata(data)
         return cls(t["images"], t["label"], t["category"], t["episode"], t["step"], t["depth_m"],
-                   meta["label_policy"], tuple(json.loads(meta["categories"])))
+                   meta["label_policy"], tuple(json.loads(meta["categories"])), meta.get("collection", ""))
 
     @staticmethod
-    def concat(sets: list["FrameSet"]) -> "FrameSet":
+    def concat(sets: list["FrameSet"], renumber: bool = False) -> "FrameSet":
+        """One set of all; `renumber`: each set's episodes after the previous sets' (the held-out
+        split is by episode, so two collections' episode 1 must not become one episode)."""
         first = sets[0]
+        if renumber:
+            offset, moved = 0, []
+            for fs in sets:
+                moved.append(replace(fs, episode=fs.episode + offset))
+                offset = int(moved[-1].episode.max(initial=offset)) + 1
+            sets = moved
         return replace(first, **{k: np.concatenate([getattr(s, k) for s in sets])
-                                 for k in ("images", "label", "category", "episode", "step", "depth_m")})
+                                 for k in ("images", "label", "category", "episode", "step", "depth_m")},
+                       collection="; ".join(s.collection for s in sets if s.collection))
 
 
 def frame_category(step: int, success: bool, true_state: np.ndarray, clearance: float, chamfer: float,
@@ -110,10 +126,13 @@ def _camera_cfg(cfg: HilConfig, slice_name: str):
 
 
 def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: int, seed: int = 0,
-                   noise: float = 0.05, every: int = 1, variant=None, progress=None) -> FrameSet:
+                   noise: float = 0.05, every: int = 1, variant=None, progress=None,
+                   camera_shift_m: float = 0.0) -> FrameSet:
     """Roll out the nominal skill (plus Gaussian action noise, std drawn per episode from
     [0, noise], so that it also fails) on each slice with both cameras; keep every `every`-th frame, all success frames
-    and the first. `variant(env)`, when given, is applied after each reset (challenge sets)."""
+    and the first. `variant(env)`, when given, is applied after each reset (challenge sets).
+    `camera_shift_m` > 0: every episode's cameras are moved from their mounts by U(±camera_shift_m)
+    on each axis, drawn per camera (camera-pose randomization for training)."""
     rows: dict[str, list] = {k: [] for k in ("images", "label", "category", "episode", "step", "depth_m")}
     rng = np.random.default_rng(seed)
     ep_id = 0
@@ -124,6 +143,9 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
         for e in range(episodes_per_slice):
             ep_id += 1
             obs, info = env.reset(seed=seed_range("reward-frames").seed(s_i * 10_000 + e, seed))
+            if camera_shift_m > 0:
+                cell.shift_cameras(rng.uniform(-camera_shift_m, camera_shift_m, (cell.n_cameras, 3)))
+                obs = {**obs, **cell.recapture()}
             if variant is not None:
                 obs = variant(env, rng, obs)
             skill.reset()
@@ -160,3 +182,23 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
     return FrameSet(np.stack(rows["images"]), np.array(rows["label"], np.uint8), np.array(rows["category"], np.uint8),
                     np.array(rows["episode"], np.int64), np.array(rows["step"], np.int64),
                     np.array(rows["depth_m"], np.float32))
+
+
+def collect_training_frames(cfg: HilConfig, slices: tuple[str, ...], episodes: int, seed: int = 0,
+                            shifted_episodes: int = SHIFTED_EPISODES, camera_shift_mm: float = CAMERA_SHIFT_MM,
+                            progress=None, shifted_progress=None) -> FrameSet:
+    """`hil reward collect`'s frames: `episodes` a slice with the cameras on their mounts (collection
+    seed `seed`), then `shifted_episodes` a slice with both cameras moved by U(±camera_shift_mm) on
+    each axis, drawn per episode (seed + 1), so that the classifier learns insertion rather than
+    where things sit in the frame. The FrameSet's `collection` says all of it."""
+    data = collect_frames(cfg, slices, episodes, seed=seed, progress=progress)
+    data = replace(data, collection=f"{episodes} episodes a slice on {','.join(slices)}, collection seed {seed}, "
+                                    f"cameras on their mounts")
+    if shifted_episodes <= 0 or camera_shift_mm <= 0:
+        return data
+    shifted = collect_frames(cfg, slices, shifted_episodes, seed=seed + 1, progress=shifted_progress,
+                             camera_shift_m=camera_shift_mm / 1000)
+    shifted = replace(shifted, collection=f"{shifted_episodes} episodes a slice on {','.join(slices)}, collection "
+                                          f"seed {seed + 1}, both cameras moved by U(±{camera_shift_mm:g} mm) per "
+                                          f"axis per episode")
+    return FrameSet.concat([data, shifted], renumber=True)

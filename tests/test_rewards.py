@@ -10,7 +10,7 @@ import pytest
 from hil.config import load_config
 from hil.rewards.challenge import AdmissionError, admission, build_challenge_set, run_challenge, write_verdict
 from hil.rewards.classifier import TrainConfig, choose_threshold, save_classifier, train_classifier
-from hil.rewards.frames import CATEGORIES, collect_frames
+from hil.rewards.frames import CATEGORIES, collect_frames, collect_training_frames
 
 # One worker runs this file under `pytest -n` (`--dist loadgroup`): the trained classifiers are
 # built once, not once per worker.
@@ -31,14 +31,15 @@ def classifiers(tmp_path_factory):
     """A good and a weak classifier trained on real cell frames, and their challenge verdicts."""
     tmp = tmp_path_factory.mktemp("rewards")
     cfg = load_config()
-    # 40 episodes a slice and 12 epochs: at 30 and 8, since the skill searches, the good model's
-    # false positives under the camera-shift challenge sat at or over the 5 % limit (training seeds 0-2).
-    data = collect_frames(cfg, ("nominal", "tight", "tight-offset"), 40, seed=0)
-    good, good_card = train_classifier(data, TrainConfig(epochs=12, target_fpr=0.01))
+    # `hil reward collect`'s and `hil reward train`'s defaults: 40 episodes a slice with the cameras
+    # on their mounts and 40 with them moved (camera-pose randomization), 8 epochs.
+    data = collect_training_frames(cfg, ("nominal", "tight", "tight-offset"), 40, seed=0)
+    good, good_card = train_classifier(data, TrainConfig(target_fpr=0.01))
     # The weak one is weak by its data (it never sees a partial insertion or a near miss as a
-    # negative), not by its training time: 4 epochs, a third of the fixture's time it took at 12.
-    weak, weak_card = train_classifier(data, TrainConfig(epochs=4, target_fpr=0.01,
-                                                         exclude_categories=("near_miss", "partial", "almost")))
+    # negative), not by its training: 4 epochs on the cameras-on-their-mounts half (episodes 1–120).
+    weak, weak_card = train_classifier(data.subset(data.episode <= 3 * 40),
+                                       TrainConfig(epochs=4, target_fpr=0.01,
+                                                   exclude_categories=("near_miss", "partial", "almost")))
     paths = {"good": save_classifier(good, good_card, tmp / "good.safetensors"),
              "weak": save_classifier(weak, weak_card, tmp / "weak.safetensors")}
     challenge = build_challenge_set(cfg, episodes=8)
@@ -61,13 +62,19 @@ def test_collected_frames_carry_labels_categories_and_the_label_policy(classifie
     data.save(tmp_path / "f.safetensors")
     back = type(data).load(tmp_path / "f.safetensors")
     assert back.data_hash() == data.data_hash() and "evaluator" in back.label_policy
+    # half the episodes with the cameras moved, said in the frames file and in the classifier's card
+    assert "cameras on their mounts" in back.collection and "cameras moved by U(±15 mm)" in back.collection
+    assert classifiers["cards"]["good"].train["collection"] == data.collection
+    assert len(np.unique(data.episode)) == 2 * 3 * 40  # two collections, no episode id shared
 
 
 @pytest.mark.slow
 def test_threshold_meets_the_target_fpr_on_held_out_data(classifiers):
     card = classifiers["cards"]["good"]
     assert card.held_out["fpr"] <= card.target_fpr and card.held_out["negatives"] > 500
-    assert card.held_out["tpr"] > 0.6
+    # the held-out split has moved cameras in half its episodes: successes there are the hard ones
+    assert card.held_out["tpr"] > 0.45
+    assert classifiers["results"]["good"]["categories"]["held_out"]["tpr"] >= 0.9  # cameras on their mounts
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from hil.app.console import progress
@@ -16,15 +17,20 @@ def _progress(label: str):
 
 def _collect(args) -> int:
     from hil.config import load_config
-    from hil.rewards.frames import CATEGORIES, collect_frames
+    from hil.rewards.frames import CATEGORIES, collect_training_frames
 
     cfg = load_config(args.config, args.overrides)
     slices = tuple(s for s in args.slices.split(",") if s)
-    data = collect_frames(cfg, slices, args.episodes, seed=args.seed, progress=_progress("episodes"))
+    if args.episodes < 1 or args.shifted_episodes < 0 or not 0 <= args.camera_shift_mm <= 50:
+        print("hil reward collect: --episodes must be ≥ 1, --shifted-episodes ≥ 0 and --camera-shift-mm within "
+              "0..50", file=sys.stderr)
+        return 2
+    data = collect_training_frames(cfg, slices, args.episodes, args.seed, args.shifted_episodes, args.camera_shift_mm,
+                                   _progress("episodes"), _progress("episodes, cameras moved"))
     data.save(args.out)
     counts = {c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)}
     print(f"{len(data)} labeled frames ({int(data.label.sum())} success) → {args.out}\n  by category: {counts}\n"
-          f"  label policy: {data.label_policy}")
+          f"  collection: {data.collection}\n  label policy: {data.label_policy}")
     return 0
 
 
@@ -77,6 +83,7 @@ def _challenge(args) -> int:
 
 def add_reward_commands(sub, add_config_args) -> None:
     from hil.rewards.classifier import TrainConfig
+    from hil.rewards.frames import CAMERA_SHIFT_MM, SHIFTED_EPISODES
 
     reward = sub.add_parser("reward", help="the learned success classifier: collect, train, challenge",
                             description="Labeled frames, the success classifier and its false-positive challenge.")
@@ -91,6 +98,11 @@ def add_reward_commands(sub, add_config_args) -> None:
     c.add_argument("--episodes", type=int, default=40, help="episodes per slice (default 40)")
     c.add_argument("--slices", default="nominal,tight,tight-offset")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--shifted-episodes", type=int, default=SHIFTED_EPISODES,
+                   help=f"then this many more episodes a slice with both cameras moved from their mounts "
+                        f"(default {SHIFTED_EPISODES}; 0 = none): camera-pose randomization")
+    c.add_argument("--camera-shift-mm", type=float, default=CAMERA_SHIFT_MM,
+                   help=f"how far, at most, on each axis (default {CAMERA_SHIFT_MM:g} mm: the challenge's range)")
     c.set_defaults(handler=_collect)
     t = rsub.add_parser("train", help="train the CNN; threshold for reward.target_fpr on a held-out split",
                        description="Train the success classifier (a small CNN on the front and wrist frames) on "
