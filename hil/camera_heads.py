@@ -60,20 +60,28 @@ class CameraHeads(nn.Module):
         self.layout, self.members = layout, members
         lead = () if members is None else (members,)
         c, f, o = layout.cameras, layout.features, layout.out
-        w = torch.empty(*lead, c, f, o)
+        # All cameras' heads as one block-diagonal (C·F, C·O) matrix: one matmul instead of C (or
+        # an einsum's copies); the mask keeps every off-diagonal block, and its gradient, at zero.
+        mask = torch.block_diag(*[torch.ones(f, o, device="cpu")] * c)  # real even when built on meta
         bound = 1 / f ** 0.5  # nn.Linear's default init, per camera (and member)
-        nn.init.uniform_(w, -bound, bound)
-        self.weight = nn.Parameter(w)
-        self.bias = nn.Parameter(torch.empty(*lead, 1, c, o).uniform_(-bound, bound))
+        w = torch.empty(*lead, c * f, c * o).uniform_(-bound, bound)
+        self.weight = nn.Parameter(w * mask.to(w.device))
+        self.register_buffer("mask", mask, persistent=False)
+        self.bias = nn.Parameter(torch.empty(*lead, 1, c * o).uniform_(-bound, bound))
         self.ln_scale = nn.Parameter(torch.ones(*lead, 1, c, o))
         self.ln_shift = nn.Parameter(torch.zeros(*lead, 1, c, o))
+
+    def camera_weight(self, camera: int) -> torch.Tensor:
+        """(…, F, O): one camera's head (its diagonal block)."""
+        f, o = self.layout.features, self.layout.out
+        return self.weight[..., camera * f:(camera + 1) * f, camera * o:(camera + 1) * o]
 
     def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, head + C·F), or (M, B, …) with members → (…, head + C·O)."""
         lay = self.layout
-        head, img = x[..., :lay.head], x[..., lay.head:].unflatten(-1, (lay.cameras, lay.features))
+        head, img = x[..., :lay.head], x[..., lay.head:]
         pick = (lambda p: p) if members is None else (lambda p: p[members])  # noqa: E731
-        eq = "bcf,cfo->bco" if self.members is None else "mbcf,mcfo->mbco"
-        y = torch.einsum(eq, img, pick(self.weight)) + pick(self.bias)
+        matmul = torch.addmm if self.members is None else torch.baddbmm
+        y = matmul(pick(self.bias), img, pick(self.weight) * self.mask).unflatten(-1, (lay.cameras, lay.out))
         y = torch.tanh(torch.addcmul(pick(self.ln_shift), nn.functional.layer_norm(y, y.shape[-1:]), pick(self.ln_scale)))
         return torch.cat([head, y.flatten(-2)], -1)

@@ -297,7 +297,7 @@ def test_each_camera_has_its_own_learned_head_in_the_actor_and_in_every_critic_m
     assert torch.equal(y2[:, :26 + 32], y[:, :26 + 32]) and not torch.allclose(y2[:, 26 + 32:], y[:, 26 + 32:])
     assert y[:, 26:].abs().max() <= 1.0  # tanh
     agent = RLPDAgent(90, 4, cfg.learner, seed=0, camera_layout=layout)
-    assert agent.critic.camera_heads.weight.shape == (cfg.learner.ensemble, 2, 32, 32)
+    assert agent.critic.camera_heads.camera_weight(1).shape == (cfg.learner.ensemble, 32, 32)
     # a member subset reads its members' own heads: the same Q as the whole ensemble's rows
     obs_n, a = torch.randn(16, 90), torch.rand(16, 4) * 2 - 1
     members = torch.tensor([2, 0])
@@ -312,6 +312,8 @@ def test_each_camera_has_its_own_learned_head_in_the_actor_and_in_every_critic_m
         agent.update(lambda: batch)
     assert not torch.equal(before[0], agent.actor.camera_heads.weight)  # both sets of heads learn
     assert not torch.equal(before[1], agent.critic.camera_heads.weight)
+    for heads in (agent.actor.camera_heads, agent.critic.camera_heads):  # no camera reads another's features
+        assert torch.count_nonzero(heads.weight * (1 - heads.mask)) == 0
     path = tmp_path / "p.safetensors"
     save_policy(path, agent.published_policy, 1, {})
     net = load_policy(path)[0]
