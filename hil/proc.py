@@ -70,10 +70,20 @@ def pool_processes(pool) -> list:
 
 
 def stop_pool(pool) -> None:
-    """Stop a pool now: its workers terminated, its queued calls cancelled, nothing waited for."""
+    """Stop a pool now: its workers terminated, its queued calls cancelled, nothing waited for
+    but its manager thread (it ends as soon as it sees the workers gone, at most 2 s)."""
+    manager = getattr(pool, "_executor_manager_thread", None)
     for process in pool_processes(pool):
         process.terminate()
     pool.shutdown(wait=False, cancel_futures=True)
+    if manager is not None:
+        manager.join(timeout=2.0)
+        # CPython 3.11's exit hook wakes every manager thread it still knows through its pipe, one
+        # the thread has already closed included: "OSError: Bad file descriptor" at the launcher's exit
+        # (seen after a full disk stopped a block). A stopped pool's thread needs no waking.
+        from concurrent.futures import process as futures_process
+
+        futures_process._threads_wakeups.pop(manager, None)
 
 
 def host_cores() -> int:
