@@ -83,9 +83,8 @@ def main() -> None:
             rows = [("chunk policy forward (1 obs → K×A)", _timings(lambda: net.predict(obs), args.steps)),
                     ("  the same, frozen TorchScript (before)", _timings(lambda: traced(x), args.steps)),
                     ("  the same, eager torch", _timings(lambda: net(x), args.steps))]
-        rows += [
-                ("executor step (re-plan every step)", _timings(lambda: ex.step(obs), args.steps)),
-                ("MLP policy forward (reference)", _timings(lambda: mlp.act(obs), args.steps))]
+        rows += [("executor step (re-plan every step)", _timings(lambda: ex.step(obs), args.steps)),
+                 ("MLP policy forward (reference)", _timings(lambda: mlp.act(obs), args.steps))]
         print(f"{'per control step':<40} {'median ms':>10} {'p99 ms':>8}")
         for name, (med, p99) in rows:
             print(f"{name:<40} {med:>10.3f} {p99:>8.3f}")

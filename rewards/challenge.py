@@ -28,7 +28,7 @@ from hil.cell.protocol import cell_of
 from hil.config import ChallengeLimits, HilConfig
 from hil.policy import atomic_write_bytes
 from hil.rewards.classifier import RewardCNN, file_sha256
-from hil.rewards.frames import CATEGORIES, FrameSet, collect_frames
+from hil.rewards.frames import CAMERA_SHIFT_MM, CATEGORIES, FrameSet, camera_shift, collect_frames
 
 __all__ = ["CHALLENGE_CATEGORIES", "build_challenge_set", "run_challenge", "admission", "AdmissionError", "write_verdict"]
 
@@ -37,14 +37,6 @@ CHALLENGE_CATEGORIES = ("held_out", "partial", "near_miss", "reset", "camera_shi
 
 class AdmissionError(RuntimeError):
     """A classifier without a passing challenge verdict (or whose file changed since)."""
-
-
-def _camera_shift(env, rng, obs, step=False):
-    cell = cell_of(env)
-    if not step:
-        cell.shift_cameras(rng.uniform(-0.015, 0.015, (cell.n_cameras, 3)))
-        obs = {**obs, **cell.recapture()}
-    return obs
 
 
 def _lighting(env, rng, obs, step=False):
@@ -64,7 +56,7 @@ def _occlusion(env, rng, obs, step=False):
     return {**obs, cam: img}
 
 
-_VARIANTS = {"camera_shift": _camera_shift, "lighting": _lighting, "occlusion": _occlusion}
+_VARIANTS = {"camera_shift": camera_shift(CAMERA_SHIFT_MM / 1000), "lighting": _lighting, "occlusion": _occlusion}
 
 
 def build_challenge_set(cfg: HilConfig, episodes: int = 10, seed: int = 9000, progress=None) -> FrameSet:

@@ -35,8 +35,8 @@ from hil.config import HilConfig
 from hil.policy import atomic_write_bytes
 from hil.seeds import seed_range
 
-__all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "collect_training_frames", "LABEL_POLICY",
-           "CAMERAS", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM"]
+__all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "collect_training_frames", "camera_shift",
+           "LABEL_POLICY", "CAMERAS", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM"]
 
 CATEGORIES = ("success", "reset", "partial", "near_miss", "free", "almost")
 # `hil reward collect`'s camera-pose randomization (NOTES.md, the classifier's challenge): after
@@ -126,13 +126,11 @@ def _camera_cfg(cfg: HilConfig, slice_name: str):
 
 
 def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: int, seed: int = 0,
-                   noise: float = 0.05, every: int = 1, variant=None, progress=None,
-                   camera_shift_m: float = 0.0) -> FrameSet:
+                   noise: float = 0.05, every: int = 1, variant=None, progress=None) -> FrameSet:
     """Roll out the nominal skill (plus Gaussian action noise, std drawn per episode from
     [0, noise], so that it also fails) on each slice with both cameras; keep every `every`-th frame, all success frames
-    and the first. `variant(env)`, when given, is applied after each reset (challenge sets).
-    `camera_shift_m` > 0: every episode's cameras are moved from their mounts by U(±camera_shift_m)
-    on each axis, drawn per camera (camera-pose randomization for training)."""
+    and the first. `variant(env, rng, obs, step)`, when given, is applied after each reset and
+    each step (`camera_shift`, the challenge's variants)."""
     rows: dict[str, list] = {k: [] for k in ("images", "label", "category", "episode", "step", "depth_m")}
     rng = np.random.default_rng(seed)
     ep_id = 0
@@ -143,9 +141,6 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
         for e in range(episodes_per_slice):
             ep_id += 1
             obs, info = env.reset(seed=seed_range("reward-frames").seed(s_i * 10_000 + e, seed))
-            if camera_shift_m > 0:
-                cell.shift_cameras(rng.uniform(-camera_shift_m, camera_shift_m, (cell.n_cameras, 3)))
-                obs = {**obs, **cell.recapture()}
             if variant is not None:
                 obs = variant(env, rng, obs)
             skill.reset()
@@ -184,6 +179,18 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
                     np.array(rows["depth_m"], np.float32))
 
 
+def camera_shift(max_m: float):
+    """A `collect_frames` variant: at each reset both cameras move from their mounts by
+    U(±max_m) on each axis, drawn per camera, and the reset's frames are taken again."""
+    def variant(env, rng, obs, step=False):
+        if not step:
+            cell = cell_of(env)
+            cell.shift_cameras(rng.uniform(-max_m, max_m, (cell.n_cameras, 3)))
+            obs = {**obs, **cell.recapture()}
+        return obs
+    return variant
+
+
 def collect_training_frames(cfg: HilConfig, slices: tuple[str, ...], episodes: int, seed: int = 0,
                             shifted_episodes: int = SHIFTED_EPISODES, camera_shift_mm: float = CAMERA_SHIFT_MM,
                             progress=None, shifted_progress=None) -> FrameSet:
@@ -197,7 +204,7 @@ def collect_training_frames(cfg: HilConfig, slices: tuple[str, ...], episodes: i
     if shifted_episodes <= 0 or camera_shift_mm <= 0:
         return data
     shifted = collect_frames(cfg, slices, shifted_episodes, seed=seed + 1, progress=shifted_progress,
-                             camera_shift_m=camera_shift_mm / 1000)
+                             variant=camera_shift(camera_shift_mm / 1000))
     shifted = replace(shifted, collection=f"{shifted_episodes} episodes a slice on {','.join(slices)}, collection "
                                           f"seed {seed + 1}, both cameras moved by U(±{camera_shift_mm:g} mm) per "
                                           f"axis per episode")
