@@ -139,6 +139,12 @@ def _attribution(r: dict) -> list[str]:
         for src in row.get("sources", []):
             out.append(f"- {row['arm']}: **{src['name']}** ({src.get('transitions') or '—'} transitions): "
                        f"{src['human_min']:.1f} human min, {src['cell_min']:.1f} cell min — {src['how']}")
+    helped = [(row["arm"], h) for row in t["rows"] for h in row.get("spare_core") or []]
+    if helped:
+        out += ["", "Evaluations that finished on a core the block had left idle (the same seeds and files; "
+                "the helper's CPU is in C_compute):", ""] + [
+            f"- {arm}: the last {h['episodes']} unassisted episodes" + (" and the watched ones" if h["watched"] else "")
+            + f", {h['cpu_s']:.0f} s of CPU" for arm, h in helped]
     if t.get("engineering"):
         out += ["", "Routes not run: engineering changes a team could make instead (no arm can try them; "
                 "their success is not measured here, their cost is the card's estimate):", ""] + [

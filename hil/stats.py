@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["wilson_interval", "gain_interval", "SuccessRow"]
+__all__ = ["wilson_interval", "gain_interval", "SuccessRow", "merge_rows"]
 
 
 @dataclass(frozen=True)
@@ -43,3 +43,13 @@ def gain_interval(k1: int, n1: int, k0: int, n0: int) -> tuple[float, float]:
     l0, u0 = wilson_interval(k0, n0)
     d = p1 - p0
     return d - math.sqrt((p1 - l1) ** 2 + (u0 - p0) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p0 - l0) ** 2)
+
+
+def merge_rows(a: SuccessRow, b: SuccessRow) -> SuccessRow:
+    """One SuccessRow of two shares of the same policy's episodes."""
+    n, k = a.episodes + b.episodes, a.successes + b.successes
+    reasons = dict(a.reasons)
+    for key, v in b.reasons.items():
+        reasons[key] = reasons.get(key, 0) + v
+    steps = (a.mean_steps * a.episodes + b.mean_steps * b.episodes) / max(1, n)
+    return SuccessRow(a.slice, a.policy, n, k, wilson_interval(k, n), steps, reasons)

@@ -21,6 +21,7 @@ import numpy as np
 from hil.budgets.arms.agreement import observation_agreement
 from hil.budgets.arms.routes import ROUTES
 from hil.budgets.arms.sources import load_sources
+from hil.budgets.arms.spare import SpareCores, evaluate_sharing
 from hil.budgets.arms.watched import SUPERVISED_DIR, watched_evaluation
 from hil.budgets.ledger import Costs
 from hil.codec import CodecError
@@ -47,25 +48,37 @@ class ArmContext:
     seed: int = 0  # the route's own randomness (CMA-ES, network init)
     progress: Callable = _quiet  # progress(label, extra) -> callback(i, n, *values)
     timings: dict = field(default_factory=dict)  # s spent on what the verdict's rules added (watching, competence)
+    spare: SpareCores = field(default_factory=SpareCores)  # cores the block has left idle (none by default)
+    helpers: list = field(default_factory=list)  # HelperUse of every evaluation that used a spare core
 
     @property
     def period(self) -> float:
         return 1.0 / self.cfg.cell.control_hz
 
     def evaluate(self, name: str, run_cfg: HilConfig, policy: str = "", hooks=None):
-        """Unassisted on the evaluation seeds (the primary figure), then watched by the person."""
+        """Unassisted on the evaluation seeds (the primary figure), then watched by the person;
+        without hooks, a share of both on a spare core once the block leaves one idle."""
         from hil.actors.evaluate import evaluate
 
-        n = self.card.eval_episodes
-        row = evaluate(self.cfg, policy, self.card.failure_slice, n, seed_range("evaluation").start,
-                       self.out / "eval" / name, self.progress(f"{name}: evaluating", lambda v: f" (successes {v[0]})"),
-                       hooks, run_cfg)
-        if self.card.arms.supervised_episodes > 0:
-            t0 = time.monotonic()
-            watched_evaluation(self.cfg, run_cfg, policy, self.card.failure_slice, self.card.arms.supervised_episodes,
-                               self.out / SUPERVISED_DIR / name, hooks, self.cfg.block.seed)
-            self.timings[f"watched {name}"] = time.monotonic() - t0
-        return row
+        n, w = self.card.eval_episodes, self.card.arms.supervised_episodes
+        slice_name, seed0 = self.card.failure_slice, seed_range("evaluation").start
+        progress = self.progress(f"{name}: evaluating", lambda v: f" (successes {v[0]})")
+        watched = (watched_evaluation, (self.cfg, run_cfg, policy, slice_name, w, self.out / SUPERVISED_DIR / name,
+                                        hooks, self.cfg.block.seed), {}) if w > 0 else None
+        if hooks is not None:  # hooks hold this process's state (the tuning arm counts its fallbacks)
+            row = evaluate(self.cfg, policy, slice_name, n, seed0, self.out / "eval" / name, progress, hooks, run_cfg)
+            if watched is not None:
+                t0 = time.monotonic()
+                watched[0](*watched[1])
+                self.timings[f"watched {name}"] = time.monotonic() - t0
+            return row
+        shared = evaluate_sharing(self.spare, name, self.cfg, policy, slice_name, n, seed0, self.out / "eval" / name,
+                                  progress, run_cfg, watched, w, self.echo)
+        if watched is not None:
+            self.timings[f"watched {name}"] = shared.watched_s
+        if shared.helper is not None:
+            self.helpers.append(shared.helper)
+        return shared.row
 
     def record(self, name: str, route: str, costs: Costs, started: float, **fields) -> dict:
         return {"name": name, "route": route, "status": "ok", "reason": "", "eval": f"eval/{name}",
@@ -387,11 +400,15 @@ def run_arm(ctx: ArmContext, route: str) -> list[dict]:
         records = [failed_record(route, route, exc, t0)]
     # Compute is charged in core-minutes: an arm that ran beside training, niced, took twice
     # the wall-clock for the same work, and its price must not depend on where it was run.
+    # A helper's CPU on a spare core is the arm's too.
     share = min(1.0, (time.process_time() - cpu0) / max(1e-9, time.monotonic() - t0))
     for rec in records:
+        helpers = [h for h in ctx.helpers if h.name == rec["name"]]
         if rec.get("costs"):
-            rec["costs"]["compute_min"] *= share
+            rec["costs"]["compute_min"] = rec["costs"]["compute_min"] * share + sum(h.cpu_s for h in helpers) / 60.0
             rec["compute_share"] = round(share, 3)  # of one core, over the route's run
+        if helpers:
+            rec["spare_core"] = [asdict(h) for h in helpers]
     write_records(ctx.out, records, ctx.echo)
     return records
 

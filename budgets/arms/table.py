@@ -74,7 +74,7 @@ def _row(card: ExperimentCard, name: str, route: str, base: dict, stats: dict | 
     uses = rec.get("sources", [{"name": s, "transitions": None} for s in (r.sources if r else ())])
     row = {"arm": name, "route": route, "defect_class": defect_class(route, [u["name"] for u in uses]),
            "status": rec.get("status", "ok"), "reason": rec.get("reason", ""), "details": rec.get("details", {}),
-           "wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps", 0),
+           "wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps", 0), "spare_core": rec.get("spare_core", []),
            "interventions_used": rec.get("interventions_used", 0),
            "cheaper": bool(r and r.cheaper), "rl_dependent": bool(r and r.rl_dependent) or any(
                u["name"] in RL_DEPENDENT_SOURCES for u in uses)}

@@ -17,8 +17,9 @@ from pathlib import Path
 from hil.app.console import progress
 from hil.budgets.arms.routes import ROUTES
 from hil.budgets.arms.runners import ArmContext, failed_record, record_line, run_arm, write_records
+from hil.budgets.arms.spare import SpareCores
 from hil.config import HilConfig
-from hil.proc import die_with_parent, pool_processes, spawn_pool, stop_pool
+from hil.proc import die_with_parent, host_cores, pool_processes, spawn_pool, stop_pool
 
 __all__ = ["ArmsInFlight", "BESIDE_TRAINING_LOG", "arm_context", "run_arms", "start_independent_arms",
            "start_arms", "finish_arms"]
@@ -29,18 +30,32 @@ def arm_context(run_dir: Path, out: Path, cfg: HilConfig, card, echo=print, seed
     return ArmContext(run_dir, out, cfg, card, echo, seed, progress)
 
 
+_SPARE = None  # in a worker: the block's count of idle cores (a multiprocessing Value), from its initializer
+
+
 def _arm_worker(run_dir: Path, cfg: HilConfig, card, seed: int, route: str) -> list[dict]:
     """One arm in a worker process (one torch thread: the workers share the cores)."""
     import torch
 
     torch.set_num_threads(1)
-    return run_arm(arm_context(run_dir, run_dir, cfg, card, lambda m: print(m, flush=True), seed), route)
+    ctx = replace(arm_context(run_dir, run_dir, cfg, card, lambda m: print(m, flush=True), seed),
+                  spare=SpareCores(_SPARE))
+    return run_arm(ctx, route)
 
 
-def _beside_training(parent_pid: int, cpus: list[int], log: Path) -> None:
+def _after_training(parent_pid: int, spare) -> None:
+    """A worker started after training: it dies with the block and may use its idle cores."""
+    global _SPARE
+    die_with_parent(parent_pid)
+    _SPARE = spare
+
+
+def _beside_training(parent_pid: int, cpus: list[int], log: Path, spare=None) -> None:
     """A worker started with training: it dies with the block, yields to the actors (nice 10)
     on the cores the learner leaves them, and writes its lines to `log`, not over the
     training's progress line."""
+    global _SPARE
+    _SPARE = spare
     die_with_parent(parent_pid)
     os.nice(10)
     if cpus:
@@ -54,11 +69,12 @@ def _beside_training(parent_pid: int, cpus: list[int], log: Path) -> None:
     sys.stderr.reconfigure(line_buffering=True)  # is terminated, not waited for, once its arms are in
 
 
-# Submission order for the workers, longest first (the fifteenth session's main job, in workers
-# beside the candidate's evaluations, AVX2 host: tuning ~120 s at 4 generations, offline's two
-# fits and evaluations ~155, calibration ~85, dataset ~73, residual-zero ~32), so that the last
-# one to finish is a short one.
-_LONGEST_FIRST = ("tuning", "offline-replay", "offline", "calibration", "dataset", "residual-zero")
+# Submission order for the workers, longest first by CPU time, so that the last one to finish
+# is a short one (the twenty-seventh session's blocks beside training, ACT card / main job,
+# AVX2 host, CPU seconds: offline's two fits and evaluations 215 / 211, tuning 148 / 110,
+# dataset 94 / 57, calibration 73 / 66, residual-zero 28 / 25; with tuning first the ACT
+# card's dataset arm started last and ran alone after training).
+_LONGEST_FIRST = ("offline-replay", "offline", "tuning", "dataset", "calibration", "residual-zero")
 BESIDE_TRAINING_LOG = "arms/beside-training.log"  # in the block's folder
 
 
@@ -72,6 +88,17 @@ class ArmsInFlight:
     started: float
     torch_threads: int  # this process's, restored when the arms are done
     beside_training: tuple[str, ...] = ()  # the routes started with training (their lines are in a log)
+    spare: object = None  # multiprocessing Value("i"): the cores no task uses, shared with the workers
+
+    def offer_idle_cores(self) -> int:
+        """The block's own work is done: every core not running an arm is the arms' to use
+        (`hil.budgets.arms.spare`), and each arm's core when it ends. Returns the count now."""
+        running = [f for f in self.futures.values() if not f.done()]
+        spare = SpareCores(self.spare)
+        spare.offer(host_cores() - len(running))
+        for future in running:
+            future.add_done_callback(lambda _f: spare.give())
+        return max(0, host_cores() - len(running))
 
     def abort(self) -> None:
         for pool in self.pools:
@@ -102,6 +129,12 @@ def _announce(s, workers: int, routes, when: str = "beside the candidate's evalu
            + (f"{pool}, {when})" if pool else ")"))
 
 
+def _spare_value():
+    import multiprocessing as mp
+
+    return mp.get_context("spawn").Value("i", 0)  # no core is spare until finish_arms says so
+
+
 def _ordered(routes) -> list[str]:
     return sorted(routes, key=lambda r: _LONGEST_FIRST.index(r) if r in _LONGEST_FIRST else len(_LONGEST_FIRST))
 
@@ -121,12 +154,13 @@ def start_independent_arms(s):
         return s  # one worker: every arm in series after training
     layout = cpu_layout(s.cfg.learner.torch_threads) if s.cfg.block.pin_learner else None
     _announce(s, workers, routes, f"beside training, niced, lines in {BESIDE_TRAINING_LOG}", pooled=True)
+    spare = _spare_value()
     pool = spawn_pool(workers, _beside_training, (os.getpid(), (layout or {}).get("others", []),
-                                             s.out / BESIDE_TRAINING_LOG))
+                                             s.out / BESIDE_TRAINING_LOG, spare))
     futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route)
                for route in _ordered(routes)}
     return replace(s, arms_in_flight=ArmsInFlight([pool], futures, time.monotonic(), _set_torch_threads(1),
-                                                  tuple(routes)))
+                                                  tuple(routes), spare))
 
 
 def start_arms(s):
@@ -146,13 +180,15 @@ def start_arms(s):
     if not routes:
         return s
     _announce(s, workers, routes, pooled=True)
-    pool = spawn_pool(workers, die_with_parent, (os.getpid(),))
+    spare = flight.spare if flight is not None else _spare_value()
+    pool = spawn_pool(workers, _after_training, (os.getpid(), spare))
     futures = {route: pool.submit(_arm_worker, s.out, s.cfg, s.card, s.cfg.block.seed, route)
                for route in _ordered(routes)}
     if flight is None:
         # One torch thread here while the workers run: with more busy threads than cores, a
         # second OpenMP thread spins waiting for a descheduled peer (evaluation ran 2-4x slower).
-        return replace(s, arms_in_flight=ArmsInFlight([pool], futures, time.monotonic(), _set_torch_threads(1)))
+        return replace(s, arms_in_flight=ArmsInFlight([pool], futures, time.monotonic(), _set_torch_threads(1),
+                                                      spare=spare))
     flight.pools.append(pool)
     flight.futures.update(futures)
     return s
@@ -174,6 +210,9 @@ def finish_arms(s):
             for route in plan.run:
                 run_arm(ctx, route)
         return s
+    idle = flight.offer_idle_cores()
+    if idle:
+        s.echo(f"arms: {idle} idle core(s) offered to the arms' evaluations")
     try:
         for route, future in flight.futures.items():
             try:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from hil.config import HilConfig
 from hil.proc import die_with_parent, host_cores, spawn_pool, stop_pool
-from hil.stats import SuccessRow, wilson_interval
+from hil.stats import SuccessRow, merge_rows
 
 __all__ = ["EvalWorker", "evaluate_split", "both", "merge_rows"]
 
@@ -65,16 +65,6 @@ def both(worker: EvalWorker | None, first: Call, second: Call) -> tuple:
     future = worker.submit(first)
     here = second[0](*second[1], **second[2])
     return future.result(), here
-
-
-def merge_rows(a: SuccessRow, b: SuccessRow) -> SuccessRow:
-    """One SuccessRow of two shares of the same policy's episodes."""
-    n, k = a.episodes + b.episodes, a.successes + b.successes
-    reasons = dict(a.reasons)
-    for key, v in b.reasons.items():
-        reasons[key] = reasons.get(key, 0) + v
-    steps = (a.mean_steps * a.episodes + b.mean_steps * b.episodes) / max(1, n)
-    return SuccessRow(a.slice, a.policy, n, k, wilson_interval(k, n), steps, reasons)
 
 
 def evaluate_split(worker: EvalWorker | None, cfg: HilConfig, policy: str, slice_name: str, episodes: int,
