@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -149,11 +150,14 @@ def evaluate_sharing(spare: SpareCores, name: str, cfg: HilConfig, policy: str, 
             watched_result, watched_s = watched[0](*watched[1], **watched[2]), time.monotonic() - t0
         use = None
         if future is not None:
-            results, walls, cpu_s = future.result()
+            try:
+                results, walls, cpu_s = future.result()
+                use = HelperUse(name, handed, handed_watched, cpu_s, time.monotonic() - t_hand)
+            except BrokenProcessPool:  # the helper died (killed, out of memory): its share runs here
+                results, walls, _ = _run_units(units)
             rows.append(results[0])
             if handed_watched:
                 watched_result, watched_s = results[1], walls[1]
-            use = HelperUse(name, handed, handed_watched, cpu_s, time.monotonic() - t_hand)
             if progress:
                 progress(episodes, episodes, successes + results[0].successes)
     finally:
