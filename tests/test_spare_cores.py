@@ -117,3 +117,28 @@ def test_the_block_offers_every_core_no_arm_uses_and_each_arms_core_when_it_ends
         assert not futures["long"].done()
     finally:
         stop_pool(pool)
+
+
+def test_a_helper_killed_mid_evaluation_leaves_its_episodes_to_the_arm_and_nothing_is_lost(tmp_path):
+    from hil.actors.evaluate import evaluate
+
+    cfg, seed0 = _cfg(), seed_range("evaluation").start
+    one = evaluate(cfg, "", "tight-offset", 6, seed0, tmp_path / "one")
+    before = {p.pid for p in mp.active_children()}
+
+    def kill_the_helper(line):
+        time.sleep(1.5)  # started and into its episodes
+        for p in mp.active_children():
+            if p.pid not in before:
+                p.kill()
+
+    spare = SpareCores(mp.get_context("spawn").Value("i", 1))
+    shared = evaluate_sharing(spare, "arm", cfg, "", "tight-offset", 6, seed0, tmp_path / "two", echo=kill_the_helper,
+                              slice_episodes=1, min_handed=3)
+    assert shared.helper is None  # nothing ran there in the end: nothing of its CPU is charged
+    assert spare.value.value == 1
+    assert replace(shared.row, policy=one.policy, mean_steps=one.mean_steps) == one
+    a, b = _steps(tmp_path / "one"), _steps(tmp_path / "two")
+    assert sorted(a) == sorted(b) == [f"ep-{i:06d}.mcap" for i in range(1, 7)]
+    for name in a:
+        assert a[name] == b[name], name
