@@ -1,6 +1,7 @@
 """The ACT-style baseline's costs and competence, in one run:
 
-- inference per control step (ms): the chunk policy's forward pass on one observation, and the
+- inference per control step (ms): the chunk policy's forward pass on one observation (the
+  compiled kernel where the host has a C compiler, numpy, TorchScript, eager torch), and the
   executor's whole step (re-plan + pick the entry), one torch thread, median and p99 over
   `--steps` calls, beside the MLP policy's forward pass as a reference;
 - training time (s) on the demos, and the checkpoint's success on nominal against the skill
@@ -26,6 +27,7 @@ import torch
 import hil  # noqa: F401
 from hil.actors.build import chunk_execution_of
 from hil.actors.evaluate import evaluate
+from hil.chunk_inference import ChunkInference
 from hil.chunking import ChunkExecutor, load_chunk_policy
 from hil.config import load_config
 from hil.learner.act import ACTConfig, train_act
@@ -66,6 +68,10 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = load_config()
     print(f"{host_line()}; 1 torch thread")
+    from hil.chunk_native import kernel_status, load_kernel
+
+    load_kernel()
+    print(f"chunk kernel: {kernel_status()}")
     with tempfile.TemporaryDirectory() as tmp:
         path = args.checkpoint
         if not path:
@@ -79,9 +85,12 @@ def main() -> None:
         ex = ChunkExecutor(net, chunk_execution_of(cfg, manifest), 1.0)
         mlp = PolicyNet(net.obs_dim, net.act_dim, (128, 128)).eval()
         traced, x = _torchscript(net, obs), torch.as_tensor(obs).unsqueeze(0)
+        numpy_only = ChunkInference(net, native=False)
         with torch.inference_mode():
-            rows = [("chunk policy forward (1 obs → K×A)", _timings(lambda: net.predict(obs), args.steps)),
-                    ("  the same, frozen TorchScript (before)", _timings(lambda: traced(x), args.steps)),
+            rows = [(f"chunk policy forward, {ChunkInference(net).backend} (1 obs → K×A)",
+                     _timings(lambda: net.predict(obs), args.steps)),
+                    ("  the same in numpy", _timings(lambda: numpy_only(obs), args.steps)),
+                    ("  the same, frozen TorchScript", _timings(lambda: traced(x), args.steps)),
                     ("  the same, eager torch", _timings(lambda: net(x), args.steps))]
         rows += [("executor step (re-plan every step)", _timings(lambda: ex.step(obs), args.steps)),
                  ("MLP policy forward (reference)", _timings(lambda: mlp.act(obs), args.steps))]

@@ -60,6 +60,17 @@ def _mismatch(semantics: dict, cell) -> dict:
             if k in semantics and semantics[k] != v}
 
 
+def _inference_backend() -> dict:
+    """Where this host runs the chunk policy: the compiled kernel or numpy, and why."""
+    from hil.chunk_native import kernel_status, load_kernel
+
+    lib = load_kernel()
+    status = kernel_status()
+    backend = ("the C kernel (hil/chunk_kernel.c, built for this host)" if lib is not None
+               else f"numpy ({status.get('why', 'no kernel')})")
+    return {"backend": backend, **status}
+
+
 def diagnose_chunks(cfg: HilConfig, card, approved: dict, out: Path, echo=print) -> dict:
     """Run the probes for an ACT baseline (`approved` from hil.budgets.approval) and write the record."""
     from hil.actors.evaluate import evaluate
@@ -70,7 +81,9 @@ def diagnose_chunks(cfg: HilConfig, card, approved: dict, out: Path, echo=print)
     period = 1.0 / cfg.cell.control_hz
     base = _load(out / "eval" / "baseline")
     record: dict = {"kpi": kpi, "episodes": n, "baseline": {"horizon": approved["horizon"], **base},
-                    "horizons": [], "stale": None, "semantics": None}
+                    "horizons": [], "stale": None, "semantics": None, "inference": _inference_backend()}
+    echo(f"diagnosis: chunk inference in {record['inference']['backend']}: "
+         f"{base['inference_ms_per_step']:.2f} ms per control step on the failure slice")
     run = replace(cfg, actor=replace(cfg.actor, mode="nominal"))
 
     def probe(name: str, run_cfg: HilConfig) -> dict:

@@ -1,11 +1,10 @@
-"""The chunk policy's forward pass for one observation in plain numpy, for the executor.
+"""The chunk policy's forward pass for one observation, outside torch, for the executor.
 
 At one observation per call the transformer's cost is per-operator overhead, not arithmetic
 (~0.4 M multiply-adds): a frozen TorchScript trace of `ChunkPolicyNet` took ~0.7–1 ms a
 call on an AVX2 host, and every rollout over an ACT base (the tuning arm alone runs
-hundreds of episodes) paid it at every step. Here the same eval-mode computation runs as a
-few dozen numpy operations, with everything that does not depend on the observation done
-once, when the weights are read:
+hundreds of episodes) paid it at every step. Here the same eval-mode computation runs with
+everything that does not depend on the observation done once, when the weights are read:
 
 - each LayerNorm's gain and bias, and attention's 1/√e, are folded into the projection that
   follows it, so a norm costs its mean and variance only;
@@ -13,12 +12,17 @@ once, when the weights are read:
   the queries of its cross-attention, are constants;
 - both layers' cross-attention keys and values come from one product with the memory.
 
+The rest runs in one call of the compiled kernel `hil/chunk_kernel.c` where the host has a C
+compiler (`hil.chunk_native`), else as a few dozen numpy operations (`numpy_forward`).
+
 The layers are torch's `nn.TransformerDecoderLayer` with `norm_first=True`, ReLU and no
-final norm: x ← x + SA(LN₁ x); x ← x + MHA(LN₂ x, memory); x ← x + FF(LN₃ x). Outputs agree
-with the torch module to float32 rounding (tests/test_act.py).
+final norm: x ← x + SA(LN₁ x); x ← x + MHA(LN₂ x, memory); x ← x + FF(LN₃ x). Both paths
+agree with the torch module to float32 rounding (tests/test_act.py).
 """
 
 from __future__ import annotations
+
+import ctypes
 
 import numpy as np
 
@@ -38,7 +42,7 @@ class ChunkInference:
     """One observation (D,) → its chunk (K, A) float32, from a `ChunkPolicyNet`'s weights (a
     snapshot: build a new one after training changes them)."""
 
-    def __init__(self, net) -> None:
+    def __init__(self, net, native: bool = True) -> None:
         w = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in net.state_dict().items()}
         d, h = net.d_model, net.heads
         self.d, self.heads, self.m = d, h, net.memory_tokens
@@ -70,7 +74,14 @@ class ChunkInference:
         x = f32(w["queries"])
         q, k, v = self._split_qkv(self._normed(x, first["qkv"]))
         self._x0 = x + self._attend(q, k, v, first["sa_out"])  # observation-independent (K, d)
-        self._q0 = self._split(self._normed(self._x0, first["q"]))
+        q0 = self._normed(self._x0, first["q"])
+        self._q0 = self._split(q0)
+        self.chunk, self.act_dim = int(x.shape[0]), int(self.head[0].shape[1])
+        self.native = _NativeForward(self, f32(q0), net.layers) if native else None
+
+    @property
+    def backend(self) -> str:
+        return "C kernel" if self.native is not None else "numpy"
 
     def _normed(self, x: np.ndarray, proj: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """LN(x)·w + b with LN's affine part already in (w, b): x (T, d)."""
@@ -95,6 +106,13 @@ class ChunkInference:
         return a.transpose(1, 0, 2).reshape(q.shape[1], self.d) @ out[0] + out[1]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.native is not None:
+            return self.native(obs)
+        if np.shape(obs) != self.mean.shape:
+            raise ValueError(f"observation of shape {np.shape(obs)}, the chunk policy reads {self.mean.shape}")
+        return self.numpy_forward(obs)
+
+    def numpy_forward(self, obs: np.ndarray) -> np.ndarray:
         z = (np.asarray(obs, np.float32) - self.mean) * self.inv_std
         z = np.sign(z) * np.log1p(np.abs(z) * self.symlog) if self.symlog > 0 else np.clip(z, -10.0, 10.0)
         w1, b1, w2, b2 = self.enc
@@ -109,3 +127,39 @@ class ChunkInference:
             x = x + self._attend(q, kv[2 * i * h:(2 * i + 1) * h], kv[(2 * i + 1) * h:(2 * i + 2) * h], layer["ca_out"])
             x = x + np.maximum(self._normed(x, layer["ff1"]), 0.0) @ layer["ff2"][0] + layer["ff2"][1]
         return np.tanh(x @ self.head[0] + self.head[1])
+
+
+class _NativeForward:
+    """The same forward pass through `hil/chunk_kernel.c` (`hil.chunk_native`): the weights
+    above, packed once as contiguous float32 arrays the kernel reads in place."""
+
+    def __new__(cls, inf: ChunkInference, q0: np.ndarray, layers: int):
+        from hil.chunk_native import load_kernel
+
+        lib = load_kernel()
+        if lib is None:
+            return None
+        self = super().__new__(cls)
+        self.lib = lib
+        arrays = [inf.mean, inf.inv_std, *inf.enc, *inf.kv, inf._x0, q0, *inf.head]
+        for layer in inf.layers:
+            for key in ("qkv", "sa_out", "q", "ca_out", "ff1", "ff2"):
+                arrays += list(layer[key])
+        self.arrays = [np.ascontiguousarray(a, np.float32) for a in arrays]  # kept: the kernel reads them
+        self.pointers = np.array([a.ctypes.data for a in self.arrays], np.uintp)  # float* [], in the kernel's order
+        ff = int(inf.layers[0]["ff1"][0].shape[1])
+        self.dims = np.array([inf.mean.shape[0], inf.d, inf.heads, inf.m, inf.chunk, inf.act_dim, layers, ff,
+                              int(inf.symlog > 0)], np.int32)
+        self.scratch = np.zeros(lib.chunk_scratch_floats(self.dims.ctypes.data), np.float32)
+        self.args = (self.pointers.ctypes.data, self.dims.ctypes.data, ctypes.c_float(float(inf.symlog)),
+                     self.scratch.ctypes.data)
+        self.obs_dim, self.shape = int(inf.mean.shape[0]), (inf.chunk, inf.act_dim)
+        return self
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(obs, np.float32)
+        if x.shape != (self.obs_dim,):
+            raise ValueError(f"observation of shape {x.shape}, the chunk policy reads {(self.obs_dim,)}")
+        out = np.empty(self.shape, np.float32)
+        self.lib.chunk_forward(x.ctypes.data, *self.args, out.ctypes.data)
+        return out

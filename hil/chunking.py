@@ -18,6 +18,7 @@ Policy files are safetensors with {"architecture", "manifest"} metadata, like ML
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections import deque
@@ -101,8 +102,8 @@ class ChunkPolicyNet(nn.Module):
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """One observation (D,) → its chunk (K, A) float32, through `ChunkInference`, the eval-mode
-        net in numpy with its constants precomputed: 0.2 ms against 0.4–0.7 ms for a frozen
-        TorchScript trace and 1.7 ms eager per call (bench/act.py), the same numbers to 2e-6."""
+        net with its constants precomputed, in the compiled kernel or numpy (bench/act.py times
+        both against a frozen TorchScript trace and eager torch), the same numbers to 2e-6."""
         if getattr(self, "_inference", None) is None:
             self.eval()
             object.__setattr__(self, "_inference", ChunkInference(self))
@@ -117,10 +118,13 @@ class ChunkPolicyNet(nn.Module):
         return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.state_dict().items()}
 
 
+@functools.lru_cache(maxsize=64)  # the executor asks at every step, for one of K counts
 def ensemble_weights(n: int, m: float) -> np.ndarray:
-    """Normalized weights (n,) of n overlapping chunks' entries, oldest first: exp(−m·i)."""
+    """Normalized weights (n,) of n overlapping chunks' entries, oldest first: exp(−m·i) (read-only)."""
     w = np.exp(-m * np.arange(n, dtype=np.float64))
-    return (w / w.sum()).astype(np.float32)
+    w = (w / w.sum()).astype(np.float32)
+    w.flags.writeable = False
+    return w
 
 
 @dataclass(frozen=True)
@@ -178,9 +182,11 @@ class ChunkExecutor:
             # Nothing fresh enough to act on: a zero action that Π_C holds as stale.
             return ChunkStep(np.zeros(self.net.act_dim, np.float32), -1, latency, True)
         live = list(self._chunks) if ex.ensemble else [self._chunks[-1]]
+        if len(live) == 1:
+            t_plan, c = live[0]
+            return ChunkStep(c[t - t_plan].copy(), t - t_plan, latency, False)
         entries = np.stack([c[t - t_plan] for t_plan, c in live])
-        w = ensemble_weights(len(live), ex.ensemble_m)
-        action = (w[:, None] * entries).sum(0).astype(np.float32)
+        action = ensemble_weights(len(live), ex.ensemble_m) @ entries  # (n,) @ (n, A): float32
         return ChunkStep(action, t - live[0][0], latency, False)
 
 

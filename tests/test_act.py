@@ -4,6 +4,7 @@ over the checkpoint, and the horizon diagnosis, on real MuJoCo episodes and real
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -73,7 +74,7 @@ def test_a_late_chunk_is_rejected_and_the_executor_asks_again():
 
 
 @pytest.mark.parametrize("layers, heads, memory, symlog", [(2, 4, 4, 3.0), (1, 2, 3, 0.0), (3, 8, 2, 1.0)])
-def test_the_executors_numpy_forward_equals_the_torch_module(layers, heads, memory, symlog):
+def test_the_executors_compiled_and_numpy_forwards_equal_the_torch_module(layers, heads, memory, symlog):
     import torch
 
     from hil.chunking import ChunkPolicyNet
@@ -92,6 +93,12 @@ def test_the_executors_numpy_forward_equals_the_torch_module(layers, heads, memo
     got = np.stack([net.predict(o) for o in obs])
     assert got.dtype == np.float32 and got.shape == (64, 5, 4)
     np.testing.assert_allclose(got, want, atol=2e-5)
+    from hil.chunk_inference import ChunkInference
+
+    both = ChunkInference(net), ChunkInference(net, native=False)
+    assert both[1].backend == "numpy"
+    for inference in both:  # the compiled kernel (where a C compiler is: CI has one) and numpy alike
+        np.testing.assert_allclose(np.stack([inference(o) for o in obs]), want, atol=2e-5)
     with torch.no_grad():  # new weights: the next predict reads them, not a stale snapshot
         net.head.bias.add_(0.5)
     net.train(False)
@@ -319,3 +326,32 @@ def test_an_action_scale_mismatch_is_diagnosed_and_converting_the_actions_gives_
     assert d["semantics"]["mismatch"] == {"scale_pos_m": {"recorded": 0.01, "executed": 0.03}}
     assert d["semantics"]["fixed"] and s.report["verdict"] == "NO_RL"
     assert s.report["reasons"][0].startswith("action semantics")
+
+
+def test_the_chunk_kernel_is_built_once_per_host_and_numpy_serves_without_it(tmp_path):
+    """`hil.chunk_native`: compiled into the data folder's cache and loaded; HIL_NATIVE=0 (or no
+    compiler) leaves numpy, with the reason said; a bad observation is refused either way."""
+    import shutil
+
+    script = ("import numpy as np, json; from hil.chunking import load_chunk_policy; "
+              "from hil.chunk_inference import ChunkInference; from hil.chunk_native import kernel_status; "
+              f"net, _ = load_chunk_policy({str(SHIPPED / 'act-nominal.safetensors')!r}); inf = ChunkInference(net); "
+              "out = inf(np.zeros(net.obs_dim, np.float32)); "
+              "bad = None\ntry:\n    inf(np.zeros(3, np.float32))\nexcept ValueError as e:\n    bad = str(e)\n"
+              "print(json.dumps({'backend': inf.backend, 'status': kernel_status(), 'out': out.tolist(), 'bad': bad}))")
+    runs = {}
+    for name, extra in (("first", {}), ("again", {}), ("off", {"HIL_NATIVE": "0"})):
+        env = {**os.environ, "HIL_DATA_DIR": str(tmp_path), "PYTHONSAFEPATH": "1", **extra}
+        p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=REPO)
+        assert p.returncode == 0, p.stderr
+        runs[name] = json.loads(p.stdout.strip().splitlines()[-1])
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        assert runs["first"]["backend"] == "numpy" and "compiler" in runs["first"]["status"]["why"]
+    else:
+        assert runs["first"]["status"]["state"] == "built" and runs["again"]["status"]["state"] == "cached"
+        assert runs["first"]["backend"] == runs["again"]["backend"] == "C kernel"
+        assert len(list((tmp_path / "native").glob("chunk_kernel-*.so"))) == 1
+    assert runs["off"]["backend"] == "numpy" and runs["off"]["status"]["state"] == "off"
+    np.testing.assert_allclose(runs["first"]["out"], runs["off"]["out"], atol=2e-6)
+    for run in runs.values():
+        assert run["bad"] == "observation of shape (3,), the chunk policy reads (25,)"
