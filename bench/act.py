@@ -94,9 +94,9 @@ def main() -> None:
                     ("  the same, eager torch", _timings(lambda: net(x), args.steps))]
         rows += [("executor step (re-plan every step)", _timings(lambda: ex.step(obs), args.steps)),
                  ("MLP policy forward (reference)", _timings(lambda: mlp.act(obs), args.steps))]
-        print(f"{'per control step':<40} {'median ms':>10} {'p99 ms':>8}")
+        print(f"{'per control step':<48} {'median ms':>10} {'p99 ms':>8}")
         for name, (med, p99) in rows:
-            print(f"{name:<40} {med:>10.3f} {p99:>8.3f}")
+            print(f"{name:<48} {med:>10.3f} {p99:>8.3f}")
         if args.episodes:
             act = evaluate(cfg, path, "nominal", args.episodes)
             skill = evaluate(cfg, "", "nominal", args.episodes)

@@ -138,12 +138,36 @@ class PolicyNet(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = True, generator: torch.Generator | None = None) -> np.ndarray:
-        """One observation (D,) → action (A,) float32 in [-1, 1]."""
+        """One observation (D,) → action (A,) float32 in [-1, 1]. The deterministic action of a
+        state policy runs in numpy on a snapshot of the weights (~0.02 ms against ~0.13 ms for
+        torch's per-call overhead; evaluations call it at every step), taken again whenever a
+        weight or buffer changed (in place or replaced)."""
+        if deterministic and self.camera_heads is None:
+            return self._mean_action(obs)
         mu, log_std = self(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))
         if deterministic:
             return torch.tanh(mu)[0].numpy().astype(np.float32)
         noise = torch.randn(mu.shape, generator=generator)
         return torch.tanh(mu + log_std.exp() * noise)[0].numpy().astype(np.float32)
+
+    def _mean_action(self, obs: np.ndarray) -> np.ndarray:
+        tensors = (self.obs_mean, self.obs_std, *self.trunk.parameters(), self.mean.weight, self.mean.bias)
+        key = tuple((t.data_ptr(), t._version) for t in tensors)
+        snap = self.__dict__.get("_numpy_snapshot")
+        if snap is None or snap[0] != key:
+            f32 = lambda t: np.ascontiguousarray(t.detach().cpu().numpy(), np.float32)  # noqa: E731
+            linears = [m for m in self.trunk if isinstance(m, nn.Linear)]
+            snap = (key, f32(self.obs_mean), f32(self.obs_std), [(f32(m.weight.T), f32(m.bias)) for m in linears],
+                    (f32(self.mean.weight.T), f32(self.mean.bias)))
+            self.__dict__["_numpy_snapshot"] = snap
+        _, mean, std, layers, (w, b) = snap
+        z = np.asarray(obs, np.float32)
+        if z.shape != mean.shape:
+            raise ValueError(f"observation of shape {z.shape}, the policy reads {mean.shape}")
+        z = np.clip((z - mean) / std, -10.0, 10.0)
+        for lw, lb in layers:
+            z = np.maximum(z @ lw + lb, 0.0)
+        return np.tanh(z @ w + b).astype(np.float32, copy=False)
 
     def architecture(self) -> dict[str, Any]:
         arch = {"kind": "tanh_gaussian_mlp", "obs_dim": self.obs_dim, "act_dim": self.act_dim,

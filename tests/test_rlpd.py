@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
+import pytest
 import torch
 
 from hil.config import LearnerConfig
@@ -363,3 +365,41 @@ def test_the_lean_adam_step_leaves_every_weight_and_moment_as_the_optimizer_does
     assert sorted(a) == sorted(b) and any("exp_avg_sq" in k for k in a)
     assert all(np.array_equal(a[k], b[k]) for k in a), [k for k in a if not np.array_equal(a[k], b[k])]
     assert int(lean.critic_opt.state[lean.critic.weights[0]]["step"]) == 12  # 6 updates × UTD 2
+
+
+def test_the_deterministic_action_in_numpy_equals_torch_and_follows_every_weight_change():
+    """`PolicyNet.act` (deterministic) runs on a numpy snapshot: the same action as the torch
+    module, and a new snapshot after an optimizer step, a load_state_dict or a replaced tensor."""
+    from hil.policy import PolicyNet
+
+    torch.manual_seed(0)
+    net = PolicyNet(33, 4, (64, 64))
+    rng = np.random.default_rng(0)
+    net.set_normalization(rng.normal(size=33), rng.uniform(0.1, 2.0, size=33))
+    with torch.no_grad():
+        net.mean.weight.mul_(100.0)  # actions well away from zero
+    obs = rng.normal(size=(32, 33)).astype(np.float32) * 3.0
+
+    def torch_action(o):
+        with torch.no_grad():
+            return torch.tanh(net(torch.from_numpy(o)[None])[0])[0].numpy()
+
+    for o in obs:
+        got = net.act(o)
+        assert got.dtype == np.float32 and got.shape == (4,)
+        np.testing.assert_allclose(got, torch_action(o), atol=2e-6)
+    before = net.act(obs[0])
+    opt = torch.optim.SGD(net.parameters(), lr=0.5)
+    loss = net(torch.from_numpy(obs))[0].sum()
+    opt.zero_grad()
+    loss.backward()
+    opt.step()  # in place
+    np.testing.assert_allclose(net.act(obs[0]), torch_action(obs[0]), atol=2e-6)
+    assert np.abs(net.act(obs[0]) - before).max() > 1e-3
+    other = PolicyNet(33, 4, (64, 64))
+    net.load_state_dict(other.state_dict())
+    np.testing.assert_allclose(net.act(obs[1]), torch_action(obs[1]), atol=2e-6)
+    net.mean.bias = torch.nn.Parameter(torch.full((4,), 0.7))  # a replaced tensor
+    np.testing.assert_allclose(net.act(obs[2]), torch_action(obs[2]), atol=2e-6)
+    with pytest.raises(ValueError, match=r"observation of shape \(5,\), the policy reads \(33,\)"):
+        net.act(np.zeros(5, np.float32))
