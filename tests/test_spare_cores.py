@@ -115,8 +115,11 @@ def test_the_block_offers_every_core_no_arm_uses_and_each_arms_core_when_it_ends
             time.sleep(0.05)
         assert flight.spare.value == host_cores() - 1  # the short arm's core is spare now
         assert not futures["long"].done()
+        assert ArmsInFlight([pool], futures, 0.0, 1).offer_idle_cores() == 0  # no shared count: nothing offered
     finally:
         stop_pool(pool)
+    done = ArmsInFlight([], {"short": futures["short"]}, 0.0, 1, spare=_spare_value())
+    assert done.offer_idle_cores() == 0 and done.spare.value == 0  # nothing running: nothing to offer to
 
 
 def test_a_helper_killed_mid_evaluation_leaves_its_episodes_to_the_arm_and_nothing_is_lost(tmp_path):

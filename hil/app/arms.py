@@ -94,6 +94,8 @@ class ArmsInFlight:
         """The block's own work is done: every core not running an arm is the arms' to use
         (`hil.budgets.arms.spare`), and each arm's core when it ends. Returns the count now."""
         running = [f for f in self.futures.values() if not f.done()]
+        if self.spare is None or not running:
+            return 0
         spare = SpareCores(self.spare)
         spare.offer(host_cores() - len(running))
         for future in running:
@@ -212,7 +214,7 @@ def finish_arms(s):
         return s
     idle = flight.offer_idle_cores()
     if idle:
-        s.echo(f"arms: {idle} idle core(s) offered to the arms' evaluations")
+        s.echo(f"arms: {idle} idle core(s) offered to the evaluations of the arms still running")
     try:
         for route, future in flight.futures.items():
             try:
