@@ -66,8 +66,8 @@ def _inference_backend() -> dict:
 
     lib = load_kernel()
     status = kernel_status()
-    backend = ("the C kernel (hil/chunk_kernel.c, built for this host)" if lib is not None
-               else f"numpy ({status.get('why', 'no kernel')})")
+    backend = ("the C kernel hil/chunk_kernel.c built for this host" if lib is not None
+               else f"numpy, {status.get('why', 'no kernel')}")
     return {"backend": backend, **status}
 
 
@@ -82,8 +82,8 @@ def diagnose_chunks(cfg: HilConfig, card, approved: dict, out: Path, echo=print)
     base = _load(out / "eval" / "baseline")
     record: dict = {"kpi": kpi, "episodes": n, "baseline": {"horizon": approved["horizon"], **base},
                     "horizons": [], "stale": None, "semantics": None, "inference": _inference_backend()}
-    echo(f"diagnosis: chunk inference in {record['inference']['backend']}: "
-         f"{base['inference_ms_per_step']:.2f} ms per control step on the failure slice")
+    echo(f"diagnosis: chunk inference {base['inference_ms_per_step']:.2f} ms per control step on the failure "
+         f"slice, in {record['inference']['backend']}")
     run = replace(cfg, actor=replace(cfg.actor, mode="nominal"))
 
     def probe(name: str, run_cfg: HilConfig) -> dict:

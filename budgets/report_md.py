@@ -297,7 +297,7 @@ def _diagnosis(r: dict) -> list[str]:
     out = ["", f"Diagnosis before training (approved checkpoint on the failure slice, {d['episodes']} episodes):",
            f"- execution horizon {b['horizon']} (approved): success {b['rate']:.2f}, "
            f"inference {b['inference_ms_per_step']:.2f} ms per control step"
-           + (f" ({d['inference']['backend']})" if d.get("inference") else "")]
+           + (f", in {d['inference']['backend']}" if d.get("inference") else "")]
     out += [f"- execution horizon {h['horizon']}: success {h['rate']:.2f}, inference {h['inference_ms_per_step']:.2f} ms "
             f"per control step, {h['replans_per_step']:.2f} re-plans per step" for h in d["horizons"]]
     if not d["horizons"]:

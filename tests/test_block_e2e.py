@@ -216,5 +216,7 @@ def test_a_block_over_the_approved_act_checkpoint_runs_every_stage_and_arm(tmp_p
     assert "stale-chunk" in report["stages"]["C"].get("tests", report["stages"]["C"])
     md = (out / "report" / "report.md").read_text()
     assert "Baseline: approved checkpoint" in md and "Diagnosis before training" in md
+    backend = report["diagnosis"]["inference"]["backend"]  # where this host ran the chunk policy
+    assert backend.startswith(("the C kernel", "numpy, ")) and f"per control step, in {backend}" in md
     steps, _ = read_episode(sorted((out / "actors").rglob("ep-*.mcap"))[0])
     assert all(s["chunk_age_steps"] == 0 for s in steps if "rejected_stale" not in s["projection_flags"])
