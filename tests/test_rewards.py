@@ -104,6 +104,7 @@ def test_a_block_refuses_an_unadmitted_or_changed_classifier(classifiers, tmp_pa
     assert not (tmp_path / "b1" / "eval").exists()  # not even the baseline's evaluation (minutes of cell time)
 
 
+@pytest.mark.slow  # it needs the trained classifiers (the fixture: ~2.5 min)
 def test_a_sparse_reward_refuses_a_classifier_that_misses_successes_in_a_challenge_category(classifiers, tmp_path):
     import json as js
 
