@@ -77,7 +77,7 @@ class ChunkInference:
         q0 = self._normed(self._x0, first["q"])
         self._q0 = self._split(q0)
         self.chunk, self.act_dim = int(x.shape[0]), int(self.head[0].shape[1])
-        self.native = _NativeForward(self, f32(q0), net.layers) if native else None
+        self.native = _native_forward(self, f32(q0), net.layers) if native else None
 
     @property
     def backend(self) -> str:
@@ -106,11 +106,9 @@ class ChunkInference:
         return a.transpose(1, 0, 2).reshape(q.shape[1], self.d) @ out[0] + out[1]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        if self.native is not None:
-            return self.native(obs)
-        if np.shape(obs) != self.mean.shape:
+        if np.shape(obs) != self.mean.shape:  # the kernel reads exactly D floats: never fewer
             raise ValueError(f"observation of shape {np.shape(obs)}, the chunk policy reads {self.mean.shape}")
-        return self.numpy_forward(obs)
+        return self.native(obs) if self.native is not None else self.numpy_forward(obs)
 
     def numpy_forward(self, obs: np.ndarray) -> np.ndarray:
         z = (np.asarray(obs, np.float32) - self.mean) * self.inv_std
@@ -129,17 +127,20 @@ class ChunkInference:
         return np.tanh(x @ self.head[0] + self.head[1])
 
 
+def _native_forward(inf: ChunkInference, q0: np.ndarray, layers: int) -> "_NativeForward | None":
+    """The kernel's forward over `inf`'s weights, or None where the kernel is not built."""
+    from hil.chunk_native import load_kernel
+
+    lib = load_kernel()
+    return _NativeForward(lib, inf, q0, layers) if lib is not None else None
+
+
 class _NativeForward:
     """The same forward pass through `hil/chunk_kernel.c` (`hil.chunk_native`): the weights
-    above, packed once as contiguous float32 arrays the kernel reads in place."""
+    above, packed once as contiguous float32 arrays the kernel reads in place. The caller
+    checks the observation's shape."""
 
-    def __new__(cls, inf: ChunkInference, q0: np.ndarray, layers: int):
-        from hil.chunk_native import load_kernel
-
-        lib = load_kernel()
-        if lib is None:
-            return None
-        self = super().__new__(cls)
+    def __init__(self, lib, inf: ChunkInference, q0: np.ndarray, layers: int) -> None:
         self.lib = lib
         arrays = [inf.mean, inf.inv_std, *inf.enc, *inf.kv, inf._x0, q0, *inf.head]
         for layer in inf.layers:
@@ -153,13 +154,10 @@ class _NativeForward:
         self.scratch = np.zeros(lib.chunk_scratch_floats(self.dims.ctypes.data), np.float32)
         self.args = (self.pointers.ctypes.data, self.dims.ctypes.data, ctypes.c_float(float(inf.symlog)),
                      self.scratch.ctypes.data)
-        self.obs_dim, self.shape = int(inf.mean.shape[0]), (inf.chunk, inf.act_dim)
-        return self
+        self.shape = (inf.chunk, inf.act_dim)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(obs, np.float32)
-        if x.shape != (self.obs_dim,):
-            raise ValueError(f"observation of shape {x.shape}, the chunk policy reads {(self.obs_dim,)}")
         out = np.empty(self.shape, np.float32)
         self.lib.chunk_forward(x.ctypes.data, *self.args, out.ctypes.data)
         return out

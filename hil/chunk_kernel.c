@@ -82,7 +82,7 @@ static void attend_add(float *x, const float *q, int qs, const float *k, const f
 long chunk_scratch_floats(const int *dims) {
     const long D = dims[0], d = dims[1], M = dims[3], K = dims[4], L = dims[6], ff = dims[7];
     const long S = M > K ? M : K;
-    return D + 2 * d + M * d + M * L * 2 * d + K * d * 6 + K * 3 * d + K * ff + S + d;
+    return D + 2 * d + M * d + M * L * 2 * d + K * d * 4 + K * 3 * d + K * ff + d + S;
 }
 
 void chunk_forward(const float *obs, const float *const *P, const int *dims, float symlog, float *scratch,
@@ -92,8 +92,7 @@ void chunk_forward(const float *obs, const float *const *P, const int *dims, flo
     const int S = M > K ? M : K;
     float *z = scratch, *hid = z + D, *mem = hid + 2 * d, *kv = mem + M * d, *x = kv + M * L * 2 * d;
     float *qkv = x + K * d, *q = qkv + K * 3 * d, *a = q + K * d, *y = a + K * d, *ffh = y + K * d;
-    float *tmp = ffh + K * ff, *p = tmp + K * d * 2, *c = p + S;
-    (void)c;
+    float *tmp = ffh + K * ff, *p = tmp + d;  /* tmp: a LayerNorm's centred row (d,); p: attention scores */
     for (int i = 0; i < D; i++) {
         float u = (obs[i] - P[0][i]) * P[1][i];
         if (use_symlog) u = (u > 0.0f ? 1.0f : (u < 0.0f ? -1.0f : 0.0f)) * log1pf(fabsf(u) * symlog);

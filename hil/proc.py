@@ -27,7 +27,7 @@ from hil.env_spaces import ENV_FAILED, EnvProblem
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
            "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES", "PIDS_FILE", "start_ticks",
-           "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool"]
+           "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool", "one_thread_worker"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
 LAUNCHER_ENV = "HIL_LAUNCHER_PID"  # the launcher that started this block process
@@ -62,6 +62,15 @@ def spawn_pool(workers: int, initializer: Callable, initargs: tuple):
 
     return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer,
                                initargs=initargs)
+
+
+def one_thread_worker(parent_pid: int) -> None:
+    """A `spawn_pool` initializer for evaluation workers: it dies with `parent_pid` and runs one
+    torch thread (evaluation runs one small network per step: more threads only spin)."""
+    import torch
+
+    die_with_parent(parent_pid)
+    torch.set_num_threads(1)
 
 
 def pool_processes(pool) -> list:

@@ -28,7 +28,7 @@ from hil.stats import SuccessRow, merge_rows
 
 __all__ = ["SpareCores", "HelperUse", "SharedEvaluation", "evaluate_sharing", "SLICE_EPISODES", "MIN_HANDED"]
 
-SLICE_EPISODES = 20  # episodes between two asks for a spare core (a slice rebuilds the env: ~0.1 s)
+SLICE_EPISODES = 20  # episodes between two asks for a spare core (a slice rebuilds the env: ~5 ms)
 MIN_HANDED = 20  # a helper costs ~3 s of start-up (spawn, imports): fewer episodes are not worth it
 
 
@@ -79,15 +79,6 @@ class SharedEvaluation:
     helper: HelperUse | None
 
 
-def _helper_init(parent_pid: int) -> None:
-    import torch
-
-    from hil.proc import die_with_parent
-
-    die_with_parent(parent_pid)
-    torch.set_num_threads(1)
-
-
 def _run_units(units: list[tuple]) -> tuple[list, list[float], float]:
     """In the helper: each (fn, args, kwargs) in order; their results and wall seconds, and the CPU seconds."""
     cpu0, out, walls = time.process_time(), [], []
@@ -106,7 +97,7 @@ def evaluate_sharing(spare: SpareCores, name: str, cfg: HilConfig, policy: str, 
     (a picklable (fn, args, kwargs) running `watched_episodes`, or None), with about half of
     what is left of both on a spare core once one is free before a slice; `echo` says so."""
     from hil.actors.evaluate import evaluate
-    from hil.proc import spawn_pool, stop_pool
+    from hil.proc import one_thread_worker, spawn_pool, stop_pool
 
     slice_episodes = slice_episodes or SLICE_EPISODES
     min_handed = min_handed or MIN_HANDED
@@ -133,7 +124,7 @@ def evaluate_sharing(spare: SpareCores, name: str, cfg: HilConfig, policy: str, 
                 if along:  # the person's episodes go too, as one piece: the later part of the work
                     units.append(watched)
                     handed_watched, watched = True, None
-                pool = spawn_pool(1, _helper_init, (os.getpid(),))
+                pool = spawn_pool(1, one_thread_worker, (os.getpid(),))
                 future, end, t_hand = pool.submit(_run_units, units), first, time.monotonic()
                 if echo:
                     echo(f"{name}: episodes {first + 1}–{episodes}" + (" and the watched ones" if along else "")

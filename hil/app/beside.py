@@ -21,19 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hil.config import HilConfig
-from hil.proc import die_with_parent, host_cores, spawn_pool, stop_pool
+from hil.proc import host_cores, one_thread_worker, spawn_pool, stop_pool
 from hil.stats import SuccessRow, merge_rows
 
 __all__ = ["EvalWorker", "evaluate_split", "both", "merge_rows"]
 
 Call = tuple[Callable, tuple, dict]  # a picklable function, its arguments and keywords
-
-
-def _one_thread(parent_pid: int) -> None:
-    import torch
-
-    die_with_parent(parent_pid)
-    torch.set_num_threads(1)  # evaluation runs one small network per step: threads only spin
 
 
 @dataclass
@@ -46,7 +39,7 @@ class EvalWorker:
     def start(cls, cfg: HilConfig) -> EvalWorker | None:
         if min(cfg.block.eval_workers, host_cores()) <= 1:
             return None
-        pool = spawn_pool(1, _one_thread, (os.getpid(),))
+        pool = spawn_pool(1, one_thread_worker, (os.getpid(),))
         pool.submit(int).result()  # started now (imports, ~3 s), not at the first evaluation
         return cls(pool)
 
