@@ -14,7 +14,7 @@ Shapes: frames (N, C, 64, 64, 3) uint8; features (N, C·2K).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -22,25 +22,10 @@ import torch
 from torch import nn
 
 from hil.rewards.frames import CAMERAS, FrameSet
+from hil.learner.encoder_settings import PretrainConfig
 from hil.vision import FrameEncoder, save_encoder, shift_frames
 
 __all__ = ["PretrainConfig", "pretrain_encoder", "encode_frames", "ridge_r2"]
-
-
-@dataclass(frozen=True)
-class PretrainConfig:
-    epochs: int = 6
-    batch_size: int = 128
-    lr: float = 1e-3
-    width: int = 16
-    keypoints: int = 16
-    shift_px: int = 4  # DrQ shifts during pretraining: the features must stay meaningful under them
-    held_out: float = 0.2  # fraction of episodes kept out for the reconstruction error and the probe
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1 or not 0.0 < self.held_out < 1.0 or self.keypoints < 1:
-            raise ValueError(f"pretraining needs epochs ≥ 1, batch ≥ 1, keypoints ≥ 1 and 0 < held_out < 1: {self}")
 
 
 class _Decoder(nn.Module):

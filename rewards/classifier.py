@@ -22,6 +22,7 @@ from torch import nn
 from hil.codec import safetensors_metadata
 from hil.policy import atomic_write_bytes
 from hil.rewards.frames import CATEGORIES, FrameSet
+from hil.rewards.settings import TrainConfig
 
 __all__ = ["RewardCNN", "TrainConfig", "ModelCard", "train_classifier", "save_classifier", "load_classifier",
            "choose_threshold", "file_sha256", "augment"]
@@ -76,22 +77,6 @@ def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int, jitter: fl
         gain = torch.from_numpy(rng.uniform(1 - jitter / 4, 1 + jitter / 4, (n, 3, 1, 1)).astype(np.float32))
         v.sub_(mean).mul_(contrast).add_(mean).mul_(bright * gain).clamp_(0, 1)
     return out
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    epochs: int = 8
-    batch_size: int = 64
-    lr: float = 1e-3
-    held_out_fraction: float = 0.25  # of episodes
-    target_fpr: float = 0.01  # on held-out negatives
-    exclude_categories: tuple[str, ...] = ()  # e.g. ("near_miss", "partial") for a deliberately weak model
-    seed: int = 0
-    width: int = 16
-    # Training-time augmentation (`augment`): random shifts of up to this many px per camera, and
-    # colour jitter of this strength; 0 and 0.0 = none (the first waves' classifier).
-    shift_px: int = 4
-    jitter: float = 0.4
 
 
 @dataclass(frozen=True)

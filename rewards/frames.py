@@ -33,17 +33,13 @@ from hil.cell.protocol import cell_of
 from hil.codec import safetensors_metadata
 from hil.config import HilConfig
 from hil.policy import atomic_write_bytes
+from hil.rewards.settings import CAMERA_SHIFT_MM, SHIFTED_EPISODES
 from hil.seeds import seed_range
 
 __all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "collect_training_frames", "camera_shift",
            "LABEL_POLICY", "CAMERAS", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM"]
 
 CATEGORIES = ("success", "reset", "partial", "near_miss", "free", "almost")
-# `hil reward collect`'s camera-pose randomization (NOTES.md, the classifier's challenge): after
-# the ordinary episodes, this many more a slice with both cameras moved from their mounts by up
-# to this much on each axis (mm; the challenge's own range, on other seeds).
-SHIFTED_EPISODES = 40
-CAMERA_SHIFT_MM = 15.0
 CAMERAS = ("front", "wrist")
 LABEL_POLICY = ("labeler: hil.evaluator (independent of reward and policy), every control step; rule: success "
                 "= peg tip ≥ evaluator.success_depth_m below the fixture top, inside the hole, yaw within "

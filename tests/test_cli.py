@@ -48,6 +48,25 @@ def test_help_names_every_subcommand_and_each_explains_its_flags(capsys):
         assert sub.add_help is False or sub.description, f"`hil {' '.join(words)}` has no description"
 
 
+def test_help_and_the_card_commands_start_without_torch():
+    """Building the parser imported torch and MuJoCo for two defaults: 2 s for every `hil` call,
+    `--help` and `card verify` included. Only the commands that need torch may load it."""
+    probe = ("import sys\nfrom hil.app.cli import main\n"
+             "try:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+             "print('heavy:', sorted(m for m in ('torch', 'mujoco') if m in sys.modules))\n")
+    env = {**os.environ, "PYTHONSAFEPATH": "1"}
+    from hil.budgets.card import DEFAULT_CARD
+
+    def heavy(*args):
+        r = subprocess.run([sys.executable, "-c", probe, *args], capture_output=True, text=True, env=env, timeout=120)
+        assert "heavy:" in r.stdout, (args, r.stdout[-300:], r.stderr[-600:])
+        return r.stdout.rsplit("heavy:", 1)[1].strip()
+
+    assert heavy("--help") == "[]" and heavy("block", "run", "--help") == "[]"
+    assert "torch" not in heavy("card", "verify", str(DEFAULT_CARD))
+    assert "torch" in heavy("bc", "train", "--demos", "/nonexistent", "--out", "/nonexistent/x")  # the probe sees it
+
+
 @pytest.mark.slow
 def test_cell_check_passes_and_writes_json(tmp_path):
     path = tmp_path / "check.json"

@@ -82,8 +82,7 @@ def _challenge(args) -> int:
 
 
 def add_reward_commands(sub, add_config_args) -> None:
-    from hil.rewards.classifier import TrainConfig
-    from hil.rewards.frames import CAMERA_SHIFT_MM, SHIFTED_EPISODES
+    from hil.rewards.settings import CAMERA_SHIFT_MM, SHIFTED_EPISODES, TrainConfig
 
     reward = sub.add_parser("reward", help="the learned success classifier: collect, train, challenge",
                             description="Labeled frames, the success classifier and its false-positive challenge.")

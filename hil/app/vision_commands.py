@@ -54,7 +54,7 @@ def _show(args) -> int:
 
 
 def add_vision_commands(sub, add_config_args) -> None:
-    from hil.learner.encoder import PretrainConfig
+    from hil.learner.encoder_settings import PretrainConfig
 
     vision = sub.add_parser("vision", help="the frozen image encoder of vision blocks: pretrain, show",
                             description="Image observations for the policy: the cell's cameras through a frozen "
