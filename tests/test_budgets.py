@@ -159,6 +159,8 @@ def test_a_card_edited_after_freezing_is_refused(tmp_path: Path):
         run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
     assert not (tmp_path / "run" / "report").exists()
     assert (tmp_path / "run" / "card.toml").read_text() != card.read_text()  # the frozen copy is the original
+    # caught when training ended, not after every evaluation: no candidate was evaluated on it
+    assert (tmp_path / "run" / "learner").exists() and not (tmp_path / "run" / "eval" / "candidate").exists()
 
 
 @pytest.mark.slow

@@ -90,6 +90,8 @@ def run_block(config: Path | None, out: Path, overrides: list[str] | None = None
             timings[stage.__name__] = round(time.monotonic() - t0, 1)
             if state.finished:
                 break
+            if state.card_file_sha:  # an edited card stops the block at the next stage, not at the report
+                stages.check_card_unchanged(state)
     except KeyboardInterrupt:
         raise BlockError(f"interrupted (Ctrl-C or SIGTERM) in stage {stage.__name__}: every worker stopped, "
                          f"the records so far are kept in {state.out}") from None
