@@ -188,8 +188,10 @@ def test_promote_when_the_candidate_clearly_improves_and_revise_when_it_fails_no
         net.mean.bias.copy_(torch.tensor([3.0, 0.0, 0.0, 0.0]))  # tanh(3) ≈ 1 on x
     save_policy(weak, net, 1, {"actor": asdict(load_config(overrides=overrides).actor)})
     # Stage B at 6 pairs per slice: enough to settle the slices where the two arms differ this much.
+    # A few deadline misses allowed: the gate reads the real clock (its own tests make it fail), and
+    # under a parallel suite one of this 300-step block's actions was once 50 ms old: REVISE.
     card = _write_card(tmp_path / "card.toml", failure_slice='"nominal"', baseline=f'"{weak}"', eval_episodes=8,
-                       run='["residual-zero", "calibration"]', regression_episodes=6)
+                       run='["residual-zero", "calibration"]', regression_episodes=6, max_deadline_misses=3)
     # warm-up beyond the block: the candidate is the fresh residual (≈ 0), i.e. the skill itself
     result = run_block(None, tmp_path / "run", overrides, echo=lambda *a: None, card_path=card)
     report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
