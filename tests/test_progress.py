@@ -81,3 +81,52 @@ print(len(os.listdir("/proc/self/task")), sets == {str(first)})
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                        env={**os.environ, "PYTHONSAFEPATH": "1"})
     assert r.returncode == 0 and r.stdout.split()[-1] == "True", r.stdout + r.stderr
+
+
+def test_a_pinned_process_compiles_on_every_core_and_returns_to_its_own():
+    """A block process pinned by the launcher's layout (HIL_CPUS, through `process_main`)
+    widens to the cores it had for `on_every_core` — every thread, and a child started then —
+    and is back on its own core after it (the learner's compilation)."""
+    import json
+    import subprocess
+    import sys
+
+    from hil.proc import host_cores
+
+    if host_cores() < 2:
+        import pytest
+
+        pytest.skip("one core: nothing to widen to")
+    script = """
+import json, os, subprocess, sys, threading
+from hil.proc import on_every_core, process_main
+
+def allowed():
+    return sorted({open(f"/proc/self/task/{t}/status").read().split("Cpus_allowed_list:")[1].split()[0]
+                   for t in os.listdir("/proc/self/task")})
+
+def run(cfg, args, stop):
+    done = threading.Event()
+    other = threading.Thread(target=done.wait); other.start()
+    pinned = allowed()
+    with on_every_core() as cores:
+        inside = allowed()
+        child = subprocess.run([sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+                               capture_output=True, text=True).stdout.strip()
+    after = allowed()
+    done.set(); other.join()
+    print("RESULT " + json.dumps({"cores": sorted(cores), "pinned": pinned, "inside": inside, "child": child,
+                                  "after": after}))
+    return 0
+
+sys.exit(process_main("probe", "", lambda p: None, run, [], lambda a: "probe"))
+"""
+    cores = sorted(os.sched_getaffinity(0))
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONSAFEPATH": "1", "HIL_CPUS": str(cores[-1])})
+    assert r.returncode == 0 and "RESULT " in r.stdout, r.stdout + r.stderr
+    got = json.loads(r.stdout.split("RESULT ", 1)[1])
+    own = [str(cores[-1])]
+    assert got["cores"] == cores and got["pinned"] == own and got["after"] == own, got
+    assert len(got["inside"]) == 1 and got["inside"][0] != own[0], got  # every thread on the wider set
+    assert got["child"] == str(cores), got
