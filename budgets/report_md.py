@@ -243,8 +243,7 @@ def _machinery(r: dict) -> str:
     if lr.get("updates"):
         speed = f" at {lr['updates_per_s']:.0f}/s" if lr.get("updates_per_s") else ""
         isa = f", {lr['compile_isa']} kernels" if lr.get("compile_isa") else ""
-        took = (f" in {lr['compile_s']:.0f} s on {lr['compile_cores']} core{'s' if lr['compile_cores'] != 1 else ''}"
-                if lr.get("compile_s") else "")
+        took = f" in {lr['compile_s']:.0f} s" if lr.get("compile_s") else ""
         mode = f"compiled{isa}{took}" if lr.get("compiled") else ("eager: " + lr["compile_fallback"]
                                                                  if lr.get("compile_fallback") else "eager")
         layout = lr.get("cpu_layout") or {}

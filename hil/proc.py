@@ -18,15 +18,14 @@ import logging
 import os
 import signal
 import sys
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 from hil.config import ConfigError, HilConfig, load_config
 from hil.env_spaces import ENV_FAILED, EnvProblem
 
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
-           "host_cores", "thread_problems", "cpu_layout", "pin_threads", "on_every_core", "CPUS_ENV", "LAUNCHER_ENV",
+           "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
            "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES", "PIDS_FILE", "start_ticks",
            "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool", "one_thread_worker"]
 
@@ -116,9 +115,6 @@ def cpu_layout(learner_threads: int, cores: list[int] | None = None) -> dict[str
     return {"learner": cores[-learner_threads:], "others": cores[:-learner_threads]}
 
 
-_BEFORE_LAYOUT: set[int] = set()  # the cores this process had before the launcher's layout pinned it
-
-
 def pin_threads(cpus: set[int] | list[int]) -> set[int]:
     """Move every thread of this process onto `cpus` (threads started later inherit it from
     theirs); returns the calling thread's previous set."""
@@ -129,25 +125,6 @@ def pin_threads(cpus: set[int] | list[int]) -> set[int]:
         except (OSError, ValueError):  # a thread that just ended
             pass
     return before
-
-
-@contextmanager
-def on_every_core() -> Iterator[set[int]]:
-    """Every core this process had before the launcher's layout, for the length of the block;
-    then the layout again. Yields the cores. The learner compiles its losses so: inductor's C++
-    compiler workers inherit the learner's one core otherwise, while the actors' core sits
-    mostly idle (they wait for the first update; the arms there are niced). On 2 cores the
-    cold compilation took 47-50 s on both against 107-112 s pinned to one, on a loaded host."""
-    pinned = os.sched_getaffinity(0)
-    wider = _BEFORE_LAYOUT | pinned
-    if wider == pinned:
-        yield pinned
-        return
-    pin_threads(wider)
-    try:
-        yield wider
-    finally:
-        pin_threads(pinned)
 
 
 def thread_problems(cfg: HilConfig, cores: int | None = None) -> str:
@@ -214,7 +191,7 @@ def process_main(prog: str, description: str, add_arguments: Callable[[argparse.
     if os.environ.get(LAUNCHER_ENV):
         die_with_parent(int(os.environ[LAUNCHER_ENV]))
     if os.environ.get(CPUS_ENV):  # the launcher's layout (`cpu_layout`), before any thread starts
-        _BEFORE_LAYOUT.update(pin_threads({int(c) for c in os.environ[CPUS_ENV].split(",")}))
+        pin_threads({int(c) for c in os.environ[CPUS_ENV].split(",")})
     logging.basicConfig(level=logging.INFO, format=f"[{log_name(args)}] %(message)s")
     cfg = load_config_or_none(prog, args.config, args.overrides)
     if cfg is None:

@@ -30,7 +30,6 @@ from hil.inbox import Inbox
 from hil.keys import Keys
 from hil.messages import Ack, CheckpointMessage, Heartbeat, TrainingFreeze, TransitionBatch
 from hil.policy import atomic_write_bytes, save_policy
-from hil.proc import on_every_core
 from hil.transport import Transport
 from hil.learner.replay import ReplayStore
 from hil.learner.rlpd import RLPDAgent
@@ -117,17 +116,16 @@ class LearnerService:
         # Compile the losses while the actors start (their first 200 transitions took ~15 s of a
         # block, the compilation 20-45 s more): meanwhile the loop drains, acks and beats.
         self._warming = None
-        self.compile_s, self.compile_cores = 0.0, 0
+        self.compile_s = 0.0
         if self.agent.compiles:
             self._warming = threading.Thread(target=self._warm_up, name="hil-compile", daemon=True)
             self._warming.start()
 
     def _warm_up(self) -> None:
-        """The compilation, on every core the block has (`on_every_core`), timed."""
+        """The compilation, timed. On the learner's own core: widened to every core for it, it
+        measured no sooner in the main job (first update 42.7 against 37.8 s into training)."""
         t0 = time.monotonic()
-        with on_every_core() as cores:
-            self.compile_cores = len(cores)
-            self.agent.warm_up()
+        self.agent.warm_up()
         self.compile_s = time.monotonic() - t0
 
     @property
@@ -345,7 +343,7 @@ class LearnerService:
             "compiled": self.agent.critic_loss.active and self.agent.actor_loss.active,
             "compile_fallback": self.agent.critic_loss.fallback or self.agent.actor_loss.fallback,
             "compile_speedup": round(self.agent.critic_loss.speedup, 3),  # eager / compiled, critic loss
-            "compile_s": round(self.compile_s, 1), "compile_cores": self.compile_cores,  # the warm-up: wall s, cores
+            "compile_s": round(self.compile_s, 1),  # the warm-up's wall-clock
             "compile_isa": self.agent.critic_loss.isa,  # the compiled kernels' vector instructions
             **self.agent.gemm.as_status(),  # whose matrix products the critic ran, and both timings where measured
         }
