@@ -122,8 +122,8 @@ class LearnerService:
             self._warming.start()
 
     def _warm_up(self) -> None:
-        """The compilation, timed. On the learner's own core: widened to every core for it, it
-        measured no sooner in the main job (first update 42.7 against 37.8 s into training)."""
+        """The compilation, timed, on the learner's own core (widened to every core it measured no
+        sooner in the main job: the first update 42.7 against 37.8 s into training)."""
         t0 = time.monotonic()
         self.agent.warm_up()
         self.compile_s = time.monotonic() - t0

@@ -40,8 +40,7 @@ STAGES = (
     regression.regression,  # Stage B
     stages.shadow,  # Stage C
     arms.finish_arms,  # (the attribution table)
-    stages.summarise,  # report
-    stages.check_card_unchanged,
+    stages.summarise,  # report (the card's hash is checked after every stage: `run_block`)
     stages.report,
     stages.visualise,
 )

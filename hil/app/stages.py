@@ -12,8 +12,10 @@
               seeds), regression (Stage B: stress and every other slice, `hil.app.regression`)
               and shadow (Stage C)
               run here; `hil.app.arms.finish_arms` collects them
-    report    summarise, check_card_unchanged, report (Stage A, the support audit, the
-              ledger, the verdict; Stage D's trial card on PROMOTE), visualise
+    report    summarise, report (Stage A, the support audit, the ledger, the verdict;
+              Stage D's trial card on PROMOTE), visualise
+
+After every stage from the freeze on, `check_card_unchanged` refuses a card edited meanwhile.
 
 A stage reads what earlier stages put in the state and adds its own typed result; a
 stage that ends the block early sets `finished`. `hil.app.block.STAGES` lists them in order.
