@@ -24,7 +24,7 @@ class ClassifierHook(ActorHook):
         self.kinds: Counter[str] = Counter()
 
     def after(self, step: StepDone) -> StepDone:
-        prob = self.model.probability(step.frames)
+        prob = self.model.probability(step.frames, step.obs.get("state"))
         decided = self.model.observe(step.episode, step.t, prob, step.success, step.cell_time_s)
         if self.sparse:
             reward = float(decided)

@@ -42,7 +42,7 @@ def main() -> None:
         t0 = time.perf_counter()
         obs, _, term, trunc, _ = env.step(skill.act(obs["state"]))
         t1 = time.perf_counter()
-        reward.probability(obs)
+        reward.probability(obs, obs["state"])
         t2 = time.perf_counter()
         stepping.append(t1 - t0)
         infer.append(t2 - t1)
@@ -50,7 +50,7 @@ def main() -> None:
             obs, _ = env.reset(seed=i)
             skill.reset()
     infer_ms, step_ms = np.array(infer[50:]) * 1e3, np.array(stepping[50:]) * 1e3
-    print(f"classifier inference, 2 cameras 64×64, 1 thread, {len(infer_ms)} steps: "
+    print(f"classifier inference ({reward.card.inputs}), 2 cameras 64×64, 1 thread, {len(infer_ms)} steps: "
           f"p50 {np.percentile(infer_ms, 50):.3f} ms, p99 {np.percentile(infer_ms, 99):.3f} ms (goal p99 ≤ 2 ms)")
     print(f"env.step with both cameras rendering: p50 {np.percentile(step_ms, 50):.2f} ms; "
           f"classifier / step = {np.median(infer_ms) / np.median(step_ms):.2f}")

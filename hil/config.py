@@ -380,11 +380,14 @@ class ChallengeLimits:
     camera_shift: float = 0.05
     lighting: float = 0.05
     occlusion: float = 0.05
+    sensor_drift: float = 0.05
+    # Every category with positives (held-out, moved cameras, light, occlusion, drifted sensors)
+    # must reach this true-positive rate to be admitted.
     min_tpr: float = 0.6
     # With reward.sparse the classifier is the whole reward: a success it misses under a camera
     # shift, a light change or an occlusion is no reward at all. Every challenge category with
-    # positives must then reach this true-positive rate (the block refuses the classifier otherwise).
-    sparse_min_tpr: float = 0.5
+    # positives must then reach this higher rate (the block refuses the classifier otherwise).
+    sparse_min_tpr: float = 0.8
 
 
 @dataclass(frozen=True)

@@ -9,17 +9,20 @@ Categories (negatives give the false-positive rate, positives the true-positive 
     camera_shift  both cameras moved by up to ±15 mm (both)
     lighting      light intensity ×0.45–0.6 or ×1.5–1.8 (both)
     occlusion     a 20×20 grey patch on one camera (both)
+    sensor_drift  the proprioception off: the TCP's height by U(±2 mm) (a calibration error, a
+                  shimmed fixture), the tared wrench by U(±5 N, ±0.5 N·m), per episode (both)
 
 A classifier is admitted only if every category's false-positive rate is within its
-limit (`RewardConfig.limits`) and the held-out true-positive rate is at least
-`limits.min_tpr`. The verdict is written next to the classifier (`.challenge.json`)
+limit (`RewardConfig.limits`) and every category with positives reaches the true-positive
+rate `limits.min_tpr`: a classifier that misses the successes of a moved camera gives a
+reward that is not there. The verdict is written next to the classifier (`.challenge.json`)
 with the classifier's SHA-256, which a block checks before it uses the classifier.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +30,15 @@ import numpy as np
 from hil.cell.protocol import cell_of
 from hil.config import ChallengeLimits, HilConfig
 from hil.policy import atomic_write_bytes
-from hil.rewards.classifier import RewardCNN, file_sha256
-from hil.rewards.frames import CAMERA_SHIFT_MM, CATEGORIES, FrameSet, camera_shift, collect_frames
+from hil.rewards.classifier import RewardCNN, file_sha256, scores
+from hil.rewards.frames import CAMERA_SHIFT_MM, CATEGORIES, PROPRIO_FIELDS, FrameSet, camera_shift, collect_frames
 
 __all__ = ["CHALLENGE_CATEGORIES", "build_challenge_set", "run_challenge", "admission", "AdmissionError", "write_verdict"]
 
-CHALLENGE_CATEGORIES = ("held_out", "partial", "near_miss", "reset", "camera_shift", "lighting", "occlusion")
+CHALLENGE_CATEGORIES = ("held_out", "partial", "near_miss", "reset", "camera_shift", "lighting", "occlusion",
+                        "sensor_drift")
+# sensor_drift's per-episode offsets, in PROPRIO_FIELDS order: TCP height (m), force (N), torque (N·m).
+DRIFT = np.array([0.002, 5.0, 5.0, 5.0, 0.5, 0.5, 0.5], np.float32)
 
 
 class AdmissionError(RuntimeError):
@@ -68,17 +74,28 @@ def build_challenge_set(cfg: HilConfig, episodes: int = 10, seed: int = 9000, pr
     cat = np.array([CHALLENGE_CATEGORIES.index(natural[CATEGORIES[c]]) for c in base.category], np.uint8)
     parts = [FrameSet(base.images, base.label, cat, base.episode, base.step, base.depth_m,
                       categories=CHALLENGE_CATEGORIES)]
-    for k, (name, fn) in enumerate(_VARIANTS.items()):
+    parts[0] = replace(parts[0], proprio=base.proprio)
+    for k, (name, fn) in enumerate([*_VARIANTS.items(), ("sensor_drift", None)]):
         fs = collect_frames(cfg, ("nominal", "tight"), max(2, episodes // 2), seed=seed + 1 + k, every=2,
                             variant=fn, progress=progress)
+        proprio = fs.proprio
+        if name == "sensor_drift":  # the same offsets for a whole episode, as a drifted sensor gives
+            rng = np.random.default_rng(seed + 1 + k)
+            episodes_, inverse = np.unique(fs.episode, return_inverse=True)
+            offsets = rng.uniform(-1, 1, (len(episodes_), len(PROPRIO_FIELDS))).astype(np.float32) * DRIFT
+            proprio = proprio + offsets[inverse]
         parts.append(FrameSet(fs.images, fs.label, np.full(len(fs), CHALLENGE_CATEGORIES.index(name), np.uint8),
-                              fs.episode + 1000 * (k + 1), fs.step, fs.depth_m, categories=CHALLENGE_CATEGORIES))
+                              fs.episode + 1000 * (k + 1), fs.step, fs.depth_m, categories=CHALLENGE_CATEGORIES,
+                              proprio=proprio))
     return FrameSet.concat(parts)
 
 
 def run_challenge(model: RewardCNN, threshold: float, data: FrameSet, limits: ChallengeLimits) -> dict:
     """Per-category FPR / TPR at `threshold`, each against its limit; `admitted` when all pass."""
-    p = np.concatenate([model.probability(data.images[i:i + 256]) for i in range(0, len(data), 256)])
+    if tuple(data.categories) != CHALLENGE_CATEGORIES:
+        raise ValueError(f"this challenge set has the categories {', '.join(data.categories)}, not this hil's "
+                         f"{', '.join(CHALLENGE_CATEGORIES)}: build it again (without --set-file, or a new one)")
+    p = scores(model, data)
     table = {}
     for i, name in enumerate(CHALLENGE_CATEGORIES):
         m = data.category == i
@@ -86,9 +103,11 @@ def run_challenge(model: RewardCNN, threshold: float, data: FrameSet, limits: Ch
         fpr = float((p[neg] >= threshold).mean()) if neg.any() else 0.0
         tpr = float((p[pos] >= threshold).mean()) if pos.any() else None
         limit = getattr(limits, name)
-        ok = fpr <= limit and (name != "held_out" or (tpr is not None and tpr >= limits.min_tpr))
+        # Every category with positives must find its successes, the held-out one always has some.
+        tpr_ok = tpr >= limits.min_tpr if tpr is not None else name != "held_out"
+        ok = fpr <= limit and tpr_ok
         table[name] = {"negatives": int(neg.sum()), "positives": int(pos.sum()), "fpr": fpr, "tpr": tpr,
-                       "fpr_limit": limit, "pass": ok}
+                       "fpr_limit": limit, "tpr_limit": limits.min_tpr if pos.any() else None, "pass": ok}
     return {"threshold": threshold, "categories": table, "admitted": all(r["pass"] for r in table.values()),
             "limits": asdict(limits)}
 

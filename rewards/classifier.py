@@ -1,8 +1,13 @@
-"""The success classifier: a small CNN over the front and wrist cameras (`hil reward train`).
+"""The success classifier: a small CNN over the front and wrist cameras and, by default, the
+TCP's height (`hil reward train`).
 
 Input: (B, 2, 64, 64, 3) uint8 frames → (B, 6, 64, 64) float in [0, 1]. Three strided
 convolutions and a global average pool keep inference well under a millisecond per
-step on one core. The decision threshold is chosen on a held-out split (by episode)
+step on one core. `inputs` = "images+height" (the default) adds the TCP's height from the
+arm's kinematics, standardized with the training set's mean and spread, through a small
+layer beside the image features: frames alone judge insertion depth by how much peg a camera
+sees, which a camera moved by a centimetre changes more than 3 mm of depth does (NOTES.md,
+the classifier's challenge). The decision threshold is chosen on a held-out split (by episode)
 for a target false-positive rate. Saved as safetensors with a model card (JSON).
 """
 
@@ -21,22 +26,48 @@ from torch import nn
 
 from hil.codec import safetensors_metadata
 from hil.policy import atomic_write_bytes
-from hil.rewards.frames import CATEGORIES, FrameSet
-from hil.rewards.settings import TrainConfig
+from hil.rewards.frames import CATEGORIES, PROPRIO_FIELDS, FrameSet
+from hil.rewards.settings import CLASSIFIER_INPUTS, TrainConfig
 
 __all__ = ["RewardCNN", "TrainConfig", "ModelCard", "train_classifier", "save_classifier", "load_classifier",
-           "choose_threshold", "file_sha256", "augment"]
+           "choose_threshold", "file_sha256", "augment", "proprio_columns", "scores", "ClassifierInputError"]
+
+
+class ClassifierInputError(ValueError):
+    """Frames without what the classifier reads (proprioception in a set collected before it)."""
+
+
+def proprio_columns(inputs: str) -> list[int]:
+    """Which `PROPRIO_FIELDS` columns a classifier with these `inputs` reads."""
+    if inputs not in CLASSIFIER_INPUTS:
+        raise ClassifierInputError(f"classifier inputs must be one of {', '.join(CLASSIFIER_INPUTS)}, got {inputs!r}")
+    names = {"images": (), "images+height": ("tcp_height_m",),
+             "images+height+wrench": PROPRIO_FIELDS}[inputs]
+    return [PROPRIO_FIELDS.index(n) for n in names]
 
 
 class RewardCNN(nn.Module):
-    def __init__(self, width: int = 16) -> None:
+    """Images → 2·width pooled features → logit; with `inputs` beyond "images" the standardized
+    proprioceptive values it reads (B, proprio_dim) join the pooled features through a small
+    layer. `columns`: which `PROPRIO_FIELDS` those are."""
+
+    def __init__(self, width: int = 16, inputs: str = "images") -> None:
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv2d(6, width, 5, stride=2, padding=2), nn.ReLU(),
-            nn.Conv2d(width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(2 * width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
-            nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(2 * width, 1))
-        self.width = width
+        self.inputs, self.columns = inputs, proprio_columns(inputs)
+        proprio_dim = len(self.columns)
+        conv = [nn.Conv2d(6, width, 5, stride=2, padding=2), nn.ReLU(),
+                nn.Conv2d(width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(2 * width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
+                nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+        if proprio_dim:
+            self.net = nn.Sequential(*conv)
+            self.proprio = nn.Sequential(nn.Linear(proprio_dim, 32), nn.ReLU())
+            self.head = nn.Sequential(nn.Linear(2 * width + 32, 32), nn.ReLU(), nn.Linear(32, 1))
+            self.register_buffer("proprio_mean", torch.zeros(proprio_dim))
+            self.register_buffer("proprio_std", torch.ones(proprio_dim))
+        else:  # the images-only layout of the first classifiers (their files load unchanged)
+            self.net = nn.Sequential(*conv, nn.Linear(2 * width, 1))
+        self.width, self.proprio_dim = width, proprio_dim
 
     @staticmethod
     def prepare(images: np.ndarray) -> torch.Tensor:
@@ -45,12 +76,25 @@ class RewardCNN(nn.Module):
         b, c, h, w, _ = x.shape
         return x.permute(0, 1, 4, 2, 3).reshape(b, c * 3, h, w).float().div_(255.0)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).squeeze(-1)
+    def prepare_proprio(self, proprio: np.ndarray | None) -> torch.Tensor | None:
+        """(B, proprio_dim) raw values → standardized float32; None for an images-only model."""
+        if not self.proprio_dim:
+            return None
+        if proprio is None or np.shape(proprio)[-1] != self.proprio_dim:
+            raise ClassifierInputError(f"this classifier reads {self.proprio_dim} proprioceptive value(s) beside the "
+                                       f"frames; got {None if proprio is None else np.shape(proprio)}")
+        p = torch.from_numpy(np.ascontiguousarray(proprio, np.float32))
+        return (p - self.proprio_mean) / self.proprio_std
+
+    def forward(self, x: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        if not self.proprio_dim:
+            return self.net(x).squeeze(-1)
+        return self.head(torch.cat([self.net(x), self.proprio(proprio)], -1)).squeeze(-1)
 
     @torch.no_grad()
-    def probability(self, images: np.ndarray) -> np.ndarray:
-        return torch.sigmoid(self(self.prepare(images))).numpy()
+    def probability(self, images: np.ndarray, proprio: np.ndarray | None = None) -> np.ndarray:
+        """(B, 2, H, W, 3) uint8 and (B, proprio_dim) raw values → (B,) success probability."""
+        return torch.sigmoid(self(self.prepare(images), self.prepare_proprio(proprio))).numpy()
 
 
 def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int, jitter: float) -> torch.Tensor:
@@ -88,6 +132,8 @@ class ModelCard:
     held_out: dict  # fpr, tpr, negatives, positives
     train: dict  # TrainConfig as a dict, samples per category
     width: int
+    inputs: str = "images"  # CLASSIFIER_INPUTS; cards written before proprioception read images only
+    proprio_fields: tuple[str, ...] = ()  # the PROPRIO_FIELDS the classifier reads, in order
 
 
 def choose_threshold(neg_scores: np.ndarray, target_fpr: float) -> float:
@@ -106,7 +152,25 @@ def _rates(p: np.ndarray, y: np.ndarray, thr: float) -> dict:
             "negatives": int(neg.sum()), "positives": int(pos.sum())}
 
 
+def _proprio(data: FrameSet, columns: list[int]) -> np.ndarray | None:
+    if not columns:
+        return None
+    if data.proprio is None:
+        raise ClassifierInputError("these frames carry no proprioception (collected before it was recorded): run "
+                                   "`hil reward collect` again, or train with --inputs images")
+    return data.proprio[:, columns]
+
+
+def scores(model: RewardCNN, data: FrameSet, batch: int = 256) -> np.ndarray:
+    """(N,) success probabilities of every frame of `data` (its proprioception where the model reads it)."""
+    proprio = _proprio(data, model.columns)
+    return np.concatenate([model.probability(data.images[i:i + batch], None if proprio is None else proprio[i:i + batch])
+                           for i in range(0, len(data), batch)]) if len(data) else np.zeros(0, np.float32)
+
+
 def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[RewardCNN, ModelCard]:
+    columns = proprio_columns(cfg.inputs)
+    _proprio(data, columns)  # refused before any training
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     episodes = np.unique(data.episode)
@@ -117,7 +181,11 @@ def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[R
         train_mask &= data.category != CATEGORIES.index(name)
         held_mask &= data.category != CATEGORIES.index(name)
     train, val = data.subset(train_mask), data.subset(held_mask)
-    model = RewardCNN(cfg.width)
+    model = RewardCNN(cfg.width, cfg.inputs)
+    train_proprio = _proprio(train, columns)
+    if columns:
+        model.proprio_mean.copy_(torch.from_numpy(train_proprio.mean(0)))
+        model.proprio_std.copy_(torch.from_numpy(train_proprio.std(0) + 1e-6))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     y = torch.from_numpy(train.label.astype(np.float32))
     pos_weight = torch.tensor(max(1.0, float((y == 0).sum()) / max(1.0, float(y.sum()))))
@@ -133,7 +201,7 @@ def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[R
                 x = augment(x, rng, cfg.shift_px, cfg.jitter)
             elif rng.random() < 0.5:  # the first waves' brightness jitter alone
                 x = (x * float(rng.uniform(0.7, 1.3))).clamp_(0, 1)
-            loss = loss_fn(model(x), y[idx])
+            loss = loss_fn(model(x, model.prepare_proprio(None if train_proprio is None else train_proprio[idx])), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -141,11 +209,12 @@ def train_classifier(data: FrameSet, cfg: TrainConfig, progress=None) -> tuple[R
         if progress:
             progress(epoch + 1, cfg.epochs, total / max(1, n))
     model.eval()
-    p = np.concatenate([model.probability(val.images[i:i + 256]) for i in range(0, len(val), 256)])
+    p = scores(model, val)
     thr = choose_threshold(p[val.label == 0], cfg.target_fpr)
     counts = {c: int((train.category == i).sum()) for i, c in enumerate(CATEGORIES)}
     card = ModelCard(data.data_hash(), data.label_policy, thr, cfg.target_fpr, _rates(p, val.label, thr),
-                     {**asdict(cfg), "samples": counts, "collection": data.collection}, cfg.width)
+                     {**asdict(cfg), "samples": counts, "collection": data.collection}, cfg.width, cfg.inputs,
+                     tuple(PROPRIO_FIELDS[c] for c in columns))
     return model, card
 
 
@@ -166,8 +235,9 @@ def save_classifier(model: RewardCNN, card: ModelCard, path: Path) -> Path:
 def load_classifier(path: Path) -> tuple[RewardCNN, ModelCard]:
     data = Path(path).read_bytes()
     meta = safetensors_metadata(data)
-    card = ModelCard(**json.loads(meta["card"]))
-    model = RewardCNN(card.width)
+    raw = json.loads(meta["card"])
+    card = ModelCard(**{**raw, "proprio_fields": tuple(raw.get("proprio_fields", ()))})
+    model = RewardCNN(card.width, card.inputs)
     model.load_state_dict(safetensors_load(data))  # safetensors: no pickle
     model.eval()
     return model, card

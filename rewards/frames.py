@@ -1,8 +1,9 @@
 """Labeled camera frames for the success classifier (`hil reward collect`).
 
-A `FrameSet` holds N samples of the two 64×64 cameras (front, wrist) with the label
-source's verdict and the category each frame falls in, judged from the simulator's
-true state (never seen by the classifier):
+A `FrameSet` holds N samples of the two 64×64 cameras (front, wrist) and the robot's own
+proprioception at the same step (`PROPRIO_FIELDS`: the TCP's height and the wrist wrench, as
+the state vector has them), with the label source's verdict and the category each frame
+falls in, judged from the simulator's true state (never seen by the classifier):
 
     success    the evaluator says inserted (label 1)
     reset      the first frame of an episode
@@ -28,7 +29,7 @@ import safetensors.numpy as stnp
 
 from hil import ENV_ID
 from hil.cell import NominalSkill
-from hil.cell.layout import DEPTH, TCP_IN_FIXTURE
+from hil.cell.layout import DEPTH, TCP_IN_FIXTURE, state_slice
 from hil.cell.protocol import cell_of
 from hil.codec import safetensors_metadata
 from hil.config import HilConfig
@@ -37,10 +38,24 @@ from hil.rewards.settings import CAMERA_SHIFT_MM, SHIFTED_EPISODES
 from hil.seeds import seed_range
 
 __all__ = ["CATEGORIES", "FrameSet", "frame_category", "collect_frames", "collect_training_frames", "camera_shift",
-           "LABEL_POLICY", "CAMERAS", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM"]
+           "LABEL_POLICY", "CAMERAS", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM", "PROPRIO_FIELDS", "proprio_of"]
 
 CATEGORIES = ("success", "reset", "partial", "near_miss", "free", "almost")
 CAMERAS = ("front", "wrist")
+# What the classifier may read besides the frames: the robot's own measurements, never the
+# fixture estimate or anything from the true hole pose. The TCP's height is world z (m) from the
+# arm's kinematics; the wrench is tared at reset (N, N·m, tool frame).
+PROPRIO_FIELDS = ("tcp_height_m", "force_x_n", "force_y_n", "force_z_n", "torque_x_nm", "torque_y_nm", "torque_z_nm")
+_TCP_Z = state_slice("tcp_pos").start + 2
+_WRENCH = state_slice("wrench")
+
+
+def proprio_of(state: np.ndarray) -> np.ndarray:
+    """(..., STATE_DIM) state vectors → (..., 7) float32 in `PROPRIO_FIELDS` order."""
+    state = np.asarray(state, np.float32)
+    return np.concatenate([state[..., _TCP_Z:_TCP_Z + 1], state[..., _WRENCH]], axis=-1)
+
+
 LABEL_POLICY = ("labeler: hil.evaluator (independent of reward and policy), every control step; rule: success "
                 "= peg tip ≥ evaluator.success_depth_m below the fixture top, inside the hole, yaw within "
                 "tolerance; 2 held steps recorded after each success")
@@ -57,23 +72,25 @@ class FrameSet:
     label_policy: str = LABEL_POLICY
     categories: tuple[str, ...] = CATEGORIES
     collection: str = ""  # how the episodes were rolled out (slices, counts, camera randomization)
+    proprio: np.ndarray | None = None  # (N, 7) float32 in PROPRIO_FIELDS order; None in sets collected before it
+
+    _ROWS = ("images", "label", "category", "episode", "step", "depth_m", "proprio")
 
     def __len__(self) -> int:
         return int(self.label.shape[0])
 
     def subset(self, mask: np.ndarray) -> "FrameSet":
-        return replace(self, images=self.images[mask], label=self.label[mask], category=self.category[mask],
-                       episode=self.episode[mask], step=self.step[mask], depth_m=self.depth_m[mask])
+        return replace(self, **{k: getattr(self, k)[mask] for k in self._ROWS if getattr(self, k) is not None})
 
     def data_hash(self) -> str:
         h = hashlib.sha256()
-        for a in (self.images, self.label, self.category):
-            h.update(np.ascontiguousarray(a).tobytes())
+        for a in (self.images, self.label, self.category, self.proprio):
+            if a is not None:  # a set collected before proprioception hashes as it did
+                h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()
 
     def save(self, path: Path) -> None:
-        tensors = {k: np.ascontiguousarray(getattr(self, k)) for k in ("images", "label", "category", "episode",
-                                                                       "step", "depth_m")}
+        tensors = {k: np.ascontiguousarray(getattr(self, k)) for k in self._ROWS if getattr(self, k) is not None}
         meta = {"label_policy": self.label_policy, "categories": json.dumps(list(self.categories)),
                 "data_hash": self.data_hash(), "collection": self.collection}
         atomic_write_bytes(Path(path), stnp.save(tensors, metadata=meta))
@@ -84,7 +101,8 @@ class FrameSet:
         t = stnp.load(data)
         meta = safetensors_metadata(data)
         return cls(t["images"], t["label"], t["category"], t["episode"], t["step"], t["depth_m"],
-                   meta["label_policy"], tuple(json.loads(meta["categories"])), meta.get("collection", ""))
+                   meta["label_policy"], tuple(json.loads(meta["categories"])), meta.get("collection", ""),
+                   t.get("proprio"))
 
     @staticmethod
     def concat(sets: list["FrameSet"], renumber: bool = False) -> "FrameSet":
@@ -97,8 +115,9 @@ class FrameSet:
                 moved.append(replace(fs, episode=fs.episode + offset))
                 offset = int(moved[-1].episode.max(initial=offset)) + 1
             sets = moved
-        return replace(first, **{k: np.concatenate([getattr(s, k) for s in sets])
-                                 for k in ("images", "label", "category", "episode", "step", "depth_m")},
+        rows = {k: np.concatenate([getattr(s, k) for s in sets])
+                for k in FrameSet._ROWS if all(getattr(s, k) is not None for s in sets)}
+        return replace(first, **{"proprio": None, **rows},
                        collection="; ".join(s.collection for s in sets if s.collection))
 
 
@@ -127,7 +146,7 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
     [0, noise], so that it also fails) on each slice with both cameras; keep every `every`-th frame, all success frames
     and the first. `variant(env, rng, obs, step)`, when given, is applied after each reset and
     each step (`camera_shift`, the challenge's variants)."""
-    rows: dict[str, list] = {k: [] for k in ("images", "label", "category", "episode", "step", "depth_m")}
+    rows: dict[str, list] = {k: [] for k in FrameSet._ROWS}
     rng = np.random.default_rng(seed)
     ep_id = 0
     for s_i, name in enumerate(slices):
@@ -154,6 +173,7 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
                     rows["episode"].append(ep_id)
                     rows["step"].append(t)
                     rows["depth_m"].append(float(true[DEPTH]))
+                    rows["proprio"].append(proprio_of(obs["state"]))
                 if success:
                     hold += 1
                     if hold > 2:
@@ -172,7 +192,7 @@ def collect_frames(cfg: HilConfig, slices: tuple[str, ...], episodes_per_slice: 
         env.close()
     return FrameSet(np.stack(rows["images"]), np.array(rows["label"], np.uint8), np.array(rows["category"], np.uint8),
                     np.array(rows["episode"], np.int64), np.array(rows["step"], np.int64),
-                    np.array(rows["depth_m"], np.float32))
+                    np.array(rows["depth_m"], np.float32), proprio=np.stack(rows["proprio"]).astype(np.float32))
 
 
 def camera_shift(max_m: float):

@@ -21,7 +21,7 @@ from hil.config import HilConfig, RewardConfig
 from hil.events import RewardEvent
 from hil.rewards.challenge import admission
 from hil.rewards.classifier import file_sha256, load_classifier
-from hil.rewards.frames import CAMERAS
+from hil.rewards.frames import CAMERAS, proprio_of
 
 __all__ = ["ClassifierReward", "DisagreementMonitor", "reward_version", "reward_spec", "reward_description",
            "PRIVILEGED_TERMS"]
@@ -50,11 +50,16 @@ def reward_description(cfg: HilConfig) -> str:
         return ("shaped terms: approach and depth progress and a success proxy from the true hole pose, force, "
                 "jerk, workspace and protective-stop penalties")
     name = Path(cfg.reward.classifier).name
+    card = json.loads(Path(cfg.reward.classifier).with_suffix(".card.json").read_text())
+    reads = {"images": "the front and wrist frames",
+             "images+height": "the front and wrist frames and the TCP's height",
+             "images+height+wrench": "the front and wrist frames, the TCP's height and the wrist wrench"}.get(
+        card.get("inputs", "images"), card.get("inputs", "images"))
     if cfg.reward.sparse:
-        return (f"sparse: the admitted classifier's success alone ({name}, 1 or 0 a step); no shaped term, nothing "
-                "from the true hole pose")
-    return (f"shaped terms with the admitted classifier's success ({name}) in place of the success proxy; the "
-            "progress terms still read the true hole pose")
+        return (f"sparse: the admitted classifier's success alone ({name}, reading {reads}; 1 or 0 a step); no shaped "
+                "term, nothing from the true hole pose")
+    return (f"shaped terms with the admitted classifier's success ({name}, reading {reads}) in place of the success "
+            "proxy; the progress terms still read the true hole pose")
 
 
 def reward_version(cfg: HilConfig) -> str:
@@ -93,9 +98,12 @@ class ClassifierReward:
         self._in_band = False
 
     @torch.no_grad()
-    def probability(self, frames: dict[str, np.ndarray]) -> float:
+    def probability(self, frames: dict[str, np.ndarray], state: np.ndarray | None = None) -> float:
+        """One step's success probability from its two frames and, for a classifier that reads
+        proprioception, the state vector after the step (STATE_DIM,)."""
         images = np.stack([frames[c] for c in CAMERAS])[None]
-        return float(self.model.probability(images)[0])
+        proprio = proprio_of(state)[None, self.model.columns] if self.model.columns and state is not None else None
+        return float(self.model.probability(images, proprio)[0])
 
     def observe(self, episode: int, step: int, prob: float, evaluator_success: bool, cell_time_s: float) -> bool:
         """Log one step; returns the classifier's success decision."""

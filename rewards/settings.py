@@ -8,13 +8,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["TrainConfig", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM"]
+__all__ = ["TrainConfig", "SHIFTED_EPISODES", "CAMERA_SHIFT_MM", "CLASSIFIER_INPUTS"]
 
 # `hil reward collect`'s camera-pose randomization (NOTES.md, the classifier's challenge): after
 # the ordinary episodes, this many more a slice with both cameras moved from their mounts by up
 # to this much on each axis (mm; the challenge's own range, on other seeds).
 SHIFTED_EPISODES = 40
 CAMERA_SHIFT_MM = 15.0
+
+
+# What a classifier reads: the two cameras alone, or with the TCP's height (the default), or with
+# the height and the wrist wrench. The height is what survives a moved camera; the wrench, tared
+# at reset, drifts (the challenge's sensor_drift category shows what that costs).
+CLASSIFIER_INPUTS = ("images", "images+height", "images+height+wrench")
 
 
 @dataclass(frozen=True)
@@ -33,3 +39,4 @@ class TrainConfig:
     # colour jitter of this strength; 0 and 0.0 = none (the first waves' classifier).
     shift_px: int = 4
     jitter: float = 0.4
+    inputs: str = "images+height"  # one of CLASSIFIER_INPUTS

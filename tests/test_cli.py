@@ -18,7 +18,7 @@ SUBCOMMANDS = {
     ("demos", "record"): ("--episodes", "--out", "--seed", "--keep-failures"), ("bc", "train"): ("--demos", "--epochs"),
     ("eval",): ("--slices", "--episodes", "--json"), ("cell", "check"): ("--episodes", "--json", "--slices", "--set"),
     ("cell", "slices"): ("--config",), ("reward", "collect"): ("--out", "--slices"),
-    ("reward", "train"): ("--data", "--out", "--exclude", "--shift-px", "--jitter"), ("reward", "challenge"): ("--episodes", "--set-file"),
+    ("reward", "train"): ("--data", "--out", "--exclude", "--shift-px", "--jitter", "--inputs"), ("reward", "challenge"): ("--episodes", "--set-file"),
     ("arm", "run"): ("--run", "--out", "--card", "--seed", "--set"), ("actor",): ("--id", "--steps", "--seed"), ("learner",): ("--out",), ("operator",): ("--mode", "--actor", "--script"),
     ("card", "sign"): ("--owner", "--key", "--demo"), ("card", "verify"): (), ("card", "keygen"): ("--owner", "--name"),
     ("card", "history"): (), ("trial", "review"): ("--owner", "--key", "--demo"), ("export", "lerobot"): (),

@@ -36,9 +36,10 @@ def classifiers(tmp_path_factory):
     data = collect_training_frames(cfg, ("nominal", "tight", "tight-offset"), 40, seed=0)
     good, good_card = train_classifier(data, TrainConfig(target_fpr=0.01))
     # The weak one is weak by its data (it never sees a partial insertion or a near miss as a
-    # negative), not by its training: 4 epochs on the cameras-on-their-mounts half (episodes 1–120).
+    # negative, nor a moved camera) and by what it reads (the frames alone), not by its training:
+    # 4 epochs on the cameras-on-their-mounts half (episodes 1–120).
     weak, weak_card = train_classifier(data.subset(data.episode <= 3 * 40),
-                                       TrainConfig(epochs=4, target_fpr=0.01,
+                                       TrainConfig(epochs=4, target_fpr=0.01, inputs="images",
                                                    exclude_categories=("near_miss", "partial", "almost")))
     paths = {"good": save_classifier(good, good_card, tmp / "good.safetensors"),
              "weak": save_classifier(weak, weak_card, tmp / "weak.safetensors")}
@@ -81,6 +82,12 @@ def test_threshold_meets_the_target_fpr_on_held_out_data(classifiers):
 def test_the_challenge_set_admits_the_good_classifier_and_rejects_the_weak_one(classifiers):
     good, weak = classifiers["results"]["good"], classifiers["results"]["weak"]
     assert good["admitted"], good["categories"]
+    # at the commands' defaults it reads the TCP's height beside the frames and finds the successes
+    # of every perturbed category, the moved cameras' among them (the frames alone: 0.2-0.4)
+    assert classifiers["cards"]["good"].inputs == "images+height"
+    assert classifiers["cards"]["good"].proprio_fields == ("tcp_height_m",)
+    for name in ("camera_shift", "lighting", "occlusion", "sensor_drift"):
+        assert good["categories"][name]["positives"] >= 20 and good["categories"][name]["tpr"] >= 0.8, name
     assert not weak["admitted"]
     assert not weak["categories"]["partial"]["pass"]  # it never saw partial insertions as negatives
     assert admission(classifiers["paths"]["good"])["admitted"]
@@ -116,10 +123,11 @@ def test_a_sparse_reward_refuses_a_classifier_that_misses_successes_in_a_challen
     result = js.loads(js.dumps(classifiers["results"]["good"]))
     for r in result["categories"].values():
         r["tpr"] = None if r["tpr"] is None else 0.9
-    result["categories"]["camera_shift"]["tpr"] = 0.1  # admitted (FPR gates admission), yet misses shifted successes
+    # admitted (above reward.limits.min_tpr, 0.6), yet below the sparse reward's floor (0.8)
+    result["categories"]["camera_shift"]["tpr"] = 0.7
     write_verdict(clf, result)
     sets = [f"reward.classifier={clf}", "reward.sparse=true"]
-    with pytest.raises(BlockError, match=r"reward.sparse.*camera_shift 0.10"):
+    with pytest.raises(BlockError, match=r"reward.sparse.*camera_shift 0.70"):
         run_block(None, tmp_path / "b1", sets)
     # a floor of 0.1 lets it pass this check: the block then stops at the next input, a missing image encoder
     with pytest.raises(BlockError, match="no such file"):
@@ -127,6 +135,25 @@ def test_a_sparse_reward_refuses_a_classifier_that_misses_successes_in_a_challen
                                           f"vision.encoder={tmp_path / 'none.safetensors'}",
                                           'cell.cameras.names=["front", "wrist"]'])
     assert not (tmp_path / "b1" / "eval").exists() and not (tmp_path / "b2" / "eval").exists()
+
+
+@pytest.mark.slow
+def test_the_runtime_classifier_reads_the_tcp_height_after_the_step(classifiers):
+    from hil.cell.layout import state_slice
+    from hil.rewards.runtime import ClassifierReward
+
+    data = classifiers["data"]
+    rt = ClassifierReward(classifiers["paths"]["good"], load_config().reward, "a0")
+    i = int(np.flatnonzero(data.label == 1)[0])  # a success frame, the cameras on their mounts
+    frames = {"front": data.images[i, 0], "wrist": data.images[i, 1]}
+    state = np.zeros(25, np.float32)
+    z = state_slice("tcp_pos").start + 2
+    state[z] = data.proprio[i, 0]
+    state[state_slice("wrench")] = data.proprio[i, 1:]
+    inserted = rt.probability(frames, state)
+    assert inserted >= rt.threshold
+    state[z] += 0.05  # the same frames with the TCP 5 cm higher: not inserted
+    assert rt.probability(frames, state) < rt.threshold < inserted
 
 
 @pytest.mark.slow

@@ -218,7 +218,7 @@ def test_the_sparse_reward_is_the_classifiers_decision_alone(tmp_path):
         def __init__(self, prob):
             self.prob = prob
 
-        def probability(self, frames):
+        def probability(self, frames, state=None):
             return self.prob
 
         def observe(self, *a):
@@ -234,6 +234,7 @@ def test_the_sparse_reward_is_the_classifiers_decision_alone(tmp_path):
         reward: float
         classifier_prob: float = -1.0
         frames: dict = dataclasses.field(default_factory=dict)
+        obs: dict = dataclasses.field(default_factory=dict)
         episode: int = 1
         t: int = 3
         success: bool = False
