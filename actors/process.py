@@ -30,7 +30,7 @@ from hil.config import HilConfig
 from hil.events import HumanCharge
 from hil.inbox import HaltListener
 from hil.keys import Keys
-from hil.proc import process_main
+from hil.proc import process_main, wait_for_start_gate
 from hil.records import read_episode
 from hil.transport import Bus, Transport, bus_refusals, open_transport
 from hil.viewlog import ViewLog
@@ -210,6 +210,8 @@ def run_actor(cfg: HilConfig, actor_id: str, out: Path, steps: int, seed: int, b
     loop.attach([*loop.hooks.hooks, StatusSnapshot(Path(out) / "status.json", snapshot)])
     if stop is not None:  # a signal finishes the current step, closes the record, then leaves
         stop.on_stop = lambda: setattr(loop, "halted", True)
+    # Started by a launcher beside the learner, keeper and operators: built, now wait for them.
+    wait_for_start_gate(cfg.block.startup_timeout_s, lambda: loop.halted or (stop is not None and stop()))
     try:
         # Records are never overwritten: episode numbers go on after the last file (a partial
         # one included); the learner de-duplicates by (actor, episode, step).

@@ -248,8 +248,12 @@ def _machinery(r: dict) -> str:
                                                                  if lr.get("compile_fallback") else "eager")
         layout = lr.get("cpu_layout") or {}
         where = (f", on CPU {','.join(map(str, layout['learner']))} of its own" if layout.get("learner") else "")
+        up = lr.get("startup") or {}
+        began = (f"; the first env step {up['first_env_step_s']:.0f} s and the first update "
+                 f"{up['first_update_s']:.0f} s after the processes began starting"
+                 if up.get("first_env_step_s") is not None and up.get("first_update_s") is not None else "")
         parts.append(f"learner {lr['updates']} critic updates{speed} (UTD achieved {lr.get('utd_achieved', 0):.2f}, "
-                     f"{mode}, {_gemm(lr)}{where})")
+                     f"{mode}, {_gemm(lr)}{where}){began}")
     k = r.get("keeper") or {}
     if k:
         over = max((k.get("overshoot_steps") or {}).values(), default=0)

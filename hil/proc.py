@@ -18,6 +18,7 @@ import logging
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -27,10 +28,15 @@ from hil.env_spaces import ENV_FAILED, EnvProblem
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
            "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES", "PIDS_FILE", "start_ticks",
-           "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool", "one_thread_worker"]
+           "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool", "one_thread_worker",
+           "START_GATE_ENV", "wait_for_start_gate"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
 LAUNCHER_ENV = "HIL_LAUNCHER_PID"  # the launcher that started this block process
+# A file the launcher creates once the learner, keeper and operators beat: a local actor is
+# started beside them (its imports and its cell's build overlap theirs) and waits for this file
+# before its first step, so that no transition or state goes unanswered.
+START_GATE_ENV = "HIL_START_GATE"
 PIDS_FILE = "pids.json"  # DIR/pids.json: the launcher and every process it started, with their start times
 # Exit codes of faults a restart cannot fix (the launcher stops the block instead of
 # restarting into them): a full disk or quota, a read-only or forbidden folder, a missing module.
@@ -259,3 +265,19 @@ def alive_from_earlier_run(out: Path) -> list[str]:
         if pid != os.getpid() and started >= 0 and start_ticks(pid) == started:
             alive.append(f"{name} (pid {pid})")
     return alive
+
+
+def wait_for_start_gate(timeout_s: float, should_stop: Callable[[], bool] = lambda: False) -> float:
+    """Block until the launcher's start gate (`START_GATE_ENV`) exists; returns the seconds waited
+    (0 without a gate: a process not started by a launcher). Raises TimeoutError after `timeout_s`."""
+    gate = os.environ.get(START_GATE_ENV)
+    if not gate:
+        return 0.0
+    t0 = time.monotonic()
+    while not os.path.exists(gate):
+        if should_stop():
+            break
+        if time.monotonic() - t0 > timeout_s:
+            raise TimeoutError(f"the launcher's start gate {gate} did not open within {timeout_s:.0f} s")
+        time.sleep(0.02)
+    return time.monotonic() - t0

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["GEMMS", "GemmChoice", "Baddbmm", "openblas_baddbmm", "choose_gemm", "limit_openblas_threads"]
+__all__ = ["GEMMS", "GemmChoice", "Baddbmm", "openblas_baddbmm", "for_compile", "choose_gemm", "limit_openblas_threads"]
 log = logging.getLogger("hil.learner")
 GEMMS = ("auto", "torch", "openblas")
 Baddbmm = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (bias, x, w) → bias + x @ w
@@ -52,10 +52,25 @@ class _OpenBlasBaddbmm(torch.autograd.Function):
         return gb, gx, gw
 
 
-@torch.compiler.disable  # numpy inside: torch.compile leaves it as a call, never traces into it
 def openblas_baddbmm(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """torch.baddbmm(bias, x, w) with the products in numpy's OpenBLAS; differentiable."""
+    """torch.baddbmm(bias, x, w) with the products in numpy's OpenBLAS; differentiable. Under
+    torch.compile call it through `for_compile` (numpy inside: it must stay an opaque call)."""
     return _OpenBlasBaddbmm.apply(bias, x, w)
+
+
+_OPAQUE: dict[Baddbmm, Baddbmm] = {}
+
+
+def for_compile(fn: Baddbmm) -> Baddbmm:
+    """`fn` as a compiled loss must call it: torch's own product as it is, the numpy one wrapped
+    by torch.compiler.disable so that dynamo leaves it a call and never traces into it. Done
+    here, not with a decorator at import, because the decorator imports torch._dynamo (~1.2 s and
+    600 modules) in every learner, eager ones too."""
+    if fn is torch.baddbmm:
+        return fn
+    if fn not in _OPAQUE:
+        _OPAQUE[fn] = torch.compiler.disable(fn)
+    return _OPAQUE[fn]
 
 
 def limit_openblas_threads(threads: int) -> None:

@@ -25,7 +25,7 @@ from hil.camera_heads import CameraHeads, CameraLayout
 from hil.config import LearnerConfig
 from hil.learner.adam_step import LeanAdamStep
 from hil.learner.compiled import CompiledLoss
-from hil.learner.gemm import BACKENDS, GemmChoice, choose_gemm, limit_openblas_threads
+from hil.learner.gemm import BACKENDS, GemmChoice, choose_gemm, for_compile, limit_openblas_threads
 from hil.policy import PolicyNet
 
 __all__ = ["EnsembleCritic", "RLPDAgent", "Batch"]
@@ -137,7 +137,8 @@ class RLPDAgent:
                 p.grad = None
 
         choice = choose_gemm(self.cfg.gemm, forward_backward)
-        self.critic.baddbmm = self.target.baddbmm = BACKENDS[choice.name]
+        chosen = BACKENDS[choice.name]
+        self.critic.baddbmm = self.target.baddbmm = for_compile(chosen) if self.cfg.compile else chosen
         return choice
 
     def _stand_in_critic_inputs(self, g: torch.Generator) -> tuple[torch.Tensor | None, ...]:

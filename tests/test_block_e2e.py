@@ -76,6 +76,18 @@ def test_block_run_two_actors_and_learner(shared_block):
     assert rows["residual-zero"]["details"]["identical_to_baseline"]
     assert rows["calibration"]["details"]["error_after_mm"] < rows["calibration"]["details"]["error_before_mm"]
     assert "## Attribution" in (out / "report" / "report.md").read_text() and (out / "report" / "attribution.png").exists()
+    # the start-up timeline: every process starts at once; the actors take their first step only
+    # once the learner, keeper and operators beat (the start gate)
+    startup = json.loads((out / "launcher-status.json").read_text())["startup"]
+    ready = max(startup[p]["first_beat_s"] for p in ("learner", "keeper", "op-a0", "op-a1"))
+    assert startup["gate"]["opened_s"] >= ready
+    for name in ("learner", "keeper", "op-a0", "op-a1", "a0", "a1"):
+        assert startup[name]["spawned_s"] <= startup[name]["first_beat_s"], name
+    for aid in ("a0", "a1"):
+        assert startup[aid]["spawned_s"] < ready <= startup["gate"]["opened_s"] <= startup[aid]["first_work_s"], aid
+    assert startup["learner"]["first_beat_s"] <= startup["learner"]["first_work_s"]
+    assert summary["learner"]["startup"]["first_env_step_s"] == min(startup[a]["first_work_s"] for a in ("a0", "a1"))
+    assert "the first env step" in (out / "report" / "report.md").read_text()
     again = _hil("block", "run", "--out", str(out), *sets)  # never overwrites a finished run
     assert again.returncode == 1 and "already holds" in again.stderr
 

@@ -268,6 +268,27 @@ def test_the_openblas_product_has_torch_gradients_for_every_input():
     assert torch.allclose(openblas_baddbmm(b, x, w), torch.baddbmm(b, x, w), atol=1e-6)
 
 
+def test_the_openblas_product_stays_an_opaque_call_under_compile_and_eager_learners_skip_dynamo():
+    import subprocess
+    import sys
+
+    from hil.learner.gemm import for_compile, openblas_baddbmm
+
+    assert for_compile(torch.baddbmm) is torch.baddbmm
+    opaque = for_compile(openblas_baddbmm)
+    assert opaque is for_compile(openblas_baddbmm) and opaque is not openblas_baddbmm
+    assert opaque._torchdynamo_disable and opaque._torchdynamo_orig_callable is openblas_baddbmm
+    g = torch.Generator().manual_seed(1)
+    b, x, w = torch.zeros(2, 1, 3), torch.randn(2, 4, 5, generator=g), torch.randn(2, 5, 3, generator=g)
+    compiled = torch.compile(lambda b, x, w: opaque(b, x, w).tanh().sum(), backend="eager", fullgraph=False)
+    assert torch.allclose(compiled(b, x, w), torch.baddbmm(b, x, w).tanh().sum(), atol=1e-5)
+    # an eager learner never imports torch._dynamo (the decorator at import used to: ~1.2 s a process)
+    probe = "import sys, hil.learner.process; print('torch._dynamo' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ, "PYTHONSAFEPATH": "1"})
+    assert out.stdout.strip() == "False", out.stdout + out.stderr
+
+
 def test_auto_keeps_the_faster_products_and_both_timings(caplog):
     import time
 

@@ -35,7 +35,8 @@ from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
-from hil.proc import (CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, PIDS_FILE, UNRECOVERABLE, cpu_layout, pin_threads,
+from hil.proc import (CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, PIDS_FILE, START_GATE_ENV, UNRECOVERABLE, cpu_layout,
+                      pin_threads,
                       start_ticks)
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
@@ -93,6 +94,10 @@ class BlockProcesses:
         self.last_seen: dict[str, float] = {}  # remote actor → when its last heartbeat came
         self.gone: set[str] = set()  # remote actors that never joined or left
         self.beats: dict[str, dict] = {}
+        self.gate = self.out / "logs" / "start-gate"  # see `start`
+        # Start-up, s since the launcher began: each process's spawn, first heartbeat and first
+        # work (an actor's first step, the learner's first update); launcher-status.json has it.
+        self.startup: dict[str, dict[str, float]] = {}
         self.interrupted = False
         self.halt_reason = "complete: env-step quota reached"
         self.t0 = time.monotonic()
@@ -146,7 +151,8 @@ class BlockProcesses:
         return ["--set", f"transport.listen={json.dumps([ep[name]])}", "--set", f"transport.connect={json.dumps(others)}"]
 
     def _spawn(self, name: str, args: list[str]) -> None:
-        env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1", LAUNCHER_ENV: str(os.getpid())}
+        env = {**os.environ, "PYTHONSAFEPATH": "1", "PYTHONUNBUFFERED": "1", LAUNCHER_ENV: str(os.getpid()),
+               START_GATE_ENV: str(self.gate)}
         if self.layout:
             env[CPUS_ENV] = ",".join(str(c) for c in self.layout["learner" if name == "learner" else "others"])
         log = self.out / "logs" / f"{name}.log"
@@ -157,6 +163,7 @@ class BlockProcesses:
                                       *self._transport_args(name)], stdout=f, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
         self.procs[name] = _Proc(name, popen, log)
+        self.startup.setdefault(name, {})["spawned_s"] = round(time.monotonic() - self.t0, 2)
         pids = {n: {"pid": p.popen.pid, "started": start_ticks(p.popen.pid)} for n, p in self.procs.items()}
         tmp = self.out / ".pids.json.tmp"
         try:
@@ -171,7 +178,7 @@ class BlockProcesses:
         timeout = self.cfg.block.startup_timeout_s
         while not all(p in self.beats for p in names):
             self.read_health()
-            for name in names:
+            for name in [*names, *self.actors]:  # an actor waiting at the gate must not have died
                 if self.procs[name].popen.poll() is not None:
                     raise BlockError(f"{name} exited with code {self.procs[name].popen.returncode} during start-up:\n"
                                      f"{self.procs[name].tail()}")
@@ -184,18 +191,23 @@ class BlockProcesses:
 
     def start(self) -> None:
         cfg, out = self.cfg, self.out
-        # The learner, keeper and operators start together (none needs another to come up); the
-        # actors only once all of them beat, so that no transition or state goes unanswered.
+        # Every process starts at once (none needs another to come up: imports and the cell's build
+        # overlap, the learner on its own core); the local actors then wait at the start gate,
+        # which opens once the learner, keeper and operators beat, so that no transition or state
+        # goes unanswered. A restarted actor finds it open.
+        self.gate.unlink(missing_ok=True)  # a resumed block's gate from its earlier run
         self._spawn("learner", ["hil.learner", "--out", str(out / "learner")])
         self._spawn("keeper", ["hil.budgets.keeper", "--card", str(out / "card.toml"), "--out", str(out / "keeper")])
-        for op in self.operators:  # before the actors, so that no state goes unanswered
+        for op in self.operators:
             self._spawn(op, ["hil.operator.process", "--mode", cfg.operator.mode, "--actor", op[3:],
                              "--out", str(out / "operators" / op[3:])])
-        self._await_beats(["learner", "keeper", *self.operators])
         quota = -(-cfg.block.total_env_steps // (len(self.actors) + len(self.remote)))
         for i, aid in enumerate(self.actors):
             self._spawn(aid, ["hil.actors", "--id", aid, "--out", str(out / "actors" / aid), "--steps", str(quota),
                               "--seed", str(seed_range("training").seed(i, cfg.block.seed))])
+        self._await_beats(["learner", "keeper", *self.operators])
+        self.gate.touch()
+        self.startup["gate"] = {"opened_s": round(time.monotonic() - self.t0, 2)}
         self._invite(quota)
         self.echo(f"block {cfg.transport.block}: learner + {len(self.actors)} actors"
                   + (f" + {len(self.remote)} joining from other hosts" if self.remote else "")
@@ -244,6 +256,11 @@ class BlockProcesses:
     def read_health(self) -> None:
         for hb in self.health.drain():
             self.beats[hb.proc] = hb.counters
+            marks, now = self.startup.setdefault(hb.proc, {}), round(time.monotonic() - self.t0, 2)
+            marks.setdefault("first_beat_s", now)
+            work = hb.counters.get("steps") if hb.role == "actor" else hb.counters.get("updates") if hb.role == "learner" else 0
+            if work and "first_work_s" not in marks:
+                marks["first_work_s"] = now
             if hb.proc in self.remote:
                 if hb.proc not in self.last_seen:
                     self.echo(f"  remote actor {hb.proc} joined")
@@ -387,7 +404,7 @@ class BlockProcesses:
 
     def _write_status(self, now: float) -> None:
         status = {"run": self.run_id, "bus_refused": bus_refusals(self.link), "restarts": self.restarts,
-                  "cpu_layout": self.layout,
+                  "cpu_layout": self.layout, "startup": self.startup,
                   "wall_s": self.prior_wall_s + now - self.t0}
         tmp = self.out / ".launcher-status.json.tmp"
         try:

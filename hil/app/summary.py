@@ -136,7 +136,8 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                     "compile_speedup": learner.get("compile_speedup", 0.0), "compile_s": learner.get("compile_s", 0.0),
                     "compile_isa": learner.get("compile_isa", ""),
                     "gemm": learner.get("gemm", "torch"), "gemm_timings_ms": learner.get("gemm_timings_ms", {}),
-                    "cpu_layout": _launcher_status(out).get("cpu_layout", {})},
+                    "cpu_layout": _launcher_status(out).get("cpu_layout", {}),
+                    "startup": _startup(_launcher_status(out).get("startup", {}))},
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
                         "versions": [int(p.stem.split("-")[1]) for p in policies],
                         # a version an actor ran that the learner never wrote: a forged or foreign policy
@@ -172,6 +173,14 @@ def _restarts(out: Path) -> dict:
         by[e["process"]] = by.get(e["process"], 0) + 1
     return {"count": len(events), "by_process": by,
             "events": [{k: e[k] for k in ("t_s", "process", "exit_code", "restart")} for e in events]}
+
+
+def _startup(marks: dict) -> dict:
+    """When training began to run, s after the launcher started: the first actor's first env step,
+    the learner's first update, and every process's marks (spawned, first heartbeat, first work)."""
+    steps = [m["first_work_s"] for name, m in marks.items() if name != "learner" and "first_work_s" in m]  # actors
+    return {"first_env_step_s": min(steps) if steps else None,
+            "first_update_s": marks.get("learner", {}).get("first_work_s"), "processes": marks}
 
 
 def _launcher_status(out: Path) -> dict:
