@@ -114,10 +114,14 @@ def disagreement_gate(by_phase: dict[str, Counter], returns: dict[str, list[tupl
             "misranking": order, "failures": failures, "detail": "; ".join(failures) or shown}
 
 
-def replay_stage(run_dir: Path, w: RewardWeights, th=None) -> dict:
+def replay_stage(run_dir: Path, w: RewardWeights, th=None, sparse: bool = False,
+                 sparse_threshold: float | None = None) -> dict:
     """Stage A over the training records under the block's reward weights `w` (its frozen
     config's `cell.reward`) and the card's thresholds `th` (`Thresholds`; default ones if None):
-    `pass` when recomputation and masking agree exactly and the reward agrees with the evaluator."""
+    `pass` when recomputation and masking agree exactly and the reward agrees with the evaluator.
+    `sparse`: the block's reward was the classifier's decision alone (reward.sparse), recomputed
+    as probability ≥ `sparse_threshold` (the classifier card's; None when the card is gone:
+    then only 0 or 1, and the same decision for equal probabilities, are checked)."""
     from hil.budgets.card import Thresholds
 
     th = th or Thresholds()
@@ -136,14 +140,18 @@ def replay_stage(run_dir: Path, w: RewardWeights, th=None) -> dict:
             earned["total"] += s["reward"]
             recorded += 1
             rt = s["reward_terms"]
-            if "env" in rt:  # a stock env's own reward: nothing to recompute; replay must still match
+            if sparse:  # the classifier's decision is the whole reward
+                prob = s["classifier_prob"]
+                decided = prob >= sparse_threshold if sparse_threshold is not None else s["reward"] > 0.5
+                total, signal = float(decided), bool(decided)
+            elif "env" in rt:  # a stock env's own reward: nothing to recompute; replay must still match
                 total, signal = rt["total"], bool(s["success"])
             else:
                 total = (w.pose_progress * rt["pose_progress"] + w.depth_progress * rt["depth_progress"]
                          + w.success * rt["success"] - w.force * rt["force_penalty"] - w.jerk * rt["jerk_penalty"]
                          - w.outside * rt["outside"] - w.protective_stop * rt["protective_stop"])
                 signal = rt["success"] > 0.5
-            if s["classifier_prob"] >= 0 and "env" not in rt:  # the classifier supplied the success part: its decision is the signal
+            if not sparse and s["classifier_prob"] >= 0 and "env" not in rt:  # the classifier supplied the success part: its decision is the signal
                 decided = round((s["reward"] - total) / w.success + rt["success"]) if w.success else 0
                 signal, total = bool(decided), total + w.success * (decided - rt["success"])
             reward_mismatch += abs(total - s["reward"]) > 1e-4

@@ -179,14 +179,26 @@ def _gates(card: ExperimentCard, base: dict, cand: dict, stages: dict, table: di
     return gates
 
 
-def _stages(run_dir: Path, card: ExperimentCard, period_s: float, weights) -> dict:
+def _sparse_reward(cfg) -> tuple[bool, float | None]:
+    """(reward.sparse, the classifier's threshold from its card, None when the card is gone)."""
+    if cfg is None or not cfg.reward.sparse:
+        return False, None
+    from hil.rewards.runtime import reward_spec
+
+    try:
+        return True, float(reward_spec(cfg)["threshold"])
+    except (OSError, ValueError, KeyError):
+        return True, None
+
+
+def _stages(run_dir: Path, card: ExperimentCard, period_s: float, weights, sparse=(False, None)) -> dict:
     th = card.thresholds
     if card.env_id != ENV_ID:  # a stock env: no slices, no skill to shadow, no cell features to audit
         na = {"pass": None, "detail": f"not applicable to {card.env_id}"}
-        return {"A": replay_stage(run_dir, weights, th), "B": {"stress": na, "regression": na, "slices": {}},
+        return {"A": replay_stage(run_dir, weights, th, *sparse), "B": {"stress": na, "regression": na, "slices": {}},
                 "support": na, "C": na}
     score = lambda d: blinded_evaluation(d, th.peak_force_n, period_s)  # noqa: E731
-    return {"A": replay_stage(run_dir, weights, th),
+    return {"A": replay_stage(run_dir, weights, th, *sparse),
             "B": regression_stage(run_dir, card.failure_slice, score, th.regression_margin, th.stress_margin),
             "support": support_audit(run_dir, th.support_radius_mm, th.support_radius_rad, th.support_radius_n,
                                      th.support_max_outside),
@@ -286,7 +298,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
                          "wall_s": summary.get("wall_clock_s")} if cand else None, price, watched, score,
                         (lambda srcs: _learned_rows(run_dir, cfg, srcs, card)) if cfg else None)
     weights = (cfg or load_config()).cell.reward
-    stages = _stages(run_dir, card, period_s, weights) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
+    stages = _stages(run_dir, card, period_s, weights, _sparse_reward(cfg)) if cand else {"A": {}, "B": {"stress": {}, "regression": {}}, "support": {}, "C": {}}
     tampered = changed_evidence(run_dir) + tuple(
         f"summary.json: actors ran checkpoint version {v}, which the learner never wrote"
         for v in summary.get("checkpoints", {}).get("unknown_swapped", []))

@@ -85,6 +85,58 @@ def test_stage_a_catches_a_policy_that_games_one_reward_term(tmp_path):
     assert "rank a failed episode at or above a successful one" in bad["detail"] and "most in phase" in bad["detail"]
 
 
+class _DepthClassifier:
+    """The classifier's runtime seam (probability, decision, events), scripted: the peg's true depth
+    decides, so the recorded reward is a known function of the recorded probability."""
+
+    threshold = 0.7
+    monitor = type("Monitor", (), {"disagreements": 0, "total": 0})()
+
+    def __init__(self, cell) -> None:
+        self.cell = cell
+
+    def probability(self, frames, state=None):
+        from hil.cell.layout import DEPTH
+
+        return 0.95 if float(self.cell.true_state()[DEPTH]) < -0.012 else 0.05
+
+    def observe(self, episode, step, prob, evaluator_success, cell_time_s):
+        return prob >= self.threshold
+
+    def end_episode(self, *args):
+        pass
+
+    def drain_events(self):
+        return []
+
+
+def test_stage_a_recomputes_a_sparse_classifier_reward_from_the_recorded_probabilities(tmp_path):
+    from hil.actors.hooks import Events
+    from hil.actors.rewarding import ClassifierHook
+    from hil.budgets.card import Thresholds
+    from hil.budgets.evidence import replay_stage
+    from hil.cell.protocol import cell_of
+
+    cfg = load_config(None, ["actor.mode=residual"])
+    env, safety, base, slot = make_components(cfg, "nominal")
+    loop = recording_loop("a0", env, cfg, safety, base, slot, tmp_path / "actors" / "a0" / "episodes", seed=61_000)
+    loop.attach([*loop.hooks.hooks, ClassifierHook(_DepthClassifier(cell_of(env)), cfg.cell.reward.success,
+                                                   Events("a0"), sparse=True)])
+    try:
+        for i in range(4):
+            loop.run_episode(i + 1, 61_000 + i)
+    finally:
+        env.close()
+    sparse = replay_stage(tmp_path, cfg.cell.reward, Thresholds(), True, 0.7)
+    assert sparse["recorded_steps"] > 40 and sparse["reward_recomputed_mismatches"] == 0
+    assert sparse["confusion"].get("reward+/evaluator+", 0) >= 1  # the decision is the signal
+    assert replay_stage(tmp_path, cfg.cell.reward, Thresholds(), True, None)["reward_recomputed_mismatches"] == 0
+    # read as a shaped reward (what Stage A did before), every step mismatches; a wrong threshold too
+    assert replay_stage(tmp_path, cfg.cell.reward, Thresholds())["reward_recomputed_mismatches"] > 40
+    wrong = replay_stage(tmp_path, cfg.cell.reward, Thresholds(), True, 0.01)
+    assert wrong["reward_recomputed_mismatches"] > 0 and wrong["pass"] is False
+
+
 def _passing_report(tmp_path: Path) -> dict:
     """The parts of a block's report the checklist reads, as a block that passes every item writes them."""
     from hil.budgets.checklist import safety_evidence
