@@ -205,6 +205,7 @@ def _byo_config(tmp_path: Path, env_id: str) -> Path:
     return config
 
 
+@pytest.mark.slow  # two real `hil block run`s, ~20 s
 def test_an_env_that_fails_stops_the_block_in_one_line_at_its_first_step_or_in_an_actor(tmp_path):
     import subprocess
     import sys

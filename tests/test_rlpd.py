@@ -98,6 +98,7 @@ def _one_update_each(eager, compiled, caplog):
     return out_e, out_c
 
 
+@pytest.mark.slow  # two real compilations, ~35 s: in the full suite, not the fast tier
 def test_compiled_and_eager_updates_give_the_same_numbers_on_a_fixed_batch():
     import pytest
 
@@ -174,6 +175,7 @@ def test_a_compilation_that_fails_falls_back_to_eager_and_the_update_goes_on(mon
     assert sum("fell back to eager" in r.getMessage() for r in caplog.records) == 2
 
 
+@pytest.mark.slow  # two real compilations, ~25 s: in the full suite, not the fast tier
 def test_a_first_compilation_that_fails_is_retried_once_in_a_fresh_inductor_cache(monkeypatch, tmp_path, caplog):
     """A shared inductor cache can hold kernels that no longer build; the second try, from an
     empty cache, compiles, and nothing is logged as a fallback."""
