@@ -17,6 +17,7 @@ libraries never oversubscribe the learner's cores.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -58,19 +59,13 @@ def openblas_baddbmm(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> to
     return _OpenBlasBaddbmm.apply(bias, x, w)
 
 
-_OPAQUE: dict[Baddbmm, Baddbmm] = {}
-
-
+@functools.cache
 def for_compile(fn: Baddbmm) -> Baddbmm:
     """`fn` as a compiled loss must call it: torch's own product as it is, the numpy one wrapped
     by torch.compiler.disable so that dynamo leaves it a call and never traces into it. Done
     here, not with a decorator at import, because the decorator imports torch._dynamo (~1.2 s and
-    600 modules) in every learner, eager ones too."""
-    if fn is torch.baddbmm:
-        return fn
-    if fn not in _OPAQUE:
-        _OPAQUE[fn] = torch.compiler.disable(fn)
-    return _OPAQUE[fn]
+    ~840 modules) in every learner, eager ones too. Cached: one wrapper per product."""
+    return fn if fn is torch.baddbmm else torch.compiler.disable(fn)
 
 
 def limit_openblas_threads(threads: int) -> None:

@@ -22,7 +22,7 @@ with the classifier's SHA-256, which a block checks before it uses the classifie
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -73,8 +73,7 @@ def build_challenge_set(cfg: HilConfig, episodes: int = 10, seed: int = 9000, pr
     base = base.subset(base.category != CATEGORIES.index("almost"))
     cat = np.array([CHALLENGE_CATEGORIES.index(natural[CATEGORIES[c]]) for c in base.category], np.uint8)
     parts = [FrameSet(base.images, base.label, cat, base.episode, base.step, base.depth_m,
-                      categories=CHALLENGE_CATEGORIES)]
-    parts[0] = replace(parts[0], proprio=base.proprio)
+                      categories=CHALLENGE_CATEGORIES, proprio=base.proprio)]
     for k, (name, fn) in enumerate([*_VARIANTS.items(), ("sensor_drift", None)]):
         fs = collect_frames(cfg, ("nominal", "tight"), max(2, episodes // 2), seed=seed + 1 + k, every=2,
                             variant=fn, progress=progress)

@@ -9,6 +9,7 @@ import pytest
 from safetensors.torch import load as safetensors_load
 from safetensors.torch import save as safetensors_save
 
+from hil.codec import safetensors_metadata
 from hil.config import ChallengeLimits
 from hil.rewards import challenge
 from hil.rewards.challenge import CHALLENGE_CATEGORIES, run_challenge
@@ -73,7 +74,7 @@ def test_a_height_classifier_round_trips_and_an_old_images_only_file_still_loads
     old, old_card = train_classifier(data, TrainConfig(epochs=1, width=4, inputs="images"))
     save_classifier(old, old_card, tmp_path / "old.safetensors")
     blob = (tmp_path / "old.safetensors").read_bytes()
-    card = json.loads(json.loads(blob[8:8 + int.from_bytes(blob[:8], "little")])["__metadata__"]["card"])
+    card = json.loads(safetensors_metadata(blob)["card"])
     for key in ("inputs", "proprio_fields"):
         card.pop(key)
     (tmp_path / "old.safetensors").write_bytes(safetensors_save(safetensors_load(blob), metadata={"card": json.dumps(card)}))

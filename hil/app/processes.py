@@ -36,8 +36,7 @@ from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
 from hil.proc import (CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, PIDS_FILE, START_GATE_ENV, UNRECOVERABLE, cpu_layout,
-                      pin_threads,
-                      start_ticks)
+                      pin_threads, start_ticks)
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses"]

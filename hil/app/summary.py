@@ -104,6 +104,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
     rest_s = 60.0 * sum(json.loads(f.read_text()).get("rest_minutes", 0.0)
                         for f in sorted((out / "operators").glob("*/status.json")))  # the person's rests
     learner = json.loads((out / "learner" / "status.json").read_text())
+    launcher = _launcher_status(out)
     policies = sorted((out / "learner" / "checkpoints").glob("policy-*.safetensors"))
     mcap_total = sum(a["mcap_steps"] for a in actors.values())
     estop_total = sum(a["estop_steps"] for a in actors.values())  # E-stop steps never go to replay
@@ -136,8 +137,7 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
                     "compile_speedup": learner.get("compile_speedup", 0.0), "compile_s": learner.get("compile_s", 0.0),
                     "compile_isa": learner.get("compile_isa", ""),
                     "gemm": learner.get("gemm", "torch"), "gemm_timings_ms": learner.get("gemm_timings_ms", {}),
-                    "cpu_layout": _launcher_status(out).get("cpu_layout", {}),
-                    "startup": _startup(_launcher_status(out).get("startup", {}))},
+                    "cpu_layout": launcher.get("cpu_layout", {}), "startup": _startup(launcher.get("startup", {}))},
         "checkpoints": {"final": str(policies[-1]) if policies else "", "candidate": chosen, "selection": selection,
                         "versions": [int(p.stem.split("-")[1]) for p in policies],
                         # a version an actor ran that the learner never wrote: a forged or foreign policy
