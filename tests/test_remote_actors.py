@@ -159,3 +159,30 @@ def test_a_remote_actor_stops_by_itself_when_its_launcher_is_killed(tmp_path):
     assert 4.0 <= stopped_after < 20.0, (stopped_after, text[-2000:])
     assert actor.returncode == 3 and "NOT all persisted" in text  # its learner went with the launcher
     assert "Traceback" not in text, text[-3000:]
+
+
+def test_the_roster_gives_up_an_actor_that_never_joins_or_falls_silent_and_keeps_one_that_finished(tmp_path):
+    from dataclasses import replace
+
+    from hil.app.remote_roster import RemoteRoster
+    from hil.config import load_config
+
+    cfg = load_config()
+    cfg = replace(cfg, block=replace(cfg.block, remote_actors=3, join_timeout_s=60.0, remote_lost_s=20.0))
+    now, lines = [0.0], []
+    roster = RemoteRoster(cfg, tmp_path, lines.append, clock=lambda: now[0])
+    assert roster.names == ["r0", "r1", "r2"]
+    beats: dict[str, dict] = {}
+    roster.heard("r0"), roster.heard("r1"), roster.heard("learner")
+    now[0] = 15.0
+    assert not roster.done(beats) and not roster.gone  # r2 may still join; r0 and r1 are live
+    beats["r0"] = {"final": True, "steps": 100}
+    roster.heard("r1")
+    now[0] = 61.0  # r2 past the join timeout; r1 heard 46 s ago and r0 long ago, but r0 finished
+    assert roster.done(beats)
+    assert roster.gone == {"r1", "r2"}
+    assert any("r2 did not join within 60 s" in s for s in lines) and any("r1 left" in s for s in lines)
+    roster.write_statuses(beats)
+    r0 = json.loads((tmp_path / "actors" / "r0" / "status.json").read_text())
+    r1 = json.loads((tmp_path / "actors" / "r1" / "status.json").read_text())
+    assert r0 == {"final": True, "steps": 100, "remote": True, "left": False} and r1["left"] is True

@@ -35,6 +35,7 @@ from hil.keys import Keys
 from hil.messages import Halt, Heartbeat
 from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
+from hil.app.remote_roster import RemoteRoster
 from hil.proc import (CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, PIDS_FILE, START_GATE_ENV, UNRECOVERABLE, cpu_layout,
                       pin_threads, start_ticks)
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
@@ -69,7 +70,8 @@ class BlockProcesses:
                  after_training_s: float = 0.0) -> None:
         self.cfg, self.out, self.frozen, self.echo = cfg, Path(out), Path(frozen_config), echo
         self.actors = [f"a{i}" for i in range(cfg.block.actors)]
-        self.remote = [f"r{i}" for i in range(cfg.block.remote_actors)]  # join from other hosts
+        self.roster = RemoteRoster(cfg, self.out, echo)  # remote actors: they join from other hosts
+        self.remote = self.roster.names
         self.operators = [] if cfg.operator.mode == "none" else [f"op-{a}" for a in self.actors + self.remote]
         names = ["learner", "launcher", "keeper", *self.actors, *self.operators]
         # A signed block is a star around the launcher's zenoh router (hil.zenoh_auth); an
@@ -90,8 +92,6 @@ class BlockProcesses:
         self.args: dict[str, list[str]] = {}  # how each process was started (a restart repeats it)
         self.restart_at: dict[str, float] = {}  # dead processes waiting out their backoff
         self.restarts: dict[str, int] = {}
-        self.last_seen: dict[str, float] = {}  # remote actor → when its last heartbeat came
-        self.gone: set[str] = set()  # remote actors that never joined or left
         self.beats: dict[str, dict] = {}
         self.gate = self.out / "logs" / "start-gate"  # see `start`
         # Start-up, s since the launcher began: each process's spawn, first heartbeat and first
@@ -207,7 +207,7 @@ class BlockProcesses:
         self._await_beats(["learner", "keeper", *self.operators])
         self.gate.touch()
         self.startup["gate"] = {"opened_s": round(time.monotonic() - self.t0, 2)}
-        self._invite(quota)
+        self.roster.invite(self.frozen, quota, len(self.actors), self.run_id)
         self.echo(f"block {cfg.transport.block}: learner + {len(self.actors)} actors"
                   + (f" + {len(self.remote)} joining from other hosts" if self.remote else "")
                   + (f" + {cfg.operator.mode} operator per actor" if self.operators else "")
@@ -215,41 +215,6 @@ class BlockProcesses:
                     f"output in {out}"
                   + (f"; the learner on CPU {_cores(self.layout['learner'])}, the rest on CPU "
                      f"{_cores(self.layout['others'])}" if self.layout else ""))
-
-    def _invite(self, quota: int) -> None:
-        """A join file per remote actor (DIR/join/r<i>.json, owner-only) and the command to run."""
-        if not self.remote:
-            return
-        from hil.credentials import write_credentials
-
-        cfg, frozen = self.cfg, self.frozen.read_text()
-        self.join_t0 = time.monotonic()
-        self.echo(f"waiting for {len(self.remote)} remote actors (up to {cfg.block.join_timeout_s:.0f} s); the router "
-                  f"listens on {cfg.block.router_listen}. On each actor host, with its join file copied there:")
-        for j, rid in enumerate(self.remote):
-            path = write_credentials(self.out / "join" / f"{rid}.json", Path(cfg.transport.keyring), cfg.transport.block,
-                                     rid, quota, seed_range("training").seed(len(self.actors) + j, cfg.block.seed), frozen,
-                                     run=self.run_id)
-            self.echo(f"  hil actor --join {cfg.block.router_listen.replace('0.0.0.0', '<this host>')} "
-                      f"--credentials {path.name} --out runs/{rid}")
-
-    def _remote_done(self, now: float) -> bool:
-        """Every remote actor has sent its final status, left, or never joined in time."""
-        for rid in self.remote:
-            if rid in self.gone or self.beats.get(rid, {}).get("final"):
-                continue
-            seen = self.last_seen.get(rid)
-            if seen is None and now - self.join_t0 > self.cfg.block.join_timeout_s:
-                self.gone.add(rid)
-                self.echo(f"  remote actor {rid} did not join within {self.cfg.block.join_timeout_s:.0f} s: the block "
-                          f"goes on without it")
-            elif seen is not None and now - seen > self.cfg.block.remote_lost_s:
-                self.gone.add(rid)
-                self.echo(f"  remote actor {rid} left (no heartbeat for {self.cfg.block.remote_lost_s:.0f} s): the "
-                          f"block goes on without it")
-            else:
-                return False
-        return True
 
     # -- watch ----------------------------------------------------------------------------------
     def read_health(self) -> None:
@@ -260,10 +225,7 @@ class BlockProcesses:
             work = hb.counters.get("steps") if hb.role == "actor" else hb.counters.get("updates") if hb.role == "learner" else 0
             if work and "first_work_s" not in marks:
                 marks["first_work_s"] = now
-            if hb.proc in self.remote:
-                if hb.proc not in self.last_seen:
-                    self.echo(f"  remote actor {hb.proc} joined")
-                self.last_seen[hb.proc] = time.monotonic()
+            self.roster.heard(hb.proc)
 
     def _dead(self, name: str) -> int | None:
         """The exit code of a process that ended when it should not have, else None: the
@@ -343,7 +305,7 @@ class BlockProcesses:
                              f"(learner: {beat.get('reward_version', '?')}); actors and learner must run "
                              f"the same code and config — see {learner.log}")
         return (all(self.procs[a].popen.poll() == 0 for a in self.actors) and not self.restart_at
-                and self._remote_done(time.monotonic()))
+                and self.roster.done(self.beats))
 
     def watch(self) -> str:
         """Until every actor has finished: progress every 2 s, the keeper's halt noted. Returns the halt reason."""
@@ -393,10 +355,7 @@ class BlockProcesses:
                 self.procs[name].popen.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.procs[name].popen.terminate()
-        for rid in self.remote:  # their records stay on their hosts: the final status they sent
-            status = {**self.beats.get(rid, {}), "remote": True, "left": rid in self.gone}
-            (self.out / "actors" / rid).mkdir(parents=True, exist_ok=True)
-            (self.out / "actors" / rid / "status.json").write_text(json.dumps(status, indent=2))
+        self.roster.write_statuses(self.beats)
         now = time.monotonic()
         self._write_status(now)
         return self.prior_wall_s + now - self.t0

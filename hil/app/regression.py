@@ -110,11 +110,11 @@ def _take_ahead(future: Future | None, src: Path, dest: Path) -> bool:
 def regression(s):
     """Stage B (see the module's doc)."""
     from hil.app.beside import both, evaluate_split
-    from hil.app.stages import _not_the_cell, with_eval_worker
+    from hil.app.block_state import not_the_cell, with_eval_worker
     from hil.budgets.stage_b import STAGE_B_DIR, settled
     from hil.cell.randomization import STRESS_FACTORS
 
-    if not s.candidate_file or _not_the_cell(s, "Stage B (the cell's slices and stress factors)"):
+    if not s.candidate_file or not_the_cell(s, "Stage B (the cell's slices and stress factors)"):
         return s
     th = s.card.thresholds
     runs = stage_b_runs(s)
