@@ -23,11 +23,14 @@ import mujoco
 import numpy as np
 
 from hil.cell.controller import CartesianImpedance, rotation_error
-from hil.cell.layout import FIXTURE_ESTIMATE, FORCE, STATE_DIM, STATE_LAYOUT, TCP_IN_FIXTURE, state_slice
+from hil.cell.layout import FORCE, STATE_DIM, STATE_LAYOUT, TCP_IN_FIXTURE, state_slice
 from hil.cell.protocol import SafetyContext
 from hil.cell.model import PANDA_Q_HOME, CellGeometry, build_mjcf, fixture_wall_layout
+from hil.cell.adapt import CellAdaptation
 from hil.cell.perturb import CellPerturbations
+from hil.cell.placement import COMPILED_CLEARANCE, CellPlacement, peg_down
 from hil.cell.randomization import SAMPLINGS, CellParams, load_manifest
+from hil.cell.views import CellViews
 from hil.cell.reward_terms import RewardInput, RewardTerms, compute_reward_terms
 from hil.config import CellConfig
 from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
@@ -35,15 +38,7 @@ from hil.evaluator import EvaluatorInput, Verdict, judge, wrap_square_yaw
 __all__ = ["InsertionCellEnv", "CellStepInfo", "SafetyContext", "STATE_LAYOUT", "STATE_DIM", "state_slice", "R_DOWN"]
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])
-_COMPILED_CLEARANCE = 0.001  # m: the hole the model is compiled with; resets rewrite the walls
 _PART_STREAM = 0x9A27  # the part draw's stream key beside the episode seed: other draws never shift
-_IK_DAMPING = 1e-6 * np.eye(6)
-
-
-def _peg_down(yaw: float) -> np.ndarray:
-    """Rz(yaw) @ R_DOWN, written out (this runs every control step)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
 @dataclass(frozen=True)
@@ -60,7 +55,7 @@ class CellStepInfo:
     gain_fallback: str = ""  # set on the step whose instability restored the approved gains
 
 
-class InsertionCellEnv(CellPerturbations, gym.Env):
+class InsertionCellEnv(CellPlacement, CellViews, CellAdaptation, CellPerturbations, gym.Env):
     """The cell; besides Gymnasium's API it implements `hil.cell.protocol.Cell`."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -80,7 +75,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         if n_sub < 1:
             raise ValueError("control period must be at least one physics step")
         self.n_substeps = int(n_sub)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.geometry, clearance=_COMPILED_CLEARANCE, timestep=cfg.physics_dt))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.geometry, clearance=COMPILED_CLEARANCE, timestep=cfg.physics_dt))
         self.data = mujoco.MjData(self.model)
         self.controller = CartesianImpedance(self.model)
         self.controller.set_gains(cfg.controller, PANDA_Q_HOME)
@@ -104,7 +99,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         self._peg_bvh0 = m.bvh_aabb[self._peg_bvh].copy()
         self._fixture_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "fixture")
         self._walls = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
-                       for n, *_ in fixture_wall_layout(self.geometry, _COMPILED_CLEARANCE)]
+                       for n, *_ in fixture_wall_layout(self.geometry, COMPILED_CLEARANCE)]
         # The same culling holds for the fixture: its boxes are the compiled walls', and a
         # tighter hole moves the walls inwards, out of them. Each reset widens every box by
         # the walls' shift (hil.cell.env._apply_params).
@@ -183,88 +178,6 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         verdict = self._judge()
         return obs, {"is_success": verdict.success, "verdict": verdict, "params": self.params}
 
-    def _apply_params(self, p: CellParams) -> None:
-        m = self.model
-        layout = fixture_wall_layout(self.geometry, p.clearance)
-        for gid, (_, pos, size, _) in zip(self._walls, layout):
-            m.geom_pos[gid] = pos
-            m.geom_size[gid] = size
-            m.geom_rbound[gid] = float(np.linalg.norm(size))
-            m.geom_aabb[gid] = (0.0, 0.0, 0.0, *size)
-        # Every wall moves or grows by at most the half-clearance's change: a box widened by it
-        # on each of its axes holds the wall wherever the clearance put it.
-        shift = abs(p.clearance - _COMPILED_CLEARANCE) / 2
-        boxes = self._fixture_bvh0.copy()  # (nodes, 6): centre, half-sizes in the body's frame
-        boxes[:, 3:] += shift
-        m.bvh_aabb[self._fixture_bvh] = boxes
-        m.body_pos[self._fixture_body] = (p.fixture_pose[0], p.fixture_pose[1], 0.0)
-        m.body_quat[self._fixture_body] = (math.cos(p.fixture_pose[2] / 2), 0.0, 0.0, math.sin(p.fixture_pose[2] / 2))
-        # The part in the gripper: shifted and turned about the peg's axis (the TCP's z). The TCP
-        # site, the state and the controller stay in the gripper's frame, as on a real cell.
-        ox, oy, oyaw = p.part_offset
-        self._part_askew = any(p.part_offset)
-        m.geom_pos[self._peg_geom] = self._peg_geom_pos0 + (ox, oy, 0.0)
-        m.geom_quat[self._peg_geom] = ((math.cos(oyaw / 2), 0.0, 0.0, math.sin(oyaw / 2)) if oyaw
-                                       else self._peg_geom_quat0)
-        box = self._peg_bvh0.copy()  # centre (3,), half-sizes (3,) in the peg body's frame
-        if self._part_askew:
-            reach = abs(math.cos(oyaw)) + abs(math.sin(oyaw))
-            box[:3] += (ox, oy, 0.0)
-            box[3:5] = self._peg_bvh0[3:5] * reach
-        m.bvh_aabb[self._peg_bvh] = box
-        m.geom_friction[self._walls, 0] = p.friction
-        m.geom_friction[self._peg_geom, 0] = p.friction
-        m.geom_solref[self._walls, 0] = p.contact_stiffness
-        m.geom_solref[self._peg_geom, 0] = p.peg_compliance
-        total = self._flange_mass + p.mass
-        m.body_mass[self._peg_body] = total
-        m.body_inertia[self._peg_body] = self._peg_inertia_nominal * (total / self._peg_body_mass)
-        # Gravity compensation knows only the nominal mass, as a real controller would.
-        m.body_gravcomp[self._peg_body] = self._peg_body_mass / total
-        self._delay_sub = min(self.n_substeps, round(p.actuator_delay_ms / 1000.0 / self.cfg.physics_dt))
-        latency_sub = round(p.camera_latency_ms / 1000.0 / self.cfg.physics_dt)
-        self._capture_sub = max(0, self.n_substeps - latency_sub)
-        cams = bool(self.cfg.cameras.names)
-        self._marks = sorted({self._delay_sub, self._capture_sub if cams else 0, self.n_substeps})
-        # Constant within an episode: what the state shows of the fixture, and where the hole is.
-        ex, ey, eyaw = (e - c for e, c in zip(p.fixture_estimate, self._correction))
-        self._state[FIXTURE_ESTIMATE] = (ex, ey, eyaw)
-        self._estimate = (ex, ey, math.cos(eyaw), math.sin(eyaw), eyaw)
-        self._hole_mouth = (p.fixture_pose[0], p.fixture_pose[1], self.geometry.hole_depth)
-        self._footprint_half = (self.geometry.peg_side + p.clearance) / 2 + self.geometry.chamfer
-
-    def _place_arm(self) -> None:
-        """Reset physics and put the TCP in the initial-state bin by damped least-squares IK."""
-        m, d, cfg = self.model, self.data, self.cfg
-        mujoco.mj_resetData(m, d)
-        hx, hy, _ = self.params.fixture_pose  # type: ignore[union-attr]
-        rng = self.np_random
-        start = np.array([
-            hx + rng.uniform(-cfg.start_offset_xy, cfg.start_offset_xy),
-            hy + rng.uniform(-cfg.start_offset_xy, cfg.start_offset_xy),
-            self.geometry.hole_depth + rng.uniform(*cfg.start_height),
-        ])
-        yaw = float(rng.uniform(-cfg.start_yaw, cfg.start_yaw))
-        rot = _peg_down(yaw)
-        d.qpos[:7] = PANDA_Q_HOME
-        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        for _ in range(60):
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)  # the Jacobian needs the com-based dof frames
-            err = np.concatenate([start - d.site_xpos[self._tcp], rotation_error(rot, d.site_xmat[self._tcp].reshape(3, 3))])
-            if np.max(np.abs(err)) < 1e-7:
-                break
-            mujoco.mj_jacSite(m, d, jacp, jacr, self._tcp)
-            jac = np.vstack([jacp[:, :7], jacr[:, :7]])
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING, err)
-            d.qpos[:7] = np.clip(d.qpos[:7] + dq, m.jnt_range[:7, 0], m.jnt_range[:7, 1])
-        mujoco.mj_forward(m, d)
-        self._target_pos = d.site_xpos[self._tcp].copy()
-        self._target_yaw = yaw
-        self.controller.command(d, self._target_pos, rot)
-        mujoco.mj_forward(m, d)
-        self._tare = d.sensordata[:6].copy()  # bias the F/T sensor in free space, as on a real cell
-
     # -- step ----------------------------------------------------------------------------------
     def step(self, action):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -280,7 +193,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
         tcp_yaw = self._yaw()
         yaw = self._target_yaw + float(a[3]) * cfg.action.scale_yaw_rad
         self._target_yaw = min(max(yaw, tcp_yaw - 0.2), tcp_yaw + 0.2)
-        self._run_physics(_peg_down(self._target_yaw))
+        self._run_physics(peg_down(self._target_yaw))
         self._steps += 1
         self._actions = (a, self._actions[0], self._actions[1])
 
@@ -319,30 +232,6 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             if self.cfg.cameras.names and done == self._capture_sub:
                 self._capture()
 
-    def _guard_gains(self, force: float) -> str:
-        """The instability fallback: with gains other than the approved ones, a wrist force that
-        swings by more than `gain_guard_swing_n` with alternating sign on consecutive steps (contact
-        oscillation) restores the approved gains now, before the next step's physics."""
-        f1, f2 = self._force_hist
-        self._force_hist = (force, f1)
-        limit = self.cfg.gain_guard_swing_n
-        if limit <= 0 or not self._tuned or self._gain_fallback:
-            return ""
-        d_now, d_before = force - f1, f1 - f2
-        if d_now * d_before < 0 and min(abs(d_now), abs(d_before)) > limit:
-            why = f"step {self._steps}: wrist force swung {d_before:+.0f} then {d_now:+.0f} N (> {limit:.0f} N)"
-            self._restore_gains(why)
-            return why
-        return ""
-
-    def _restore_gains(self, why: str) -> None:
-        if self._gains != self.cfg.controller:
-            self._gains = self.cfg.controller
-            self.controller.set_gains(self._gains, PANDA_Q_HOME)
-        self._tuned = False
-        if why:
-            self._gain_fallback = why
-
     def protective_stop(self, reason: str) -> None:
         """Latch a protective stop (called by Π_C or the arm reflex); ends the episode."""
         if not self._pstop:
@@ -377,13 +266,6 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
                 self._capture()
             obs.update(self._frames)
         return obs
-
-    def _capture(self) -> None:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.cfg.cameras.height, self.cfg.cameras.width)
-        for cam in self.cfg.cameras.names:
-            self._renderer.update_scene(self.data, camera=cam)
-            self._frames[cam] = self._renderer.render().copy()
 
     def _peg_tip(self) -> np.ndarray:
         """World position (3,) of the centre of the peg's bottom face: the TCP site unless the
@@ -432,20 +314,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             self.cfg.evaluator,
         )
 
-    def true_state(self) -> np.ndarray:
-        """The state vector (25,) with the fixture at its true pose: what a person at the cell
-        sees. For supervisors only; policies and rewards never get it."""
-        s = self._state.astype(np.float32)
-        hx, hy, hyaw = self.params.fixture_pose  # type: ignore[union-attr]
-        c, sn = math.cos(hyaw), math.sin(hyaw)
-        dx, dy = float(s[0]) - hx, float(s[1]) - hy
-        s[FIXTURE_ESTIMATE] = (hx, hy, hyaw)
-        # A person sees the part, not the gripper's frame: its yaw against the hole's.
-        s[TCP_IN_FIXTURE] = (c * dx + sn * dy, -sn * dx + c * dy, s[2] - self.geometry.hole_depth,
-                    wrap_square_yaw(self.peg_yaw() - hyaw))
-        return s
-
-    # -- the Cell protocol: status and perturbations (hil.cell.protocol) --------------------------
+    # -- the Cell protocol: status (perturbations: hil.cell.perturb) -----------------------------
     @property
     def stopped(self) -> bool:
         return self._pstop
@@ -457,49 +326,7 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
     def tcp_yaw(self) -> float:
         return self._yaw()
 
-    @property
-    def part_offset(self) -> tuple[float, float, float]:
-        """How this episode's part sits in the gripper (x, y m; yaw rad): simulator truth, for the
-        privileged check of `hil cell check` and for supervisors, never for policies."""
-        return self.params.part_offset if self.params is not None else (0.0, 0.0, 0.0)
-
-    @property
-    def estimate(self) -> tuple[float, float, float]:
-        ex, ey, _, _, eyaw = self._estimate
-        return ex, ey, eyaw
-
-    @property
-    def calibrated_estimate(self) -> tuple[float, float, float]:
-        if self.params is None:
-            return self.estimate
-        return tuple(e - c for e, c in zip(self.params.fixture_estimate, self._correction))  # type: ignore
-
-    # -- the AdaptableCell protocol: calibration and gains (the cheaper arms) ---------------------
-    def recalibrate(self, correction: tuple[float, float, float]) -> None:
-        self._correction = tuple(float(c) for c in correction)  # type: ignore[assignment]
-
-    def set_gains(self, gains) -> bool:
-        if self._gain_fallback:
-            return False
-        if gains != self._gains:
-            self._gains = gains
-            self.controller.set_gains(gains, PANDA_Q_HOME)
-            self._tuned = gains != self.cfg.controller
-        return True
-
-    @property
-    def gains(self):
-        return self._gains
-
-    @property
-    def approved_gains(self):
-        return self.cfg.controller
-
-    @property
-    def gain_fallback(self) -> str:
-        return self._gain_fallback
-
-    # -- for Π_C, rendering, cleanup ------------------------------------------------------------
+    # -- for Π_C (calibration and gains: hil.cell.adapt; cameras and views: hil.cell.views) ------
     def safety_context(self) -> SafetyContext:
         return SafetyContext(
             tcp_pos=self.data.site_xpos[self._tcp].copy(),
@@ -510,51 +337,3 @@ class InsertionCellEnv(CellPerturbations, gym.Env):
             scale_yaw_rad=self.cfg.action.scale_yaw_rad,
             period_s=1.0 / self.cfg.control_hz,
         )
-
-    def render(self):
-        if self._view_renderer is None:
-            self._view_renderer = mujoco.Renderer(self.model, 240, 320)
-        self._view_renderer.update_scene(self.data, camera="front")
-        return self._view_renderer.render().copy()
-
-    def render_views(self, names: tuple[str, ...], size: int) -> dict[str, np.ndarray]:
-        """Camera images for people (the supervisor's window, the live view): {name: (size, size, 3)
-        uint8}, from a renderer of their own, so the policy's cameras, if any, are untouched.
-        `size` ≤ 256 (the model's offscreen buffer); shadows are off in the model."""
-        r = self._people_renderers.get(size)
-        if r is None:
-            r = self._people_renderers[size] = mujoco.Renderer(self.model, size, size)
-        out = {}
-        for cam in names:
-            r.update_scene(self.data, camera=cam)
-            out[cam] = r.render().copy()
-        return out
-
-    def view_marks(self, names: tuple[str, ...], size: int) -> dict[str, dict[str, tuple[float, float]]]:
-        """Where, in each camera's (size × size) image, the calibration's estimate of the hole
-        mouth and the tool point lie: {camera: {"estimate": (u, v), "tcp": (u, v)}} in pixels
-        (u right, v down); a point behind the camera is left out."""
-        ex, ey = self._estimate[0], self._estimate[1]
-        points = np.array([[ex, ey, self._hole_mouth[2]], self.data.site_xpos[self._tcp]])  # (2, 3) world, m
-        out: dict[str, dict[str, tuple[float, float]]] = {}
-        for cam in names:
-            cid, half_tan = self._camera_optics(cam)
-            focal = 0.5 * size / half_tan
-            cam_frame = (points - self.data.cam_xpos[cid]) @ self.data.cam_xmat[cid].reshape(3, 3)  # it looks along −z, y up
-            out[cam] = {name: (float(size / 2 + focal * x / -z), float(size / 2 - focal * y / -z))
-                        for name, (x, y, z) in zip(("estimate", "tcp"), cam_frame.tolist()) if z < -1e-6}
-        return out
-
-    def _camera_optics(self, cam: str) -> tuple[int, float]:
-        """(camera id, tan of half its vertical field of view), looked up once per camera."""
-        if cam not in self._optics:
-            cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
-            self._optics[cam] = (cid, math.tan(math.radians(self.model.cam_fovy[cid]) / 2))
-        return self._optics[cam]
-
-    def close(self) -> None:
-        for r in (self._renderer, self._view_renderer, *self._people_renderers.values()):
-            if r is not None:
-                r.close()
-        self._renderer = self._view_renderer = None
-        self._people_renderers = {}
