@@ -498,13 +498,14 @@ def test_an_arm_is_charged_the_core_minutes_it_used_not_its_wall_clock(tmp_path,
     import time
 
     from hil.budgets.arms import runners
+    from hil.budgets.arms.context import zero_costs
 
     ctx = _ctx(tmp_path, episodes=2)
 
     def waits(c):
         t0 = time.monotonic()
         time.sleep(0.6)  # wall-clock without compute, as when preempted
-        return [c.record("residual-zero", "residual-zero", runners._zero_costs(), t0)]
+        return [c.record("residual-zero", "residual-zero", zero_costs(), t0)]
 
     monkeypatch.setitem(runners.RUNNERS, "residual-zero", waits)
     [rec] = runners.run_arm(ctx, "residual-zero")

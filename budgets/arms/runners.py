@@ -12,84 +12,22 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from hil.budgets.arms.agreement import observation_agreement
+from hil.budgets.arms.context import (ARMS_DIR, ArmContext, dataset_sources, load_arm_data, save_arm_policy,
+                                      zero_costs)
 from hil.budgets.arms.routes import ROUTES
-from hil.budgets.arms.sources import load_sources
-from hil.budgets.arms.spare import SpareCores, evaluate_sharing
-from hil.budgets.arms.watched import SUPERVISED_DIR, watched_evaluation
-from hil.budgets.ledger import Costs
 from hil.codec import CodecError
-from hil.config import ConfigError, HilConfig, to_dict
+from hil.config import ConfigError
 from hil.seeds import seed_range
 
 __all__ = ["ArmContext", "RUNNERS", "ARMS_DIR", "run_arm", "failed_record", "record_line", "write_records",
            "observation_agreement"]
-
-ARMS_DIR = "arms"
-
-
-def _quiet(label: str, extra=None):
-    return lambda *a: None
-
-
-@dataclass(frozen=True)
-class ArmContext:
-    run_dir: Path  # the block's folder: config, card, demos, replay
-    out: Path  # where the arm's records go (the block's folder, or another for an ad-hoc run)
-    cfg: HilConfig
-    card: object  # ExperimentCard
-    echo: Callable[[str], None] = print
-    seed: int = 0  # the route's own randomness (CMA-ES, network init)
-    progress: Callable = _quiet  # progress(label, extra) -> callback(i, n, *values)
-    timings: dict = field(default_factory=dict)  # s spent on what the verdict's rules added (watching, competence)
-    spare: SpareCores = field(default_factory=SpareCores)  # cores the block has left idle (none by default)
-    helpers: list = field(default_factory=list)  # HelperUse of every evaluation that used a spare core
-
-    @property
-    def period(self) -> float:
-        return 1.0 / self.cfg.cell.control_hz
-
-    def evaluate(self, name: str, run_cfg: HilConfig, policy: str = "", hooks=None):
-        """Unassisted on the evaluation seeds (the primary figure), then watched by the person;
-        without hooks, a share of both on a spare core once the block leaves one idle."""
-        from hil.actors.evaluate import evaluate
-
-        n, w = self.card.eval_episodes, self.card.arms.supervised_episodes
-        slice_name, seed0 = self.card.failure_slice, seed_range("evaluation").start
-        progress = self.progress(f"{name}: evaluating", lambda v: f" (successes {v[0]})")
-        watched = (watched_evaluation, (self.cfg, run_cfg, policy, slice_name, w, self.out / SUPERVISED_DIR / name,
-                                        hooks, self.cfg.block.seed), {}) if w > 0 else None
-        if hooks is not None:  # hooks hold this process's state (the tuning arm counts its fallbacks)
-            row = evaluate(self.cfg, policy, slice_name, n, seed0, self.out / "eval" / name, progress, hooks, run_cfg)
-            if watched is not None:
-                t0 = time.monotonic()
-                watched[0](*watched[1])
-                self.timings[f"watched {name}"] = time.monotonic() - t0
-            return row
-        shared = evaluate_sharing(self.spare, name, self.cfg, policy, slice_name, n, seed0, self.out / "eval" / name,
-                                  progress, run_cfg, watched, w, self.echo)
-        if watched is not None:
-            self.timings[f"watched {name}"] = shared.watched_s
-        if shared.helper is not None:
-            self.helpers.append(shared.helper)
-        return shared.row
-
-    def record(self, name: str, route: str, costs: Costs, started: float, **fields) -> dict:
-        return {"name": name, "route": route, "status": "ok", "reason": "", "eval": f"eval/{name}",
-                "rl_dependent": ROUTES[route].rl_dependent, "cheaper": ROUTES[route].cheaper,
-                "costs": asdict(replace(costs, compute_min=(time.monotonic() - started) / 60.0)),
-                "wall_s": time.monotonic() - started, "timings": dict(self.timings), **fields}
-
-
-def _zero_costs() -> Costs:
-    return Costs(0.0, 0.0, 0.0, 0.0, 0.0, 0)
-
 
 def arm_residual_zero(ctx: ArmContext) -> list[dict]:
     from hil.records import STEP_TOPIC, read_topics
@@ -114,7 +52,7 @@ def arm_residual_zero(ctx: ArmContext) -> list[dict]:
     details = {"episodes_compared": compared, "differing_episodes": differ[:10], "differing": len(differ),
                "excluded_for_timing": timing[:10], "excluded": len(timing),
                "identical_to_baseline": compared > 0 and not differ and compared >= len(timing)}
-    return [ctx.record("residual-zero", "residual-zero", _zero_costs(), t0, details=details, sources=[])]
+    return [ctx.record("residual-zero", "residual-zero", zero_costs(), t0, details=details, sources=[])]
 
 
 def arm_calibration(ctx: ArmContext) -> list[dict]:
@@ -162,7 +100,7 @@ def arm_calibration(ctx: ArmContext) -> list[dict]:
     probe_s = mean([r.cell_s for r in results])
     part_s = mean([r.cell_s for r in parts])  # every cycle, so all of it is ΔT
     epoch = max(1, ctx.cfg.cell.calibration_epoch_episodes)
-    costs = replace(_zero_costs(), impulse_ns=sum(r.impulse_ns for r in validation + part_validation),
+    costs = replace(zero_costs(), impulse_ns=sum(r.impulse_ns for r in validation + part_validation),
                     cell_min=sum(r.cell_s for r in validation + part_validation) / 60.0)
     details = {"error_before_mm": mean([r.error_before_mm for r in results]),
                "error_after_mm": mean([r.error_after_mm for r in results]),
@@ -209,20 +147,12 @@ def arm_tuning(ctx: ArmContext) -> list[dict]:
                "unstable_candidates": result.unstable, "clipped_candidates": result.clipped,
                "evaluation_gain_fallbacks": schedules[0].fallbacks, "search_s": result.wall_s,
                "nominal_bins": list(bins), "best_by_generation": list(result.best_by_generation)}
-    costs = replace(_zero_costs(), impulse_ns=result.impulse_ns)
+    costs = replace(zero_costs(), impulse_ns=result.impulse_ns)
     return [ctx.record("tuning", "tuning", costs, t0, details=details, env_steps=result.env_steps, sources=[])]
 
 
 def _losses(values: tuple) -> str:
     return " (" + ", ".join(f"{k.removeprefix('loss_')} {v:.3g}" for k, v in values[0].items()) + ")"
-
-
-def _save(ctx: ArmContext, name: str, net, kind: str, metrics: dict) -> str:
-    from hil.policy import save_policy
-
-    path = ctx.out / ARMS_DIR / name / "policy.safetensors"
-    save_policy(path, net, 0, {"kind": kind, "actor": to_dict(ctx.cfg.actor), "metrics": metrics})
-    return str(path)
 
 
 def _competence_evals(ctx: ArmContext, name: str, policy: str) -> dict:
@@ -238,25 +168,6 @@ def _competence_evals(ctx: ArmContext, name: str, policy: str) -> dict:
                            "folder": str(folder.relative_to(ctx.out))}
     ctx.timings["competence evaluations"] = time.monotonic() - t0
     return out
-
-
-def _dataset_sources(ctx: ArmContext) -> tuple[str, ...]:
-    return ("demos", "baseline-corrections") if ctx.card.arms.dataset.include_corrections else ("demos",)
-
-
-def _load(ctx: ArmContext, sources: tuple[str, ...]) -> tuple[dict, list[dict]]:
-    """The sources' rows; the baseline's corrections are collected first when they are among them
-    (once per block: the other arms reuse the folder)."""
-    folder = None
-    if "baseline-corrections" in sources:
-        from hil.budgets.arms.corrections import CORRECTIONS_DIR, collect_corrections
-
-        folder = ctx.out / ARMS_DIR / CORRECTIONS_DIR
-        t0 = time.monotonic()
-        collect_corrections(ctx.cfg, ctx.card.failure_slice, ctx.card.arms.corrections.watched_episodes, folder,
-                            ctx.cfg.block.seed)
-        ctx.timings["corrections (collected or reused)"] = time.monotonic() - t0
-    return load_sources(ctx.run_dir, ctx.cfg, sources, ctx.card.arms.prior.path, folder)
 
 
 def _act_dataset(ctx: ArmContext, t0: float, uses: list[dict]) -> list[dict]:
@@ -290,7 +201,7 @@ def _act_dataset(ctx: ArmContext, t0: float, uses: list[dict]) -> list[dict]:
                "demo_samples": m["metrics"]["samples"] - n_corr, "correction_samples": n_corr,
                **{k: v for k, v in m["metrics"].items() if k != "samples"}, "demos_only": demos_only,
                "observation_agreement": observation_agreement(ctx.run_dir, ctx.cfg)}
-    return [ctx.record("dataset", "dataset", _zero_costs(), t0, policy=str(path), details=details,
+    return [ctx.record("dataset", "dataset", zero_costs(), t0, policy=str(path), details=details,
                        interventions_used=n_corr, sources=uses)]
 
 
@@ -299,14 +210,14 @@ def arm_dataset(ctx: ArmContext) -> list[dict]:
 
     t0 = time.monotonic()
     plan = ctx.card.arms.dataset
-    data, uses = _load(ctx, _dataset_sources(ctx))
+    data, uses = load_arm_data(ctx, dataset_sources(ctx))
     if ctx.cfg.actor.residual_base == "act":
         return _act_dataset(ctx, t0, uses)
     bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=plan.epochs, seed=ctx.seed)
     demo = data["demo"]
     if demo.sum() >= 10:  # the competence check's policy: BC on the demos alone
         solo, solo_metrics = fit_bc(data["obs"][demo], data["action"][demo], bc_cfg)
-        solo_policy = _save(ctx, "dataset/demos-only", solo, "bc-residual", solo_metrics)
+        solo_policy = save_arm_policy(ctx, "dataset/demos-only", solo, "bc-residual", solo_metrics)
         demos_only = {"policy": str(Path(solo_policy).relative_to(ctx.out)), **solo_metrics,
                       "evaluations": _competence_evals(ctx, "dataset", solo_policy)}
         agreement = observation_agreement(ctx.run_dir, ctx.cfg)
@@ -316,11 +227,11 @@ def arm_dataset(ctx: ArmContext) -> list[dict]:
     net, metrics = fit_bc(data["obs"], data["action"], bc_cfg,
                           ctx.progress("dataset: BC residual epochs", lambda v: f" (validation MSE {v[0]:.4f})"))
     n_corr = int(data["intervened"].sum())
-    policy = _save(ctx, "dataset", net, "bc-residual", {**metrics, "corrections": n_corr})
+    policy = save_arm_policy(ctx, "dataset", net, "bc-residual", {**metrics, "corrections": n_corr})
     ctx.evaluate("dataset", ctx.cfg, policy)
     details = {"demo_transitions": int(demo.sum()), "correction_transitions": n_corr, **metrics,
                "observation_agreement": agreement, "demos_only": demos_only}
-    return [ctx.record("dataset", "dataset", _zero_costs(), t0, policy=policy, details=details,
+    return [ctx.record("dataset", "dataset", zero_costs(), t0, policy=policy, details=details,
                        interventions_used=n_corr, sources=uses)]
 
 
@@ -328,7 +239,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
     from hil.budgets.arms.offline import train_offline
     from hil.learner.bc import BCConfig, bc_split, fit_bc
 
-    data, uses = _load(ctx, tuple(plan.sources))
+    data, uses = load_arm_data(ctx, tuple(plan.sources))
     if len(data["obs"]) < plan.min_transitions:
         raise ValueError(f"the sources {', '.join(plan.sources)} hold {len(data['obs'])} transitions, fewer than "
                          f"the card's arms.{route.replace('-', '_')}.min_transitions {plan.min_transitions}")
@@ -337,7 +248,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
     bc_cfg = BCConfig(hidden=ctx.cfg.learner.hidden, epochs=ctx.card.arms.dataset.epochs, seed=ctx.seed)
     train, held = bc_split(len(data["obs"]), bc_cfg)
     t_bc = time.monotonic()
-    if "dataset" in ctx.card.arms.run and tuple(plan.sources) == _dataset_sources(ctx):
+    if "dataset" in ctx.card.arms.run and tuple(plan.sources) == dataset_sources(ctx):
         matched, bc_metrics = "dataset", {"shared_with": "the dataset arm (the same rows, split and settings)"}
         matched_eval = "eval/dataset"
     else:
@@ -345,7 +256,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
 
         bc, bc_metrics = fit_bc(data["obs"], data["action"], bc_cfg, split=(train, held))
         matched = f"{route}-matched-bc"
-        bc_policy = _save(ctx, matched, bc, "bc-residual", bc_metrics)
+        bc_policy = save_arm_policy(ctx, matched, bc, "bc-residual", bc_metrics)
         evaluate(ctx.cfg, bc_policy, ctx.card.failure_slice, ctx.card.eval_episodes, seed_range("evaluation").start,
                  ctx.out / ARMS_DIR / matched / "eval")
         matched_eval = f"{ARMS_DIR}/{matched}/eval"
@@ -357,7 +268,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
             r = train_offline(method, data, plan.steps, plan.batch_size, ctx.cfg.learner.hidden, ctx.cfg.learner.gamma,
                               seed=ctx.seed, progress=ctx.progress(f"{name}: gradient steps", _losses),
                               train_rows=np.sort(train))
-            policy = _save(ctx, name, r.net, method, {"steps": r.steps, "transitions": r.transitions,
+            policy = save_arm_policy(ctx, name, r.net, method, {"steps": r.steps, "transitions": r.transitions,
                                                       "final_losses": r.final_losses})
             ctx.evaluate(name, ctx.cfg, policy)
         except (ValueError, RuntimeError) as exc:
@@ -367,7 +278,7 @@ def _offline(ctx: ArmContext, route: str, plan) -> list[dict]:
                    "intervened_transitions": int(data["intervened"].sum()), "demo_transitions": int(data["demo"].sum()),
                    "final_losses": r.final_losses, "fit_s": r.wall_s, "loss_curve": list(r.loss_curve),
                    "matched_bc": {"eval": matched_eval, "fit_s": bc_s, **bc_metrics}}
-        records.append(ctx.record(name, route, _zero_costs(), t0, policy=policy, details=details, sources=uses))
+        records.append(ctx.record(name, route, zero_costs(), t0, policy=policy, details=details, sources=uses))
     return records
 
 
