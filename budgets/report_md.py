@@ -227,6 +227,16 @@ def _restarts(r: dict) -> str:
             + ", ".join(f"{p} ×{n}" for p, n in rs["by_process"].items()) + ", see restarts.jsonl)")
 
 
+def _process_cpu(cpu: dict[str, float]) -> str:
+    """'learner 520 s, actors 180 s, operators 40 s, keeper 9 s, launcher 30 s' (roles summed)."""
+    by: dict[str, float] = {}
+    for name, s in cpu.items():
+        role = ("actors" if name.startswith(("a", "r")) and name[1:].isdigit() else
+                "operators" if name.startswith("op-") else name)
+        by[role] = by.get(role, 0.0) + s
+    return ", ".join(f"{role} {s:.0f} s" for role, s in by.items())
+
+
 def _gemm(lr: dict) -> str:
     """Whose matrix products the critic ran and, where chosen by timing, both timings."""
     names = {"torch": "MKL (torch)", "openblas": "OpenBLAS (numpy)"}
@@ -254,6 +264,9 @@ def _machinery(r: dict) -> str:
                  if up.get("first_env_step_s") is not None and up.get("first_update_s") is not None else "")
         parts.append(f"learner {lr['updates']} critic updates{speed} (UTD achieved {lr.get('utd_achieved', 0):.2f}, "
                      f"{mode}, {_gemm(lr)}{where}){began}")
+        cpu = lr.get("process_cpu_s") or {}
+        if cpu:
+            parts.append("CPU of the block's processes over training: " + _process_cpu(cpu))
     k = r.get("keeper") or {}
     if k:
         over = max((k.get("overshoot_steps") or {}).values(), default=0)

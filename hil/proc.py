@@ -28,7 +28,7 @@ from hil.env_spaces import ENV_FAILED, EnvProblem
 __all__ = ["add_config_arguments", "settle_gc", "stop_on_signals", "load_config_or_none", "StopFlag", "process_main",
            "host_cores", "thread_problems", "cpu_layout", "pin_threads", "CPUS_ENV", "LAUNCHER_ENV",
            "die_with_parent", "UNRECOVERABLE", "MISSING_DEPENDENCY", "FAULT_NAMES", "PIDS_FILE", "start_ticks",
-           "alive_from_earlier_run", "spawn_pool", "pool_processes", "stop_pool", "one_thread_worker",
+           "alive_from_earlier_run", "cpu_seconds", "ProcessCpu", "spawn_pool", "pool_processes", "stop_pool", "one_thread_worker",
            "START_GATE_ENV", "wait_for_start_gate"]
 
 CPUS_ENV = "HIL_CPUS"  # "0,2": the cores a block process runs on (set by the launcher)
@@ -251,6 +251,40 @@ def start_ticks(pid: int) -> int:
     except OSError:
         return -1
     return -1 if fields[0] in ("Z", "X") else int(fields[19])  # a zombie has ended (nobody reaped it yet)
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time the process has used so far, user + system over all its threads (s,
+    /proc/<pid>/stat fields 14 and 15); None when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class ProcessCpu:
+    """CPU seconds per named process across its restarts (and a resumed block's earlier runs):
+    the incarnations that ended, plus the running one's last sample; the caller's own as "launcher"."""
+
+    def __init__(self, prior: dict[str, float] | None = None) -> None:
+        self.ended = {n: float(v) for n, v in (prior or {}).items()}  # the launcher's earlier runs too
+        self.running: dict[str, float] = {}
+        self.own0 = self.ended.pop("launcher", 0.0)
+
+    def restarted(self, name: str) -> None:
+        """`name` is about to start again: what its ended incarnation used stays counted."""
+        self.ended[name] = self.ended.get(name, 0.0) + self.running.pop(name, 0.0)
+
+    def sample(self, pids: dict[str, int]) -> dict[str, float]:
+        """Sample the running processes ({name: pid}); a process gone keeps its last sample."""
+        for name, pid in pids.items():
+            used = cpu_seconds(pid)
+            if used is not None:
+                self.running[name] = used
+        names = dict.fromkeys([*self.ended, *self.running])
+        return {**{n: round(self.ended.get(n, 0.0) + self.running.get(n, 0.0), 2) for n in names},
+                "launcher": round(self.own0 + time.process_time(), 2)}
 
 
 def alive_from_earlier_run(out: Path) -> list[str]:

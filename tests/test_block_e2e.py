@@ -88,6 +88,11 @@ def test_block_run_two_actors_and_learner(shared_block):
     assert startup["learner"]["first_beat_s"] <= startup["learner"]["first_work_s"]
     assert summary["learner"]["startup"]["first_env_step_s"] == min(startup[a]["first_work_s"] for a in ("a0", "a1"))
     assert "the first env step" in (out / "report" / "report.md").read_text()
+    cpu = json.loads((out / "launcher-status.json").read_text())["cpu_s"]  # every process's CPU, sampled
+    assert set(cpu) == {"learner", "keeper", "op-a0", "op-a1", "a0", "a1", "launcher"}
+    assert all(v > 0 for v in cpu.values()) and cpu["learner"] > cpu["keeper"]
+    assert summary["learner"]["process_cpu_s"] == cpu
+    assert "CPU of the block's processes over training: learner" in (out / "report" / "report.md").read_text()
     again = _hil("block", "run", "--out", str(out), *sets)  # never overwrites a finished run
     assert again.returncode == 1 and "already holds" in again.stderr
 

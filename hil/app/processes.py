@@ -37,7 +37,7 @@ from hil.seeds import seed_range
 from hil.app.progress import TrainingProgress
 from hil.app.remote_roster import RemoteRoster
 from hil.proc import (CPUS_ENV, FAULT_NAMES, LAUNCHER_ENV, PIDS_FILE, START_GATE_ENV, UNRECOVERABLE, cpu_layout,
-                      pin_threads, start_ticks)
+                      ProcessCpu, pin_threads, start_ticks)
 from hil.transport import bus_refusals, free_ports, loopback_endpoints, open_transport
 
 __all__ = ["BlockError", "BlockProcesses"]
@@ -104,10 +104,12 @@ class BlockProcesses:
         self.layout = layout or {}  # role → cores ({} = no pinning)
         self._own_cpus: set[int] | None = None
         self.progress = TrainingProgress(cfg.block.total_env_steps, cfg.learner.utd, after_training_s, t0=self.t0)
-        try:  # a resumed block: its stopped part's wall-clock counts too
-            self.prior_wall_s = float(json.loads((self.out / "launcher-status.json").read_text()).get("wall_s", 0.0))
-        except (OSError, ValueError, AttributeError):
-            self.prior_wall_s = 0.0
+        try:  # a resumed block: its stopped part's wall-clock and CPU count too
+            prior = json.loads((self.out / "launcher-status.json").read_text())
+            self.prior_wall_s, prior_cpu = float(prior.get("wall_s", 0.0)), dict(prior.get("cpu_s", {}))
+        except (OSError, ValueError, AttributeError, TypeError):
+            self.prior_wall_s, prior_cpu = 0.0, {}
+        self.cpu = ProcessCpu(prior_cpu)  # CPU s per process, sampled with the status
 
     def __enter__(self) -> "BlockProcesses":
         ep = self.endpoints
@@ -157,6 +159,8 @@ class BlockProcesses:
         log = self.out / "logs" / f"{name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         self.args[name] = args
+        if name in self.procs:  # a restart: the ended incarnation's CPU stays counted
+            self.cpu.restarted(name)
         with open(log, "a") as f:  # a restarted process (or a resumed block) adds to its log
             popen = subprocess.Popen([sys.executable, "-m", *args, "--config", str(self.frozen),
                                       *self._transport_args(name)], stdout=f, stderr=subprocess.STDOUT, env=env,
@@ -340,6 +344,7 @@ class BlockProcesses:
     # -- stop -----------------------------------------------------------------------------------
     def finish(self) -> float:
         """The launcher's halt: the learner writes its final checkpoint; the rest leave. Returns wall-clock s."""
+        self._sample_cpu()  # the last sample while every process still runs
         self.link.publish(self.keys.halt, Halt("launcher", "complete").to_bytes())
         learner = self.procs["learner"]
         if learner.popen.poll() is not None or "learner" in self.restart_at:
@@ -360,9 +365,12 @@ class BlockProcesses:
         self._write_status(now)
         return self.prior_wall_s + now - self.t0
 
+    def _sample_cpu(self) -> dict[str, float]:
+        return self.cpu.sample({n: p.popen.pid for n, p in self.procs.items() if p.popen.poll() is None})
+
     def _write_status(self, now: float) -> None:
         status = {"run": self.run_id, "bus_refused": bus_refusals(self.link), "restarts": self.restarts,
-                  "cpu_layout": self.layout, "startup": self.startup,
+                  "cpu_layout": self.layout, "startup": self.startup, "cpu_s": self._sample_cpu(),
                   "wall_s": self.prior_wall_s + now - self.t0}
         tmp = self.out / ".launcher-status.json.tmp"
         try:
