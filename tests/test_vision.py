@@ -367,3 +367,21 @@ def test_a_vision_block_runs_end_to_end_with_its_encoder_named_everywhere(tmp_pa
                        cwd=VISION.parents[2])
     assert r.returncode != 0 and "no such file" in r.stderr + r.stdout
     assert not (tmp_path / "b2" / "baseline").exists()
+
+
+def test_a_sparse_block_that_keeps_the_corrections_out_of_the_demo_buffer_is_told_so_once(tmp_path):
+    from hil.app.stages import BlockState, freeze_config
+
+    clf = tmp_path / "clf.safetensors"
+    clf.write_bytes(b"weights")
+    sets = [f"reward.classifier={clf}", "reward.sparse=true"]
+    said = {}
+    for routed in (False, True):
+        lines: list[str] = []
+        cfg = load_config(VISION, [*sets, f"learner.interventions_to_demo={str(routed).lower()}"])
+        out = tmp_path / f"run-{routed}"
+        out.mkdir()
+        s = freeze_config(BlockState(cfg, out, tmp_path / "card.toml", echo=lines.append))
+        assert s.frozen_config.is_file()
+        said[routed] = [line for line in lines if "interventions_to_demo" in line]
+    assert len(said[False]) == 1 and "demo buffer too" in said[False][0] and said[True] == []

@@ -249,6 +249,12 @@ def freeze_config(s: BlockState) -> BlockState:
     from hil.signing import block_principals, generate_block_keys
     from hil.zenoh_auth import write_users
 
+    lc = s.cfg.learner
+    if s.cfg.reward.sparse and s.cfg.operator.mode != "none" and not lc.interventions_to_demo:
+        s.echo("note: reward.sparse with learner.interventions_to_demo = false: the person's corrections reach "
+               "only the online buffer; HIL-SERL puts them in the demo buffer too, and with one bit of reward per "
+               "episode they are most of what the learner is shown (NOTES.md: 0.66 at 26 k env steps without, "
+               "0.85 at 40 k with, one seed)")
     block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
     actors = [f"a{i}" for i in range(s.cfg.block.actors)] + [f"r{i}" for i in range(s.cfg.block.remote_actors)]
     principals = block_principals(actors, s.cfg.operator.mode != "none")
