@@ -11,6 +11,7 @@
    (x, y, yaw) on part-askew. The same probe from the 25-float state is the control (R² ≈ 0).
 
     python bench/vision.py [--encoder hil/configs/vision/encoder.safetensors] [--episodes 40] [--steps 300]
+                           [--probes-only]  (only the probes, e.g. to compare encoders)
 """
 
 from __future__ import annotations
@@ -136,14 +137,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300, help="control steps per timing round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--updates", type=int, default=100)
+    ap.add_argument("--probes-only", action="store_true", help="skip the timings: only what the features carry")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print(f"{host_line()}; one torch thread")
-    costs = step_costs(args.encoder, args.steps, args.rounds)
-    for k, v in costs.items():
-        print(f"  {k:<26} {v:7.2f} ms/step  ({v / costs['state']:.1f}× state)")
-    for k, v in update_costs(args.updates).items():
-        print(f"  critic update, {k:<12} {v:6.2f} ms (eager, batch 256, ensemble 4, 128×128)")
+    print(f"{host_line()}; one torch thread; encoder {args.encoder}")
+    if not args.probes_only:
+        costs = step_costs(args.encoder, args.steps, args.rounds)
+        for k, v in costs.items():
+            print(f"  {k:<26} {v:7.2f} ms/step  ({v / costs['state']:.1f}× state)")
+        for k, v in update_costs(args.updates).items():
+            print(f"  critic update, {k:<12} {v:6.2f} ms (eager, batch 256, ensemble 4, 128×128)")
     vision = _vision_config(args.encoder)
     for slice_name, config, names, target in (
             ("tight-offset", vision, ("calibration error x", "y"), lambda p: p.calibration_error[:2]),
