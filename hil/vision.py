@@ -7,7 +7,13 @@ shift, ±`shift_px`), and sends all of them with the transition. The learner nev
 backbone: at sampling time it picks one view per row (`select_views`), so the augmentation
 happens at sample time while the features stay cached.
 
-    frame (H, W, 3) uint8  →  FrameEncoder  →  (F,) spatial-softmax keypoints (x, y ∈ [-1, 1])
+    frame (H, W, 3) uint8  →  FrameEncoder  →  (F,) spatial-softmax keypoints (x, y ∈ [-1, 1]),
+                                               then, with `pooled` = g > 0, the first
+                                               convolution's maps averaged over a g×g grid
+
+Keypoints say where things are, not how they are turned: a linear probe of the part's yaw in
+the gripper (part-askew, the wrist camera before contact) reads R² −0.24 from them and +0.95
+from the first convolution's maps pooled 2×2, on the same frozen weights (NOTES.md).
 
 Observation layouts (D = proprio + residual extras [+ clock], C cameras, F features each):
 
@@ -88,25 +94,33 @@ class SpatialSoftmax(nn.Module):
 
 
 class FrameEncoder(nn.Module):
-    """One camera's frame (N, 3, 64, 64) in [0, 1] → (N, 2K) keypoints; a deep spatial
-    autoencoder's encoder (Finn et al. 2016): four convolutions, then a spatial softmax."""
+    """One camera's frame (N, 3, 64, 64) in [0, 1] → (N, 2K + width·g²) features; a deep spatial
+    autoencoder's encoder (Finn et al. 2016): four convolutions, then a spatial softmax to K
+    keypoints, and with `pooled` = g > 0 the first convolution's (N, width, 32, 32) maps
+    averaged over a g×g grid beside them (orientation, which keypoints drop)."""
 
-    def __init__(self, width: int = 16, keypoints: int = 16) -> None:
+    def __init__(self, width: int = 16, keypoints: int = 16, pooled: int = 0) -> None:
         super().__init__()
+        if not 0 <= pooled <= 4:
+            raise ValueError(f"pooled must be within 0..4 (a g×g grid; 0 = keypoints only), got {pooled}")
         self.net = nn.Sequential(
             nn.Conv2d(3, width, 5, stride=2, padding=2), nn.ReLU(),
             nn.Conv2d(width, 2 * width, 3, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(2 * width, 2 * width, 3, padding=1), nn.ReLU(),
             nn.Conv2d(2 * width, keypoints, 3, padding=1))
         self.keypoints = SpatialSoftmax()
-        self.width, self.n_keypoints = width, keypoints
+        self.width, self.n_keypoints, self.pooled = width, keypoints, pooled
 
     @property
     def features(self) -> int:
-        return 2 * self.n_keypoints
+        return 2 * self.n_keypoints + self.width * self.pooled ** 2
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.keypoints(self.net(x))
+        if not self.pooled:
+            return self.keypoints(self.net(x))
+        first = self.net[1](self.net[0](x))  # (N, width, H/2, W/2)
+        kp = self.keypoints(self.net[2:](first))
+        return torch.cat([kp, nn.functional.adaptive_avg_pool2d(first, self.pooled).flatten(1)], dim=1)
 
 
 @dataclass(frozen=True)
@@ -125,6 +139,7 @@ class EncoderFile:
 def save_encoder(path: Path, net: FrameEncoder, manifest: dict) -> str:
     """Write the encoder (weights + architecture + manifest as metadata); returns its sha256."""
     meta = {"kind": "hil_frame_encoder", "width": str(net.width), "keypoints": str(net.n_keypoints),
+            "pooled": str(net.pooled),
             "manifest": json.dumps(manifest)}
     data = safetensors_save({k: v.detach().contiguous() for k, v in net.state_dict().items()}, metadata=meta)
     atomic_write_bytes(Path(path), data)
@@ -144,7 +159,7 @@ def load_encoder(path: str | Path, expect_sha256: str = "") -> EncoderFile:
         meta = safetensors_metadata(data)
         if meta.get("kind") != "hil_frame_encoder":
             raise ValueError("not a hil frame encoder")
-        net = FrameEncoder(int(meta["width"]), int(meta["keypoints"]))
+        net = FrameEncoder(int(meta["width"]), int(meta["keypoints"]), int(meta.get("pooled", 0)))  # older: 0
         net.load_state_dict(safetensors_load(data), strict=True)
         manifest = json.loads(meta.get("manifest", "{}"))
     except Exception as exc:  # noqa: BLE001 - any failure to read it is the file's

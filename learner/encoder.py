@@ -78,7 +78,7 @@ def pretrain_encoder(data: FrameSet, out: Path, cfg: PretrainConfig, data_file: 
     test = np.flatnonzero(np.isin(data.episode, list(held)))
     train = np.flatnonzero(~np.isin(data.episode, list(held)))
     cams = data.images.shape[1]
-    enc, dec = FrameEncoder(cfg.width, cfg.keypoints), _Decoder(2 * cfg.keypoints, cams)
+    enc, dec = FrameEncoder(cfg.width, cfg.keypoints, cfg.pooled), _Decoder(2 * cfg.keypoints, cams)
     opt = torch.optim.Adam([*enc.parameters(), *dec.parameters()], lr=cfg.lr)
     one_hot = torch.eye(cams)
 
@@ -89,7 +89,9 @@ def pretrain_encoder(data: FrameSet, out: Path, cfg: PretrainConfig, data_file: 
             x = shift_frames(x, np.array([d]))
         target = nn.functional.avg_pool2d(x, 2)
         cam = one_hot.repeat(len(rows), 1)
-        return nn.functional.mse_loss(dec(enc(x), cam), target)
+        # The decoder reads the keypoints only: pooled maps (cfg.pooled) are a read-out of the
+        # same first convolution, trained by the keypoints' reconstruction, not a bypass of it.
+        return nn.functional.mse_loss(dec(enc(x)[:, :2 * cfg.keypoints], cam), target)
 
     for epoch in range(cfg.epochs):
         order = rng.permutation(train)

@@ -22,7 +22,7 @@ SUBCOMMANDS = {
     ("arm", "run"): ("--run", "--out", "--card", "--seed", "--set"), ("actor",): ("--id", "--steps", "--seed"), ("learner",): ("--out",), ("operator",): ("--mode", "--actor", "--script"),
     ("card", "sign"): ("--owner", "--key", "--demo"), ("card", "verify"): (), ("card", "keygen"): ("--owner", "--name"),
     ("card", "history"): (), ("trial", "review"): ("--owner", "--key", "--demo"), ("export", "lerobot"): (),
-    ("vision", "pretrain"): ("--out", "--frames", "--episodes", "--epochs", "--keypoints", "--shift-px"),
+    ("vision", "pretrain"): ("--out", "--frames", "--episodes", "--epochs", "--keypoints", "--pooled", "--shift-px"),
     ("vision", "show"): (),
 }
 

@@ -385,3 +385,49 @@ def test_a_sparse_block_that_keeps_the_corrections_out_of_the_demo_buffer_is_tol
         assert s.frozen_config.is_file()
         said[routed] = [line for line in lines if "interventions_to_demo" in line]
     assert len(said[False]) == 1 and "demo buffer too" in said[False][0] and said[True] == []
+
+
+def test_pooled_maps_sit_beside_the_keypoints_and_an_older_encoder_file_loads_without_them(tmp_path):
+    from safetensors.torch import save as safetensors_save
+
+    torch.manual_seed(5)
+    plain = FrameEncoder(width=8, keypoints=4)
+    pooled = FrameEncoder(width=8, keypoints=4, pooled=2)
+    pooled.load_state_dict(plain.state_dict())  # the same weights: pooling adds no parameter
+    assert (plain.features, pooled.features) == (8, 8 + 8 * 4)
+    x = torch.rand(3, 3, 64, 64)
+    with torch.no_grad():
+        out, kp = pooled(x), plain(x)
+        first = torch.relu(plain.net[0](x))  # (3, 8, 32, 32)
+    np.testing.assert_allclose(out[:, :8].numpy(), kp.numpy(), atol=1e-6)
+    by_hand = first.reshape(3, 8, 2, 16, 2, 16).mean(dim=(3, 5)).reshape(3, 32)  # 2×2 grid, channel-major
+    np.testing.assert_allclose(out[:, 8:].numpy(), by_hand.numpy(), atol=1e-6)
+    save_encoder(tmp_path / "p.safetensors", pooled, {"objective": "test"})
+    again = load_encoder(tmp_path / "p.safetensors")
+    assert again.net.pooled == 2 and again.net.features == 40
+    older = {"kind": "hil_frame_encoder", "width": "8", "keypoints": "4", "manifest": "{}"}  # before `pooled`
+    (tmp_path / "old.safetensors").write_bytes(safetensors_save(plain.state_dict(), metadata=older))
+    assert load_encoder(tmp_path / "old.safetensors").net.features == 8
+    with pytest.raises(ValueError, match="pooled"):
+        FrameEncoder(width=8, keypoints=4, pooled=5)
+
+
+def test_pretraining_writes_a_frozen_encoder_whose_pooled_maps_are_a_read_out_of_the_keypoints_training(tmp_path):
+    from hil.learner.encoder import PretrainConfig, pretrain_encoder
+    from hil.rewards.frames import collect_frames
+
+    cfg = load_config()
+    data = collect_frames(cfg, ("nominal",), 3, seed=1, every=4)
+    runs = {}
+    for g in (0, 2):
+        out = tmp_path / f"enc-{g}.safetensors"
+        net, manifest = pretrain_encoder(data, out, PretrainConfig(epochs=1, width=8, keypoints=4, pooled=g))
+        runs[g] = (load_encoder(out), manifest)
+    (plain, m0), (pooled, m2) = runs[0], runs[2]
+    assert m2["features_per_camera"] == 8 + 8 * 4 and m2["config"]["pooled"] == 2
+    # the decoder reads the keypoints only, so the same seed trains the same weights either way
+    for (k, a), b in zip(plain.net.state_dict().items(), pooled.net.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert m0["metrics"]["held_out_reconstruction_mse"] == m2["metrics"]["held_out_reconstruction_mse"]
+    assert plain.sha256 != pooled.sha256  # another feature function: another file, another hash
+    assert not any(p.requires_grad for p in pooled.net.parameters())

@@ -18,7 +18,8 @@ def _pretrain(args) -> int:
 
     cfg = load_config(args.config, args.overrides)
     try:
-        pc = PretrainConfig(epochs=args.epochs, keypoints=args.keypoints, shift_px=args.shift_px, seed=args.seed)
+        pc = PretrainConfig(epochs=args.epochs, keypoints=args.keypoints, pooled=args.pooled, shift_px=args.shift_px,
+                            seed=args.seed)
     except ValueError as exc:
         raise SystemExit(f"hil vision pretrain: {exc}") from None
     if args.frames and Path(args.frames).is_file():
@@ -76,6 +77,10 @@ def add_vision_commands(sub, add_config_args) -> None:
     p.add_argument("--epochs", type=int, default=PretrainConfig.epochs, help=f"default {PretrainConfig.epochs}")
     p.add_argument("--keypoints", type=int, default=PretrainConfig.keypoints,
                    help=f"keypoints per camera: 2 features each (default {PretrainConfig.keypoints})")
+    p.add_argument("--pooled", type=int, default=PretrainConfig.pooled,
+                   help="also the first convolution's maps averaged over a G×G grid (G·G·16 features per camera): "
+                        "keypoints say where things are, these how they are turned (default "
+                        f"{PretrainConfig.pooled}: keypoints only)")
     p.add_argument("--shift-px", type=int, default=PretrainConfig.shift_px,
                    help=f"DrQ shifts during pretraining (default {PretrainConfig.shift_px})")
     p.add_argument("--seed", type=int, default=0)
