@@ -194,7 +194,10 @@ class BlockConfig:
     eval_episodes: int = 20  # evaluator success of the candidate checkpoint, per actor slice
     select_checkpoints: int = 6  # the candidate is the best of this many streamed checkpoints (1 = the final one)
     select_episodes: int = 10  # validation episodes per checkpoint, on seeds disjoint from the evaluation's
-    startup_timeout_s: float = 60.0
+    # How long the launcher waits for the learner, keeper and operators' first heartbeats. A
+    # learner imports torch, probes the compiler and encodes its demos first: ~17 s alone on a
+    # slow 2-core host, past 60 s with three other blocks on it (a learning benchmark's seeds).
+    startup_timeout_s: float = 180.0
     keeper: bool = False  # actors wait for the budget keeper to meter each step (`hil block run` turns it on)
     # How far an actor may run ahead of its meters, far from every limit (hil.budgets.lease);
     # near a limit the lease shrinks to one step. 1 = wait for every step to be metered.

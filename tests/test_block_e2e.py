@@ -237,3 +237,19 @@ def test_a_block_over_the_approved_act_checkpoint_runs_every_stage_and_arm(tmp_p
     assert backend.startswith(("the C kernel", "numpy, ")) and f"per control step, in {backend}" in md
     steps, _ = read_episode(sorted((out / "actors").rglob("ep-*.mcap"))[0])
     assert all(s["chunk_age_steps"] == 0 for s in steps if "rejected_stale" not in s["projection_flags"])
+
+
+@pytest.mark.slow
+def test_a_learner_that_does_not_beat_in_time_stops_the_start_up_in_one_message_with_its_log(tmp_path):
+    from hil.budgets.card import DEFAULT_CARD
+
+    out = tmp_path / "block"
+    card = tmp_path / "card.toml"
+    card.write_text(_shrunk(DEFAULT_CARD.read_text()))
+    demo_signed(card)
+    sets = [x for s in BLOCK_SMALL + ["block.startup_timeout_s=1"] for x in ("--set", s)]
+    r = _hil("block", "run", "--out", str(out), "--card", str(card), *sets, timeout=300)
+    assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "sent no heartbeat within 1 s (block.startup_timeout_s; a loaded host starts slower)" in r.stderr
+    assert str(out / "logs") in r.stderr  # where to look
+    assert _processes_under(out) == []  # nothing of the block is left running

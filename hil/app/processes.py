@@ -186,8 +186,10 @@ class BlockProcesses:
                     raise BlockError(f"{name} exited with code {self.procs[name].popen.returncode} during start-up:\n"
                                      f"{self.procs[name].tail()}")
             if time.monotonic() - self.t0 > timeout:
-                missing = ", ".join(p for p in names if p not in self.beats)
-                raise BlockError(f"{missing} sent no heartbeat within {timeout:.0f} s")
+                missing = [p for p in names if p not in self.beats]
+                raise BlockError(f"{', '.join(missing)} sent no heartbeat within {timeout:.0f} s "
+                                 f"(block.startup_timeout_s; a loaded host starts slower); the last lines of "
+                                 f"{self.procs[missing[0]].log}:\n{self.procs[missing[0]].tail(8)}")
             if self.interrupted:
                 raise BlockError("interrupted")
             time.sleep(0.05)
