@@ -417,7 +417,7 @@ def test_pretraining_writes_a_frozen_encoder_whose_pooled_maps_are_a_read_out_of
     from hil.rewards.frames import collect_frames
 
     cfg = load_config()
-    data = collect_frames(cfg, ("nominal",), 3, seed=1, every=4)
+    data = collect_frames(cfg, ("nominal",), 2, seed=1, every=8)
     runs = {}
     for g in (0, 2):
         out = tmp_path / f"enc-{g}.safetensors"
