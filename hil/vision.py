@@ -13,7 +13,8 @@ happens at sample time while the features stay cached.
 
 Keypoints say where things are, not how they are turned: a linear probe of the part's yaw in
 the gripper (part-askew, the wrist camera before contact) reads R² −0.24 from them and +0.95
-from the first convolution's maps pooled 2×2, on the same frozen weights (NOTES.md).
+from the first convolution's maps pooled 2×2, on the same frozen weights; a part-askew block
+with them learned no sooner than with the keypoints alone (NOTES.md).
 
 Observation layouts (D = proprio + residual extras [+ clock], C cameras, F features each):
 
