@@ -243,12 +243,20 @@ def load_config_or_none(prog: str, path: Path | None, overrides: list[str]) -> H
         return None
 
 
+def _stat_fields(pid: int) -> list[str] | None:
+    """/proc/<pid>/stat from field 3 (the state) on: the command name before it may hold spaces
+    and parentheses, so it is cut at the last ")"; None when the process is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return None
+
+
 def start_ticks(pid: int) -> int:
     """The process's start time (clock ticks since boot, /proc/<pid>/stat field 22): with the
     pid, it names one process even after the pid is reused; -1 when it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
-    except OSError:
+    fields = _stat_fields(pid)
+    if fields is None:
         return -1
     return -1 if fields[0] in ("Z", "X") else int(fields[19])  # a zombie has ended (nobody reaped it yet)
 
@@ -256,11 +264,8 @@ def start_ticks(pid: int) -> int:
 def cpu_seconds(pid: int) -> float | None:
     """CPU time the process has used so far, user + system over all its threads (s,
     /proc/<pid>/stat fields 14 and 15); None when it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    fields = _stat_fields(pid)
+    return None if fields is None else (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class ProcessCpu:
