@@ -47,6 +47,7 @@ class LearnerLink(ActorHook):
         self.version = 0
         self.reward_version = reward_version  # every batch carries it; the learner refuses any other
         self.quarantined_steps = 0
+        self.after_end_steps = 0  # a sparse block's steps after the classifier ended the learner's episode
         self.flow_wait_s = 0.0  # summed time the cell held still waiting for the learner (s)
         self._unclaimed_wait = 0.0  # of it, what the next step's action age must not count (s)
         self._last_beat = 0.0
@@ -61,11 +62,18 @@ class LearnerLink(ActorHook):
 
     def after(self, step: StepDone) -> StepDone:
         self.version = step.checkpoint_version
-        if step.authority not in ("estop", "hold"):  # nobody's action: kept out of replay
-            self.buffer.append((step.pobs, step.policy_action, step.reward, step.next_pobs, step.terminated,
+        # Nobody's action (E-stop, hold) and the steps after a sparse block's classifier ended the
+        # learner's episode are kept out of replay.
+        terminal = step.terminated or step.learner_terminal
+        if step.authority in ("estop", "hold"):
+            pass  # counted as the loop's E-stop and hold steps
+        elif step.after_learner_end:
+            self.after_end_steps += 1
+        else:
+            self.buffer.append((step.pobs, step.policy_action, step.reward, step.next_pobs, terminal,
                                 step.truncated or step.quota_hit, step.authority == "operator", step.success,
                                 step.episode, step.t))
-        if not self.hold_episodes and (len(self.buffer) >= self.batch_transitions or step.terminated
+        if not self.hold_episodes and (len(self.buffer) >= self.batch_transitions or terminal
                                        or step.truncated or step.quota_hit):
             self.flush()
         self.wait_for_learner()
@@ -142,6 +150,7 @@ class LearnerLink(ActorHook):
         ob = self.outbox
         return {"sent_transitions": ob.sent_transitions, "sent_batches": ob.seq, "resent_batches": ob.resent_batches,
                 "unacked_transitions": ob.unacked, "quarantined_steps": self.quarantined_steps,
+                "after_learner_end_steps": self.after_end_steps,
                 "restored_batches": ob.restored, "flow_wait_s": round(self.flow_wait_s, 3)}
 
 

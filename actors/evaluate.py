@@ -131,7 +131,7 @@ def record_demos(cfg: HilConfig, out: Path, episodes: int, only_success: bool = 
     if execution_noise < 0:
         raise ValueError(f"execution noise must be ≥ 0, got {execution_noise}")
     # A vision block's learner encodes the demos' frames: every step's, the reset's included.
-    frames_every = 1 if cfg.vision.enabled else cfg.actor.record_frames_every
+    frames_every = 1 if cfg.vision.enabled or cfg.reward.sparse else cfg.actor.record_frames_every
     run_cfg = replace(cfg, vision=VisionConfig(), actor=replace(cfg.actor, mode="nominal", residual_base="nominal",
                                                                 record_frames_every=frames_every))
     env, safety, base, slot = make_components(run_cfg)

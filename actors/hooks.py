@@ -85,6 +85,10 @@ class StepDone:
     sent: np.ndarray | None = None  # what the controller received, when not `projection.sent` (shadow)
     action_age_s: float = 0.0  # observation → send, less the hooks' pauses of the simulated cell (s)
     queue_delay_s: float = 0.0  # command ready (policy output, operator send) → send (s)
+    # A sparse block (HIL-SERL): the classifier's first success ends the learner's episode; the
+    # cell's goes on to its own end for the evaluator, and its later steps are not the learner's.
+    learner_terminal: bool = False
+    after_learner_end: bool = False
 
     @property
     def frames(self) -> dict[str, np.ndarray]:

@@ -25,7 +25,8 @@ def step_record(actor_id: str, step: StepDone, reward_version: str) -> StepRecor
         terminated=step.terminated, truncated=step.truncated or step.quota_hit, verdict_reason=rec.verdict.reason,
         force_n=rec.force_n, checkpoint_version=step.checkpoint_version, classifier_prob=step.classifier_prob,
         reward_version=reward_version, action_age_s=step.action_age_s, queue_delay_s=step.queue_delay_s,
-        chunk_age_steps=step.base.chunk_age_steps, chunk_latency_s=step.base.chunk_latency_s)
+        chunk_age_steps=step.base.chunk_age_steps, chunk_latency_s=step.base.chunk_latency_s,
+        learner_terminal=step.learner_terminal, after_learner_end=step.after_learner_end)
 
 
 class Recorder(ActorHook):

@@ -135,15 +135,22 @@ def replay_stage(run_dir: Path, w: RewardWeights, th=None, sparse: bool = False,
         t = episode_topics(f)
         ep = (t.get(EPISODE_TOPIC) or [{}])[-1]
         earned: Counter = Counter()
+        fired = False  # sparse: the classifier's first success ended the learner's episode
         for s in t.get(STEP_TOPIC, []):
             earned[s["phase"]] += s["reward"]
             earned["total"] += s["reward"]
             recorded += 1
             rt = s["reward_terms"]
-            if sparse:  # the classifier's decision is the whole reward
+            past_end = False
+            if sparse:  # 1 at the classifier's first success, where the learner's episode ends; 0 elsewhere
                 prob = s["classifier_prob"]
                 decided = prob >= sparse_threshold if sparse_threshold is not None else s["reward"] > 0.5
-                total, signal = float(decided), bool(decided)
+                past_end, first = fired, bool(decided) and not fired
+                fired = fired or first
+                total, signal = float(first), bool(decided)
+                # the recorded end of the learner's episode must be the recomputed one
+                reward_mismatch += (bool(s.get("learner_terminal")) != first
+                                    or bool(s.get("after_learner_end")) != past_end)
             elif "env" in rt:  # a stock env's own reward: nothing to recompute; replay must still match
                 total, signal = rt["total"], bool(s["success"])
             else:
@@ -161,9 +168,10 @@ def replay_stage(run_dir: Path, w: RewardWeights, th=None, sparse: bool = False,
             got = replay.get((s["actor"], s["episode"], s["step"]))
             if s["authority"] in ("estop", "hold"):
                 estop_in_replay += got is not None
-            elif ep.get("quarantined"):
+            elif ep.get("quarantined") or past_end:  # neither goes to replay
                 quarantined_in_replay += got is not None
-            elif got is None or got[:2] != (s["terminated"], s["intervened"]) or abs(got[2] - s["reward"]) > 1e-4:
+            elif (got is None or got[:2] != (s["terminated"] or bool(s.get("learner_terminal")), s["intervened"])
+                  or abs(got[2] - s["reward"]) > 1e-4):
                 mask_mismatch += 1
         if ep and not ep.get("quarantined") and not ep.get("intervention_steps"):  # the policy's own episodes
             for phase in earned:

@@ -72,6 +72,8 @@ class StepRecord:
     queue_delay_s: float = 0.0  # command ready → send (s); an operator's: since it was sent
     chunk_age_steps: int = -1  # an ACT base: steps since the oldest acting chunk's observation (-1: no chunk)
     chunk_latency_s: float = 0.0  # an ACT base: this step's chunk inference (s; 0 = no re-plan)
+    learner_terminal: bool = False  # a sparse block: the classifier's first success, the learner's episode end
+    after_learner_end: bool = False  # a sparse block: after it (in the cell's episode, not sent to the learner)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import numpy as np
 from hil.records import read_episode
 from hil.residual import alpha_at, phase_index, residual_equivalent, residual_features
 
-__all__ = ["demo_files", "load_demo_transitions", "data_hash", "episode_image_features"]
+__all__ = ["demo_files", "load_demo_transitions", "data_hash", "episode_image_features", "classifier_labels"]
 
 
 
@@ -62,16 +62,43 @@ def episode_image_features(path: Path, steps: list[dict], vision) -> np.ndarray:
     return np.stack([vision.views(frames[t]) for t in times])
 
 
+def classifier_labels(model):
+    """A sparse block's labels for a demo episode, as its actors label their own steps (HIL-SERL):
+    reward 1 at the first step whose after-step frames and state the admitted classifier
+    (rewards.runtime.ClassifierReward) calls a success, and there the learner's episode ends.
+    `labels(path, steps)` → (rewards (N,), index of that step or None when it never fires).
+    Needs the frames after every step, as a vision block records its demos."""
+    from hil.records import read_frames, read_topics
+    from hil.rewards.frames import CAMERAS
+
+    def labels(path: Path, steps: list[dict]) -> tuple[np.ndarray, int | None]:
+        frames = read_frames(read_topics(path))
+        rewards = np.zeros(len(steps), np.float32)
+        for i, s in enumerate(steps):
+            after = frames.get(int(s["cell_time_s"] * 1e9), {})
+            if not all(c in after for c in CAMERAS):
+                raise ValueError(f"{path}: step {i} has no {'/'.join(CAMERAS)} frames after it: a sparse block's "
+                                 f"demos are labeled by the classifier from every step's frames (record them with "
+                                 f"actor.record_frames_every = 1 and both cameras)")
+            if model.probability(after, np.asarray(s["next_obs"], np.float32)) >= model.threshold:
+                rewards[i] = 1.0
+                return rewards, i
+        return rewards, None
+    return labels
+
+
 def load_demo_transitions(files: list[Path], mode: str = "policy",
                           alpha: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0),
-                          clock_horizon: int = 0, keep=None, base_actions=None, vision=None) -> dict[str, np.ndarray]:
+                          clock_horizon: int = 0, keep=None, base_actions=None, vision=None,
+                          labels=None) -> dict[str, np.ndarray]:
     """Transition arrays of demo episodes; with clock_horizon > 0 (the cell's max_episode_steps)
     obs and next_obs end with the episode clock t / clock_horizon, as the actor's do. `keep(step)`
     selects steps (the operator's, for corrections); every step by default. `base_actions(steps)`
     → (N, 4): the base under the residual along an episode, when it is not the one recorded (a
     residual over an ACT base learns from demos the skill recorded). With `vision`
     (hil.vision.ImageFeatures) obs are the actor's image layout: proprioception in place of the
-    state, every view's features after the rest."""
+    state, every view's features after the rest. `labels` (`classifier_labels`) replaces the
+    recorded rewards, and ends each episode's transitions at the classifier's first success."""
     head = None
     if vision is not None:
         from hil.vision import proprio as head
@@ -82,7 +109,11 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
         if mode == "residual" and base_actions is not None:
             bases = base_actions(steps)
             steps = [{**s, "base_action": bases[i]} for i, s in enumerate(steps)]
+        rewards, last = (np.array([s["reward"] for s in steps], np.float32), None) if labels is None \
+            else labels(f, steps)
         for i, s in enumerate(steps):
+            if last is not None and i > last:
+                break  # the learner's episode ended at the classifier's success
             if keep is not None and not keep(s):
                 continue
             if mode == "residual":
@@ -107,8 +138,8 @@ def load_demo_transitions(files: list[Path], mode: str = "policy",
             rows["obs"].append(obs)
             rows["next_obs"].append(next_obs)
             rows["action"].append(np.asarray(action, np.float32))
-            rows["reward"].append(s["reward"])
-            rows["terminated"].append(float(s["terminated"]))
+            rows["reward"].append(float(rewards[i]))
+            rows["terminated"].append(float(s["terminated"] or i == last))
             rows["episode"].append(episode)  # the keys the learner's n-step walk follows
             rows["step"].append(i)
     out = {

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
 from hil.config import HilConfig
 from hil.inbox import HaltListener
 from hil.keys import Keys
-from hil.learner.demos import demo_files, load_demo_transitions
+from hil.learner.demos import classifier_labels, demo_files, load_demo_transitions
 from hil.learner.service import LearnerService
 from hil.policy import policy_dims
 from hil.proc import process_main
@@ -34,8 +35,18 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
         horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
         from hil.actors.build import demo_base_actions  # MuJoCo's skill and the cell's layout: only with demos
 
+        labels = None
+        if cfg.reward.sparse:  # the demos' recorded rewards are the shaped terms: the classifier relabels them
+            from hil.rewards.runtime import ClassifierReward
+
+            labels = classifier_labels(ClassifierReward(cfg.reward.classifier, cfg.reward, "learner"))
         demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha,
-                                      clock_horizon=horizon, base_actions=demo_base_actions(cfg), vision=features)
+                                      clock_horizon=horizon, base_actions=demo_base_actions(cfg), vision=features,
+                                      labels=labels)
+        if labels is not None:
+            logging.getLogger("hil.learner").info(
+                "sparse reward: the classifier labeled %d of %d demos a success", int(demos["reward"].sum()),
+                len(set(demos["episode"].tolist())))
     transport = transport or open_transport(cfg.transport, bus, principal="learner")
     try:
         service = LearnerService(cfg, out, transport, obs_dim, act_dim, demos, vision=layout)

@@ -40,7 +40,10 @@ def reward_spec(cfg: HilConfig) -> dict:
         spec.update(source="classifier", classifier_sha256=file_sha256(Path(cfg.reward.classifier)),
                     threshold=card["threshold"])
         if cfg.reward.sparse:
-            spec.update(source="classifier_sparse", terms={})
+            # HIL-SERL's episode: 1 at the classifier's first success, which ends the learner's
+            # episode; the demos relabeled the same way (a different semantics, a different version)
+            spec.update(source="classifier_sparse", terms={}, learner_episode_end="classifier_first_positive",
+                        demos="classifier")
     return spec
 
 
@@ -56,8 +59,9 @@ def reward_description(cfg: HilConfig) -> str:
              "images+height+wrench": "the front and wrist frames, the TCP's height and the wrist wrench"}.get(
         card.get("inputs", "images"), card.get("inputs", "images"))
     if cfg.reward.sparse:
-        return (f"sparse: the admitted classifier's success alone ({name}, reading {reads}; 1 or 0 a step); no shaped "
-                "term, nothing from the true hole pose")
+        return (f"sparse: the admitted classifier's success alone ({name}, reading {reads}): 1 at its first "
+                "success, which ends the learner's episode (the cell's goes on to the evaluator's end), 0 before; "
+                "the demos labeled the same way; no shaped term, nothing from the true hole pose")
     return (f"shaped terms with the admitted classifier's success ({name}, reading {reads}) in place of the success "
             "proxy; the progress terms still read the true hole pose")
 

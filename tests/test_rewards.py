@@ -217,3 +217,55 @@ def test_actor_logs_classifier_and_the_learner_refuses_other_reward_versions(cla
     bus.transport().publish(service.keys.transitions("a9"), batch.to_bytes())
     assert service.drain() == 0 and service.rejections.counts["reward_version"] == 1
     assert service.replay.received == 0
+
+
+@pytest.mark.slow
+def test_a_sparse_block_pays_one_success_per_episode_and_its_demos_are_the_classifiers_too(classifiers, tmp_path):
+    """HIL-SERL's sparse episode on real MuJoCo frames, the admitted classifier and the learner: 1 at
+    the classifier's first success, which ends the learner's episode (the cell's later steps stay
+    out of replay); the demos relabeled the same way instead of carrying the shaped terms."""
+    from hil.actors.evaluate import record_demos
+    from hil.budgets.evidence import replay_stage
+    from hil.records import read_episode, read_frames, read_topics
+    from hil.rewards.runtime import ClassifierReward
+    from inproc import run_in_process_block
+
+    clf = classifiers["paths"]["good"]
+    cfg = load_config(overrides=[
+        "cell.slice=nominal", "actor.mode=residual", "learner.warmup_transitions=50", "learner.utd=1",
+        "learner.batch_size=32", "learner.hidden=[32, 32]", f"reward.classifier={clf}", "reward.sparse=true",
+        'cell.cameras.names=["front", "wrist"]'])
+    assert record_demos(cfg, tmp_path / "demos", 2, seed=7) == 2
+    cfg = replace(cfg, block=replace(cfg.block, demos=str(tmp_path / "demos")))
+    model = ClassifierReward(clf, cfg.reward, "test")
+    fired_at = []  # per demo: the first step the classifier calls a success, from its recorded frames
+    for f in sorted((tmp_path / "demos").glob("*.mcap")):
+        steps, _ = read_episode(f)
+        assert steps[-1]["reward"] > 1.0  # recorded with the shaped terms (the success term's 5)
+        frames = read_frames(read_topics(f))
+        probs = [model.probability(frames[int(s["cell_time_s"] * 1e9)], np.asarray(s["next_obs"])) for s in steps]
+        fired_at.append(next(i for i, p in enumerate(probs) if p >= model.threshold))
+    # The evaluator asks for 3 mm more than the classifier learned (a classifier that fires early,
+    # as on a jammed peg): the cell's episodes go on past the learner's.
+    cfg = replace(cfg, cell=replace(cfg.cell, evaluator=replace(cfg.cell.evaluator, success_depth_m=0.021)))
+    counters, statuses = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 120, 0)])
+    assert counters["demo_size"] == sum(i + 1 for i in fired_at)  # each demo ends at the classifier's success
+
+    episodes = [read_episode(f) for f in sorted((tmp_path / "a0" / "episodes").glob("*.mcap"))]
+    after_end = 0
+    for steps, _ in episodes:
+        rewards = [s["reward"] for s in steps]
+        assert sum(rewards) <= 1.0 and set(rewards) <= {0.0, 1.0}  # never more than one success paid
+        ends = [i for i, s in enumerate(steps) if s["learner_terminal"]]
+        first = next((i for i, s in enumerate(steps) if s["classifier_prob"] >= model.threshold), None)
+        assert ends == ([] if first is None else [first]) and rewards[first or 0] == float(first is not None)
+        assert [s["after_learner_end"] for s in steps] == [first is not None and i > first for i in range(len(steps))]
+        after_end += sum(s["after_learner_end"] for s in steps)
+    assert after_end > 0 and statuses[0]["after_learner_end_steps"] == after_end
+    assert statuses[0]["classifier_ended_early"] >= 1
+    assert counters["received"] == sum(len(s) for s, _ in episodes) - after_end  # the rest is the learner's
+    (tmp_path / "actors").mkdir()
+    (tmp_path / "a0").rename(tmp_path / "actors" / "a0")
+    stage_a = replay_stage(tmp_path, cfg.cell.reward, None, True, model.threshold)
+    assert stage_a["reward_recomputed_mismatches"] == 0 and stage_a["masking_mismatches"] == 0
+    assert stage_a["quarantined_steps_in_replay"] == 0  # the steps after the end are not in replay

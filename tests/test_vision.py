@@ -240,11 +240,28 @@ def test_the_sparse_reward_is_the_classifiers_decision_alone(tmp_path):
         success: bool = False
         cell_time_s: float = 0.3
         record: object = type("R", (), {"reward_terms": type("T", (), {"success": 0.0})()})()
+        terminated: bool = False
+        truncated: bool = False
+        quota_hit: bool = False
+        learner_terminal: bool = False
+        after_learner_end: bool = False
 
     for prob, want in ((0.9, 1.0), (0.2, 0.0)):
         out = ClassifierHook(Model(prob), 5.0, Events("a0"), sparse=True).after(S(reward=7.25))
-        assert out.reward == want
+        assert out.reward == want and out.learner_terminal == (want == 1.0) and not out.after_learner_end
     assert ClassifierHook(Model(0.9), 5.0, Events("a0")).after(S(reward=7.25)).reward == 7.25 + 5.0
+    # HIL-SERL's episode: the first success pays 1 and ends the learner's episode; the cell's later
+    # steps pay nothing and are not the learner's, however long the classifier keeps saying yes
+    hook = ClassifierHook(Model(0.2), 5.0, Events("a0"), sparse=True)
+    steps = []
+    for episode, probs in ((1, (0.2, 0.9, 0.95, 0.95, 0.95)), (2, (0.9,))):
+        for t, prob in enumerate(probs):
+            hook.model.prob = prob
+            steps.append(hook.after(S(reward=7.25, episode=episode, t=t + 1)))
+    assert [x.reward for x in steps] == [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    assert [x.learner_terminal for x in steps] == [False, True, False, False, False, True]
+    assert [x.after_learner_end for x in steps] == [False, False, True, True, True, False]
+    assert hook.counters()["classifier_ended_early"] == 2
 
 
 def test_the_frame_monitor_catches_frozen_and_wrong_shaped_frames(make_env):

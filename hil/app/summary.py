@@ -30,7 +30,10 @@ _ACTOR_OPTIONAL = {"estop_steps": ("estop_steps", 0), "hold_steps": ("hold_steps
                    "classifier_disagreement": ("classifier_disagreement", 0), "bus_refused": ("bus_refused", {}),
                "intervention_labels": ("intervention_labels", 0), "saturated_labels": ("saturated_labels", 0),
                "supervisor_view": ("supervisor_view", {}), "live_view": ("live_view", {}),
-               "unsnapshotted_steps": ("unsnapshotted_steps", 0)}  # recorded after a lost status snapshot
+               "unsnapshotted_steps": ("unsnapshotted_steps", 0),  # recorded after a lost status snapshot
+               "after_learner_end_steps": ("after_learner_end_steps", 0),
+               "classifier_ended_early": ("classifier_ended_early", 0),
+               "classifier_ended_on_failure": ("classifier_ended_on_failure", 0)}
 
 
 def _actors(out: Path) -> tuple[dict, list, list]:
@@ -94,6 +97,9 @@ def _reward(cfg: HilConfig, learner: dict, actors: dict) -> dict:
             "classifier_disagreement_rate": (sum(x["classifier_disagreement"] for x in a)
                                              / max(1, sum(x["classifier_steps"] for x in a))),
             "events": {k: sum(x["reward_events"].get(k, 0) for x in a) for k in ("ambiguity_band", "episode_conflict")},
+            "sparse": cfg.reward.sparse,
+            "ended_by_classifier": sum(x["classifier_ended_early"] for x in a),  # before the cell's own end
+            "ended_by_classifier_on_failure": sum(x["classifier_ended_on_failure"] for x in a),
             "refused_batches": learner["rejected"].get("reward_version", 0)}
 
 
@@ -110,6 +116,8 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
     estop_total = sum(a["estop_steps"] for a in actors.values())  # E-stop steps never go to replay
     hold_total = sum(a["hold_steps"] for a in actors.values())  # nor do an operator's silent holds
     quarantined_total = sum(a["quarantined_steps"] for a in actors.values())  # nor do quarantined episodes
+    # nor, in a sparse block, the cell's steps after the classifier ended the learner's episode
+    after_end_total = sum(a["after_learner_end_steps"] for a in actors.values())
     received = learner["received"]  # every accepted online transition, after de-duplication
     summary = {
         "block": cfg.transport.block, "operator_mode": cfg.operator.mode, "wall_clock_s": wall_s,
@@ -117,7 +125,8 @@ def write_summary(cfg: HilConfig, out: Path, wall_s: float, baseline, candidate,
         "transitions": {"sent": sum(a["sent_transitions"] for a in actors.values()), "received_deduplicated": received,
                         "duplicates_dropped": learner["duplicates"], "mcap_steps": mcap_total,
                         "estop_steps": estop_total, "hold_steps": hold_total, "quarantined_steps": quarantined_total,
-                        "match": received == mcap_total - estop_total - hold_total - quarantined_total},
+                        "after_learner_end_steps": after_end_total,
+                        "match": received == mcap_total - estop_total - hold_total - quarantined_total - after_end_total},
         "interventions": {**intervention_table(episodes_table), "to_demo_buffer": cfg.learner.interventions_to_demo,
                           "learner_intervened_steps": learner.get("intervened", 0), **_labels(actors),
                           "supervisor": cfg.operator.supervisor.preset if cfg.operator.mode == "scripted" else "",
@@ -213,7 +222,10 @@ def echo_summary(summary: dict, out: Path, echo=print) -> None:
     rw = summary["reward"]
     echo(f"reward version {rw['version']} ({'classifier ' + rw['classifier'] if rw['classifier'] else 'terms'})"
          + (f": classifier/evaluator disagreement {rw['classifier_disagreement_rate']:.3f}, "
-            f"ambiguity events {rw['events']}" if rw["classifier"] else ""))
+            f"ambiguity events {rw['events']}" if rw["classifier"] else "")
+         + (f"; sparse: the classifier ended {rw['ended_by_classifier']} learner episodes before the cell's end, "
+            f"{rw['ended_by_classifier_on_failure']} of them episodes the evaluator judged failed"
+            if rw.get("sparse") else ""))
     iv = summary["interventions"]
     if iv["takeovers"]:
         tr = iv["trend"]
