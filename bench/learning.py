@@ -11,7 +11,7 @@ Variants (each over --seeds seeds; every point of every seed is evaluated on the
 
     python bench/learning.py [--config CONFIG] [--variants bc,nominal,rlpd,residual,sb3] [--seeds 3] [--steps 20000]
                              [--sb3-steps 60000] [--eval-episodes 200] [--out bench-out/learning]
-                             [--reuse]  (re-evaluate the finished blocks under --out, train nothing)
+                             [--reuse]  (re-evaluate the blocks under --out, stopped ones too, train nothing)
                              [--milestones 12500,15000,20000]  (where each block is evaluated)
 
 The best variant so far (0.92 at 20 k over six seeds: the nominal skill with its spiral
@@ -86,9 +86,12 @@ def run_block_variant(variant: str, base_overrides: list[str], demos: Path, out:
     rows = []
     for s in seeds:
         run_dir = out / f"{variant}-{s}"
-        if reuse:
+        if reuse:  # a stopped block's checkpoints are evaluated too (the milestones it reached)
+            if not any((run_dir / "learner" / "checkpoints").glob("policy-*.safetensors")):
+                raise SystemExit(f"--reuse: {run_dir} holds no checkpoints")
             if not (run_dir / "summary.json").exists():
-                raise SystemExit(f"--reuse: {run_dir} holds no finished block")
+                print(f"  --reuse: {run_dir} was stopped before its end: its milestones past the last "
+                      f"checkpoint are that checkpoint's", flush=True)
         else:
             run_block(config, run_dir, [*base_overrides, *mode, f"block.total_env_steps={steps}", "block.actors=1",
                                       f"block.demos={demos}", f"block.seed={s}", f"learner.seed={s}",
