@@ -225,6 +225,7 @@ def test_a_sparse_block_pays_one_success_per_episode_and_its_demos_are_the_class
     the classifier's first success, which ends the learner's episode (the cell's later steps stay
     out of replay); the demos relabeled the same way instead of carrying the shaped terms."""
     from hil.actors.evaluate import record_demos
+    from hil.budgets.arms.sources import load_sources
     from hil.budgets.evidence import replay_stage
     from hil.records import read_episode, read_frames, read_topics
     from hil.rewards.runtime import ClassifierReward
@@ -250,8 +251,6 @@ def test_a_sparse_block_pays_one_success_per_episode_and_its_demos_are_the_class
     cfg = replace(cfg, cell=replace(cfg.cell, evaluator=replace(cfg.cell.evaluator, success_depth_m=0.021)))
     counters, statuses = run_in_process_block(cfg, tmp_path, [("a0", tmp_path / "a0", 120, 0)])
     assert counters["demo_size"] == sum(i + 1 for i in fired_at)  # each demo ends at the classifier's success
-    from hil.budgets.arms.sources import load_sources
-
     arm_rows, uses = load_sources(tmp_path, cfg, ("demos",))  # the offline arms read the same labels
     assert uses[0]["transitions"] == counters["demo_size"] and arm_rows["reward"].sum() == len(fired_at)
 
