@@ -253,8 +253,8 @@ def freeze_config(s: BlockState) -> BlockState:
     if s.cfg.reward.sparse and s.cfg.operator.mode != "none" and not lc.interventions_to_demo:
         s.echo("note: reward.sparse with learner.interventions_to_demo = false: the person's corrections reach "
                "only the online buffer; HIL-SERL puts them in the demo buffer too, and with one bit of reward per "
-               "episode they are most of what the learner is shown (NOTES.md: on the vision card 0.65 at 20 k "
-               "env steps without, one seed; 0.72 with, three seeds)")
+               "episode they are most of what the learner is shown (NOTES.md: the vision card's sparse runs "
+               "with them, 0.94 at 10 k env steps over three seeds)")
     block_id = f"b{int(time.time()) % 100000:05d}{os.getpid() % 1000:03d}"
     actors = [f"a{i}" for i in range(s.cfg.block.actors)] + [f"r{i}" for i in range(s.cfg.block.remote_actors)]
     principals = block_principals(actors, s.cfg.operator.mode != "none")
