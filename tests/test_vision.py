@@ -448,3 +448,18 @@ def test_pretraining_writes_a_frozen_encoder_whose_pooled_maps_are_a_read_out_of
     assert m0["metrics"]["held_out_reconstruction_mse"] == m2["metrics"]["held_out_reconstruction_mse"]
     assert plain.sha256 != pooled.sha256  # another feature function: another file, another hash
     assert not any(p.requires_grad for p in pooled.net.parameters())
+
+
+def test_a_sparse_blocks_report_says_how_often_the_classifier_ended_the_learners_episode(tmp_path):
+    from hil.budgets.report import _inputs_record
+
+    clf = tmp_path / "clf.safetensors"
+    clf.write_bytes(b"weights")
+    clf.with_suffix(".card.json").write_text(json.dumps({"threshold": 0.7}))
+    cfg = load_config(VISION, [f"reward.classifier={clf}", "reward.sparse=true"])
+    (tmp_path / "summary.json").write_text(json.dumps(
+        {"reward": {"ended_by_classifier": 146, "ended_by_classifier_on_failure": 1}}))
+    line = _inputs_record(cfg, tmp_path)["reward"]
+    assert line.startswith("sparse") and "ended 146 learner episodes" in line and "1 of them" in line
+    shaped = load_config(VISION, [f"reward.classifier={clf}"])
+    assert "ended" not in _inputs_record(shaped, tmp_path)["reward"]  # only a sparse block's line
