@@ -318,7 +318,7 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
         "env": _env_record(card, cfg), "baseline": _baseline_record(run_dir, card), "diagnosis": diagnosis,
         "verdict": verdict, "reasons": reasons, "revise": changes,
         "reward_version": summary.get("reward", {}).get("version", ""), "halt_reason": halt_reason,
-        **_inputs_record(cfg, run_dir),
+        **_inputs_record(cfg, summary.get("reward", {})),
         "success": {card.failure_slice: {"baseline": base, "candidate": cand}},
         "candidate_checkpoint": summary.get("checkpoints", {}).get("candidate", ""),
         "checkpoint_selection": summary.get("checkpoints", {}).get("selection", []),
@@ -338,22 +338,20 @@ def _build_report(run_dir: Path, card: ExperimentCard, summary: dict, halt_reaso
     return report
 
 
-def _inputs_record(cfg, run_dir: Path | None = None) -> dict:
+def _inputs_record(cfg, reward_summary: dict | None = None) -> dict:
     """What the policy saw and what its reward was, in words (a stock env: its own); a sparse
-    block's line adds how often the classifier ended the learner's episode before the cell did."""
+    block's line adds, from the summary's reward record, how often the classifier ended the
+    learner's episode before the cell did."""
     if cfg is None or cfg.actor.env_id != ENV_ID:
         return {"observation": "", "reward": ""}
     from hil.rewards.runtime import reward_description
     from hil.vision import observation_description
 
-    reward = reward_description(cfg)
-    summary = Path(run_dir) / "summary.json" if run_dir is not None else None
-    if cfg.reward.sparse and summary is not None and summary.is_file():
-        rw = json.loads(summary.read_text()).get("reward", {})
-        if "ended_by_classifier" in rw:
-            reward += (f"; in this block the classifier ended {rw['ended_by_classifier']} learner episodes before "
-                       f"the cell did, {rw['ended_by_classifier_on_failure']} of them episodes the evaluator "
-                       f"judged failed")
+    reward, rw = reward_description(cfg), reward_summary or {}
+    if cfg.reward.sparse and "ended_by_classifier" in rw:
+        reward += (f"; in this block the classifier ended {rw['ended_by_classifier']} learner episodes before "
+                   f"the cell did, {rw['ended_by_classifier_on_failure']} of them episodes the evaluator "
+                   f"judged failed")
     return {"observation": observation_description(cfg), "reward": reward}
 
 

@@ -16,7 +16,8 @@ import numpy as np
 from hil.records import read_episode
 from hil.residual import alpha_at, phase_index, residual_equivalent, residual_features
 
-__all__ = ["demo_files", "load_demo_transitions", "data_hash", "episode_image_features", "classifier_labels"]
+__all__ = ["demo_files", "load_demo_transitions", "data_hash", "episode_image_features", "classifier_labels",
+           "sparse_demo_labels"]
 
 
 
@@ -85,6 +86,16 @@ def classifier_labels(model):
                 return rewards, i
         return rewards, None
     return labels
+
+
+def sparse_demo_labels(cfg, who: str):
+    """`classifier_labels` over the block's admitted classifier when its reward is sparse (the
+    demos were recorded under the shaped terms); None otherwise. `who` names the reader."""
+    if not cfg.reward.sparse:
+        return None
+    from hil.rewards.runtime import ClassifierReward
+
+    return classifier_labels(ClassifierReward(cfg.reward.classifier, cfg.reward, who))
 
 
 def load_demo_transitions(files: list[Path], mode: str = "policy",

@@ -10,7 +10,7 @@ from pathlib import Path
 from hil.config import HilConfig
 from hil.inbox import HaltListener
 from hil.keys import Keys
-from hil.learner.demos import classifier_labels, demo_files, load_demo_transitions
+from hil.learner.demos import demo_files, load_demo_transitions, sparse_demo_labels
 from hil.learner.service import LearnerService
 from hil.policy import policy_dims
 from hil.proc import process_main
@@ -35,11 +35,7 @@ def run_learner(cfg: HilConfig, out: Path, bus: Bus | None = None, transport: Tr
         horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
         from hil.actors.build import demo_base_actions  # MuJoCo's skill and the cell's layout: only with demos
 
-        labels = None
-        if cfg.reward.sparse:  # the demos' recorded rewards are the shaped terms: the classifier relabels them
-            from hil.rewards.runtime import ClassifierReward
-
-            labels = classifier_labels(ClassifierReward(cfg.reward.classifier, cfg.reward, "learner"))
+        labels = sparse_demo_labels(cfg, "learner")  # a sparse block: the classifier relabels the demos
         demos = load_demo_transitions(demo_files(cfg.block.demos), cfg.actor.mode, cfg.actor.residual_alpha,
                                       clock_horizon=horizon, base_actions=demo_base_actions(cfg), vision=features,
                                       labels=labels)

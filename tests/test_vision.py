@@ -457,9 +457,8 @@ def test_a_sparse_blocks_report_says_how_often_the_classifier_ended_the_learners
     clf.write_bytes(b"weights")
     clf.with_suffix(".card.json").write_text(json.dumps({"threshold": 0.7}))
     cfg = load_config(VISION, [f"reward.classifier={clf}", "reward.sparse=true"])
-    (tmp_path / "summary.json").write_text(json.dumps(
-        {"reward": {"ended_by_classifier": 146, "ended_by_classifier_on_failure": 1}}))
-    line = _inputs_record(cfg, tmp_path)["reward"]
+    counts = {"ended_by_classifier": 146, "ended_by_classifier_on_failure": 1}  # the summary's reward record
+    line = _inputs_record(cfg, counts)["reward"]
     assert line.startswith("sparse") and "ended 146 learner episodes" in line and "1 of them" in line
     shaped = load_config(VISION, [f"reward.classifier={clf}"])
-    assert "ended" not in _inputs_record(shaped, tmp_path)["reward"]  # only a sparse block's line
+    assert "ended" not in _inputs_record(shaped, counts)["reward"]  # only a sparse block's line

@@ -31,7 +31,7 @@ from hil.budgets.arms.routes import RL_DEPENDENT_SOURCES, SOURCES
 from hil.budgets.ledger import Costs
 from hil.codec import safetensors_metadata
 from hil.config import HilConfig
-from hil.learner.demos import classifier_labels, demo_files, load_demo_transitions
+from hil.learner.demos import demo_files, load_demo_transitions, sparse_demo_labels
 
 __all__ = ["SOURCES", "RL_DEPENDENT_SOURCES", "COLLECTION_FILE", "load_sources", "replay_segments",
            "source_costs", "demo_collection"]
@@ -64,14 +64,10 @@ def _episode_rows(folder: Path, cfg: HilConfig) -> dict[str, np.ndarray]:
     horizon = cfg.cell.max_episode_steps if cfg.actor.episode_clock else 0
     from hil.actors.build import demo_base_actions
 
-    labels = None
-    if cfg.reward.sparse:  # the block's reward, as its learner relabels the same demos (not their shaped terms)
-        from hil.rewards.runtime import ClassifierReward
-
-        labels = classifier_labels(ClassifierReward(cfg.reward.classifier, cfg.reward, "arms"))
-    # Episodes the skill recorded: under an ACT base, the base along them is the checkpoint's.
+    # Episodes the skill recorded: under an ACT base, the base along them is the checkpoint's; in a
+    # sparse block, labeled by the classifier as the learner labels them.
     return load_demo_transitions(demo_files(folder), cfg.actor.mode, cfg.actor.residual_alpha, horizon,
-                                 base_actions=demo_base_actions(cfg), labels=labels)
+                                 base_actions=demo_base_actions(cfg), labels=sparse_demo_labels(cfg, "arms"))
 
 
 def _rows(demo_like: dict, replay: dict) -> dict[str, np.ndarray]:
